@@ -1,0 +1,72 @@
+"""The one entry point: ``blendbench <command>``.
+
+Each command is a module in ``harness.commands`` with ``register(subparsers)``
+(adds its parser, with help) and ``run(args) -> int``. Modules are imported
+lazily so ``blendbench --help`` stays fast and one broken optional dependency
+does not take down the other commands.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from models.errors import BadInput
+
+COMMANDS = {
+    "data": "Generate a synthetic landmark/blendshape dataset or benchmark the data engine.",
+    "table1": "The paper's Table 1 (MNE lips/eyes/avg) on our data, paper numbers beside ours.",
+    "train": "Train the blendshape model on streamed synthetic samples.",
+    "eval": "Evaluate a blendshape checkpoint on held-out identities (MNE, MAE, rotation).",
+    "fit": "Offline L-BFGS fit of blendshape coefficients (+ rigid pose) to landmarks.",
+    "export": "Convert registered models to ONNX/TFLite fp32/fp16/int8 with a manifest.",
+    "validate": "Check every exported variant on every runtime against torch fp32.",
+    "setup-runtimes": "Create the side environments some backends need (tflite-runtime).",
+    "bench": "Measure latency and accuracy per model variant x backend x threads.",
+    "report": "Render report.md / report.html from a stored run.",
+    "nightly": "export -> validate -> bench -> report -> history -> regression check.",
+    "history": "Show (and plot) stored nightly runs and trends.",
+}
+
+
+def _module(name: str):
+    return importlib.import_module(f"harness.commands.{name.replace('-', '_')}")
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="blendbench", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for name, help_ in COMMANDS.items():
+        if only is None or name == only:
+            try:
+                _module(name).register(sub)
+            except ImportError as e:
+                sub.add_parser(name, help=f"{help_} [unavailable: {e}]")
+        else:
+            sub.add_parser(name, help=help_, add_help=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    cmd = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(cmd if cmd in COMMANDS else None)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(_module(args.command).run(args) or 0)
+    except BadInput as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

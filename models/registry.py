@@ -1,0 +1,111 @@
+"""Registry of exportable models, each with its I/O contract (timm/qai-hub style).
+
+Export, quantization and the harness only read a ModelSpec: the torch module's
+forward takes the inputs positionally in ``spec.inputs`` order and returns a
+tuple in ``spec.outputs`` order.
+"""
+from __future__ import annotations
+
+import fnmatch
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    name: str
+    shape: tuple[int, ...]
+    dtype: str = "float32"
+
+
+@dataclass
+class EvalSet:
+    """Held-out samples: ``inputs`` feed the model (arrays of shape (N, ...) per
+    input name, one sample = index along axis 0); ``extra`` is what ``score`` needs."""
+    inputs: dict[str, np.ndarray]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(next(iter(self.inputs.values())))
+
+
+@dataclass
+class ModelSpec:
+    name: str
+    build: Callable[[], nn.Module]               # architecture (random init)
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+    weights: Path | None                         # shipped checkpoint, or None (tests)
+    channel_last: bool
+    # (n, seed) -> {input name: (n, ...) float32}, drawn over the full pose range
+    calibration: Callable[[int, int], dict[str, np.ndarray]]
+    # (n, seed, noisy) -> EvalSet on held-out identities
+    eval_set: Callable[[int, int, bool], EvalSet]
+    # ({output name: (N, ...)}, EvalSet) -> {"lips", "eyes", "avg"} MNE in %
+    score: Callable[[dict[str, np.ndarray], EvalSet], dict[str, float]]
+    description: str = ""
+
+    def example_inputs(self) -> tuple[torch.Tensor, ...]:
+        batch = self.calibration(1, 0)
+        return tuple(torch.from_numpy(np.ascontiguousarray(batch[t.name][:1], dtype=t.dtype)) for t in self.inputs)
+
+
+_REGISTRY: dict[str, Callable[[], ModelSpec]] = {}
+
+
+def register_model(name: str):
+    """Decorator: register a zero-argument factory returning a ModelSpec."""
+    def deco(fn: Callable[[], ModelSpec]):
+        _REGISTRY[name] = fn
+        return fn
+    return deco
+
+
+def list_models(pattern: str = "*") -> list[str]:
+    _load_builtin()
+    return sorted(n for n in _REGISTRY if fnmatch.fnmatch(n, pattern))
+
+
+def get_model(name: str) -> ModelSpec:
+    _load_builtin()
+    if name not in _REGISTRY:
+        raise KeyError(f"unknown model {name!r}; registered: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name]()
+
+
+def load_model(name: str, checkpoint: str | Path | None = None) -> nn.Module:
+    """The registered module in eval mode, with the shipped (or given) weights."""
+    spec = get_model(name)
+    ckpt = Path(checkpoint) if checkpoint else spec.weights
+    if ckpt is None:
+        m = spec.build()
+    else:
+        m = load_checkpoint_module(ckpt, spec.build)
+    return m.eval()
+
+
+def load_checkpoint_module(path: Path, build: Callable[[], nn.Module]) -> nn.Module:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # zip/pickle errors of a corrupt file
+        raise ValueError(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {e})") from None
+    m = build()
+    try:
+        m.load_state_dict(state["model"])
+    except (KeyError, RuntimeError) as e:
+        raise ValueError(f"{path}: checkpoint does not fit model ({str(e).splitlines()[0]})") from None
+    return m
+
+
+def _load_builtin() -> None:
+    from . import blendshape_task  # noqa: F401  (registers "blendshapes", "blendshapes-tiny")

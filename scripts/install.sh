@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Installs blendbench and everything it needs (system packages via apt, Python via pip).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    export DEBIAN_FRONTEND=noninteractive
+    pkgs="pocl-opencl-icd ocl-icd-libopencl1 clinfo"
+    missing=$(for p in $pkgs; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
+    if [ -n "$missing" ]; then
+        apt-get update -qq && apt-get install -y -qq --no-install-recommends $missing
+    fi
+fi
+# torch first, pinned: the CPU build on disk (a bare `torch` would pull a CUDA build).
+python -m pip install -q torch==2.13.0
+python -m pip install -q -e '.[dev]'
+blendbench setup-runtimes || echo "warning: side runtimes not set up; their backends will be skipped"
