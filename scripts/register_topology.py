@@ -1,0 +1,10 @@
+"""Regenerate models/data/mediapipe_on_ict.npz (MediaPipe's 478 landmarks on the ICT head)."""
+import json
+
+from models import registration
+
+if __name__ == "__main__":
+    res = registration.register()
+    registration.save(res)
+    print(json.dumps(res["stats"], indent=1))
+    print(f"wrote {registration.OUT}")
