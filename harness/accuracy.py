@@ -1,0 +1,223 @@
+"""Accuracy of variants vs the torch fp32 reference: measuring apart from comparing.
+
+Measuring (:func:`measure`) runs every (variant × backend) in a worker on the
+same held-out samples (``spec.eval_set(n, seed, noisy)``, clean and noisy) and
+returns stored outputs. Comparing (:func:`compare`) is a pure function of
+those outputs: tensor diffs (max / mean abs over all outputs, cosine of the
+coefficient vectors) and the task metric (MNE lips / eyes / avg via
+``spec.score``, ΔMNE = variant − torch in percentage points).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+
+from harness.backends import BACKENDS
+from harness.runner import run_worker
+
+EVAL_SETS = ("clean", "noisy")
+
+
+@dataclass
+class Variant:
+    """One runnable artifact (a manifest entry, or the torch reference)."""
+    name: str
+    model: str
+    format: str
+    precision: str
+    path: str                      # file path, or model name / reference .pt for torch
+    bytes: int | None = None
+    inputs: list[str] | None = None
+    outputs: list[str] | None = None
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def manifest_variants(manifest, artifact_dir: Path) -> list[Variant]:
+    """Variants of a loaded manifest (dict or object with ``variants``), paths made absolute."""
+    entries = manifest["variants"] if isinstance(manifest, Mapping) else manifest.variants
+    out = []
+    for e in entries:
+        d = e if isinstance(e, Mapping) else (dataclasses.asdict(e) if dataclasses.is_dataclass(e) else vars(e))
+        path = Path(d["path"])
+        out.append(Variant(name=d["name"], model=d["model"], format=d["format"], precision=d["precision"],
+                           path=str(path if path.is_absolute() else Path(artifact_dir) / path),
+                           bytes=d.get("bytes"),
+                           inputs=[_io_name(t) for t in d.get("inputs") or []] or None,
+                           outputs=[_io_name(t) for t in d.get("outputs") or []] or None))
+    return out
+
+
+def _io_name(t) -> str:
+    return t["name"] if isinstance(t, Mapping) else getattr(t, "name", t)
+
+
+class Models:
+    """Model specs by name: the registry, or injected specs (tests). The torch
+    reference always reaches its worker as a pickled module written here from
+    the spec (shipped weights), so an injected spec runs like a registered one."""
+
+    def __init__(self, models: Mapping | None = None):
+        self._given = dict(models or {})
+        self._cache: dict = {}
+
+    def spec(self, name: str):
+        if name in self._given:
+            return self._given[name]
+        if name not in self._cache:
+            from models.registry import get_model
+            self._cache[name] = get_model(name)
+        return self._cache[name]
+
+    def reference(self, name: str, workdir: Path) -> Variant:
+        from harness.backends.torch_backend import write_reference
+        spec = self.spec(name)
+        path = Path(workdir) / f"{name}.torch.pt"
+        if not path.is_file():
+            write_reference(spec, path)
+        return Variant(name=f"{name}.torch.fp32", model=name, format="torch", precision="fp32", path=str(path),
+                       inputs=[t.name for t in spec.inputs], outputs=[t.name for t in spec.outputs])
+
+
+def eval_sets(spec, n: int, seed: int) -> dict:
+    """The held-out sets every variant and backend sees: {"clean": EvalSet, "noisy": EvalSet}."""
+    return {s: spec.eval_set(n, seed, s == "noisy") for s in EVAL_SETS}
+
+
+def write_eval_npz(sets: dict, workdir: Path, model: str) -> dict[str, Path]:
+    paths = {}
+    for s, es in sets.items():
+        p = Path(workdir) / f"{model}.eval-{s}.npz"
+        np.savez(p, **{k: np.ascontiguousarray(v, dtype=np.float32) for k, v in es.inputs.items()})
+        paths[s] = p
+    return paths
+
+
+def measure(variant: Variant, backend, eval_npz: dict[str, Path], workdir: Path, timeout: float,
+            threads: int = 1) -> tuple[dict, dict[str, dict[str, np.ndarray]] | None]:
+    """Run ``variant`` on ``backend`` (instance) over the stored eval inputs.
+    Returns (worker result, {set: {output: (N, ...)}}) — outputs None on failure."""
+    workdir = Path(workdir)
+    dsts = {s: workdir / f"out-{variant.name}-{backend.name}-{s}.npz" for s in eval_npz}
+    job = {"artifact": variant.path, "threads": threads, "inputs": variant.inputs, "outputs": variant.outputs,
+           "run": [[str(eval_npz[s]), str(dsts[s])] for s in eval_npz]}
+    res = run_worker(backend, job, timeout=timeout, workdir=workdir)
+    if res.get("status") != "ok":
+        return res, None
+    outs = {}
+    for s, p in dsts.items():
+        with np.load(p) as z:
+            outs[s] = {k: z[k] for k in z.files}
+        p.unlink()
+    return res, outs
+
+
+def tensor_diffs(ref: dict[str, np.ndarray], out: dict[str, np.ndarray], coef: str) -> dict:
+    """Max / mean abs diff over all outputs, per output, and the cosine of the
+    coefficient vectors (per sample; mean and min). Pure."""
+    per = {}
+    for k, r in ref.items():
+        if k not in out:
+            raise KeyError(f"output {k!r} missing (got {sorted(out)})")
+        d = np.abs(out[k].astype(np.float64) - r.astype(np.float64))
+        per[k] = {"max_abs": float(np.max(d)) if d.size else 0.0, "mean_abs": float(np.mean(d)) if d.size else 0.0}
+    all_max = max(v["max_abs"] for v in per.values())
+    total = sum(ref[k].size for k in per)
+    all_mean = sum(per[k]["mean_abs"] * ref[k].size for k in per) / max(1, total)
+    a = ref[coef].reshape(len(ref[coef]), -1).astype(np.float64)
+    b = out[coef].reshape(len(out[coef]), -1).astype(np.float64)
+    cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+    return {"max_abs": all_max, "mean_abs": all_mean, "cosine": float(cos.mean()), "cosine_min": float(cos.min()),
+            "per_output": per}
+
+
+def _finite(d: dict) -> bool:
+    return all(np.isfinite(v).all() for v in d.values())
+
+
+def compare(spec, sets: dict, ref: dict[str, dict[str, np.ndarray]], out: dict[str, dict[str, np.ndarray]]) -> dict:
+    """Metrics of one variant's outputs vs the reference outputs on the same sets. Pure.
+
+    Keys: max_abs, mean_abs, cosine, cosine_min (over clean+noisy), per_output,
+    mne_lips/eyes/avg (clean), mne_*_noisy, ref_mne_avg(_noisy), dmne, dmne_noisy (pp)."""
+    coef = spec.outputs[0].name
+    cat = lambda d: {k: np.concatenate([d[s][k] for s in EVAL_SETS]) for k in d["clean"]}  # noqa: E731
+    m = tensor_diffs(cat(ref), cat(out), coef)
+    for s in EVAL_SETS:
+        suffix = "" if s == "clean" else "_noisy"
+        if not _finite(out[s]):
+            mne = {"lips": float("nan"), "eyes": float("nan"), "avg": float("nan")}
+        else:
+            mne = spec.score(out[s], sets[s])
+        r = spec.score(ref[s], sets[s])
+        for part in ("lips", "eyes", "avg"):
+            m[f"mne_{part}{suffix}"] = float(mne[part])
+        m[f"ref_mne_avg{suffix}"] = float(r["avg"])
+        m[f"dmne{suffix}"] = float(mne["avg"]) - float(r["avg"])
+    return m
+
+
+def evaluate(variants: list[Variant], backend_names, models: Models, n: int, seed: int, workdir: Path,
+             timeout: float, on_step: Callable[[str], None] | None = None,
+             include_reference: bool = False) -> list[dict]:
+    """Measure then compare every variant on every backend (names or classes)
+    that loads its format; the torch reference of each model is run first.
+
+    Returns one dict per (variant, backend): the variant's fields, "backend",
+    "backend_version", "status" (ok/skipped/failed), "reason" and the
+    :func:`compare` metrics (None when not ok). With ``include_reference``
+    the torch reference's own row (zero diffs, its MNE) comes first per model."""
+    from harness.backends import backends_for
+    workdir = Path(workdir)
+    rows: list[dict] = []
+    by_model: dict[str, list[Variant]] = {}
+    for v in variants:
+        by_model.setdefault(v.model, []).append(v)
+    step = on_step or (lambda _msg: None)
+    for model, vs in by_model.items():
+        spec = models.spec(model)
+        sets = eval_sets(spec, n, seed)
+        npz = write_eval_npz(sets, workdir, model)
+        ref_v = models.reference(model, workdir)
+        step(f"{ref_v.name} on torch")
+        torch_b = BACKENDS["torch"]()
+        ref_res, ref_out = measure(ref_v, torch_b, npz, workdir, timeout)
+        if include_reference:
+            row = {**ref_v.to_dict(), "backend": "torch", "backend_version": ref_res.get("version"),
+                   "io_mapping": ref_res.get("io_mapping")}
+            if ref_out is None:
+                rows.append({**row, "status": "failed", "reason": ref_res.get("reason", ""), "metrics": None})
+            else:
+                rows.append({**row, "status": "ok", "reason": "", "metrics": compare(spec, sets, ref_out, ref_out)})
+        for v in vs:
+            for cls in backends_for(v.format, backend_names):
+                b = cls()
+                row = {**v.to_dict(), "backend": b.name, "metrics": None}
+                ok, why = b.available()
+                if not ok:
+                    rows.append({**row, "status": "skipped", "reason": f"skipped: {why}", "backend_version": None})
+                    step(f"{v.name} on {b.name} (skipped)")
+                    continue
+                row["backend_version"] = b.version()
+                if ref_out is None:
+                    rows.append({**row, "status": "failed",
+                                 "reason": f"torch reference failed: {ref_res.get('reason')}"})
+                    continue
+                step(f"{v.name} on {b.name}")
+                res, out = measure(v, b, npz, workdir, timeout)
+                if out is None:
+                    rows.append({**row, "status": "failed", "reason": res.get("reason", "")})
+                    continue
+                try:
+                    metrics = compare(spec, sets, ref_out, out)
+                except (KeyError, ValueError) as e:
+                    rows.append({**row, "status": "failed", "reason": f"outputs do not match the model: {e}"})
+                    continue
+                rows.append({**row, "status": "ok", "reason": "", "metrics": metrics,
+                             "io_mapping": res.get("io_mapping")})
+    return rows

@@ -1,0 +1,269 @@
+"""``blendbench bench``: latency and accuracy per model variant × backend × threads.
+
+:func:`run_bench` is the library entry point (report / history / nightly build
+on it). Protocol (issue 5 §2): every (variant × backend × threads) runs in its
+own worker subprocess with a timeout; repeats are interleaved round-robin over
+all configurations so that drift hits all alike; each worker measures load
+time, warms up, times runs until both a minimum count and a minimum time are
+reached, and times a bare engine-call loop on the same loaded file, in
+alternating blocks (the harness overhead). Accuracy rows come from
+``harness.accuracy`` on the same held-out set for every backend.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import tempfile
+from pathlib import Path
+from typing import Mapping, Sequence
+
+from models.errors import BadInput
+
+from harness.accuracy import Models, Variant, evaluate, eval_sets, manifest_variants, write_eval_npz
+from harness.backends import BACKENDS, backends_for, resolve_backend
+from harness.runner import run_worker
+from harness.progress import Steps
+from harness.worker import latency_stats
+
+QUICK = {"warmup_runs": 3, "warmup_s": 0.05, "min_runs": 20, "min_s": 0.1, "max_s": 10.0, "block": 10}
+FULL = {"warmup_runs": 10, "warmup_s": 0.3, "min_runs": 50, "min_s": 0.5, "max_s": 30.0, "block": 20}
+ROW_KEYS = ("model", "variant", "format", "precision", "backend", "threads", "status", "reason",
+            "p50_ms", "p90_ms", "p99_ms", "mean_ms", "std_ms", "min_ms", "n_runs", "load_ms", "peak_rss_mb",
+            "loadavg_before", "loadavg_after", "mne_lips", "mne_eyes", "mne_avg", "mne_avg_noisy",
+            "dmne", "dmne_noisy", "gflops", "device")
+
+
+def machine_info() -> dict:
+    """CPU model, cores, memory, load average, OS and Python of this machine."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    info = {"cpu": cpu, "cores_logical": os.cpu_count(), "cores_physical": None, "mem_gb": None,
+            "loadavg": list(os.getloadavg()), "platform": platform.platform(), "python": platform.python_version()}
+    try:
+        import psutil
+        info["cores_physical"] = psutil.cpu_count(logical=False)
+        info["mem_gb"] = round(psutil.virtual_memory().total / 2**30, 1)
+    except ImportError:
+        pass
+    return info
+
+
+def _entry_problem(root: Path, e: dict) -> str | None:
+    """Why one manifest entry cannot be benchmarked (None if it can)."""
+    from quantization.manifest import check_artifact_bytes, sha256_file
+    path = root / str(e.get("path", ""))
+    try:
+        if not path.is_file():
+            return f"{path}: artifact missing"
+        if path.stat().st_size != e.get("bytes"):
+            return f"{path}: {path.stat().st_size} bytes, manifest says {e.get('bytes')} (truncated or replaced)"
+        if sha256_file(path) != e.get("sha256"):
+            return f"{path}: sha256 does not match the manifest"
+        check_artifact_bytes(path, e.get("format"), path.read_bytes())
+    except BadInput as err:
+        return str(err)
+    return None
+
+
+def bench_variants(artifact_dir: Path) -> tuple[list[Variant], dict[str, str]]:
+    """Variants of the manifest and {variant name: problem} for the broken ones.
+
+    A manifest that passes ``load_manifest`` has no problems; otherwise each
+    entry is checked on its own so one corrupt artifact becomes failed rows and
+    the others still run. A missing or unreadable manifest raises BadInput."""
+    from quantization.manifest import MANIFEST, load_manifest
+    try:
+        return manifest_variants(load_manifest(artifact_dir), artifact_dir), {}
+    except BadInput as strict:
+        try:
+            raw = json.loads((Path(artifact_dir) / MANIFEST).read_text())
+            entries = [e for e in raw["variants"] if isinstance(e, dict) and {"name", "model", "format",
+                                                                               "precision", "path"} <= set(e)]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise strict from None
+        if not entries:
+            raise strict from None
+        problems = {e["name"]: p for e in entries if (p := _entry_problem(Path(artifact_dir), e))}
+        return manifest_variants({"variants": entries}, artifact_dir), problems
+
+
+def _row(v: Variant, backend: str, threads: int, status: str = "ok", reason: str = "") -> dict:
+    r = dict.fromkeys(ROW_KEYS)
+    r.update(model=v.model, variant=v.name, format=v.format, precision=v.precision, backend=backend,
+             threads=threads, status=status, reason=reason, bytes=v.bytes)
+    return r
+
+
+def _merge_latency(row: dict, reps: list[dict]) -> None:
+    """Pool the repeats of one configuration into ``row`` (pure on its inputs)."""
+    times = [t for r in reps for t in r["latency"]["times_ms"]]
+    row.update(latency_stats(times))
+    row.pop("max_ms", None)
+    row["repeats"] = len(reps)
+    row["repeat_p50_ms"] = [r["latency"]["p50_ms"] for r in reps]
+    row["repeat_mean_ms"] = [r["latency"]["mean_ms"] for r in reps]
+    row["load_ms"] = statistics.median(r["load_ms"] for r in reps)
+    row["peak_rss_mb"] = max(r.get("peak_rss_mb") or 0.0 for r in reps)
+    row["loadavg_before"] = reps[0]["loadavg_before"]
+    row["loadavg_after"] = reps[-1]["loadavg_after"]
+    row["backend_version"] = reps[0].get("version")
+    bare = [t for r in reps if "bare" in r["latency"] for t in [r["latency"]["bare"]["p50_ms"]]]
+    if bare:
+        row["bare_p50_ms"] = statistics.median(bare)
+        row["overhead_pct"] = statistics.median(r["latency"]["overhead_pct"] for r in reps
+                                                if r["latency"].get("overhead_pct") is not None)
+
+
+def _merge_accuracy(row: dict, acc: dict | None) -> None:
+    if not acc:
+        return
+    if acc["status"] != "ok":
+        row["accuracy_status"] = acc["status"]
+        row["accuracy_reason"] = acc["reason"]
+        return
+    m = acc["metrics"]
+    row.update(mne_lips=m["mne_lips"], mne_eyes=m["mne_eyes"], mne_avg=m["mne_avg"],
+               mne_avg_noisy=m["mne_avg_noisy"], dmne=m["dmne"], dmne_noisy=m["dmne_noisy"],
+               max_abs=m["max_abs"], mean_abs=m["mean_abs"], cosine=m["cosine"])
+
+
+def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, threads: Sequence[int] = (1, 2),
+              quick: bool = False, repeats: int | None = None, progress: bool = True, *,
+              models: Mapping | None = None, timeout: float | None = None, n_eval: int | None = None,
+              seed: int = 7, accuracy: bool = True, protocol: Mapping | None = None) -> dict:
+    """Benchmark every variant of ``artifact_dir/manifest.json`` (plus the torch
+    fp32 reference of each model) on every selected backend that loads it.
+
+    ``backends``: names in ``BACKENDS``, classes, or ``"module:Class"`` refs
+    (default: all); ``threads``: thread counts; ``quick``: short protocol
+    (``QUICK``, 1 repeat, 32 eval samples) vs ``FULL`` (3 repeats, 256);
+    ``repeats``: interleaved repeats per configuration; ``models``: {name:
+    ModelSpec} instead of the registry; ``timeout``: seconds per worker;
+    ``n_eval``/``seed``: accuracy set; ``accuracy=False`` skips MNE;
+    ``protocol``: overrides of the latency settings (keys of ``FULL``).
+
+    Returns ``{"rows": [row], "machine": machine_info() + loadavg_end,
+    "versions": {backend: version|None}, "overhead": {"median_pct", "rows":
+    [{variant, backend, threads, p50_ms, bare_p50_ms, overhead_pct}]},
+    "protocol": {...}}``. A row has every key of the CONTRACTS.md row schema
+    (``ROW_KEYS``; ``gflops`` and ``device`` are None here) plus "bytes",
+    "repeats", "repeat_p50_ms", "repeat_mean_ms", "bare_p50_ms",
+    "overhead_pct", "backend_version", "max_abs", "mean_abs", "cosine".
+    Failed configurations (crash, hang, load error) and unavailable backends
+    are rows with status "failed" / "skipped" and the reason; the run goes on.
+    """
+    artifact_dir = Path(artifact_dir)
+    cfg = {**(QUICK if quick else FULL), **(protocol or {})}
+    repeats = repeats if repeats is not None else (1 if quick else 3)
+    n_eval = n_eval if n_eval is not None else (32 if quick else 256)
+    timeout = timeout if timeout is not None else (60.0 if quick else 180.0)
+    threads = [int(t) for t in threads]
+    if not threads or any(t < 1 for t in threads):
+        raise BadInput(f"--threads {threads}: thread counts must be positive integers")
+    registry = Models(models)
+    variants, problems = bench_variants(artifact_dir)
+    try:
+        selected = [resolve_backend(b) for b in backends] if backends is not None else list(BACKENDS.values())
+    except (KeyError, ImportError, AttributeError) as e:
+        raise BadInput(f"--backend: {e.args[0] if e.args else e}") from None
+    want_torch = any(c is BACKENDS["torch"] for c in selected)
+    machine = machine_info()
+    instances = {c: c() for c in selected}
+    versions = {}
+    for c, b in instances.items():
+        ok, _ = b.available()
+        versions[b.name] = b.version() if ok else None
+
+    with tempfile.TemporaryDirectory(prefix="bb-bench-") as tmp:
+        work = Path(tmp)
+        try:
+            refs = [registry.reference(m, work) for m in dict.fromkeys(v.model for v in variants)]
+        except KeyError as e:
+            raise BadInput(f"{artifact_dir / 'manifest.json'}: {e.args[0]}") from None
+        all_variants = (refs if want_torch else []) + variants
+        rows: list[dict] = []
+        configs: list[tuple[dict, Variant, object]] = []
+        for v in all_variants:
+            for cls in backends_for(v.format, selected):
+                b = instances[cls]
+                ok, why = b.available()
+                for t in threads:
+                    if v.name in problems:
+                        rows.append(_row(v, b.name, t, "failed", problems[v.name]))
+                    elif not ok:
+                        rows.append(_row(v, b.name, t, "skipped", f"skipped: {why}"))
+                    else:
+                        row = _row(v, b.name, t)
+                        rows.append(row)
+                        configs.append((row, v, b))
+        feeds = {}
+        for model in dict.fromkeys(v.model for _, v, _ in configs):
+            sets = eval_sets(registry.spec(model), 1, seed)
+            feeds[model] = write_eval_npz({"clean": sets["clean"]}, work, f"{model}-latency")["clean"]
+        ok_variants = [v for v in variants if v.name not in problems]
+        n_acc = (len(dict.fromkeys(v.model for v in ok_variants)) +
+                 sum(len(backends_for(v.format, selected)) for v in ok_variants)) if accuracy else 0
+        results: dict[int, list[dict]] = {id(r): [] for r, _, _ in configs}
+        acc_rows: dict[tuple[str, str], dict] = {}
+        with Steps(progress, n_acc + repeats * len(configs), "bench") as step:
+            for rep in range(repeats):
+                for row, v, b in configs:
+                    if row["status"] != "ok":
+                        continue
+                    step(f"{v.name} {b.name} t={row['threads']} [{rep + 1}/{repeats}]")
+                    job = {"artifact": v.path, "threads": row["threads"], "inputs": v.inputs,
+                           "outputs": v.outputs, "latency": {**cfg, "feed": str(feeds[v.model]), "bare": True}}
+                    res = run_worker(b, job, timeout=timeout, workdir=work)
+                    if res.get("status") != "ok":
+                        row.update(status="failed", reason=res.get("reason", "failed"),
+                                   loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
+                        continue
+                    results[id(row)].append(res)
+            if accuracy and ok_variants:
+                names = [c for c in selected if c is not BACKENDS["torch"]]
+                for a in evaluate(ok_variants, names, registry, n_eval, seed, work, timeout, on_step=step,
+                                  include_reference=want_torch):
+                    acc_rows[(a["name"], a["backend"])] = a
+    for row in rows:
+        reps = results.get(id(row))
+        if row["status"] == "ok" and reps:
+            _merge_latency(row, reps)
+        if row["status"] != "skipped":
+            _merge_accuracy(row, acc_rows.get((row["variant"], row["backend"])))
+    ovh = [{"variant": r["variant"], "backend": r["backend"], "threads": r["threads"], "p50_ms": r["p50_ms"],
+            "bare_p50_ms": r.get("bare_p50_ms"), "overhead_pct": r.get("overhead_pct")}
+           for r in rows if r["status"] == "ok" and r.get("overhead_pct") is not None]
+    machine["loadavg_end"] = list(os.getloadavg())
+    return {"rows": rows, "machine": machine, "versions": versions,
+            "overhead": {"median_pct": statistics.median(o["overhead_pct"] for o in ovh) if ovh else None,
+                         "rows": ovh},
+            "protocol": {**cfg, "repeats": repeats, "threads": threads, "n_eval": n_eval, "seed": seed,
+                         "timeout_s": timeout}}
+
+
+def format_rows(result: dict) -> str:
+    """Plain-text table of bench rows (pure)."""
+    def f(v, spec=".3f"):
+        return "-" if v is None else format(v, spec)
+    head = f"{'variant':34} {'backend':14} {'thr':>3} {'status':7} {'p50':>8} {'p90':>8} {'p99':>8} " \
+           f"{'bare p50':>8} {'ovh%':>6} {'load':>7} {'rss MB':>7} {'MNE':>7} {'ΔMNE':>8}"
+    lines = [head, "-" * len(head)]
+    for r in result["rows"]:
+        lines.append(f"{r['variant'][:34]:34} {r['backend'][:14]:14} {r['threads']:>3} {r['status']:7} "
+                     f"{f(r['p50_ms']):>8} {f(r['p90_ms']):>8} {f(r['p99_ms']):>8} {f(r.get('bare_p50_ms')):>8} "
+                     f"{f(r.get('overhead_pct'), '.1f'):>6} {f(r['load_ms'], '.1f'):>7} "
+                     f"{f(r['peak_rss_mb'], '.0f'):>7} {f(r['mne_avg']):>7} {f(r['dmne'], '+.4f'):>8}")
+        if r["reason"]:
+            lines.append(f"    {r['reason']}")
+    o = result["overhead"]["median_pct"]
+    lines.append(f"times in ms; harness overhead vs bare engine loop (median over rows): "
+                 f"{'-' if o is None else f'{o:.1f} %'}")
+    return "\n".join(lines)

@@ -1,0 +1,229 @@
+"""``blendbench validate``: every exported variant on every runtime that loads it, vs torch fp32.
+
+:func:`validate_dir` is the library entry point (nightly builds on it);
+:func:`check` applies the thresholds and :func:`format_table` renders the
+result — both pure.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import tomllib
+from pathlib import Path
+from typing import Mapping, Sequence
+
+from models.errors import BadInput
+
+from harness.accuracy import Models, evaluate, manifest_variants
+from harness.progress import Steps
+
+DEFAULT_THRESHOLDS = Path(__file__).with_name("thresholds.toml")
+UPPER = ("max_abs", "mean_abs", "dmne_clean", "dmne_noisy")   # value <= bound
+LOWER = ("cosine_min",)                                       # value >= bound
+_KEYS = set(UPPER) | set(LOWER) | {"dmne"}
+
+
+def _read_toml(path: Path) -> dict:
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise BadInput(f"{path}: thresholds file not found") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise BadInput(f"{path}: not valid TOML ({e})") from None
+    out = {}
+    for prec, table in data.items():
+        if not isinstance(table, dict):
+            raise BadInput(f"{path}: [{prec}] must be a table of metric = bound")
+        for k, v in table.items():
+            if k not in _KEYS:
+                raise BadInput(f"{path}: [{prec}] unknown metric {k!r} (known: {', '.join(sorted(_KEYS))})")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise BadInput(f"{path}: [{prec}] {k} must be a finite number, got {v!r}")
+        out[prec] = {m: float(b) for k, b in table.items()
+                     for m in (("dmne_clean", "dmne_noisy") if k == "dmne" else (k,))}
+    return out
+
+
+def load_thresholds(path: str | Path | None = None) -> dict[str, dict[str, float]]:
+    """{precision: {metric: bound}}: the shipped defaults, overridden key by key by ``path``."""
+    th = _read_toml(DEFAULT_THRESHOLDS)
+    if path is not None:
+        for prec, table in _read_toml(Path(path)).items():
+            th.setdefault(prec, {}).update(table)
+    return th
+
+
+def check(metrics: Mapping[str, float], bounds: Mapping[str, float]) -> list[dict]:
+    """[{metric, value, threshold, op, passed}] for every bound. NaN fails. Pure."""
+    out = []
+    for metric, bound in bounds.items():
+        value = metrics.get(metric)
+        lower = metric in LOWER
+        ok = value is not None and math.isfinite(value) and (value >= bound if lower else value <= bound)
+        out.append({"metric": metric, "value": value, "threshold": bound, "op": ">=" if lower else "<=",
+                    "passed": bool(ok)})
+    return out
+
+
+def _entry(row: dict, thresholds: dict) -> dict:
+    m = row.get("metrics") or {}
+    e = {"name": row["name"], "model": row["model"], "format": row["format"], "precision": row["precision"],
+         "runtime": row["backend"], "runtime_version": row.get("backend_version"), "bytes": row.get("bytes"),
+         "status": row["status"], "reason": row["reason"],
+         "max_abs": m.get("max_abs"), "mean_abs": m.get("mean_abs"), "cosine": m.get("cosine"),
+         "cosine_min": m.get("cosine_min"),
+         "mne_clean": m.get("mne_avg"), "mne_noisy": m.get("mne_avg_noisy"),
+         "mne_lips": m.get("mne_lips"), "mne_eyes": m.get("mne_eyes"),
+         "ref_mne_clean": m.get("ref_mne_avg"), "ref_mne_noisy": m.get("ref_mne_avg_noisy"),
+         "dmne_clean": m.get("dmne"), "dmne_noisy": m.get("dmne_noisy"),
+         "per_output": m.get("per_output"), "checks": []}
+    if row["status"] == "ok":
+        bounds = thresholds.get(row["precision"])
+        if bounds is None:
+            e["status"], e["reason"] = "failed", f"no thresholds for precision {row['precision']!r}"
+            e["passed"] = False
+        else:
+            e["checks"] = check({**m, "dmne_clean": m.get("dmne")}, bounds)
+            e["passed"] = all(c["passed"] for c in e["checks"])
+            if not e["passed"]:
+                e["reason"] = "; ".join(f"{c['metric']} = {_fmt(c['value'])} (needs {c['op']} {c['threshold']:g})"
+                                        for c in e["checks"] if not c["passed"])
+    else:
+        e["passed"] = None if row["status"] == "skipped" else False
+    return e
+
+
+def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, config: str | Path | None = None,
+                 backends: Sequence | None = None, models: Mapping | None = None, timeout: float = 300.0,
+                 progress: bool = False, report_dir: str | Path | None = None) -> dict:
+    """Validate every variant of ``artifact_dir/manifest.json`` on every runtime that loads its format.
+
+    ``n`` held-out samples per set (clean and noisy, ``spec.eval_set(n, seed, noisy)``);
+    ``config`` a thresholds TOML overriding ``harness/thresholds.toml``;
+    ``backends`` names/classes to restrict to (default: all of ``BACKENDS``);
+    ``models`` {model name: ModelSpec} to use instead of the registry (tests);
+    ``timeout`` seconds per worker; ``report_dir``: also write validation.md / .json there.
+
+    Returns ``{"passed": bool, "n": n, "seed": seed, "thresholds": {...},
+    "variants": [{"name", "model", "format", "precision", "runtime", "runtime_version", "bytes",
+    "status" (ok/failed/skipped), "reason", "max_abs", "mean_abs", "cosine", "cosine_min",
+    "mne_clean", "mne_noisy", "ref_mne_clean", "ref_mne_noisy", "dmne_clean", "dmne_noisy",
+    "passed" (bool; None when skipped), "checks": [{metric, value, threshold, op, passed}], ...}]}``.
+    ``passed`` is False if any variant failed on any runtime (skipped runtimes do not fail).
+    Raises BadInput for a bad manifest / thresholds file / model I/O mismatch.
+    """
+    from quantization.manifest import load_manifest
+    artifact_dir = Path(artifact_dir)
+    thresholds = load_thresholds(config)
+    manifest = load_manifest(artifact_dir)
+    registry = Models(models)
+    variants = manifest_variants(manifest, artifact_dir)
+    for v in variants:
+        _check_io(v, registry)
+    with tempfile.TemporaryDirectory(prefix="bb-validate-") as tmp:
+        total = sum(1 + len(_runtimes(v, backends)) for v in variants)
+        with Steps(progress, total, "validate") as step:
+            rows = evaluate(variants, backends, registry, n, seed, Path(tmp), timeout, on_step=step)
+    entries = [_entry(r, thresholds) for r in rows]
+    result = {"passed": all(e["passed"] is not False for e in entries), "n": n, "seed": seed,
+              "thresholds": thresholds, "variants": entries}
+    if report_dir is not None:
+        write_report(result, report_dir)
+    return result
+
+
+def _runtimes(v, backends):
+    from harness.backends import backends_for
+    return backends_for(v.format, backends)
+
+
+def _check_io(v, registry: Models) -> None:
+    try:
+        spec = registry.spec(v.model)
+    except KeyError as e:
+        raise BadInput(f"manifest.json: variant {v.name}: {e.args[0]}") from None
+    want_in, want_out = [t.name for t in spec.inputs], [t.name for t in spec.outputs]
+    if v.inputs is not None and v.inputs != want_in:
+        raise BadInput(f"manifest.json: variant {v.name} has inputs {v.inputs}, model {v.model} expects {want_in}")
+    if v.outputs is not None and v.outputs != want_out:
+        raise BadInput(f"manifest.json: variant {v.name} has outputs {v.outputs}, "
+                       f"model {v.model} expects {want_out}")
+
+
+def _fmt(v, spec: str = ".3g") -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float) and not math.isfinite(v):
+        return "nan"
+    return format(v, spec)
+
+
+def format_table(result: dict) -> str:
+    """Markdown: one row per variant × runtime, then every failed check
+    (variant, runtime, metric, value, threshold). Pure."""
+    head = ("| variant | runtime | bytes | max abs | mean abs | cosine min | MNE clean | ΔMNE clean (pp) "
+            "| ΔMNE noisy (pp) | thresholds | result |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for e in result["variants"]:
+        bounds = ", ".join(f"{c['metric']} {c['op']} {c['threshold']:g}" for c in e["checks"]) or "-"
+        verdict = {True: "PASS", False: "FAIL", None: "skip"}[e["passed"]]
+        lines.append(f"| {e['name']} | {e['runtime']} | {_fmt(e['bytes'], 'd')} | {_fmt(e['max_abs'])} "
+                     f"| {_fmt(e['mean_abs'])} | {_fmt(e['cosine_min'], '.6f')} | {_fmt(e['mne_clean'], '.3f')} "
+                     f"| {_fmt(e['dmne_clean'], '+.4f')} | {_fmt(e['dmne_noisy'], '+.4f')} | {bounds} | {verdict} |")
+    fails = [e for e in result["variants"] if e["passed"] is False]
+    skips = [e for e in result["variants"] if e["passed"] is None]
+    if fails:
+        lines += ["", "Failures:"]
+        for e in fails:
+            bad = [c for c in e["checks"] if not c["passed"]]
+            if bad:
+                for c in bad:
+                    lines.append(f"- {e['name']} on {e['runtime']}: {c['metric']} = {_fmt(c['value'], '.4g')} "
+                                 f"(threshold {c['op']} {c['threshold']:g})")
+            else:
+                reason = e["reason"] if len(e["reason"]) <= 240 else e["reason"][:237] + "..."
+                lines.append(f"- {e['name']} on {e['runtime']}: {e['status']}: {reason}")
+    if skips:
+        lines += ["", "Skipped:"] + [f"- {e['name']} on {e['runtime']}: {e['reason']}" for e in skips]
+    lines += ["", f"{'PASSED' if result['passed'] else 'FAILED'}: "
+                  f"{sum(e['passed'] is True for e in result['variants'])} passed, {len(fails)} failed, "
+                  f"{len(skips)} skipped (n = {result['n']} per set, seed {result['seed']})"]
+    return "\n".join(lines)
+
+
+def json_summary(result: dict) -> dict:
+    """The ``--json`` document: {"passed", "variants": [...]} without per-output detail."""
+    keep = ("name", "model", "format", "precision", "runtime", "runtime_version", "bytes", "status", "reason",
+            "max_abs", "mean_abs", "cosine", "cosine_min", "mne_clean", "mne_noisy", "dmne_clean", "dmne_noisy",
+            "passed", "checks")
+    return {"passed": result["passed"], "n": result["n"], "seed": result["seed"],
+            "variants": [{k: e.get(k) for k in keep} for e in result["variants"]]}
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_report(result: dict, report_dir: str | Path) -> tuple[Path, Path]:
+    """reports/validation.md and validation.json (each written to a temp file, then renamed)."""
+    d = Path(report_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    md, js = d / "validation.md", d / "validation.json"
+    _atomic_write(md, "# Validation vs torch fp32\n\n" + format_table(result) + "\n")
+    _atomic_write(js, json.dumps(json_clean(json_summary(result)), indent=2) + "\n")
+    return md, js
+
+
+def json_clean(obj):
+    """NaN / Inf -> None (strict JSON), recursively."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_clean(v) for v in obj]
+    return obj
