@@ -1,0 +1,130 @@
+"""Frame budget: does a pipeline's p90 fit a device's frame time?
+
+A device profile (``harness/devices.toml``) gives a frame budget in ms (33.3 ms
+= 30 FPS on the default profile "this-machine"). A pipeline is a list of models
+run once per frame plus the app-side pre/post-processing (pick the 146-landmark
+subset and lay it out as the model's input; name the 52 outputs and turn the
+6D rotation into a matrix). Its p90 is the sum of the stage p90s, a slightly
+conservative bound on the p90 of the sum.
+
+Per backend x variant kind (``format.precision``) x threads, with every stage
+benchmarked ok, one entry:
+``{"pipeline", "device", "backend", "variant", "threads", "stages", "p90_ms",
+"pre_post_ms", "budget_ms", "headroom_ms", "fps", "fps_target", "headroom_fps", "passed"}``.
+"""
+from __future__ import annotations
+
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from models.errors import BadInput
+
+DEVICES_TOML = Path(__file__).resolve().parent / "devices.toml"
+
+
+@dataclass(frozen=True)
+class DeviceProfile:
+    name: str
+    budget_ms: float
+    fps_target: float
+    description: str = ""
+
+
+def load_config(path: Path = DEVICES_TOML) -> dict:
+    try:
+        cfg = tomllib.loads(Path(path).read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise BadInput(f"{path}: not valid TOML ({e})") from None
+    if "profiles" not in cfg or not cfg["profiles"]:
+        raise BadInput(f"{path}: no [profiles.<name>] table")
+    return cfg
+
+
+def device_profile(name: str | None = None, path: Path = DEVICES_TOML) -> DeviceProfile:
+    cfg = load_config(path)
+    name = name or cfg.get("default") or next(iter(cfg["profiles"]))
+    if name not in cfg["profiles"]:
+        raise BadInput(f"{path}: unknown device profile {name!r}; known: {', '.join(sorted(cfg['profiles']))}")
+    p = cfg["profiles"][name]
+    try:
+        budget = float(p["budget_ms"])
+        fps = float(p.get("fps_target", 1000.0 / budget))
+    except (KeyError, TypeError, ValueError) as e:
+        raise BadInput(f"{path}: profile {name!r} needs a numeric budget_ms ({e})") from None
+    if budget <= 0:
+        raise BadInput(f"{path}: profile {name!r}: budget_ms must be > 0, got {budget}")
+    return DeviceProfile(name, budget, fps, p.get("description", ""))
+
+
+def pipelines(path: Path = DEVICES_TOML) -> dict[str, list[str]]:
+    return {k: list(v) for k, v in load_config(path).get("pipelines", {"blendshapes": ["blendshapes"]}).items()}
+
+
+def variant_kind(row: dict) -> str:
+    """``format.precision``: what pairs stages of one pipeline (fp32 ONNX with fp32 ONNX, ...)."""
+    return f"{row['format']}.{row['precision']}"
+
+
+def measure_pre_post_ms(n: int = 500, seed: int = 0) -> dict:
+    """p90 of the blendshape pipeline's app-side work per frame, timed here.
+
+    Pre: 478 face-mesh landmarks -> the 146-subset's (x, y) as a contiguous
+    [1, 146, 2] float32 array. Post: the 52 scores -> {name: score}, the 6D
+    rotation -> a 3x3 matrix. Returns ``{"p90_ms", "p50_ms", "n"}``.
+    """
+    import torch
+
+    from models.mixer import rotation_from_6d
+    from models.topology import N_MESH, blendshape_names, subset146
+
+    idx, names = subset146(), blendshape_names()
+    rng = np.random.default_rng(seed)
+    mesh = rng.uniform(0, 256, size=(N_MESH, 3)).astype(np.float32)
+    scores = rng.uniform(0, 1, size=(1, len(names))).astype(np.float32)
+    r6 = rng.normal(size=(1, 6)).astype(np.float32)
+    times = np.empty(n)
+    for i in range(n + 20):
+        t0 = time.perf_counter()
+        x = np.ascontiguousarray(mesh[idx, :2][None], dtype=np.float32)
+        named = dict(zip(names, scores[0].tolist()))
+        rot = rotation_from_6d(torch.from_numpy(r6)).numpy()
+        dt = time.perf_counter() - t0
+        if i >= 20:
+            times[i - 20] = dt * 1e3
+    assert x.shape == (1, 146, 2) and len(named) == len(names) and rot.shape == (1, 3, 3)
+    return {"p90_ms": float(np.percentile(times, 90)), "p50_ms": float(np.median(times)), "n": n}
+
+
+def evaluate(rows: list[dict], profile: DeviceProfile, pre_post_ms: dict[str, float] | None = None,
+             pipeline_defs: dict[str, list[str]] | None = None) -> list[dict]:
+    """Budget entries for every pipeline whose stages all have ok rows with a p90."""
+    pipeline_defs = pipeline_defs if pipeline_defs is not None else pipelines()
+    pre_post_ms = pre_post_ms or {}
+    ok: dict[tuple, dict] = {}
+    for r in rows:
+        if r.get("status") == "ok" and r.get("p90_ms") is not None:
+            ok[(r["model"], r["backend"], variant_kind(r), int(r["threads"]))] = r
+    out = []
+    for pipe, stages in pipeline_defs.items():
+        combos = sorted({(b, k, t) for (m, b, k, t) in ok if m == stages[0]})
+        for backend, kind, threads in combos:
+            stage_rows = [ok.get((m, backend, kind, threads)) for m in stages]
+            if any(s is None for s in stage_rows):
+                continue
+            extra = float(pre_post_ms.get(pipe, 0.0))
+            p90 = sum(float(s["p90_ms"]) for s in stage_rows) + extra
+            fps = 1000.0 / p90 if p90 > 0 else float("inf")
+            out.append({
+                "pipeline": pipe, "device": profile.name, "backend": backend,
+                "variant": stage_rows[-1]["variant"] if len(stages) == 1 else f"{pipe}.{kind}",
+                "threads": threads, "stages": {m: float(s["p90_ms"]) for m, s in zip(stages, stage_rows)},
+                "p90_ms": round(p90, 4), "pre_post_ms": round(extra, 4), "budget_ms": profile.budget_ms,
+                "headroom_ms": round(profile.budget_ms - p90, 4), "fps": round(fps, 2),
+                "fps_target": profile.fps_target, "headroom_fps": round(fps - profile.fps_target, 2),
+                "passed": p90 <= profile.budget_ms,
+            })
+    return out

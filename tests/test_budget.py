@@ -1,0 +1,72 @@
+"""Frame budget: device profiles, pipeline p90 -> PASS/FAIL with headroom."""
+from __future__ import annotations
+
+import pytest
+
+from harness.budget import DeviceProfile, device_profile, evaluate, measure_pre_post_ms, pipelines
+from models.errors import BadInput
+
+
+def row(model, variant, backend, threads, p90, status="ok", fmt="onnx", precision="fp32"):
+    return {"model": model, "variant": variant, "format": fmt, "precision": precision, "backend": backend,
+            "threads": threads, "status": status, "reason": "" if status == "ok" else "skipped: x",
+            "p50_ms": None if p90 is None else p90 * 0.8, "p90_ms": p90}
+
+
+def test_default_profile_is_this_machine_at_30_fps():
+    p = device_profile()
+    assert p.name == "this-machine"
+    assert p.budget_ms == pytest.approx(33.3)
+    assert p.fps_target == 30
+    assert pipelines()["blendshapes"] == ["blendshapes"]
+
+
+def test_unknown_profile_and_bad_config_are_bad_input(tmp_path):
+    with pytest.raises(BadInput, match="unknown device profile 'nope'"):
+        device_profile("nope")
+    bad = tmp_path / "d.toml"
+    bad.write_text("[profiles.x]\nbudget_ms = -1\n")
+    with pytest.raises(BadInput, match="budget_ms must be > 0"):
+        device_profile("x", bad)
+    bad.write_text("this is = not toml [")
+    with pytest.raises(BadInput, match="not valid TOML"):
+        device_profile(None, bad)
+
+
+def test_pass_fail_headroom_and_fps():
+    prof = DeviceProfile("dev", 10.0, 100.0)
+    rows = [row("blendshapes", "blendshapes.onnx.fp32", "onnxruntime", 1, 4.0),
+            row("blendshapes", "blendshapes.onnx.fp32", "onnxruntime", 2, 12.0),
+            row("blendshapes", "blendshapes.tflite.fp32", "litert", 1, None, status="skipped", fmt="tflite")]
+    out = evaluate(rows, prof, {"blendshapes": 1.0}, {"blendshapes": ["blendshapes"]})
+    assert len(out) == 2                                   # the skipped row has no entry
+    by_t = {e["threads"]: e for e in out}
+    e1 = by_t[1]
+    assert e1["p90_ms"] == pytest.approx(5.0) and e1["pre_post_ms"] == 1.0
+    assert e1["headroom_ms"] == pytest.approx(5.0) and e1["fps"] == pytest.approx(200.0)
+    assert e1["headroom_fps"] == pytest.approx(100.0) and e1["passed"] is True
+    assert {"pipeline", "backend", "variant", "threads", "p90_ms", "budget_ms", "headroom_ms", "fps",
+            "passed"} <= set(e1)
+    assert by_t[2]["passed"] is False and by_t[2]["headroom_ms"] == pytest.approx(-3.0)
+
+
+def test_full_pipeline_needs_every_stage_of_the_same_kind():
+    prof = DeviceProfile("dev", 33.3, 30.0)
+    defs = {"blendshapes": ["blendshapes"], "full": ["landmarks", "blendshapes"]}
+    rows = [row("blendshapes", "blendshapes.onnx.fp32", "onnxruntime", 1, 2.0),
+            row("blendshapes", "blendshapes.onnx.int8-dynamic", "onnxruntime", 1, 1.0, precision="int8-dynamic")]
+    assert {e["pipeline"] for e in evaluate(rows, prof, {}, defs)} == {"blendshapes"}
+    rows.append(row("landmarks", "landmarks.onnx.fp32", "onnxruntime", 1, 20.0))
+    full = [e for e in evaluate(rows, prof, {"full": 0.5}, defs) if e["pipeline"] == "full"]
+    assert len(full) == 1                                  # no int8 landmark model: no int8 full pipeline
+    assert full[0]["p90_ms"] == pytest.approx(22.5)
+    assert full[0]["stages"] == {"landmarks": 20.0, "blendshapes": 2.0}
+    assert full[0]["variant"] == "full.onnx.fp32" and full[0]["passed"]
+
+
+def test_pre_post_processing_is_measured():
+    try:
+        m = measure_pre_post_ms(n=50)
+    except FileNotFoundError as e:
+        pytest.skip(f"MediaPipe topology data missing: {e}")
+    assert 0 < m["p50_ms"] <= m["p90_ms"] < 5.0 and m["n"] == 50

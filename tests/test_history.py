@@ -1,0 +1,213 @@
+"""SQLite history (one transaction per run, crash safety, lock) and regression detection."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from harness.cli import main
+from harness.history import History, HistoryLocked, nightly_lock
+from harness.regression import compare, latency_test
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def make_run(run_id: str, level: float = 1.0, n_rep: int = 5, seed: int = 0, sd: float = 0.03,
+             status: str = "ok") -> dict:
+    rng = np.random.default_rng(seed)
+    rows = []
+    for v, speed in (("blendshapes.onnx.fp32", 1.0), ("blendshapes.onnx.int8-dynamic", 0.6)):
+        for t in (1, 2):
+            reps = list(level * speed * np.exp(rng.normal(0, sd, n_rep)))
+            rows.append({"model": "blendshapes", "variant": v, "format": "onnx", "precision": v.split(".")[-1],
+                         "backend": "onnxruntime", "threads": t, "status": status, "reason": "",
+                         "p50_ms": float(np.median(reps)), "p90_ms": float(np.max(reps)), "p99_ms": float(np.max(reps)),
+                         "mne_avg": 4.0, "dmne": 0.001, "dmne_noisy": 0.002, "repeat_p50_ms": reps})
+    return {"run_id": run_id, "created": f"2025-01-01T00:00:{run_id[-2:]}+00:00", "mode": "full", "rows": rows,
+            "steps": [{"name": "bench", "status": "ok"}], "git_sha": "abc", "machine": {}, "versions": {}}
+
+
+def test_store_and_read_back(tmp_path):
+    db = tmp_path / "h.sqlite"
+    with History(db) as h:
+        h.store_run(make_run("r01"))
+        h.store_run(make_run("r02", seed=1))
+        assert h.db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        assert [r["run_id"] for r in h.runs()] == ["r02", "r01"]
+        rows = h.run_rows("r01")
+        assert len(rows) == 4 and len(rows[0]["repeat_p50_ms"]) == 5
+        assert rows[0]["repeat_p50_ms"] == pytest.approx(make_run("r01")["rows"][0]["repeat_p50_ms"])
+        assert h.db.execute("SELECT count(*) FROM repeats").fetchone()[0] == 40
+        assert [b["run_id"] for b in h.recent(5, mode="full", exclude="r02")] == ["r01"]
+        with pytest.raises(Exception, match="already stored"):
+            h.store_run(make_run("r01"))
+        assert h.db.execute("SELECT count(*) FROM rows").fetchone()[0] == 8
+
+
+CRASH = """
+import os, signal, sys
+sys.path.insert(0, {repo!r}); sys.path.insert(0, {tests!r})
+from test_history import make_run
+from harness.history import History
+
+class Bomb(dict):          # the 3rd row kills the process while its run's transaction is open
+    def get(self, k, d=None):
+        if k == "repeat_p50_ms":
+            os.kill(os.getpid(), signal.SIGKILL)
+        return super().get(k, d)
+
+run = make_run("r99")
+run["rows"][2] = Bomb(run["rows"][2])
+History({db!r}).store_run(run)
+"""
+
+
+def test_killed_store_leaves_no_partial_rows(tmp_path):
+    db = tmp_path / "h.sqlite"
+    with History(db) as h:
+        h.store_run(make_run("r01"))
+    code = CRASH.format(repo=str(REPO), tests=str(REPO / "tests"), db=str(db))
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == -9, p.stderr
+    with History(db) as h:
+        assert h.integrity() == "ok"
+        assert [r["run_id"] for r in h.runs()] == ["r01"]
+        assert h.db.execute("SELECT count(*) FROM rows WHERE run_id='r99'").fetchone()[0] == 0
+        assert h.db.execute("SELECT count(*) FROM rows").fetchone()[0] == 4
+        assert h.db.execute("SELECT count(*) FROM repeats").fetchone()[0] == 20
+        h.store_run(make_run("r99"))                       # the same run stores fine afterwards
+        assert len(h.run_rows("r99")) == 4
+
+
+HOLDER = """
+import sys, time
+sys.path.insert(0, {repo!r})
+from harness.history import nightly_lock
+with nightly_lock({db!r}):
+    print("locked", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_lock_refuses_a_second_writer(tmp_path, capsys):
+    db = tmp_path / "h.sqlite"
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER.format(repo=str(REPO), db=str(db))],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        t0 = time.monotonic()
+        with pytest.raises(HistoryLocked, match=rf"another nightly holds the history lock \(pid {holder.pid}"):
+            with nightly_lock(db, wait_s=0.5):
+                pass
+        assert 0.4 < time.monotonic() - t0 < 5
+        # the CLI refuses the same way, before doing any work
+        assert main(["nightly", "--db", str(db), "--lock-wait", "0.3", "--out", str(tmp_path / "a")]) == 2
+        assert "refusing to interleave" in capsys.readouterr().err
+        assert not (tmp_path / "a").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    with nightly_lock(db, wait_s=2):                       # released when the holder died
+        pass
+
+
+def _noisy_run(rng, level, n=20, within=0.03, between=0.01):
+    shift = rng.normal(0, between)
+    return list(level * np.exp(shift + rng.normal(0, within, n)))
+
+
+def test_regression_detection_catches_15pct_and_not_aa_noise():
+    rng = np.random.default_rng(42)
+    trials, false_alarms, caught = 100, 0, 0
+    for i in range(trials):
+        base = [_noisy_run(rng, 1.0) for _ in range(5)]
+        hist = base + [_noisy_run(rng, 1.0) for _ in range(5)]
+        false_alarms += latency_test(_noisy_run(rng, 1.0), base, hist, seed=i)["verdict"] == "regression"
+        caught += latency_test(_noisy_run(rng, 1.15), base, hist, seed=i)["verdict"] == "regression"
+    assert false_alarms / trials <= 0.05
+    assert caught / trials >= 0.95
+
+
+def test_run_to_run_noise_widens_the_margin():
+    rng = np.random.default_rng(3)
+    shifts = [0.0, 0.07, -0.07, 0.05, -0.05, 0.03, -0.03, 0.08, -0.08, 0.0]     # run levels spread ~6 %
+    base = [_noisy_run(rng, float(np.exp(s)), between=0.0) for s in shifts]
+    cur = _noisy_run(rng, 1.08, between=0.0)
+    assert latency_test(cur, base[:1], [])["verdict"] == "regression"   # within-run noise alone: flagged
+    t = latency_test(cur, base[:5], base)
+    assert t["verdict"] == "ok" and t["run_sd_pct"] > 2                  # measured run-to-run noise: not
+
+
+def test_compare_latency_accuracy_and_status():
+    base = [{"run_id": f"r0{i}", "rows": make_run(f"r0{i}", seed=i)["rows"]} for i in range(3)]
+    cur = make_run("r10", seed=10)["rows"]
+    cur[0]["repeat_p50_ms"] = [x * 1.3 for x in cur[0]["repeat_p50_ms"]]       # fp32 1t: 30 % slower
+    cur[2]["dmne"] = 0.5                                                        # int8 1t: beyond 0.3
+    cur[3].update(status="failed", reason="worker crashed: signal 11")          # int8 2t: was ok
+    thresholds = {"fp32": {"dmne_clean": 0.01, "dmne_noisy": 0.01},
+                  "int8-dynamic": {"dmne_clean": 0.3, "dmne_noisy": 0.3}}
+    c = compare(cur, base, thresholds)
+    regs = {(f["kind"], f["variant"], f["threads"]) for f in c["findings"] if f["verdict"] == "regression"}
+    assert regs == {("latency", "blendshapes.onnx.fp32", 1), ("accuracy:dmne", "blendshapes.onnx.int8-dynamic", 1),
+                    ("status", "blendshapes.onnx.int8-dynamic", 2)}
+    assert c["regressions"] == 3 and c["summary"].startswith("3 regression(s)")
+    assert compare(make_run("r11", seed=11)["rows"], base, thresholds)["regressions"] == 0
+    assert compare(cur, [], thresholds)["summary"] == "no baseline yet (first stored run)"
+
+
+def test_history_command(tmp_path, capsys):
+    db = tmp_path / "h.sqlite"
+    with History(db) as h:
+        for i in range(3):
+            h.store_run(make_run(f"r0{i}", level=1 + 0.1 * i, seed=i))
+    png = tmp_path / "trend.png"
+    assert main(["history", "--db", str(db), "--plot", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "r02" in out and "blendshapes.onnx.int8-dynamic" in out and "+" in out
+    assert png.read_bytes().startswith(b"\x89PNG")
+    assert main(["history", "--db", str(db), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert len(data["runs"]) == 3 and len(data["trends"]) == 4 and len(data["trends"][0]["p50_ms"]) == 3
+    assert main(["history", "--db", str(tmp_path / "missing.sqlite")]) == 2
+
+
+def test_nightly_records_failures_and_still_writes_the_report(tmp_path, monkeypatch, capsys):
+    """Orchestration with stand-in steps: export ok, validate raises, bench rows; then a slow run regresses."""
+    level = {"x": 1.0}
+    counter = iter(range(100))
+    fake = {name: types.ModuleType(name) for name in ("quantization.export", "harness.validate", "harness.bench")}
+    fake["quantization.export"].export_all = lambda out, models, **kw: {"schema": 1, "variants": []}
+    fake["harness.validate"].validate_dir = lambda d, **kw: (_ for _ in ()).throw(RuntimeError("validator exploded"))
+    fake["harness.validate"].load_thresholds = lambda: {"fp32": {"dmne_clean": 0.01, "dmne_noisy": 0.01}}
+    fake["harness.bench"].run_bench = lambda d, **kw: {
+        "rows": make_run("x", level=level["x"], seed=next(counter))["rows"], "machine": {"cpu": "test"},
+        "versions": {}}
+    for name, mod in fake.items():
+        monkeypatch.setitem(sys.modules, name, mod)
+    args = ["nightly", "--db", str(tmp_path / "h.sqlite"), "--reports", str(tmp_path / "reports"),
+            "--out", str(tmp_path / "art"), "--threads", "1"]
+    assert main(args) == 1                                  # validate failed
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "FAIL" in line and "failed steps: validate" in line
+    rep = json.loads((tmp_path / "reports" / "latest" / "report.json").read_text())
+    steps = {s["name"]: s for s in rep["steps"]}
+    assert steps["validate"]["status"] == "failed" and "validator exploded" in steps["validate"]["error"]
+    assert steps["store"]["status"] == "ok" and steps["compare"]["status"] == "ok"
+    assert rep["comparison"]["summary"] == "no baseline yet (first stored run)"
+    assert "validator exploded" in (tmp_path / "reports" / "latest" / "report.html").read_text()
+
+    fake["harness.validate"].validate_dir = lambda d, **kw: {"passed": True, "variants": []}
+    assert main(args) == 0
+    level["x"] = 1.3
+    assert main(args) == 1
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "regression(s)" in line and "latency +" in line
+    with History(tmp_path / "h.sqlite") as h:
+        runs = h.runs()
+        assert len(runs) == 3 and runs[0]["regressions"] >= 1 and h.integrity() == "ok"

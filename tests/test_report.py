@@ -1,0 +1,174 @@
+"""Reports from synthetic rows: report.json/md/html, embedded PNGs, latest, re-render, Chromium render."""
+from __future__ import annotations
+
+import base64
+import io
+import json
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from harness.budget import DeviceProfile, evaluate
+from harness.cli import main
+from harness.plots import pareto_front
+from harness.report import build_report, load_report, render_run, resolve_run, write_report
+from models.errors import BadInput
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def synthetic_bench(seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    rows = []
+    specs = [("onnx", "fp32", 0.0, 1.0), ("onnx", "int8-dynamic", 0.2, 0.6), ("tflite", "fp32", 0.0, 1.1),
+             ("torch", "fp32", 0.0, 2.0)]
+    for fmt, prec, dmne, speed in specs:
+        backends = {"onnx": ["onnxruntime"], "tflite": ["litert", "tflite-runtime"], "torch": ["torch"]}[fmt]
+        for b in backends:
+            for t in (1, 2):
+                variant = f"blendshapes.{fmt}.{prec}"
+                r = {"model": "blendshapes", "variant": variant, "format": fmt, "precision": prec, "backend": b,
+                     "threads": t, "status": "ok", "reason": "", "bytes": int(2e6 * (0.3 if "int8" in prec else 1))}
+                if b == "tflite-runtime":
+                    r.update(status="skipped", reason="skipped: tflite-runtime side venv not set up")
+                elif fmt == "tflite" and t == 2:
+                    r.update(status="failed", reason="worker crashed: signal 11 (SIGSEGV)")
+                else:
+                    p50 = speed * (0.7 if t == 2 else 1.0) * (1 + 0.05 * rng.random())
+                    reps = list(p50 * (1 + 0.02 * rng.standard_normal(3)))
+                    r.update(p50_ms=p50, p90_ms=p50 * 1.1, p99_ms=p50 * 1.4, mean_ms=p50 * 1.02, std_ms=0.05,
+                             min_ms=p50 * 0.9, n_runs=60, peak_rss_mb=120.0, mne_avg=4.0 + dmne,
+                             mne_avg_noisy=5.0 + dmne, dmne=dmne, dmne_noisy=dmne, gflops=None,
+                             repeat_p50_ms=reps)
+                rows.append(r)
+    return {"rows": rows, "machine": {"cpu": "synthetic", "cores_logical": 2}, "versions": {"onnxruntime": "1.0"},
+            "overhead": {"median_pct": 0.8, "rows": [{"variant": "blendshapes.onnx.fp32", "backend": "onnxruntime",
+                                                      "threads": 1, "p50_ms": 1.0, "bare_p50_ms": 0.99,
+                                                      "overhead_pct": 1.0}]}}
+
+
+def synthetic_report(run_id: str = "20250101T000000Z-0001", seed: int = 0) -> dict:
+    bench = synthetic_bench(seed)
+    budget = evaluate(bench["rows"], DeviceProfile("this-machine", 33.3, 30.0), {"blendshapes": 0.05})
+    steps = [{"name": "bench", "status": "ok", "seconds": 1.0}]
+    peak = {"fp32_gflops": {"1": 100.0, "2": 180.0}, "int8_gops": {"1": 400.0, "2": 700.0}, "n": 512,
+            "bandwidth_gbs": {"1": 20.0, "2": 25.0}, "int8_kernel": "torch._int_mm"}
+    return build_report(bench, run_id=run_id, budget=budget, steps=steps, mode="quick",
+                        roofline={"peak": peak, "costs": {}})
+
+
+def _embedded_pngs(html: str) -> list[bytes]:
+    return [base64.b64decode(m) for m in re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", html)]
+
+
+def test_report_files_from_synthetic_rows(tmp_path):
+    rep = synthetic_report()
+    run_dir = write_report(rep, tmp_path)
+    assert run_dir == tmp_path / rep["run_id"]
+    for name in ("report.json", "report.md", "report.html"):
+        assert (run_dir / name).is_file()
+    stored = json.loads((run_dir / "report.json").read_text())
+    assert len(stored["rows"]) == len(rep["rows"]) and stored["budget"] and stored["git_sha"] is not None
+    assert stored["perf"]["fp32"]["this-machine"]["onnxruntime"]["blendshapes.onnx.fp32@1t"]["p50_ms"] > 0
+    assert resolve_run("latest", tmp_path) == run_dir.resolve()
+
+    md = (run_dir / "report.md").read_text()
+    assert "## Skipped and failed rows" in md
+    assert "1 row failed: 1 × worker crashed: signal 11 (SIGSEGV)" in md
+    assert "2 rows skipped" in md and "tflite-runtime side venv not set up" in md
+    assert "## Frame budget (this-machine)" in md and "PASS" in md
+
+    html = (run_dir / "report.html").read_text()
+    assert "<script" not in html and "http://" not in html and "https://" not in html   # self-contained
+    pngs = _embedded_pngs(html)
+    assert len(pngs) == 4
+    import matplotlib.image
+
+    for png in pngs:
+        assert png.startswith(PNG_MAGIC)
+        img = matplotlib.image.imread(io.BytesIO(png), format="png")
+        assert img.shape[0] > 100 and img.shape[1] > 100
+        assert img[..., :3].std() > 0.05          # not a blank canvas
+
+
+def test_rerender_from_report_json_only(tmp_path, capsys):
+    run_dir = write_report(synthetic_report(), tmp_path)
+    for name in ("report.md", "report.html"):
+        (run_dir / name).unlink()
+    shutil.rmtree(run_dir / "plots")
+    assert main(["report", "latest", "--reports", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "1 row failed" in out and str(run_dir / "report.html") in out
+    assert len(_embedded_pngs((run_dir / "report.html").read_text())) == 4
+    assert (run_dir / "plots" / "latency.png").read_bytes().startswith(PNG_MAGIC)
+    assert main(["report", str(run_dir)]) == 0
+
+
+def test_latest_points_at_newest_and_errors_are_clear(tmp_path, capsys):
+    with pytest.raises(BadInput, match="no latest run"):
+        resolve_run("latest", tmp_path)
+    write_report(synthetic_report("20250101T000000Z-0001"), tmp_path)
+    second = write_report(synthetic_report("20250102T000000Z-0002", seed=1), tmp_path)
+    assert resolve_run("latest", tmp_path) == second.resolve()
+    assert resolve_run("20250101T000000Z-0001", tmp_path).name == "20250101T000000Z-0001"
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "report.json").write_text("{not json")
+    assert main(["report", str(tmp_path / "broken")]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+
+
+def test_report_without_ok_rows_still_renders(tmp_path):
+    rows = [{"model": "blendshapes", "variant": "blendshapes.onnx.fp32", "format": "onnx", "precision": "fp32",
+             "backend": "onnxruntime", "threads": 1, "status": "failed", "reason": "timeout after 60 s"}]
+    rep = build_report({"rows": rows}, run_id="20250101T000000Z-dead",
+                       steps=[{"name": "export", "status": "failed", "seconds": 0.1, "error": "BadInput: x"}])
+    run_dir = write_report(rep, tmp_path)
+    html = (run_dir / "report.html").read_text()
+    assert "no data for this plot" in html and "timeout after 60 s" in html and "BadInput: x" in html
+    assert load_report(run_dir)["machine"]["cpu_count"] >= 1   # machine info even without a bench block
+
+
+def test_pareto_front():
+    pts = [(1.0, 5.0), (2.0, 4.0), (3.0, 4.5), (0.5, 6.0), (4.0, 3.0)]
+    assert pareto_front(pts) == [(0.5, 6.0), (1.0, 5.0), (2.0, 4.0), (4.0, 3.0)]
+
+
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync", "--no-first-run"]
+CHECK_JS = """<script>window.addEventListener('load', () => {
+  const imgs = [...document.images];
+  const ok = imgs.filter(i => i.complete && i.naturalWidth > 100 && i.naturalHeight > 100).length;
+  const p = document.createElement('pre'); p.id = 'img-check';
+  p.textContent = 'IMGCHECK ' + ok + '/' + imgs.length; document.body.appendChild(p);
+});</script>"""
+
+
+def _chromium() -> str:
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if exe is None:
+        pytest.skip("headless Chromium not installed (apt-get install chromium; scripts/install.sh does it)")
+    return exe
+
+
+def test_html_renders_its_plots_in_headless_chromium(tmp_path):
+    exe = _chromium()
+    run_dir = write_report(synthetic_report(), tmp_path / "reports")
+    # a copy with a checker appended: the browser itself must decode every embedded PNG
+    probe = tmp_path / "probe.html"
+    probe.write_text((run_dir / "report.html").read_text().replace("</body>", CHECK_JS + "</body>"))
+    prof = tmp_path / "profile"
+    dom = subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={prof}", "--virtual-time-budget=5000",
+                          "--dump-dom", probe.as_uri()], capture_output=True, text=True, timeout=90)
+    assert "IMGCHECK 4/4" in dom.stdout, dom.stderr[-2000:]
+    shot = tmp_path / "shot.png"
+    subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={prof}", f"--screenshot={shot}",
+                    "--window-size=1280,2400", "--hide-scrollbars", (run_dir / "report.html").as_uri()],
+                   capture_output=True, text=True, timeout=90)
+    import matplotlib.image
+
+    img = matplotlib.image.imread(str(shot))[..., :3]
+    colored = (img.max(axis=2) - img.min(axis=2)) > 0.25       # plot colours, not text greys
+    assert colored.mean() > 0.002, "screenshot shows no coloured plot pixels"
