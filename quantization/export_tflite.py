@@ -1,0 +1,131 @@
+"""torch -> TFLite fp32 (litert-torch), then fp16 / int8-dynamic / int8-static (ai-edge-quantizer).
+
+Each function takes an ``ExportJob`` and returns the artifact's bytes.
+
+The module is wrapped so the ``serving_default`` signature carries the
+contract's names (``landmarks`` in; ``blendshapes``, ``rotation6d`` out)
+instead of ``args_0`` / ``output_0``.
+
+- fp16: weight-only FLOAT_CASTING to 16 bits (fp16 weights + DEQUANTIZE, fp32
+  compute), as MediaPipe ships its models.
+- int8-dynamic: ``recipe.dynamic_wi8_afp32()`` (per-channel int8 weights,
+  activations quantized at run time).
+- int8-static: ``recipe.static_wi8_ai8()`` over every supported op, except the
+  graph's INPUT/OUTPUT virtual ops, so the file keeps fp32 I/O with a QUANTIZE
+  after the input and DEQUANTIZE before each output. Calibration: min/max.
+  The torch-side PT2E route (torchao prepare/convert_pt2e +
+  ``litert_torch.convert(quant_config=...)``) fails on the Mixer in litert-torch
+  0.10.0: lowering the converted graph breaks the (1, T)-kernel head conv
+  (``shape '[1, 52]' is invalid for input of size 832`` on the tiny config, a
+  broadcast error in the token-mixing permute on the default one).
+"""
+from __future__ import annotations
+
+from collections import Counter
+from typing import TYPE_CHECKING
+
+from torch import nn
+
+if TYPE_CHECKING:
+    from .variants import ExportJob
+
+SIGNATURE = "serving_default"
+# Op codes 0..126 fit the deprecated int8 field every TFLite runtime reads;
+# newer ops (GELU = 150, ...) need the extended field and are unknown to old readers.
+CLASSIC_OP_LIMIT = 127
+
+
+class _Named(nn.Module):
+    """Keyword inputs and dict outputs, so the TFLite signature uses the spec's names."""
+
+    def __init__(self, module: nn.Module, inputs: list[str], outputs: list[str]):
+        super().__init__()
+        self.module, self.inputs, self.outputs = module, inputs, outputs
+
+    def forward(self, **kw):
+        outs = self.module(*[kw[n] for n in self.inputs])
+        return dict(zip(self.outputs, outs))
+
+
+def fp32(job: ExportJob) -> bytes:
+    import litert_torch
+
+    ins = [t.name for t in job.spec.inputs]
+    wrapped = _Named(job.module, ins, [t.name for t in job.spec.outputs]).eval()
+    edge = litert_torch.convert(wrapped, sample_kwargs=dict(zip(ins, job.example_inputs)))
+    return bytes(edge.model_content())
+
+
+def fp16(job: ExportJob) -> bytes:
+    from ai_edge_quantizer import qtyping, recipe_manager
+    from ai_edge_quantizer.algorithm_manager import AlgorithmName
+
+    rm = recipe_manager.RecipeManager()
+    rm.add_weight_only_config(regex=".*", operation_name=qtyping.TFLOperationName.ALL_SUPPORTED,
+                              num_bits=16, algorithm_key=AlgorithmName.FLOAT_CASTING)
+    return _quantize(job, rm.get_quantization_recipe(), calibrate=False)
+
+
+def int8_dynamic(job: ExportJob) -> bytes:
+    from ai_edge_quantizer import recipe
+
+    return _quantize(job, recipe.dynamic_wi8_afp32(), calibrate=False)
+
+
+def int8_static(job: ExportJob) -> bytes:
+    from ai_edge_quantizer import qtyping, recipe_manager
+    from ai_edge_quantizer.algorithm_manager import AlgorithmName
+
+    rm = recipe_manager.RecipeManager()
+    rm.add_static_config(regex=".*", operation_name=qtyping.TFLOperationName.ALL_SUPPORTED,
+                         activation_num_bits=8, weight_num_bits=8)
+    for io in (qtyping.TFLOperationName.INPUT, qtyping.TFLOperationName.OUTPUT):
+        rm.add_quantization_config(regex=".*", operation_name=io, algorithm_key=AlgorithmName.NO_QUANTIZE)
+    return _quantize(job, rm.get_quantization_recipe(), calibrate=True)
+
+
+def _quantize(job: ExportJob, recipe, calibrate: bool) -> bytes:
+    from ai_edge_quantizer import quantizer
+
+    q = quantizer.Quantizer(job.base("tflite"))
+    q.load_quantization_recipe(recipe)
+    calib = q.calibrate({SIGNATURE: job.samples}, num_threads=1) if calibrate else None
+    return bytes(q.quantize(calib).quantized_model)
+
+
+def _schema():
+    from ai_edge_litert import schema_py_generated as s
+    return s
+
+
+def op_codes(data: bytes) -> dict[str, int]:
+    """``{op name: builtin code}`` of every op code the model declares."""
+    s = _schema()
+    names = {v: k for k, v in vars(s.BuiltinOperator).items() if not k.startswith("_")}
+    m = s.Model.GetRootAs(data, 0)
+    out = {}
+    for i in range(m.OperatorCodesLength()):
+        oc = m.OperatorCodes(i)
+        code = max(oc.BuiltinCode(), oc.DeprecatedBuiltinCode())
+        out[names.get(code, f"CUSTOM:{oc.CustomCode()!r}" if code == 32 else f"CODE_{code}")] = code
+    return out
+
+
+def op_counts(data: bytes) -> dict[str, int]:
+    """``{op: n}`` over all subgraphs; an op with non-fp32 inputs (int32 shape/bias
+    tensors aside) is keyed ``OP[dtypes]``, e.g. ``CONV_2D[float32,int8]`` for
+    dynamic-range and ``CONV_2D[int8]`` for full-integer convolutions."""
+    s = _schema()
+    op_names = {v: k for k, v in vars(s.BuiltinOperator).items() if not k.startswith("_")}
+    type_names = {v: k.lower() for k, v in vars(s.TensorType).items() if not k.startswith("_")}
+    m = s.Model.GetRootAs(data, 0)
+    c: Counter = Counter()
+    for g in range(m.SubgraphsLength()):
+        sg = m.Subgraphs(g)
+        for j in range(sg.OperatorsLength()):
+            op = sg.Operators(j)
+            oc = m.OperatorCodes(op.OpcodeIndex())
+            name = op_names.get(max(oc.BuiltinCode(), oc.DeprecatedBuiltinCode()), "CUSTOM")
+            types = {type_names[sg.Tensors(int(i)).Type()] for i in op.InputsAsNumpy() if i >= 0} - {"int32"}
+            c[name if types <= {"float32"} else f"{name}[{','.join(sorted(types))}]"] += 1
+    return dict(sorted(c.items()))
