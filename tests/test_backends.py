@@ -161,3 +161,16 @@ def test_latency_stats_and_backend_table():
     with pytest.raises(KeyError):
         resolve_backend("no-such-backend")
     json.dumps(BACKENDS["litert"]().available())
+
+
+def test_bench_cli_json_and_bad_flags(artifacts, capsys):
+    from harness.cli import main
+    rc = main(["bench", str(artifacts), "--backend", "onnxruntime", "--threads", "1", "--quick",
+               "--no-accuracy", "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0 and [r["backend"] for r in doc["rows"]] == ["onnxruntime"]
+    assert doc["rows"][0]["status"] == "ok" and doc["rows"][0]["p90_ms"] > 0
+    assert set(doc) >= {"rows", "machine", "versions", "overhead", "protocol"}
+    assert main(["bench", str(artifacts), "--backend", "nope"]) == 2
+    assert main(["bench", str(artifacts), "--threads", "one"]) == 2
+    assert capsys.readouterr().err.count("error: ") == 2

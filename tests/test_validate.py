@@ -1,0 +1,137 @@
+"""`blendbench validate` on all eight variants of the tiny registered model.
+
+Every variant passes on its primary runtime; wrong numbers on a runtime that
+loads the file fail there with the numbers; thresholds come from a TOML file;
+bad input is one clear error line (exit 2).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from harness.cli import main
+from harness.validate import check, format_table, load_thresholds, validate_dir
+from models.errors import BadInput
+
+MODEL = "blendshapes-tiny"
+
+
+@pytest.fixture(scope="module")
+def artifacts(tmp_path_factory):
+    from quantization.export import export_all
+    out = tmp_path_factory.mktemp("art8")
+    export_all(out, [MODEL], calib_n=32, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def result(artifacts, tmp_path_factory):
+    return validate_dir(artifacts, n=16, backends=["onnxruntime", "litert", "tflite-runtime"],
+                        report_dir=tmp_path_factory.mktemp("reports"))
+
+
+def test_every_variant_passes_on_its_primary_runtime(result):
+    rows = {(e["name"], e["runtime"]): e for e in result["variants"]}
+    primary = {"onnx": "onnxruntime", "tflite": "litert"}
+    seen = set()
+    for (name, runtime), e in rows.items():
+        if runtime == primary[e["format"]]:
+            assert e["passed"] is True, (name, e["reason"])
+            assert e["max_abs"] is not None and e["dmne_clean"] is not None and e["dmne_noisy"] is not None
+            seen.add((e["format"], e["precision"]))
+    assert len(seen) == 8
+    fp32 = rows[(f"{MODEL}.onnx.fp32", "onnxruntime")]
+    assert [c["metric"] for c in fp32["checks"]] == ["max_abs", "dmne_clean", "dmne_noisy"]
+    assert fp32["checks"][0]["threshold"] == 1e-4 and fp32["max_abs"] < 1e-5
+
+
+def test_tflite_runtime_rows_are_reported_not_hidden(result):
+    rows = [e for e in result["variants"] if e["runtime"] == "tflite-runtime"]
+    assert len(rows) == 4
+    for e in rows:
+        if e["status"] == "skipped":
+            assert "setup-runtimes" in e["reason"] and e["passed"] is None
+        elif e["status"] == "failed":                 # e.g. int8-static: INT8 SQRT unsupported in 2.14
+            assert e["passed"] is False and "cannot load" in e["reason"]
+            assert result["passed"] is False
+        else:
+            assert e["max_abs"] is not None and e["passed"] in (True, False)
+
+
+def test_table_names_variant_runtime_metric_value_threshold(result):
+    table = format_table(result)
+    assert table.startswith("| variant | runtime | bytes | max abs |")
+    assert f"| {MODEL}.tflite.fp32 | litert |" in table and "max_abs <= 0.0001" in table
+    assert table.splitlines()[-1].startswith(("PASSED: ", "FAILED: "))
+
+
+def test_cli_json_exit_codes_and_config(artifacts, tmp_path, capsys):
+    rc = main(["validate", str(artifacts), "--json", "--backend", "onnxruntime", "--n", "8",
+               "--report-dir", str(tmp_path / "rep")])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0 and doc["passed"] is True and len(doc["variants"]) == 4
+    assert {"name", "format", "precision", "runtime", "max_abs", "dmne_clean", "dmne_noisy", "passed"} \
+        <= set(doc["variants"][0])
+    saved = json.loads((tmp_path / "rep" / "validation.json").read_text())
+    assert saved["variants"] == doc["variants"]
+    assert "| variant | runtime |" in (tmp_path / "rep" / "validation.md").read_text()
+    strict = tmp_path / "strict.toml"
+    strict.write_text('[int8-dynamic]\nmax_abs = 1e-9\n')
+    rc = main(["validate", str(artifacts), "--backend", "onnxruntime", "--n", "8", "--config", str(strict)])
+    out = capsys.readouterr().out
+    assert rc == 1
+    line = next(ln for ln in out.splitlines() if ln.startswith(f"- {MODEL}.onnx.int8-dynamic on onnxruntime"))
+    assert "max_abs = " in line and "(threshold <= 1e-09)" in line
+
+
+def test_wrong_numbers_on_a_runtime_that_loads_the_file_fail_with_numbers(artifacts):
+    res = validate_dir(artifacts, n=8, backends=["harness.testing:SkewedBackend"])
+    rows = res["variants"]
+    assert len(rows) == 4 and res["passed"] is False
+    for e in rows:
+        assert e["runtime"] == "test-skewed" and e["status"] == "ok" and e["passed"] is False
+        assert e["max_abs"] >= 0.04 and e["dmne_clean"] > 0.5
+        assert "dmne_clean = " in e["reason"]
+
+
+def test_bad_input_is_one_clear_line(artifacts, tmp_path, capsys):
+    broken = tmp_path / "art"
+    shutil.copytree(artifacts, broken)
+    victim = broken / MODEL / "tflite_fp16.tflite"
+    victim.write_bytes(victim.read_bytes()[:1000])                 # truncated
+    with pytest.raises(BadInput, match="tflite_fp16.tflite.*truncated"):
+        validate_dir(broken, n=4)
+    assert main(["validate", str(broken)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "tflite_fp16.tflite" in err[0]
+    assert main(["validate", str(tmp_path / "nowhere")]) == 2
+    assert "manifest not found" in capsys.readouterr().err
+    m = json.loads((artifacts / "manifest.json").read_text())
+    m["variants"][0]["inputs"][0]["name"] = "image"
+    odd = tmp_path / "odd"
+    shutil.copytree(artifacts, odd)
+    (odd / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BadInput, match=r"inputs \['image'\].*expects \['landmarks'\]"):
+        validate_dir(odd, n=4)
+
+
+def test_thresholds_defaults_override_and_check(tmp_path):
+    th = load_thresholds()
+    assert th["fp32"] == {"max_abs": 1e-4, "dmne_clean": 0.01, "dmne_noisy": 0.01}
+    assert th["fp16"]["dmne_clean"] == 0.05 and th["int8-static"]["dmne_noisy"] == 0.3
+    cfg = tmp_path / "t.toml"
+    cfg.write_text("[fp16]\ndmne_noisy = 0.2\n")
+    assert load_thresholds(cfg)["fp16"] == {"dmne_clean": 0.05, "dmne_noisy": 0.2}
+    cfg.write_text("[fp16]\nspeed = 1\n")
+    with pytest.raises(BadInput, match="unknown metric 'speed'"):
+        load_thresholds(cfg)
+    cfg.write_text("[fp16\n")
+    with pytest.raises(BadInput, match="not valid TOML"):
+        load_thresholds(cfg)
+    res = check({"max_abs": 2e-4, "dmne_clean": float("nan"), "cosine_min": 0.9},
+                {"max_abs": 1e-4, "dmne_clean": 1.0, "cosine_min": 0.95})
+    assert [c["passed"] for c in res] == [False, False, False]
+    assert check({"max_abs": 0.0}, {"max_abs": 1e-4})[0]["passed"] is True
