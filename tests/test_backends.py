@@ -174,3 +174,14 @@ def test_bench_cli_json_and_bad_flags(artifacts, capsys):
     assert main(["bench", str(artifacts), "--backend", "nope"]) == 2
     assert main(["bench", str(artifacts), "--threads", "one"]) == 2
     assert capsys.readouterr().err.count("error: ") == 2
+
+
+def test_torch_backend_loads_a_registered_model_by_name(tmp_path):
+    from models.registry import get_model
+    x = get_model(MODEL).eval_set(3, 0, False).inputs["landmarks"]
+    np.savez(tmp_path / "x.npz", landmarks=x)
+    res = run_worker(BACKENDS["torch"](), {"artifact": MODEL, "threads": 1,
+                                           "run": [[str(tmp_path / "x.npz"), str(tmp_path / "y.npz")]]}, timeout=120)
+    assert res["status"] == "ok", res["reason"]
+    with np.load(tmp_path / "y.npz") as z:
+        assert z["blendshapes"].shape == (3, 52) and z["rotation6d"].shape == (3, 6)
