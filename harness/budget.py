@@ -14,6 +14,7 @@ benchmarked ok, one entry:
 """
 from __future__ import annotations
 
+import itertools
 import time
 import tomllib
 from dataclasses import dataclass
@@ -108,23 +109,35 @@ def evaluate(rows: list[dict], profile: DeviceProfile, pre_post_ms: dict[str, fl
     for r in rows:
         if r.get("status") == "ok" and r.get("p90_ms") is not None:
             ok[(r["model"], r["backend"], variant_kind(r), int(r["threads"]))] = r
+    models = sorted({m for (m, _, _, _) in ok})
     out = []
     for pipe, stages in pipeline_defs.items():
-        combos = sorted({(b, k, t) for (m, b, k, t) in ok if m == stages[0]})
-        for backend, kind, threads in combos:
-            stage_rows = [ok.get((m, backend, kind, threads)) for m in stages]
-            if any(s is None for s in stage_rows):
-                continue
-            extra = float(pre_post_ms.get(pipe, 0.0))
-            p90 = sum(float(s["p90_ms"]) for s in stage_rows) + extra
-            fps = 1000.0 / p90 if p90 > 0 else float("inf")
-            out.append({
-                "pipeline": pipe, "device": profile.name, "backend": backend,
-                "variant": stage_rows[-1]["variant"] if len(stages) == 1 else f"{pipe}.{kind}",
-                "threads": threads, "stages": {m: float(s["p90_ms"]) for m, s in zip(stages, stage_rows)},
-                "p90_ms": round(p90, 4), "pre_post_ms": round(extra, 4), "budget_ms": profile.budget_ms,
-                "headroom_ms": round(profile.budget_ms - p90, 4), "fps": round(fps, 2),
-                "fps_target": profile.fps_target, "headroom_fps": round(fps - profile.fps_target, 2),
-                "passed": p90 <= profile.budget_ms,
-            })
+        for chosen in itertools.product(*[[m for m in models if stage_matches(s, m)] for s in stages]):
+            combos = sorted({(b, k, t) for (m, b, k, t) in ok if m == chosen[0]})
+            for backend, kind, threads in combos:
+                stage_rows = [ok.get((m, backend, kind, threads)) for m in chosen]
+                if any(s is None for s in stage_rows):
+                    continue
+                out.append(_entry(pipe, profile, backend, kind, threads, chosen, stage_rows,
+                                  float(pre_post_ms.get(pipe, 0.0))))
     return out
+
+
+def stage_matches(stage: str, model: str) -> bool:
+    """A stage names a model family: "blendshapes" is ``blendshapes`` and ``blendshapes-tiny``."""
+    return model == stage or model.startswith(stage + "-")
+
+
+def _entry(pipe, profile, backend, kind, threads, models, stage_rows, extra) -> dict:
+    """One budget entry: the stage p90s plus pre/post-processing against the profile."""
+    p90 = sum(float(s["p90_ms"]) for s in stage_rows) + extra
+    fps = 1000.0 / p90 if p90 > 0 else float("inf")
+    return {
+        "pipeline": pipe, "device": profile.name, "backend": backend,
+        "variant": stage_rows[-1]["variant"] if len(models) == 1 else f"{pipe}.{kind}",
+        "threads": threads, "stages": {m: float(s["p90_ms"]) for m, s in zip(models, stage_rows)},
+        "p90_ms": round(p90, 4), "pre_post_ms": round(extra, 4), "budget_ms": profile.budget_ms,
+        "headroom_ms": round(profile.budget_ms - p90, 4), "fps": round(fps, 2),
+        "fps_target": profile.fps_target, "headroom_fps": round(fps - profile.fps_target, 2),
+        "passed": p90 <= profile.budget_ms,
+    }

@@ -97,6 +97,9 @@ def pareto_png(report: dict) -> bytes | None:
             if (r["p50_ms"], r["mne_avg"]) in on_front:
                 ax.annotate(f"{_short(r['variant'], model)} {r['backend']} {r['threads']}t",
                             (r["p50_ms"], r["mne_avg"]), fontsize=7, xytext=(4, 4), textcoords="offset points")
+        xs = [r["p50_ms"] for r in mr]
+        if max(xs) / max(min(xs), 1e-9) > 30:
+            ax.set_xscale("log")
         ax.set_xlabel("p50 latency (ms)")
         ax.set_ylabel("MNE avg (%)")
         ax.set_title(f"{model}: accuracy vs latency")

@@ -12,9 +12,12 @@ the other rows). Working in log-latency:
   spread of stored run levels over what their own repeats explain (estimated
   from up to ``noise_window`` stored runs; zero until there are 3).
 
-A latency regression is a one-sided lower confidence bound (level 1 - alpha) of
-the slowdown above zero: the margin is whatever the measured noise makes it,
-never a fixed percentage. The bound that is > 0 on the fast side is an
+A latency regression is a one-sided lower confidence bound of the slowdown
+above zero (normal bound with the bootstrap SE): the margin is whatever the
+measured noise makes it, never a fixed percentage. ``alpha`` is family-wise
+for a run: each of the n latency rows compared is tested at alpha / n
+(Bonferroni), so an A/A run raises a false alarm with probability <= alpha
+when the noise model holds. A bound past zero on the fast side is an
 improvement (reported, never failing).
 
 Accuracy: a row whose ΔMNE vs torch fp32 (clean or noisy) exceeds the validation
@@ -25,14 +28,16 @@ Status: a row that was ok in the newest baseline run and now failed is one too.
 from __future__ import annotations
 
 import math
+import statistics
 import zlib
 
 import numpy as np
 
 DEFAULT_K = 5
-DEFAULT_ALPHA = 0.01
+DEFAULT_ALPHA = 0.05     # family-wise per run: split over the latency rows compared (Bonferroni)
 DEFAULT_BOOT = 2000
 NOISE_WINDOW = 10
+MIN_REPEATS = 3          # fewer repeats than this and < 3 stored runs: no latency verdict
 # row field -> metric name in harness.validate.load_thresholds() (from harness/thresholds.toml)
 ACCURACY_METRICS = {"dmne": "dmne_clean", "dmne_noisy": "dmne_noisy"}
 
@@ -73,7 +78,8 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
 
     Returns ``{"baseline_ms", "current_ms", "change_pct", "lower_pct", "upper_pct", "run_sd_pct",
     "verdict"}`` with verdict "regression" / "improvement" / "ok"; change and bounds are
-    ``current / baseline - 1`` in %.
+    ``current / baseline - 1`` in %. "insufficient data" when the run has fewer than
+    ``MIN_REPEATS`` repeats (or the baseline fewer in all) and no run-to-run noise is known yet.
     """
     rng = np.random.default_rng(seed)
     c = np.log(np.asarray(current, dtype=float))
@@ -87,9 +93,13 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
     pick = rng.integers(0, len(runs), size=(n_boot, len(runs)))
     med_b = np.median(per_run[pick, np.arange(n_boot)[:, None]], axis=1)
     s_run = run_noise(history if history is not None else baseline, rng)
-    d = med_c - med_b + rng.normal(0.0, s_run or 0.0, size=n_boot)
-    lo, hi = np.quantile(d, [alpha, 1 - alpha])
+    # SE of the log ratio: bootstrap (repeats, baseline runs) + run-to-run noise of the current run
+    se = math.sqrt(float(np.var(med_c - med_b)) + (s_run or 0.0) ** 2)
+    z = statistics.NormalDist().inv_cdf(1 - alpha)
+    lo, hi = (lc - lb) - z * se, (lc - lb) + z * se
     verdict = "regression" if lo > 0 else "improvement" if hi < 0 else "ok"
+    if s_run is None and (c.size < MIN_REPEATS or sum(r.size for r in runs) < MIN_REPEATS):
+        verdict = "insufficient data"     # neither repeats nor stored runs say how noisy this is
     pct = lambda x: round(100.0 * math.expm1(x), 3)  # noqa: E731
     return {"baseline_ms": round(math.exp(lb), 5), "current_ms": round(math.exp(lc), 5),
             "change_pct": pct(lc - lb), "lower_pct": pct(lo), "upper_pct": pct(hi),
@@ -105,7 +115,7 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
     """
     thresholds = thresholds or {}
     noise_runs = noise_runs if noise_runs is not None else baseline_runs
-    findings = []
+    findings, latency = [], []
     base_ok = [{row_key(r): r for r in run["rows"] if r.get("status") == "ok"} for run in baseline_runs]
     noise_ok = [{row_key(r): r for r in run["rows"] if r.get("status") == "ok"} for run in noise_runs]
     for r in sorted(current_rows, key=row_key):
@@ -125,17 +135,18 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
                                  "detail": f"{field} {r[field]:.4f} {'>' if bad else '<='} {metric} threshold "
                                            f"{lim[metric]:g}"})
         cur = repeat_medians(r)
-        base = [repeat_medians(b[key]) for b in base_ok if key in b]
-        base = [b for b in base if b]
+        base = [b for b in (repeat_medians(b[key]) for b in base_ok if key in b) if b]
         if not cur:
             continue
         if not base:
             findings.append({"kind": "latency", **where, "current": r.get("p50_ms"),
                              "verdict": "no baseline", "detail": "no ok row for this key in the baseline runs"})
             continue
-        hist = [repeat_medians(b[key]) for b in noise_ok if key in b]
-        t = latency_test(cur, base, [h for h in hist if h], alpha=alpha, n_boot=n_boot,
-                         seed=zlib.crc32(repr(key).encode()))
+        hist = [h for h in (repeat_medians(b[key]) for b in noise_ok if key in b) if h]
+        latency.append((key, where, cur, base, hist))
+    per_row_alpha = alpha / max(1, len(latency))
+    for key, where, cur, base, hist in latency:
+        t = latency_test(cur, base, hist, alpha=per_row_alpha, n_boot=n_boot, seed=zlib.crc32(repr(key).encode()))
         findings.append({"kind": "latency", **where, "baseline": t["baseline_ms"], "current": t["current_ms"],
                          "change": f"{t['change_pct']:+.1f}%", "bound": f"[{t['lower_pct']:+.1f}%, "
                          f"{t['upper_pct']:+.1f}%]", "verdict": t["verdict"],
@@ -145,9 +156,10 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
     regressions = [f for f in findings if f["verdict"] == "regression"]
     return {"k": len(baseline_runs), "alpha": alpha, "baseline_runs": [b["run_id"] for b in baseline_runs],
             "findings": findings, "regressions": len(regressions), "summary": summarize(regressions, baseline_runs),
-            "method": f"latency: {1 - alpha:.0%} one-sided bootstrap bound on per-repeat medians vs the median of "
-                      f"the last {len(baseline_runs)} runs, plus measured run-to-run noise; accuracy: ΔMNE vs "
-                      f"thresholds.toml; status: ok -> failed"}
+            "per_row_alpha": per_row_alpha,
+            "method": f"latency: one-sided bound (alpha {alpha:g} per run, {per_row_alpha:.2g} per row) on per-repeat "
+                      f"medians vs the median of the last {len(baseline_runs)} runs, bootstrap SE plus measured "
+                      f"run-to-run noise; accuracy: ΔMNE vs thresholds.toml; status: ok -> failed"}
 
 
 def summarize(regressions: list[dict], baseline_runs: list[dict]) -> str:

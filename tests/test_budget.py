@@ -70,3 +70,12 @@ def test_pre_post_processing_is_measured():
     except FileNotFoundError as e:
         pytest.skip(f"MediaPipe topology data missing: {e}")
     assert 0 < m["p50_ms"] <= m["p90_ms"] < 5.0 and m["n"] == 50
+
+
+def test_a_stage_names_a_model_family():
+    prof = DeviceProfile("dev", 33.3, 30.0)
+    rows = [row("blendshapes-tiny", "blendshapes-tiny.onnx.fp32", "onnxruntime", 1, 0.1),
+            row("blendshapes-other", "blendshapes-other.onnx.fp32", "onnxruntime", 1, 0.2),
+            row("blendshapesx", "blendshapesx.onnx.fp32", "onnxruntime", 1, 0.3)]
+    out = evaluate(rows, prof, {}, {"blendshapes": ["blendshapes"]})
+    assert sorted(e["variant"] for e in out) == ["blendshapes-other.onnx.fp32", "blendshapes-tiny.onnx.fp32"]

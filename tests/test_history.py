@@ -128,8 +128,9 @@ def test_regression_detection_catches_15pct_and_not_aa_noise():
     for i in range(trials):
         base = [_noisy_run(rng, 1.0) for _ in range(5)]
         hist = base + [_noisy_run(rng, 1.0) for _ in range(5)]
-        false_alarms += latency_test(_noisy_run(rng, 1.0), base, hist, seed=i)["verdict"] == "regression"
-        caught += latency_test(_noisy_run(rng, 1.15), base, hist, seed=i)["verdict"] == "regression"
+        # alpha 0.0125: a nightly of 4 latency rows at the default family-wise 0.05
+        false_alarms += latency_test(_noisy_run(rng, 1.0), base, hist, 0.0125, seed=i)["verdict"] == "regression"
+        caught += latency_test(_noisy_run(rng, 1.15), base, hist, 0.0125, seed=i)["verdict"] == "regression"
     assert false_alarms / trials <= 0.05
     assert caught / trials >= 0.95
 
@@ -211,3 +212,8 @@ def test_nightly_records_failures_and_still_writes_the_report(tmp_path, monkeypa
     with History(tmp_path / "h.sqlite") as h:
         runs = h.runs()
         assert len(runs) == 3 and runs[0]["regressions"] >= 1 and h.integrity() == "ok"
+
+
+def test_no_latency_verdict_without_any_noise_estimate():
+    assert latency_test([1.5], [[1.0]], [])["verdict"] == "insufficient data"
+    assert latency_test([1.5], [[1.0], [1.01], [0.99]])["verdict"] == "regression"   # 3 runs: noise known

@@ -14,7 +14,7 @@ import pytest
 from harness.budget import DeviceProfile, evaluate
 from harness.cli import main
 from harness.plots import pareto_front
-from harness.report import build_report, load_report, render_run, resolve_run, write_report
+from harness.report import build_report, load_report, resolve_run, write_report
 from models.errors import BadInput
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

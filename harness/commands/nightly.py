@@ -44,7 +44,8 @@ def register(subparsers) -> None:
     p.add_argument("-k", "--baseline-runs", type=int, default=DEFAULT_K,
                    help=f"baseline = median of the last K stored runs (default: {DEFAULT_K})")
     p.add_argument("--alpha", type=float, default=DEFAULT_ALPHA,
-                   help=f"one-sided error level of the latency bound per row (default: {DEFAULT_ALPHA})")
+                   help=f"false-alarm level of the latency check per run, split over its rows "
+                        f"(Bonferroni; default: {DEFAULT_ALPHA})")
     p.add_argument("--lock-wait", type=float, default=10.0,
                    help="seconds to wait for another nightly's lock before refusing (default: 10)")
 
@@ -80,6 +81,7 @@ class Steps:
     def mark(self, name: str, status: str, detail: str) -> None:
         rec = next(r for r in self.records if r["name"] == name)
         rec["status"], rec["detail"] = status, detail
+        self.console.print(f"[red]  {name}: {status}: {detail}[/]")
 
     def failed(self) -> list[str]:
         return [r["name"] for r in self.records if r["status"] == "failed"]
