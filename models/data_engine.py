@@ -3,7 +3,7 @@
 Per sample: identity weights ~ N(0, 1) (100), coefficients from the
 blendshape prior (52, MediaPipe order), the head rotated about ICT's origin
 (uniform yaw +-45, pitch +-30, roll +-30 deg), placed so the inter-ocular
-distance is 70-110 px and the landmark centroid lies within +-12 px of the
+distance is 55-90 px (the whole face stays inside the crop) and the landmark centroid lies within +-12 px of the
 crop centre, seen by a pinhole camera (focal 600 px, 256 x 256 crop; camera
 looks down -z, image x right, y down). Landmarks come out in pixels; z of
 ``landmarks478`` is depth relative to the landmark centroid, in pixels at
@@ -45,7 +45,7 @@ class PoseConfig:
     yaw_deg: float = 45.0
     pitch_deg: float = 30.0
     roll_deg: float = 30.0
-    iod_px: tuple[float, float] = (70.0, 110.0)
+    iod_px: tuple[float, float] = (55.0, 90.0)
     shift_px: float = 12.0
 
 

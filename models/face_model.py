@@ -101,8 +101,8 @@ class FaceModel:
             ry = torch.stack([torch.stack([ch, z, sh], -1), torch.stack([z, o, z], -1),
                               torch.stack([-sh, z, ch], -1)], -2)
             # rotate +z toward +y by v: Rx(-v)
-            rx = torch.stack([torch.stack([o, z, z], -1), torch.stack([z, cv, -sv], -1),
-                              torch.stack([z, sv, cv], -1)], -2)
+            rx = torch.stack([torch.stack([o, z, z], -1), torch.stack([z, cv, sv], -1),
+                              torch.stack([z, -sv, cv], -1)], -2)
             out.append(ry @ rx)
         return torch.stack(out, 1)
 

@@ -22,8 +22,8 @@ class MixerConfig:
     tokens: int = 96
     channels: int = 64
     blocks: int = 4
-    token_hidden: int = 256
-    channel_hidden: int = 256
+    token_hidden: int = 192
+    channel_hidden: int = 192
     head_channels: int = 16
     activation: str = "qgelu"  # "qgelu" (x*sigmoid(1.702x)) or "relu"
 

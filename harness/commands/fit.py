@@ -1,0 +1,72 @@
+"""blendbench fit: offline L-BFGS fit of blendshape coefficients (+ rigid pose) to landmarks."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def register(sub):
+    p = sub.add_parser("fit", help="Offline L-BFGS fit of blendshape coefficients (+ rigid pose) to landmarks.",
+                       description="Reads a dataset .npz (from `blendbench data`: landmarks146, identity) or "
+                                   "fits --n fresh held-out samples, and recovers the 52 coefficients and a rigid "
+                                   "transform per face, batched. Without identity in the file, use --fit-identity.")
+    p.add_argument("input", nargs="?", type=Path, help="dataset .npz (default: fresh held-out samples)")
+    p.add_argument("--n", type=int, default=500, help="samples when no input is given (default 500)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--iters", type=int, default=200, help="L-BFGS iterations (default 200)")
+    p.add_argument("--fit-identity", action="store_true", help="also fit identity weights (neutral-shape prior)")
+    p.add_argument("--out", type=Path, help="write coefficients/rotation/translation to this .npz")
+
+
+def _load(path: Path):
+    from models.errors import BadInput
+    from models.mne import check_landmarks
+    try:
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as e:
+        raise BadInput(f"{path}: not a readable .npz ({type(e).__name__})") from None
+    if "landmarks146" not in data:
+        raise BadInput(f"{path}: no array 'landmarks146'")
+    lm = check_landmarks(data["landmarks146"], f"{path}:landmarks146", 146)
+    ident = data.get("identity")
+    if ident is not None and (ident.shape != (len(lm), 100) or not np.isfinite(ident).all()):
+        raise BadInput(f"{path}: 'identity' must be finite with shape ({len(lm)}, 100), got {ident.shape}")
+    return lm, ident, data.get("coeffs")
+
+
+def run(args) -> int:
+    import torch
+
+    from models.blendshape_task import engine, make_eval_set
+    from models.errors import BadInput
+    from models.fitter import FitConfig, Fitter
+    from models.mne import mne
+
+    torch.set_num_threads(2)
+    if args.input:
+        lm, ident, true_c = _load(args.input)
+        if ident is None and not args.fit_identity:
+            raise BadInput(f"{args.input}: no 'identity' array; pass --fit-identity")
+    else:
+        b = make_eval_set(args.n, args.seed, noisy=False).extra["batch"]
+        lm, ident, true_c = b.landmarks146.numpy(), b.identity.numpy(), b.coeffs.numpy()
+    fitter = Fitter(engine(), FitConfig(iters=args.iters, fit_identity=args.fit_identity))
+    r = fitter.fit(torch.from_numpy(lm), None if ident is None or args.fit_identity else torch.from_numpy(ident))
+    m = mne(r.landmarks, lm)
+    print(f"fitted {len(lm)} faces in {r.seconds:.1f} s ({len(lm) / r.seconds:.0f} faces/s)")
+    print(f"MNE of the fit: lips {m['lips']:.3f} / eyes {m['eyes']:.3f} / avg {m['avg']:.3f} %")
+    if true_c is not None:
+        mae = np.abs(r.coeffs.numpy() - true_c)[:, 1:].mean()
+        print(f"coefficient MAE vs truth: {mae:.4f}")
+    if args.out:
+        tmp = args.out.with_name(args.out.name + ".tmp.npz")
+        np.savez_compressed(tmp, coeffs=r.coeffs.numpy(), rotation=r.rotation.numpy(),
+                            translation=r.translation.numpy(), scale=r.scale.numpy(), identity=r.identity.numpy())
+        os.replace(tmp, args.out)
+        print(f"wrote {args.out}")
+    print(json.dumps({"faces_per_s": len(lm) / r.seconds, "mne": m}))
+    return 0

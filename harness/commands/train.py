@@ -1,0 +1,37 @@
+"""blendbench train: train the blendshape model on streamed synthetic samples."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(sub):
+    p = sub.add_parser("train", help="Train the blendshape model on streamed synthetic samples.",
+                       description="Streams fresh samples from the data engine (seeded), with landmark-noise "
+                                   "augmentation; AdamW with cosine lr; checkpoints every --ckpt-every steps and "
+                                   "resumes from --out if it exists. Overrides: --set key=value (e.g. steps=3000, "
+                                   "batch=512, lr=1e-3, noise_max=1.25, max_minutes=80, model.blocks=4).")
+    p.add_argument("--model", default="blendshapes", choices=["blendshapes"], help="which model (default blendshapes)")
+    p.add_argument("--out", type=Path, default=Path("runs/blendshapes.ckpt"), help="checkpoint path")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
+    p.add_argument("--no-resume", action="store_true", help="start fresh even if --out exists")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--ship", type=Path, help="after training, write slim weights here (e.g. models/weights/blendshapes.pt)")
+
+
+def run(args) -> int:
+    from models.errors import BadInput
+    from models.train import TrainConfig, export_weights, train
+
+    overrides = {}
+    for kv in args.set:
+        if "=" not in kv:
+            raise BadInput(f"--set {kv!r}: expected KEY=VALUE")
+        k, v = kv.split("=", 1)
+        overrides[k.strip()] = v.strip()
+    cfg = TrainConfig.from_overrides(overrides)
+    res = train(cfg, args.out, resume=not args.no_resume, progress=not args.no_progress)
+    print(f"done: step {res['step']}, {res['wall_seconds'] / 60:.1f} min; last losses {res['last']}")
+    if args.ship:
+        export_weights(args.out, args.ship)
+        print(f"shipped weights: {args.ship}")
+    return 0

@@ -1,0 +1,162 @@
+"""Evaluation of the blendshape model and the Table-1 rows on held-out identities."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from .blendshape_task import engine, make_eval_set, rebuild
+from .data_engine import euler_to_matrix
+from .fitter import FitConfig, Fitter
+from .mixer import rotation_from_6d
+from .mne import mne, per_sample
+from .pairwise import pairwise_difference
+from .registry import load_model
+from .topology import blendshape_names
+
+PAPER_TABLE1 = {
+    "annotators": {"lips": 2.51, "eyes": 2.15, "avg": 2.33},
+    "face_mesh": {"lips": 2.42, "eyes": 2.39, "avg": 2.41},
+    "offline_fit": {"lips": 2.67, "eyes": 4.31, "avg": 3.67},
+    "pairwise_diff": {"lips": 8.50, "eyes": 8.40, "avg": 8.45},
+    "realtime_clean": {"lips": 3.76, "eyes": 3.95, "avg": 3.88},
+    "realtime_noisy": {"lips": 3.76, "eyes": 3.95, "avg": 3.88},
+}
+
+
+@torch.no_grad()
+def predict(model, landmarks: np.ndarray | torch.Tensor, batch: int = 4096):
+    x = torch.as_tensor(landmarks, dtype=torch.float32)
+    cs, rs = [], []
+    for s in range(0, len(x), batch):
+        c, r = model(x[s:s + batch])
+        cs.append(c)
+        rs.append(r)
+    return torch.cat(cs), torch.cat(rs)
+
+
+def rotation_error_deg(r6: torch.Tensor, r_true: torch.Tensor) -> torch.Tensor:
+    r = rotation_from_6d(r6)
+    cos = (((r.transpose(1, 2) @ r_true).diagonal(dim1=1, dim2=2).sum(1) - 1) / 2).clamp(-1, 1)
+    return torch.rad2deg(torch.acos(cos))
+
+
+def neutral_baseline(n: int = 2000, seed: int = 0) -> dict[str, float]:
+    es = make_eval_set(n, seed, noisy=False)
+    c = torch.zeros(n, 52)
+    c[:, 0] = 1
+    with torch.no_grad():
+        return mne(rebuild(c, es), es.extra["batch"].landmarks146)
+
+
+def evaluate_model(model, n: int = 2000, seed: int = 0) -> dict:
+    """Clean / noisy MNE, coefficient MAE per blendshape, rotation error (degrees)."""
+    out = {}
+    names = blendshape_names()
+    for noisy in (False, True):
+        es = make_eval_set(n, seed, noisy)
+        b = es.extra["batch"]
+        c, r6 = predict(model, es.inputs["landmarks"])
+        key = "noisy" if noisy else "clean"
+        with torch.no_grad():
+            out[f"mne_{key}"] = mne(rebuild(c, es), b.landmarks146)
+        rot = rotation_error_deg(r6, b.rotation)
+        out[f"rotation_deg_{key}"] = {"mean": float(rot.mean()), "median": float(rot.median()),
+                                      "p95": float(rot.quantile(0.95))}
+        mae = (c - b.coeffs).abs().mean(0)
+        out[f"mae_{key}"] = {"mean": float(mae[1:].mean()), "per_blendshape": dict(zip(names, mae.tolist()))}
+    out["noisy_input_mne"] = mne(make_eval_set(n, seed, True).inputs["landmarks"],
+                                 make_eval_set(n, seed, False).inputs["landmarks"])
+    return out
+
+
+def responsiveness(model, n: int = 64, seed: int = 0) -> dict[str, float]:
+    """Per blendshape: mean prediction at true value 1 minus at 0 (others neutral), held-out identities,
+    mild random poses."""
+    eng = engine()
+    g = torch.Generator().manual_seed(seed + 77)
+    ident = torch.randn(n, 100, generator=g)
+    names = blendshape_names()
+    res = {}
+    base = torch.zeros(n, 52)
+    base[:, 0] = 1
+    p0 = eng.face.landmarks(ident, base, eng.sub)
+    small = torch.Generator().manual_seed(seed + 78)
+    yaw, pitch, roll = [(torch.rand(n, generator=small) * 2 - 1) * math.radians(15) for _ in range(3)]
+    rot = euler_to_matrix(yaw, pitch, roll)
+    c = (p0 @ rot.transpose(1, 2)).mean(1)
+    t = torch.stack([-c[:, 0], -c[:, 1], -60 - c[:, 2]], 1)
+    with torch.no_grad():
+        pred0 = model(eng.project(p0, rot, t)[..., :2])[0]
+        for k, name in enumerate(names):
+            if name == "_neutral":
+                continue
+            cc = torch.zeros(n, 52)
+            cc[:, k] = 1
+            p1 = eng.face.landmarks(ident, cc, eng.sub)
+            pred1 = model(eng.project(p1, rot, t)[..., :2])[0]
+            res[name] = float((pred1[:, k] - pred0[:, k]).mean())
+    return res
+
+
+def yaw_sweep(model, yaws=tuple(range(-45, 46, 15)), n: int = 256, seed: int = 0) -> dict:
+    """MNE of a fixed set of expressions over a yaw sweep, and L/R blink confusion under yaw."""
+    eng = engine()
+    g = torch.Generator().manual_seed(seed + 91)
+    ident = torch.randn(n, 100, generator=g)
+    coeffs = eng.prior.sample(n, g)
+    names = blendshape_names()
+    bl, br = names.index("eyeBlinkLeft"), names.index("eyeBlinkRight")
+    rows = {}
+    p = eng.face.landmarks(ident, coeffs, eng.sub)
+    for yaw in yaws:
+        z = torch.zeros(n)
+        rot = euler_to_matrix(torch.full((n,), math.radians(yaw)), z, z)
+        c = (p @ rot.transpose(1, 2)).mean(1)
+        t = torch.stack([-c[:, 0], -c[:, 1], -60 - c[:, 2]], 1)
+        x = eng.project(p, rot, t)[..., :2]
+        with torch.no_grad():
+            pc = model(x)[0]
+            e = per_sample(eng.rebuild146(pc, ident, rot, t), x)["avg"].mean()
+            # blink: left only vs right only, same identities
+            one = torch.zeros(n, 52)
+            one[:, bl] = 1
+            pl = model(eng.project(eng.face.landmarks(ident, one, eng.sub), rot, t)[..., :2])[0]
+        rows[int(yaw)] = {"mne_avg": float(e), "blinkL_pred_left": float(pl[:, bl].mean()),
+                          "blinkL_pred_right": float(pl[:, br].mean())}
+    front = rows[0]["mne_avg"] if 0 in rows else min(r["mne_avg"] for r in rows.values())
+    worst = max(r["mne_avg"] for r in rows.values())
+    return {"rows": rows, "frontal": front, "worst": worst, "worst_ratio": worst / front}
+
+
+def offline_fit_row(n: int = 500, seed: int = 0, fit_identity: bool = False) -> dict:
+    es = make_eval_set(n, seed, noisy=False)
+    b = es.extra["batch"]
+    fitter = Fitter(engine(), FitConfig(fit_identity=fit_identity))
+    r = fitter.fit(b.landmarks146, None if fit_identity else b.identity)
+    with torch.no_grad():
+        # rebuilt on the true identity and pose, like the real-time rows
+        m = mne(rebuild(r.coeffs, es), b.landmarks146)
+        m_fit = mne(r.landmarks, b.landmarks146)
+    mae = (r.coeffs - b.coeffs).abs().mean(0)
+    names = blendshape_names()
+    return {"mne": m, "mne_own_pose": m_fit, "faces_per_s": n / r.seconds, "seconds": r.seconds,
+            "mae_mean": float(mae[1:].mean()), "mae_per_blendshape": dict(zip(names, mae.tolist()))}
+
+
+def table1(checkpoint=None, n: int = 2000, n_fit: int = 500, seed: int = 0) -> dict:
+    model = load_model("blendshapes", checkpoint)
+    ev = evaluate_model(model, n, seed)
+    fit = offline_fit_row(n_fit, seed)
+    rows = {
+        "pairwise_diff": pairwise_difference(),
+        "pairwise_diff_no_mouthClose": pairwise_difference(exclude=("mouthClose",)),
+        "neutral_baseline": neutral_baseline(n, seed),
+        "offline_fit": fit["mne"],
+        "realtime_clean": ev["mne_clean"],
+        "realtime_noisy": ev["mne_noisy"],
+    }
+    return {"rows": rows, "paper": PAPER_TABLE1, "n": n, "n_fit": n_fit, "seed": seed,
+            "fit_faces_per_s": fit["faces_per_s"], "rotation_deg": ev["rotation_deg_clean"],
+            "noisy_input_mne": ev["noisy_input_mne"]}

@@ -1,0 +1,194 @@
+"""Train the blendshape model on streamed synthetic samples (one readable loop, nanoGPT-style).
+
+Loss = w_coef * L2(coefficients) + w_lm * L2(146 landmarks rebuilt from the
+predicted vs the true coefficients on the sample's identity and true pose,
+in units of the inter-ocular distance) + w_rot * L2(rotation matrices from
+the 6D output vs the true rotation). Inputs get Gaussian landmark jitter
+(per-sample strength drawn up to ``noise_max`` x the 2.4 %-MNE level), so the
+model tolerates a landmark model's error. AdamW, cosine lr ``lr`` -> ``lr_min``
+after a linear warm-up. Checkpoints hold the model, optimizer, step, data
+generator state and the resolved config, so a run resumes where it stopped.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import torch
+
+from .blendshape_task import NOISE_SIGMA_IOD, engine
+from .errors import BadInput
+from .mixer import BlendshapeMixer, MixerConfig, count_params, rotation_from_6d
+from .topology import regions146
+
+
+@dataclass
+class TrainConfig:
+    model: MixerConfig = field(default_factory=MixerConfig)
+    steps: int = 3000
+    batch: int = 512
+    lr: float = 1e-3
+    lr_min: float = 1e-5
+    warmup: int = 100
+    weight_decay: float = 0.01
+    w_coef: float = 10.0
+    w_lm: float = 1000.0
+    w_rot: float = 1.0
+    noise_max: float = 1.25        # max jitter, in multiples of the 2.4 %-MNE noise level
+    p_clean: float = 0.25          # share of samples without jitter
+    seed: int = 0
+    threads: int = 2
+    compile: bool = True           # torch.compile fuses the elementwise ops (~2x on CPU)
+    ckpt_every: int = 200
+    max_minutes: float = 0.0       # stop (and checkpoint) after this wall time; 0 = no limit
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_overrides(cls, overrides: dict) -> "TrainConfig":
+        """Type-checked overrides; an unknown key fails loudly. ``model.x`` reaches MixerConfig."""
+        cfg = cls()
+        for key, raw in overrides.items():
+            target, name = (cfg.model, key[6:]) if key.startswith("model.") else (cfg, key)
+            known = {f.name: f for f in fields(target)}
+            if name not in known or name == "model":
+                raise BadInput(f"config: unknown key {key!r} (known: {', '.join(sorted(known))})")
+            cur = getattr(target, name)
+            try:
+                val = type(cur)(raw) if not isinstance(cur, bool) else str(raw).lower() in ("1", "true", "yes")
+            except (TypeError, ValueError):
+                raise BadInput(f"config: {key}={raw!r} is not a {type(cur).__name__}") from None
+            setattr(target, name, val)
+        return cfg
+
+
+def lr_at(step: int, cfg: TrainConfig, elapsed_s: float = 0.0) -> float:
+    """Linear warm-up, then cosine to lr_min over the run's progress: the larger of
+    the step fraction and (with ``max_minutes``) the wall-time fraction, so a
+    time-budgeted run still anneals fully."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    t = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    if cfg.max_minutes:
+        t = max(t, elapsed_s / (cfg.max_minutes * 60))
+    t = min(1.0, t)
+    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * t))
+
+
+def rot6d_target(r: torch.Tensor) -> torch.Tensor:
+    return torch.cat([r[:, :, 0], r[:, :, 1]], 1)
+
+
+def losses(model, batch, g: torch.Generator, cfg: TrainConfig) -> dict[str, torch.Tensor]:
+    eng, reg = engine(), regions146()
+    x = batch.landmarks146
+    iod = (x[:, reg.left_outer] - x[:, reg.right_outer]).norm(dim=-1)
+    n = len(x)
+    level = torch.rand(n, generator=g) * cfg.noise_max * (torch.rand(n, generator=g) >= cfg.p_clean)
+    x_in = x + torch.randn(x.shape, generator=g) * (level * NOISE_SIGMA_IOD * iod)[:, None, None]
+    coef, rot6 = model(x_in)
+    l_coef = ((coef - batch.coeffs) ** 2).mean()
+    rebuilt = eng.rebuild146(coef, batch.identity, batch.rotation, batch.translation)
+    l_lm = (((rebuilt - x) / iod[:, None, None]) ** 2).sum(-1).mean()
+    l_rot = ((rotation_from_6d(rot6) - batch.rotation) ** 2).sum((1, 2)).mean()
+    total = cfg.w_coef * l_coef + cfg.w_lm * l_lm + cfg.w_rot * l_rot
+    return {"loss": total, "coef": l_coef, "lm": l_lm, "rot": l_rot}
+
+
+def save_checkpoint(path: Path, model, opt, step: int, gen: torch.Generator, cfg: TrainConfig, extra: dict):
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict() if opt else None, "step": step,
+                "generator": gen.get_state(), "config": cfg.to_dict(), **extra}, tmp)
+    os.replace(tmp, path)
+
+
+def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = True, log=print) -> dict:
+    torch.set_num_threads(cfg.threads)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    model = BlendshapeMixer(cfg.model)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    step, wall = 0, 0.0
+    if resume and out.exists():
+        ck = torch.load(out, map_location="cpu", weights_only=False)
+        if ck.get("config", {}).get("model") != cfg.model.to_dict():
+            raise BadInput(f"{out}: checkpoint has a different model config; use another --out or --no-resume")
+        model.load_state_dict(ck["model"])
+        if ck.get("optimizer"):
+            opt.load_state_dict(ck["optimizer"])
+        gen.set_state(ck["generator"])
+        step, wall = ck["step"], ck.get("wall_seconds", 0.0)
+        log(f"resumed {out} at step {step}")
+    log(f"model: {count_params(model):,} params; data seed {cfg.seed}; {cfg.steps} steps x batch {cfg.batch}")
+    eng = engine()
+    model.train()
+    fwd = torch.compile(model) if cfg.compile else model
+    t0 = time.time() - wall
+    history = []
+    ctx = _progress(progress, cfg.steps, step)
+    with ctx as bar:
+        while step < cfg.steps:
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step, cfg, time.time() - t0)
+            batch = eng.sample(cfg.batch, gen)
+            ls = losses(fwd, batch, gen, cfg)
+            opt.zero_grad(set_to_none=True)
+            ls["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            step += 1
+            rec = {k: float(v.detach()) for k, v in ls.items()}
+            history.append(rec)
+            bar.update(step, rec)
+            elapsed = time.time() - t0
+            timeout = cfg.max_minutes and elapsed > cfg.max_minutes * 60
+            if step % cfg.ckpt_every == 0 or step == cfg.steps or timeout:
+                save_checkpoint(out, model, opt, step, gen, cfg, {"wall_seconds": elapsed})
+            if timeout:
+                log(f"time limit reached at step {step}")
+                break
+    return {"step": step, "wall_seconds": time.time() - t0, "last": history[-1] if history else None,
+            "first": history[0] if history else None}
+
+
+class _progress:
+    """A rich progress bar with the running loss (or nothing when disabled)."""
+
+    def __init__(self, enabled: bool, total: int, start: int):
+        self.enabled, self.total, self.start = enabled, total, start
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+            self.p = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                              TextColumn("{task.fields[info]}"))
+            self.p.__enter__()
+            self.task = self.p.add_task("train", total=self.total, completed=self.start, info="")
+        return self
+
+    def update(self, step: int, rec: dict):
+        if self.enabled and (step % 10 == 0 or step == self.total):
+            info = " ".join(f"{k} {v:.4g}" for k, v in rec.items())
+            self.p.update(self.task, completed=step, info=info)
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self.p.__exit__(*exc)
+
+
+def export_weights(ckpt: Path, dst: Path) -> dict:
+    """Strip a training checkpoint to the shipped form: weights + configs (no optimizer state)."""
+    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    slim = {"model": ck["model"], "config": ck["config"], "step": ck["step"],
+            "wall_seconds": ck.get("wall_seconds")}
+    tmp = Path(str(dst) + ".tmp")
+    torch.save(slim, tmp)
+    os.replace(tmp, dst)
+    return json.loads(json.dumps({k: v for k, v in slim.items() if k != "model"}))
