@@ -1,0 +1,335 @@
+"""Offscreen renderer of posed ICT heads (moderngl, standalone EGL context, Mesa llvmpipe).
+
+The image uses exactly the data engine's camera: ``p_cam = R p_head + t``, the
+camera looks down -z, ``u = cx + f x / (-z)``, ``v = cy - f y / (-z)`` with
+pixel (0, 0) the top-left corner of the top-left pixel. In clip space that is
+``(f/cx * x, f/cy * y, ., -z)``; GL's rows run bottom-up, so the read-back is
+flipped. The 478 landmarks of :class:`models.data_engine.DataEngine` for the
+same identity, coefficients and pose therefore sit exactly on the rendered face.
+
+Geometry (ICT polygon ranges): face, head and neck (skin), eye sockets,
+optionally mouth socket, gums/tongue and teeth, and both eyeballs. The eyeball
+vertices are rotated by the gaze exactly as :class:`models.face_model.FaceModel`
+rotates the iris landmarks (``gaze_rotations`` about the ``pivot_basis``
+centres). ICT's eyeball is two spheres: the outer one (sclera + cornea bulge)
+and an inner one whose front cap is the iris, with a hole at the pupil; the
+cornea triangles (< ``CORNEA_DEG`` from the eye axis) are dropped so the iris
+shows, and the inner sphere is coloured pupil / iris / dark by angle from the axis.
+
+Shading: per-vertex smooth normals, one directional light (Lambert diffuse +
+Blinn-Phong specular) plus ambient, two-sided; 4x MSAA; the renderer returns
+the face composited over the appearance's background.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from . import ict
+from .data_engine import CameraConfig
+from .errors import BadInput
+from .face_model import _fit_sphere_centre, face_model
+
+# vertex ranges (ICT README, inclusive ends + 1)
+SKIN_VERTS = range(0, 11248)
+MOUTH_VERTS = range(11248, 13294)
+SOCKET_VERTS = range(13294, 14062)
+GUMS_VERTS = range(14062, 17039)
+TEETH_VERTS = range(17039, 21451)
+N_RENDER_VERTS = 24591            # everything up to the eyeballs; lashes/lacrimal shells are not drawn
+# polygon ranges
+SKIN_POLYS = range(0, 11144)
+MOUTH_POLYS = range(11144, 13226)
+SOCKET_POLYS = range(13226, 14034)
+GUMS_POLYS = range(14034, 17006)
+TEETH_POLYS = range(17006, 21496)
+EYEBALL_POLYS = range(21496, 24692)
+
+CORNEA_DEG = 27.0   # outer-sphere triangles nearer the eye axis than this are the (transparent) cornea
+IRIS_DEG = 28.0     # inner-sphere vertices within this angle are iris ...
+PUPIL_DEG = 9.0     # ... and within this the pupil
+
+# part labels per vertex
+SKIN, MOUTH, SOCKET, GUMS, TEETH, SCLERA, IRIS = range(7)
+
+
+@dataclass
+class Appearance:
+    """What the renderer needs besides geometry. Colours are RGB in [0, 1].
+
+    ``albedo``: (N_RENDER_VERTS, 3) per-vertex colour; ``specular``: (N_RENDER_VERTS,)
+    specular strength; ``light_dir``: unit vector in camera coordinates from the
+    surface toward the light; ``background``: (H, W, 3) uint8 or None (mid grey)."""
+    albedo: np.ndarray
+    specular: np.ndarray
+    light_dir: np.ndarray = field(default_factory=lambda: np.array([0.3, 0.4, 1.0]) / np.linalg.norm([0.3, 0.4, 1.0]))
+    light_color: np.ndarray = field(default_factory=lambda: np.array([0.85, 0.85, 0.85]))
+    ambient: np.ndarray = field(default_factory=lambda: np.array([0.35, 0.35, 0.35]))
+    shininess: float = 24.0
+    background: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class HeadMesh:
+    """Static topology of the drawn head: triangles, vertex parts, eye geometry."""
+    triangles: np.ndarray          # (T, 3) int32 into the first N_RENDER_VERTS vertices
+    labels: np.ndarray             # (N_RENDER_VERTS,) part label
+    eye_angle: np.ndarray          # (N_RENDER_VERTS,) degrees from the eye axis (eyeball vertices; else 180)
+    normal_matrix: sp.csr_matrix   # (V, T): vertex normal = sum of adjacent face normals
+    basis: torch.Tensor            # (154, V * 3): [neutral; identity; ICT expression] rows
+    neutral: np.ndarray            # (V, 3) neutral vertices (cm), for appearance fields
+
+
+def _eye_angles(neutral: np.ndarray) -> np.ndarray:
+    fm = face_model()
+    ang = np.full(len(neutral), 180.0, np.float32)
+    for scl, iris, eyeball, lm in ((ict.LEFT_SCLERA, ict.LEFT_IRIS_VERTS, ict.LEFT_EYEBALL, 473),
+                                   (ict.RIGHT_SCLERA, ict.RIGHT_IRIS_VERTS, ict.RIGHT_EYEBALL, 468)):
+        c = _fit_sphere_centre(neutral[scl.start:scl.stop].astype(np.float64))
+        front = neutral[fm.lm_vertices[lm]].astype(np.float64).T @ fm.lm_bary[lm].astype(np.float64)
+        axis = (front - c) / np.linalg.norm(front - c)
+        p = neutral[eyeball.start:eyeball.stop] - c
+        cap = neutral[iris.start:iris.stop] - c
+        for _ in range(3):   # the iris cap's own symmetry axis (the landmark sits off it by a few degrees)
+            near = cap[(cap @ axis) / np.linalg.norm(cap, axis=1) > np.cos(np.radians(IRIS_DEG))]
+            axis = near.mean(0) / np.linalg.norm(near.mean(0))
+        cos = (p @ axis) / np.linalg.norm(p, axis=1)
+        ang[eyeball.start:eyeball.stop] = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    return ang
+
+
+@lru_cache(maxsize=2)
+def head_mesh(mouth: bool = True) -> HeadMesh:
+    d = ict.load_ict()
+    v = N_RENDER_VERTS
+    neutral = d["neutral"][:v]
+    labels = np.full(v, SKIN, np.int8)
+    for rng, lab in ((MOUTH_VERTS, MOUTH), (SOCKET_VERTS, SOCKET), (GUMS_VERTS, GUMS), (TEETH_VERTS, TEETH),
+                     (ict.LEFT_SCLERA, SCLERA), (ict.RIGHT_SCLERA, SCLERA),
+                     (ict.LEFT_IRIS_VERTS, IRIS), (ict.RIGHT_IRIS_VERTS, IRIS)):
+        labels[rng.start:rng.stop] = lab
+    ang = _eye_angles(neutral)
+    polys = [SKIN_POLYS, SOCKET_POLYS, EYEBALL_POLYS] + ([MOUTH_POLYS, GUMS_POLYS, TEETH_POLYS] if mouth else [])
+    tri = np.concatenate([ict.triangles(r) for r in polys]).astype(np.int32)
+    cornea = (labels[tri] == SCLERA).all(1) & (ang[tri] < CORNEA_DEG).any(1)
+    tri = tri[~cornea]
+    t = len(tri)
+    nm = sp.csr_matrix((np.ones(3 * t, np.float32), (tri.T.reshape(-1), np.tile(np.arange(t), 3))), shape=(v, t))
+    basis = np.concatenate([neutral[None], d["identity_modes"][:, :v], d["expression_modes"][:, :v]])
+    return HeadMesh(tri, labels, ang, nm, torch.from_numpy(basis.reshape(len(basis), -1).astype(np.float32)),
+                    neutral.astype(np.float32))
+
+
+def head_vertices(identity: torch.Tensor, coeffs: torch.Tensor, mesh: HeadMesh | None = None) -> torch.Tensor:
+    """(B, N_RENDER_VERTS, 3) posed-expression head vertices (head coordinates, cm), eyeballs gaze-rotated."""
+    mesh = mesh or head_mesh()
+    fm = face_model()
+    identity = torch.as_tensor(identity, dtype=torch.float32).reshape(-1, 100)
+    coeffs = torch.as_tensor(coeffs, dtype=torch.float32).reshape(-1, 52)
+    w = fm.weights(identity, coeffs)
+    x = (w @ mesh.basis).reshape(len(w), N_RENDER_VERTS, 3)
+    piv = torch.einsum("bk,kec->bec", w, fm.pivot_basis)
+    rot = fm.gaze_rotations(coeffs)
+    for e, eyeball in ((0, ict.LEFT_EYEBALL), (1, ict.RIGHT_EYEBALL)):
+        sl = slice(eyeball.start, eyeball.stop)
+        c = piv[:, e:e + 1]
+        x[:, sl] = (x[:, sl] - c) @ rot[:, e].transpose(1, 2) + c
+    return x
+
+
+PART_COLORS = {MOUTH: (0.30, 0.08, 0.08), SOCKET: (0.55, 0.32, 0.30), GUMS: (0.62, 0.25, 0.25),
+               TEETH: (0.88, 0.86, 0.78), SCLERA: (0.92, 0.90, 0.88)}
+PUPIL_COLOR = (0.02, 0.02, 0.02)
+PART_SPECULAR = {SKIN: 0.12, MOUTH: 0.05, SOCKET: 0.1, GUMS: 0.3, TEETH: 0.4, SCLERA: 0.6, IRIS: 0.6}
+
+
+def base_albedo(mesh: HeadMesh, skin: np.ndarray, iris: np.ndarray) -> np.ndarray:
+    """(V, 3) albedo: ``skin`` (V, 3) on skin vertices, fixed part colours, iris/pupil on the inner eye sphere.
+
+    The inner sphere has a hole at the pupil; its far side, seen through it, is pupil-dark too."""
+    alb = np.asarray(skin, np.float32).copy()
+    for lab, col in PART_COLORS.items():
+        alb[mesh.labels == lab] = col
+    inner = mesh.labels == IRIS
+    a = mesh.eye_angle
+    ring = np.clip((a - PUPIL_DEG) / (IRIS_DEG - PUPIL_DEG), 0, 1)[:, None]       # 0 pupil edge -> 1 limbus
+    iris_col = np.asarray(iris, np.float32) * (1.1 - 0.5 * ring)                   # darker toward the limbus
+    alb[inner] = np.where((a < IRIS_DEG)[inner, None], iris_col[inner], PUPIL_COLOR)
+    alb[inner & (a < PUPIL_DEG)] = PUPIL_COLOR
+    return np.clip(alb, 0, 1)
+
+
+def plain_appearance(mesh: HeadMesh | None = None) -> Appearance:
+    """A fixed, neutral look (medium skin, brown iris, frontal light, grey background)."""
+    mesh = mesh or head_mesh()
+    skin = np.tile(np.array([[0.78, 0.58, 0.47]], np.float32), (N_RENDER_VERTS, 1))
+    spec = np.array([PART_SPECULAR[int(lab)] for lab in range(7)], np.float32)[mesh.labels]
+    return Appearance(base_albedo(mesh, skin, (0.35, 0.22, 0.12)), spec)
+
+
+_VERT = """
+#version 330
+uniform float fx;
+uniform float fy;
+uniform float near;
+uniform float far;
+in vec3 in_pos;
+in vec3 in_nrm;
+in vec3 in_col;
+in float in_spec;
+out vec3 v_pos;
+out vec3 v_nrm;
+out vec3 v_col;
+out float v_spec;
+void main() {
+    v_pos = in_pos; v_nrm = in_nrm; v_col = in_col; v_spec = in_spec;
+    float w = -in_pos.z;
+    float zc = (far + near) / (far - near) * w - 2.0 * far * near / (far - near);
+    gl_Position = vec4(fx * in_pos.x, fy * in_pos.y, zc, w);
+}
+"""
+
+_FRAG = """
+#version 330
+uniform vec3 light_dir;
+uniform vec3 light_col;
+uniform vec3 ambient;
+uniform float shininess;
+uniform vec3 inside_col;
+in vec3 v_pos;
+in vec3 v_nrm;
+in vec3 v_col;
+in float v_spec;
+out vec4 f_color;
+void main() {
+    vec3 n = normalize(v_nrm);
+    vec3 view = normalize(-v_pos);
+    if (dot(n, view) < 0.0) n = -n;
+    if (!gl_FrontFacing) { f_color = vec4(inside_col * (ambient + light_col * 0.3), 1.0); return; }
+    float diff = max(dot(n, light_dir), 0.0);
+    vec3 h = normalize(light_dir + view);
+    float spec = pow(max(dot(n, h), 0.0), shininess) * v_spec;
+    f_color = vec4(v_col * (ambient + light_col * diff) + light_col * spec, 1.0);
+}
+"""
+
+
+def egl_available() -> tuple[bool, str]:
+    """Whether a standalone EGL context can be made here, and why not."""
+    try:
+        import moderngl
+    except ImportError as e:
+        return False, f"moderngl not installed ({e})"
+    try:
+        ctx = moderngl.create_context(standalone=True, backend="egl")
+    except Exception as e:  # missing libEGL / no EGL device: moderngl raises plain Exception
+        return False, f"no EGL context ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+    ctx.release()
+    return True, ""
+
+
+class Renderer:
+    """One EGL context, one vertex buffer rewritten per frame. Not thread-safe."""
+
+    def __init__(self, camera: CameraConfig | None = None, mouth: bool = True, samples: int = 4,
+                 near: float = 5.0, far: float = 500.0):
+        import moderngl
+        self.camera = camera or CameraConfig()
+        self.mesh = head_mesh(mouth)
+        self.cull = mouth
+        try:
+            self.ctx = moderngl.create_context(standalone=True, backend="egl")
+        except Exception as e:
+            raise BadInput(f"EGL: cannot create an OpenGL context ({e}); install libegl1 libegl-mesa0 "
+                           "libgl1-mesa-dri") from None
+        s = self.camera.size
+        ctx = self.ctx
+        self.prog = ctx.program(vertex_shader=_VERT, fragment_shader=_FRAG)
+        self.prog["fx"].value = self.camera.focal / self.camera.centre
+        self.prog["fy"].value = self.camera.focal / self.camera.centre
+        self.prog["near"].value, self.prog["far"].value = near, far
+        self.prog["inside_col"].value = PART_COLORS[MOUTH]
+        self._buf = np.zeros((N_RENDER_VERTS, 10), np.float32)   # pos 3, normal 3, colour 3, specular 1
+        self.vbo = ctx.buffer(reserve=self._buf.nbytes, dynamic=True)
+        self.ibo = ctx.buffer(self.mesh.triangles.astype(np.int32).tobytes())
+        self.vao = ctx.vertex_array(self.prog, [(self.vbo, "3f 3f 3f 1f", "in_pos", "in_nrm", "in_col", "in_spec")],
+                                    index_buffer=self.ibo, index_element_size=4)
+        self.msaa = ctx.framebuffer(color_attachments=[ctx.renderbuffer((s, s), 4, samples=samples)],
+                                    depth_attachment=ctx.depth_renderbuffer((s, s), samples=samples))
+        self.resolve = ctx.framebuffer(color_attachments=[ctx.renderbuffer((s, s), 4)])
+
+    def release(self) -> None:
+        self.ctx.release()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+    # ---- geometry ------------------------------------------------------------------------
+    def camera_vertices(self, identity, coeffs, rotation, translation) -> np.ndarray:
+        """(V, 3) camera-space vertices of one head (cm)."""
+        x = head_vertices(identity, coeffs, self.mesh)[0]
+        r = torch.as_tensor(rotation, dtype=torch.float32).reshape(3, 3)
+        t = torch.as_tensor(translation, dtype=torch.float32).reshape(1, 3)
+        return (x @ r.T + t).numpy()
+
+    def normals(self, pc: np.ndarray) -> np.ndarray:
+        tri = self.mesh.triangles
+        a, b, c = pc[tri[:, 0]], pc[tri[:, 1]], pc[tri[:, 2]]
+        fn = np.cross(b - a, c - a)
+        vn = self.mesh.normal_matrix @ fn
+        return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+
+    # ---- drawing -------------------------------------------------------------------------
+    def render_rgba(self, identity, coeffs, rotation, translation, appearance: Appearance) -> np.ndarray:
+        """(H, W, 4) uint8: shaded head, alpha = coverage (0 where background)."""
+        pc = self.camera_vertices(identity, coeffs, rotation, translation)
+        buf = self._buf
+        buf[:, 0:3] = pc
+        buf[:, 3:6] = self.normals(pc)
+        buf[:, 6:9] = appearance.albedo
+        buf[:, 9] = appearance.specular
+        self.vbo.write(buf)
+        ld = np.asarray(appearance.light_dir, np.float64)
+        self.prog["light_dir"].value = tuple(float(v) for v in ld / np.linalg.norm(ld))
+        self.prog["light_col"].value = tuple(float(v) for v in appearance.light_color)
+        self.prog["ambient"].value = tuple(float(v) for v in appearance.ambient)
+        self.prog["shininess"].value = float(appearance.shininess)
+        import moderngl
+        self.msaa.use()
+        self.msaa.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        self.ctx.enable(moderngl.DEPTH_TEST | moderngl.CULL_FACE if self.cull else moderngl.DEPTH_TEST)
+        self.vao.render(moderngl.TRIANGLES)
+        self.ctx.copy_framebuffer(self.resolve, self.msaa)
+        s = self.camera.size
+        img = np.frombuffer(self.resolve.read(components=4, alignment=1), np.uint8).reshape(s, s, 4)
+        return img[::-1].copy()
+
+    def render(self, identity, coeffs, rotation, translation, appearance: Appearance | None = None) -> np.ndarray:
+        """(H, W, 3) uint8 RGB: the head over the appearance's background."""
+        appearance = appearance or plain_appearance(self.mesh)
+        rgba = self.render_rgba(identity, coeffs, rotation, translation, appearance)
+        return composite(rgba, appearance.background)
+
+    def render_batch(self, identity, coeffs, rotation, translation, appearances) -> np.ndarray:
+        """(N, H, W, 3) uint8 for N samples (tensors with a leading batch axis, one Appearance each)."""
+        return np.stack([self.render(identity[i], coeffs[i], rotation[i], translation[i], appearances[i])
+                         for i in range(len(appearances))])
+
+
+def composite(rgba: np.ndarray, background: np.ndarray | None) -> np.ndarray:
+    a = rgba[..., 3:4].astype(np.float32) / 255.0
+    if background is None:
+        bg = np.full(rgba.shape[:2] + (3,), 128, np.float32)
+    else:
+        bg = np.asarray(background, np.float32)
+        if bg.shape != rgba.shape[:2] + (3,):
+            raise BadInput(f"background: expected shape {rgba.shape[:2] + (3,)}, got {bg.shape}")
+    out = rgba[..., :3].astype(np.float32) + (1 - a) * bg
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
