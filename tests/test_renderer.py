@@ -58,7 +58,31 @@ def test_iris_centre_darker_than_sclera():
         cx, cy = px[centre, :2]
         iris = img[int(cy) - 1:int(cy) + 2, int(cx) - 1:int(cx) + 2].mean()
         sclera = []
-        for corner in (outer, inner):
-            sx, sy = 0.35 * px[corner, :2] + 0.65 * px[centre, :2]
-            sclera.append(img[int(sy), int(sx)])
+        for corner in (outer, inner):   # the brightest pixel between the iris and the eye corner
+            pts = [a * px[corner, :2] + (1 - a) * px[centre, :2] for a in np.linspace(0.4, 0.8, 9)]
+            sclera.append(max(img[int(y), int(x)] for x, y in pts))
         assert iris < min(sclera) - 40, (centre, iris, sclera)
+
+
+def test_crop_jitter_moves_landmarks_with_the_image():
+    from models.appearance import jitter_matrix, warp
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        ys, xs = np.mgrid[0:256, 0:256]
+        blob = 255 * np.exp(-((xs + 0.5 - 150.5) ** 2 + (ys + 0.5 - 100.5) ** 2) / (2 * 3.0 ** 2))
+        img = np.repeat(blob[..., None], 3, -1).astype(np.uint8)   # centred on (150.5, 100.5)
+        m = jitter_matrix(rng, 256)
+        out, lm = warp(img, np.array([[150.5, 100.5, 10.0]], np.float32), m)
+        g = out[..., 0].astype(float)
+        centre = np.array([(g * xs).sum() / g.sum() + 0.5, (g * ys).sum() / g.sum() + 0.5])
+        assert np.abs(centre - lm[0, :2]).max() < 0.05
+        assert lm[0, 2] == pytest.approx(10.0 * m[0, 0])
+
+
+def test_random_looks_render(scene):
+    from models.appearance import render_samples
+    _, b, r = scene
+    imgs, lms = render_samples(r, b, np.random.default_rng(0))
+    assert imgs.shape == (len(b), 256, 256, 3) and imgs.dtype == np.uint8
+    assert lms.shape == (len(b), 478, 3) and np.isfinite(lms).all()
+    assert imgs.reshape(len(b), -1).std(1).min() > 5

@@ -1,0 +1,212 @@
+"""Domain randomization for rendered faces: looks, light, backgrounds, camera artefacts, crop jitter.
+
+Per sample (each data-engine sample is its own identity):
+- skin albedo: a tone on a light-to-dark skin line (hue jitter), per-vertex
+  variation (a few random low-frequency cosines over the neutral head), redder
+  lips, darker brows of random strength;
+- iris colour from a brown/hazel/green/blue/grey palette, jittered;
+- one directional light from the camera's hemisphere, random colour
+  temperature, intensity and ambient; random specular strength and shininess;
+- background: linear gradient, smoothed coloured noise, a flat colour, or a
+  crop of one of scikit-image's bundled pictures (no faces among them: the
+  astronaut and camera-man are kept out, the astronaut is our real-photo test);
+- after rendering: Gaussian blur, sensor noise, brightness/contrast/gamma,
+  rare grayscale, JPEG re-encoding;
+- crop jitter: a similarity warp (shift, scale, as a face detector's box gives)
+  applied to the image and, identically, to the landmarks (x, y and z scale).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from .face_model import face_model
+from .renderer import (GUMS, PART_SPECULAR, SKIN, Appearance, HeadMesh, base_albedo)
+from .topology import connections
+
+SKIN_LIGHT = np.array([0.95, 0.78, 0.67])
+SKIN_DARK = np.array([0.28, 0.17, 0.11])
+IRIS_PALETTE = np.array([[0.30, 0.18, 0.08], [0.42, 0.30, 0.14], [0.35, 0.42, 0.22],
+                         [0.30, 0.45, 0.62], [0.45, 0.50, 0.52], [0.15, 0.09, 0.05]])
+BACKGROUND_IMAGES = ("coffee", "chelsea", "rocket", "coins", "moon", "page", "text", "hubble_deep_field",
+                     "immunohistochemistry", "brick", "grass", "gravel", "retina", "colorwheel", "cell", "clock")
+
+
+@dataclass
+class LookConfig:
+    p_image_background: float = 0.45
+    p_gradient: float = 0.25
+    p_noise_background: float = 0.2          # the rest: flat colour
+    blur_p: float = 0.4
+    blur_sigma: float = 1.2
+    noise_p: float = 0.5
+    noise_sigma: float = 8.0                 # grey levels
+    jpeg_p: float = 0.5
+    jpeg_quality: tuple[int, int] = (30, 95)
+    color_p: float = 0.6                     # brightness / contrast / gamma jitter
+    gray_p: float = 0.05
+    jitter_shift_px: float = 10.0
+    jitter_scale: tuple[float, float] = (0.9, 1.1)
+
+
+@lru_cache(maxsize=1)
+def background_bank() -> tuple[np.ndarray, ...]:
+    """scikit-image's bundled pictures as RGB uint8 (loaded once)."""
+    import skimage.data
+    out = []
+    for name in BACKGROUND_IMAGES:
+        a = np.asarray(getattr(skimage.data, name)())
+        if a.dtype == bool:
+            a = a.astype(np.uint8) * 255
+        if a.ndim == 2:
+            a = np.repeat(a[..., None], 3, -1)
+        out.append(np.ascontiguousarray(a[..., :3].astype(np.uint8)))
+    return tuple(out)
+
+
+@lru_cache(maxsize=1)
+def _region_weights() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(neutral vertices, lip weight, brow weight) on the render vertices, from distances to the
+    neutral MediaPipe lip / eyebrow landmarks."""
+    from .renderer import head_mesh
+    mesh = head_mesh()
+    lm = face_model().basis[0].numpy()                       # neutral landmarks (478, 3)
+    c = connections()
+    def weight(names, sigma):
+        edges = np.array([e for n in names for e in c[n]])
+        s = np.linspace(0, 1, 8)[None, :, None]
+        pts = (lm[edges[:, 0]][:, None] * (1 - s) + lm[edges[:, 1]][:, None] * s).reshape(-1, 3)
+        d2 = ((mesh.neutral[:, None, :] - pts[None]) ** 2).sum(-1).min(1)
+        return np.exp(-d2 / (2 * sigma ** 2)).astype(np.float32)
+    return mesh.neutral, weight(["FACEMESH_LIPS"], 0.15), weight(["FACEMESH_LEFT_EYEBROW", "FACEMESH_RIGHT_EYEBROW"], 0.3)
+
+
+def skin_albedo(mesh: HeadMesh, rng: np.random.Generator) -> np.ndarray:
+    """(V, 3) skin colour of one identity."""
+    neutral, lips, brows = _region_weights()
+    t = rng.uniform() ** 0.8
+    tone = SKIN_LIGHT * (1 - t) + SKIN_DARK * t
+    grey = tone.mean()
+    tone = (grey + (tone - grey) * rng.uniform(0.7, 1.3)) * rng.uniform(0.9, 1.1)   # saturation, brightness
+    tone = tone * np.array([1.0, 1.0, rng.uniform(0.9, 1.1)])                       # slight yellow / pink
+    field = np.zeros(len(neutral), np.float32)
+    for _ in range(6):
+        k = rng.normal(size=3) * rng.uniform(0.15, 0.7)
+        field += np.cos(neutral @ k + rng.uniform(0, 2 * np.pi)).astype(np.float32)
+    var = 1 + rng.uniform(0.02, 0.08) * field[:, None] / 2.5
+    skin = tone[None] * var
+    lip_col = tone * np.array([1.0, 0.62, 0.62]) * rng.uniform(0.75, 1.0)
+    skin = skin * (1 - lips[:, None]) + lip_col[None] * lips[:, None]
+    skin = skin * (1 - rng.uniform(0.1, 0.6) * brows[:, None])
+    skin[mesh.labels == GUMS] = tone * np.array([1.0, 0.55, 0.55])
+    return np.clip(skin, 0, 1).astype(np.float32)
+
+
+def sample_background(rng: np.random.Generator, size: int, cfg: LookConfig) -> np.ndarray:
+    u = rng.uniform()
+    if u < cfg.p_image_background:
+        bank = background_bank()
+        img = bank[rng.integers(len(bank))]
+        h, w = img.shape[:2]
+        side = int(rng.uniform(0.3, 1.0) * min(h, w))
+        y, x = rng.integers(0, h - side + 1), rng.integers(0, w - side + 1)
+        crop = cv2.resize(img[y:y + side, x:x + side], (size, size), interpolation=cv2.INTER_AREA)
+        if rng.uniform() < 0.5:
+            crop = crop[:, ::-1]
+        return np.ascontiguousarray(crop)
+    u -= cfg.p_image_background
+    if u < cfg.p_gradient:
+        a, b = rng.uniform(0, 255, 3), rng.uniform(0, 255, 3)
+        ang = rng.uniform(0, 2 * np.pi)
+        yy, xx = np.mgrid[0:size, 0:size] / size - 0.5
+        s = np.clip(xx * np.cos(ang) + yy * np.sin(ang) + 0.5, 0, 1)[..., None]
+        return (a * (1 - s) + b * s).astype(np.uint8)
+    u -= cfg.p_gradient
+    if u < cfg.p_noise_background:
+        cells = int(rng.integers(2, 32))
+        small = rng.uniform(0, 255, (cells, cells, 3)).astype(np.float32)
+        return cv2.resize(small, (size, size), interpolation=cv2.INTER_CUBIC).clip(0, 255).astype(np.uint8)
+    return np.broadcast_to(rng.uniform(0, 255, 3).astype(np.uint8), (size, size, 3)).copy()
+
+
+def sample_appearance(mesh: HeadMesh, rng: np.random.Generator, size: int = 256,
+                      cfg: LookConfig | None = None) -> Appearance:
+    cfg = cfg or LookConfig()
+    iris = IRIS_PALETTE[rng.integers(len(IRIS_PALETTE))] * rng.uniform(0.8, 1.2, 3)
+    spec = np.array([PART_SPECULAR[lab] for lab in range(7)], np.float32)[mesh.labels]
+    spec[mesh.labels == SKIN] *= rng.uniform(0.2, 2.5)
+    d = rng.normal(size=3)
+    d[2] = abs(d[2]) + 0.4                                    # from the camera's side
+    warm = rng.uniform(-0.15, 0.15)
+    color = rng.uniform(0.5, 1.0) * np.array([1 + warm, 1.0, 1 - warm])
+    ambient = rng.uniform(0.12, 0.5) * rng.uniform(0.9, 1.1, 3)
+    return Appearance(base_albedo(mesh, skin_albedo(mesh, rng), np.clip(iris, 0, 1)), spec,
+                      light_dir=d / np.linalg.norm(d), light_color=color, ambient=ambient,
+                      shininess=float(rng.uniform(8, 48)), background=sample_background(rng, size, cfg))
+
+
+def degrade(img: np.ndarray, rng: np.random.Generator, cfg: LookConfig | None = None) -> np.ndarray:
+    """Camera artefacts on an (H, W, 3) uint8 image."""
+    cfg = cfg or LookConfig()
+    x = img.astype(np.float32)
+    if rng.uniform() < cfg.blur_p:
+        x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.3, cfg.blur_sigma))
+    if rng.uniform() < cfg.color_p:
+        gain, bias, gamma = rng.uniform(0.7, 1.3), rng.uniform(-25, 25), rng.uniform(0.75, 1.35)
+        x = 255 * (np.clip(x * gain + bias, 0, 255) / 255) ** gamma
+    if rng.uniform() < cfg.noise_p:
+        x = x + rng.normal(0, rng.uniform(1, cfg.noise_sigma), x.shape).astype(np.float32)
+    if rng.uniform() < cfg.gray_p:
+        x = np.repeat(x.mean(-1, keepdims=True), 3, -1)
+    out = np.clip(x + 0.5, 0, 255).astype(np.uint8)
+    if rng.uniform() < cfg.jpeg_p:
+        q = int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1))
+        ok, enc = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, q])
+        out = cv2.imdecode(enc, cv2.IMREAD_UNCHANGED)
+    return out
+
+
+def jitter_matrix(rng: np.random.Generator, size: int, cfg: LookConfig | None = None) -> np.ndarray:
+    """(2, 3) similarity warp: scale s about the crop centre, then a shift."""
+    cfg = cfg or LookConfig()
+    s = rng.uniform(*cfg.jitter_scale)
+    dx, dy = rng.uniform(-cfg.jitter_shift_px, cfg.jitter_shift_px, 2)
+    c = size / 2
+    return np.array([[s, 0, c - s * c + dx], [0, s, c - s * c + dy]], np.float64)
+
+
+def warp(img: np.ndarray, landmarks: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Apply a (2, 3) similarity to an image (pixel-corner coordinates) and to (K, 3) landmarks."""
+    h, w = img.shape[:2]
+    # cv2 maps pixel centres: shift by half a pixel on both sides of the warp
+    half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
+    mc = (np.linalg.inv(half) @ np.vstack([m, [0, 0, 1]]) @ half)[:2]
+    out = cv2.warpAffine(img, mc, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)
+    lm = np.asarray(landmarks, np.float32).copy()
+    lm[:, :2] = lm[:, :2] @ m[:, :2].T.astype(np.float32) + m[:, 2].astype(np.float32)
+    lm[:, 2] *= float(m[0, 0])
+    return out, lm
+
+
+def render_samples(renderer, batch, rng: np.random.Generator, cfg: LookConfig | None = None,
+                   augment: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Render a data-engine ``Batch`` (``full=True``) with random looks.
+
+    Returns (N, H, W, 3) uint8 images and (N, 478, 3) float32 landmarks in the
+    images' pixels. ``augment`` adds the artefacts and the crop jitter."""
+    cfg = cfg or LookConfig()
+    size = renderer.camera.size
+    imgs, lms = [], []
+    for i in range(len(batch)):
+        look = sample_appearance(renderer.mesh, rng, size, cfg)
+        img = renderer.render(batch.identity[i], batch.coeffs[i], batch.rotation[i], batch.translation[i], look)
+        lm = batch.landmarks478[i].numpy().astype(np.float32)
+        if augment:
+            img, lm = warp(img, lm, jitter_matrix(rng, size, cfg))
+            img = degrade(img, rng, cfg)
+        imgs.append(img)
+        lms.append(lm)
+    return np.stack(imgs), np.stack(lms)
