@@ -209,4 +209,6 @@ def render_samples(renderer, batch, rng: np.random.Generator, cfg: LookConfig | 
             img = degrade(img, rng, cfg)
         imgs.append(img)
         lms.append(lm)
+    if not imgs:
+        return np.zeros((0, size, size, 3), np.uint8), np.zeros((0, 478, 3), np.float32)
     return np.stack(imgs), np.stack(lms)

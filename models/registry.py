@@ -109,3 +109,4 @@ def load_checkpoint_module(path: Path, build: Callable[[], nn.Module]) -> nn.Mod
 
 def _load_builtin() -> None:
     from . import blendshape_task  # noqa: F401  (registers "blendshapes", "blendshapes-tiny")
+    from . import landmark_task  # noqa: F401  (registers "landmarks", "landmarks-tiny")

@@ -1,0 +1,97 @@
+"""The landmark model's contract: registry entries, rendered calibration and held-out sets, scoring.
+
+Input ``image`` [1, 256, 256, 3] float32 in [0, 1] (NHWC); output
+``landmarks`` [1, 478, 3] (crop pixels, relative depth). Held-out sets are
+renders of fresh data-engine samples (seeds clear of the training shards) with
+random looks; ``noisy`` adds the camera artefacts and crop jitter of training.
+Score = MNE (lips / eyes / avg, %) of the 146-subset 2D points, predicted vs
+true, normalized by the true inter-ocular distance (``models.mne``).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .blendshape_task import HELDOUT_SEED_OFFSET, engine
+from .landmark_net import LandmarkConfig, LandmarkNet
+from .mne import mne
+from .registry import WEIGHTS_DIR, EvalSet, ModelSpec, TensorSpec, register_model
+from .topology import subset146
+
+INPUTS = (TensorSpec("image", (1, 256, 256, 3)),)
+OUTPUTS = (TensorSpec("landmarks", (1, 478, 3)),)
+TINY = LandmarkConfig(width=0.25, head_channels=16,
+                      stages=((1, 16, 1, 1), (2, 24, 1, 2), (2, 32, 1, 2), (2, 64, 1, 2), (2, 160, 1, 2)))
+EVAL_SEED_OFFSET = 3 * HELDOUT_SEED_OFFSET
+CALIB_SEED_OFFSET = 4 * HELDOUT_SEED_OFFSET
+
+_RENDERER = None
+
+
+def renderer():
+    """The process's renderer (one EGL context, made on first use)."""
+    global _RENDERER
+    if _RENDERER is None:
+        from .renderer import Renderer
+        _RENDERER = Renderer()
+    return _RENDERER
+
+
+def render_set(n: int, seed: int, augment: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 256, 256, 3) float32 images in [0, 1] and (n, 478, 3) true landmarks for one seed."""
+    from .appearance import render_samples
+    g = torch.Generator().manual_seed(seed)
+    batch = engine().sample(n, g, full=True)
+    imgs, lms = render_samples(renderer(), batch, np.random.default_rng(seed), augment=augment)
+    return imgs.astype(np.float32) / 255.0, lms
+
+
+def make_eval_set(n: int, seed: int, noisy: bool) -> EvalSet:
+    imgs, lms = render_set(n, seed + EVAL_SEED_OFFSET, augment=noisy)
+    return EvalSet(inputs={"image": imgs}, extra={"landmarks": lms, "noisy": noisy, "seed": seed})
+
+
+def calibration(n: int, seed: int) -> dict[str, np.ndarray]:
+    """Renders over the full pose range; half of them with the camera artefacts."""
+    half = n // 2
+    a, _ = render_set(half, seed + CALIB_SEED_OFFSET, augment=True)
+    b, _ = render_set(n - half, seed + CALIB_SEED_OFFSET + 1, augment=False)
+    return {"image": np.concatenate([a, b])}
+
+
+def score(outputs: dict[str, np.ndarray], es: EvalSet) -> dict[str, float]:
+    sub = subset146()
+    pred = np.asarray(outputs["landmarks"], np.float32).reshape(len(es), 478, 3)
+    return mne(torch.from_numpy(pred[:, sub, :2]), torch.from_numpy(es.extra["landmarks"][:, sub, :2]))
+
+
+def predict(model, images: np.ndarray, batch: int = 16) -> np.ndarray:
+    """(N, 478, 3) landmarks of (N, 256, 256, 3) float images with a torch module."""
+    model.eval()
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(images), batch):
+            out.append(model(torch.from_numpy(np.ascontiguousarray(images[i:i + batch], np.float32)))[0].numpy())
+    return np.concatenate(out)
+
+
+def _tiny() -> LandmarkNet:
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        return LandmarkNet(TINY)
+
+
+def _spec(name, build, weights, description) -> ModelSpec:
+    return ModelSpec(name=name, build=build, inputs=INPUTS, outputs=OUTPUTS, weights=weights, channel_last=True,
+                     calibration=calibration, eval_set=make_eval_set, score=score, description=description)
+
+
+@register_model("landmarks")
+def landmarks() -> ModelSpec:
+    return _spec("landmarks", lambda: LandmarkNet(LandmarkConfig()), WEIGHTS_DIR / "landmarks.pt",
+                 "MobileNetV2 (width 0.35), 256x256 face crop -> 478 landmarks (shipped weights)")
+
+
+@register_model("landmarks-tiny")
+def landmarks_tiny() -> ModelSpec:
+    return _spec("landmarks-tiny", _tiny, None, "tiny MobileNetV2 with seeded random weights, for tests")

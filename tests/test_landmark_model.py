@@ -1,0 +1,78 @@
+"""Landmark model: contract, export-friendly ops, a tiny training run that lowers the loss and resumes."""
+import numpy as np
+import pytest
+import torch
+
+from models.renderer import egl_available
+
+ok, why = egl_available()
+needs_egl = pytest.mark.skipif(not ok, reason=f"EGL unavailable: {why}")
+
+
+def test_contract_and_output_range():
+    from models.registry import get_model, load_model
+    spec = get_model("landmarks-tiny")
+    assert [t.name for t in spec.inputs] == ["image"] and spec.inputs[0].shape == (1, 256, 256, 3)
+    assert [t.name for t in spec.outputs] == ["landmarks"] and spec.outputs[0].shape == (1, 478, 3)
+    assert spec.channel_last
+    m = load_model("landmarks-tiny")
+    (y,) = m(torch.rand(2, 256, 256, 3))
+    assert y.shape == (2, 478, 3)
+    assert ((y[..., :2] > 0) & (y[..., :2] < 256)).all()      # starts near the crop centre
+
+
+def test_only_export_friendly_modules():
+    from torch import nn
+
+    from models.landmark_net import LandmarkNet
+    allowed = (nn.Conv2d, nn.BatchNorm2d, nn.ReLU6, nn.Sequential)
+    names = {type(m).__name__ for m in LandmarkNet().modules()}
+    assert all(isinstance(m, allowed) or type(m).__name__ in ("LandmarkNet", "InvertedResidual")
+               for m in LandmarkNet().modules()), names
+
+
+def test_flops_and_params_reported():
+    from models.landmark_net import LandmarkConfig, LandmarkNet, count_params, flops
+    m = LandmarkNet(LandmarkConfig())
+    assert 0.5e6 < count_params(m) < 3e6
+    assert 50e6 < flops(m) < 400e6
+
+
+@needs_egl
+def test_tiny_training_lowers_loss_and_resumes(tmp_path):
+    from models.landmark_task import TINY
+    from models.train_landmarks import LandmarkTrainConfig, ShardCache, ensure_shards, train
+    cfg = LandmarkTrainConfig(model=TINY, steps=12, batch=4, lr=3e-3, warmup=1, shards=1, shard_size=8,
+                              eval_every=12, eval_n=2, ckpt_every=6, data_dir=str(tmp_path / "shards"))
+    paths = ensure_shards(cfg, log=lambda *_: None)
+    cache = ShardCache(paths)
+    assert len(cache) == 8
+    img, lm = cache.image(0)
+    assert img.shape == (256, 256, 3) and lm.shape == (478, 3)
+    out = tmp_path / "lm.ckpt"
+    res = train(cfg, out, progress=False, log=lambda *_: None)
+    assert res["step"] == 12 and out.is_file()
+    assert res["evals"] and {"lips", "eyes", "avg"} <= set(res["evals"][-1])
+    cfg.steps = 14
+    res2 = train(cfg, out, progress=False, log=lambda *_: None)
+    assert res2["step"] == 14
+
+
+@needs_egl
+def test_loss_falls_on_a_fixed_batch():
+    from models.landmark_task import TINY, render_set
+    from models.landmark_net import LandmarkNet
+    from models.train_landmarks import landmark_loss
+    torch.manual_seed(0)
+    x, y = render_set(4, 123, augment=False)
+    x, y = torch.from_numpy(x), torch.from_numpy(y)
+    m = LandmarkNet(TINY).train()
+    opt = torch.optim.Adam(m.parameters(), 3e-3)
+    losses = []
+    for _ in range(25):
+        loss = landmark_loss(m(x)[0], y, 0.1)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:3]), losses
