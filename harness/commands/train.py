@@ -10,8 +10,9 @@ def register(sub):
                                    "augmentation; AdamW with cosine lr; checkpoints every --ckpt-every steps and "
                                    "resumes from --out if it exists. Overrides: --set key=value (e.g. steps=3000, "
                                    "batch=512, lr=1e-3, noise_max=1.25, max_minutes=80, model.blocks=4).")
-    p.add_argument("--model", default="blendshapes", choices=["blendshapes"], help="which model (default blendshapes)")
-    p.add_argument("--out", type=Path, default=Path("runs/blendshapes.ckpt"), help="checkpoint path")
+    p.add_argument("--model", default="blendshapes", choices=["blendshapes", "landmarks"],
+                   help="which model (default blendshapes; landmarks trains on cached renders, models/train_landmarks.py)")
+    p.add_argument("--out", type=Path, default=None, help="checkpoint path (default runs/<model>.ckpt)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     p.add_argument("--no-resume", action="store_true", help="start fresh even if --out exists")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -20,7 +21,11 @@ def register(sub):
 
 def run(args) -> int:
     from models.errors import BadInput
-    from models.train import TrainConfig, export_weights, train
+    if args.model == "landmarks":
+        from models.train_landmarks import LandmarkTrainConfig as TrainConfig
+        from models.train_landmarks import export_weights, train
+    else:
+        from models.train import TrainConfig, export_weights, train
 
     overrides = {}
     for kv in args.set:
@@ -29,6 +34,7 @@ def run(args) -> int:
         k, v = kv.split("=", 1)
         overrides[k.strip()] = v.strip()
     cfg = TrainConfig.from_overrides(overrides)
+    args.out = args.out or Path(f"runs/{args.model}.ckpt")
     res = train(cfg, args.out, resume=not args.no_resume, progress=not args.no_progress)
     print(f"done: step {res['step']}, {res['wall_seconds'] / 60:.1f} min; last losses {res['last']}")
     if args.ship:

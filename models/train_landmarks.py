@@ -1,0 +1,256 @@
+"""Train the landmark model on rendered faces (one readable loop, as models/train.py).
+
+Data: shards of clean renders cached on disk (``data_dir/shard_XXXX.npz``:
+JPEG q95 images, 478 true landmarks), each shard drawn from its own seed
+``(seed, index)`` so a cache is reproducible and can grow. Every step draws a
+batch from the cache and applies the random artefacts and crop jitter of
+:mod:`models.appearance` on the fly, so one render is seen under many
+cameras. Held-out renders (``landmark_task.make_eval_set``) are scored every
+``eval_every`` steps.
+
+Loss: the mean Euclidean 2D distance per landmark divided by the true
+inter-ocular distance (the MNE itself, differentiable), with the 146 points the
+blendshape model reads counted twice, plus ``w_z`` x L1 of the relative depth
+(/IOD). Why not L2: squared error over-weights the few far-off points early
+on and under-weights the last pixel later; the per-point distance has a
+constant-size gradient like L1 (and wing loss' linear part), is isotropic in
+x/y unlike L1, and is exactly the reported metric. Wing loss would further
+boost sub-pixel errors, which an under-trained run never reaches.
+
+AdamW with warm-up + cosine (``models.train.lr_at``, wall-time aware);
+checkpoints hold model, optimizer, step, sampler state and the resolved
+config, so ``train`` resumes where it stopped.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from .appearance import LookConfig, degrade, jitter_matrix, render_samples, warp
+from .errors import BadInput
+from .landmark_net import LandmarkConfig, LandmarkNet, count_params, flops
+from .topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
+from .train import _progress, lr_at
+
+SHARD_SEED_STRIDE = 7919      # training shard k of seed s: generator seed s * stride + k (< 1e6, clear of eval seeds)
+
+
+@dataclass
+class LandmarkTrainConfig:
+    model: LandmarkConfig = field(default_factory=LandmarkConfig)
+    steps: int = 4000
+    batch: int = 32
+    lr: float = 2e-3
+    lr_min: float = 2e-5
+    warmup: int = 100
+    weight_decay: float = 1e-4
+    w_z: float = 0.1
+    seed: int = 0
+    threads: int = 2
+    data_dir: str = "runs/landmark_shards"
+    shards: int = 16               # shards the cache must hold before training starts
+    shard_size: int = 500
+    eval_every: int = 250
+    eval_n: int = 64
+    ckpt_every: int = 100
+    max_minutes: float = 0.0       # stop (and checkpoint) after this wall time; 0 = no limit
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["model"] = self.model.to_dict()
+        return d
+
+    @classmethod
+    def from_overrides(cls, overrides: dict) -> "LandmarkTrainConfig":
+        """Type-checked overrides; an unknown key fails loudly. ``model.x`` reaches LandmarkConfig."""
+        cfg = cls()
+        for key, raw in overrides.items():
+            target, name = (cfg.model, key[6:]) if key.startswith("model.") else (cfg, key)
+            known = {f.name: f for f in fields(target)}
+            if name not in known or name in ("model", "stages"):
+                raise BadInput(f"config: unknown key {key!r} (known: {', '.join(sorted(known))})")
+            cur = getattr(target, name)
+            try:
+                val = str(raw).lower() in ("1", "true", "yes") if isinstance(cur, bool) else type(cur)(raw)
+            except (TypeError, ValueError):
+                raise BadInput(f"config: {key}={raw!r} is not a {type(cur).__name__}") from None
+            setattr(target, name, val)
+        return cfg
+
+
+# ---- the render cache -----------------------------------------------------------------------
+def shard_path(data_dir: Path, index: int) -> Path:
+    return Path(data_dir) / f"shard_{index:04d}.npz"
+
+
+def render_shard(path: Path, index: int, size: int, seed: int, renderer=None) -> Path:
+    """Render ``size`` clean samples of seed ``(seed, index)`` into one shard file (atomic)."""
+    from .blendshape_task import engine
+    from .renderer import Renderer
+    g = torch.Generator().manual_seed(seed * SHARD_SEED_STRIDE + index)
+    rng = np.random.default_rng([seed, index])
+    batch = engine().sample(size, g, full=True)
+    own = renderer is None
+    renderer = renderer or Renderer()
+    try:
+        imgs, lms = render_samples(renderer, batch, rng, augment=False)
+    finally:
+        if own:
+            renderer.release()
+    enc = [cv2.imencode(".jpg", im[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])[1].reshape(-1) for im in imgs]
+    offsets = np.cumsum([0] + [len(e) for e in enc]).astype(np.int64)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, jpeg=np.concatenate(enc), offsets=offsets, landmarks=lms.astype(np.float32),
+             seed=np.array([seed, index]))
+    os.replace(tmp, path)
+    return path
+
+
+def ensure_shards(cfg: LandmarkTrainConfig, log=print) -> list[Path]:
+    """Render the missing shards 0..cfg.shards-1 (a shard is one file: an interrupted run loses at most one)."""
+    paths = [shard_path(Path(cfg.data_dir), k) for k in range(cfg.shards)]
+    missing = [k for k, p in enumerate(paths) if not p.is_file()]
+    if missing:
+        from .renderer import Renderer
+        log(f"rendering {len(missing)} shard(s) x {cfg.shard_size} into {cfg.data_dir}")
+        with Renderer() as r:
+            for k in missing:
+                t0 = time.time()
+                render_shard(paths[k], k, cfg.shard_size, cfg.seed, r)
+                log(f"  shard {k}: {cfg.shard_size} renders in {time.time() - t0:.0f} s")
+    return paths
+
+
+class ShardCache:
+    """All shards in memory as JPEG bytes; batches are decoded and augmented on demand."""
+
+    def __init__(self, paths: list[Path]):
+        self.jpeg, self.offsets, self.landmarks = [], [], []
+        for p in paths:
+            try:
+                with np.load(p) as z:
+                    self.jpeg.append(z["jpeg"])
+                    self.offsets.append(z["offsets"])
+                    self.landmarks.append(z["landmarks"])
+            except (OSError, KeyError, ValueError) as e:
+                raise BadInput(f"{p}: not a readable landmark shard ({e}); delete it to re-render") from None
+        self.index = [(s, i) for s, lm in enumerate(self.landmarks) for i in range(len(lm))]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def image(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        s, i = self.index[k]
+        o = self.offsets[s]
+        img = cv2.imdecode(self.jpeg[s][o[i]:o[i + 1]], cv2.IMREAD_COLOR)[..., ::-1]
+        return np.ascontiguousarray(img), self.landmarks[s][i]
+
+    def batch(self, n: int, rng: np.random.Generator, look: LookConfig) -> tuple[torch.Tensor, torch.Tensor]:
+        xs, ys = [], []
+        for k in rng.integers(0, len(self), n):
+            img, lm = self.image(int(k))
+            img, lm = warp(img, lm, jitter_matrix(rng, img.shape[0], look))
+            xs.append(degrade(img, rng, look))
+            ys.append(lm)
+        x = torch.from_numpy(np.stack(xs)).float().div_(255.0)
+        return x, torch.from_numpy(np.stack(ys))
+
+
+# ---- loss and metric ------------------------------------------------------------------------
+def landmark_loss(pred: torch.Tensor, true: torch.Tensor, w_z: float) -> dict[str, torch.Tensor]:
+    iod = (true[:, LEFT_EYE_OUTER, :2] - true[:, RIGHT_EYE_OUTER, :2]).norm(dim=-1).clamp_min(1.0)
+    d = (pred[..., :2] - true[..., :2]).norm(dim=-1) / iod[:, None]
+    sub = torch.as_tensor(subset146())
+    l_xy = d.mean() + d[:, sub].mean()
+    l_z = ((pred[..., 2] - true[..., 2]).abs() / iod[:, None]).mean()
+    return {"loss": l_xy + w_z * l_z, "xy": l_xy, "z": l_z, "mne146": 100 * d[:, sub].mean()}
+
+
+def save_checkpoint(path: Path, model, opt, step: int, rng: np.random.Generator, cfg, extra: dict):
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict() if opt else None, "step": step,
+                "rng": rng.bit_generator.state, "config": cfg.to_dict(), **extra}, tmp)
+    os.replace(tmp, path)
+
+
+def evaluate(model, es) -> dict[str, float]:
+    from .landmark_task import predict, score
+    return score({"landmarks": predict(model, es.inputs["image"])}, es)
+
+
+def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bool = True, log=print) -> dict:
+    torch.set_num_threads(cfg.threads)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    model = LandmarkNet(cfg.model)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng([cfg.seed, 1 << 20])
+    step, wall, evals = 0, 0.0, []
+    if resume and out.exists():
+        ck = torch.load(out, map_location="cpu", weights_only=False)
+        if ck.get("config", {}).get("model") != cfg.model.to_dict():
+            raise BadInput(f"{out}: checkpoint has a different model config; use another --out or --no-resume")
+        model.load_state_dict(ck["model"])
+        if ck.get("optimizer"):
+            opt.load_state_dict(ck["optimizer"])
+        rng.bit_generator.state = ck["rng"]
+        step, wall, evals = ck["step"], ck.get("wall_seconds", 0.0), ck.get("evals", [])
+        log(f"resumed {out} at step {step}")
+    cache = ShardCache(ensure_shards(cfg, log))
+    from .landmark_task import make_eval_set
+    es = make_eval_set(cfg.eval_n, 0, False)
+    log(f"model: {count_params(model):,} params, {flops(model) / 1e6:.0f} MFLOPs; cache {len(cache)} renders "
+        f"(data seed {cfg.seed}); {cfg.steps} steps x batch {cfg.batch}")
+    look = LookConfig()
+    model.train()
+    t0 = time.time() - wall
+    history = []
+    with _progress(progress, cfg.steps, step) as bar:
+        while step < cfg.steps:
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step, cfg, time.time() - t0)
+            x, y = cache.batch(cfg.batch, rng, look)
+            (pred,) = model(x)
+            ls = landmark_loss(pred, y, cfg.w_z)
+            opt.zero_grad(set_to_none=True)
+            ls["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            opt.step()
+            step += 1
+            rec = {k: float(v.detach()) for k, v in ls.items()}
+            history.append(rec)
+            bar.update(step, rec)
+            elapsed = time.time() - t0
+            timeout = cfg.max_minutes and elapsed > cfg.max_minutes * 60
+            if step % cfg.eval_every == 0 or step == cfg.steps or timeout:
+                m = evaluate(model, es)
+                model.train()
+                evals.append({"step": step, "minutes": elapsed / 60, **m})
+                log(f"step {step}: held-out MNE lips {m['lips']:.2f} eyes {m['eyes']:.2f} avg {m['avg']:.2f} %")
+            if step % cfg.ckpt_every == 0 or step == cfg.steps or timeout:
+                save_checkpoint(out, model, opt, step, rng, cfg, {"wall_seconds": elapsed, "evals": evals})
+            if timeout:
+                log(f"time limit reached at step {step}")
+                break
+    return {"step": step, "wall_seconds": time.time() - t0, "last": history[-1] if history else None,
+            "first": history[0] if history else None, "evals": evals}
+
+
+def export_weights(ckpt: Path, dst: Path) -> dict:
+    """The shipped form of a checkpoint: weights + config + provenance, no optimizer state."""
+    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    slim = {"model": ck["model"], "config": ck["config"], "step": ck["step"],
+            "wall_seconds": ck.get("wall_seconds"), "evals": ck.get("evals", [])}
+    tmp = Path(str(dst) + ".tmp")
+    torch.save(slim, tmp)
+    os.replace(tmp, dst)
+    return {k: v for k, v in slim.items() if k != "model"}
