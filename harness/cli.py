@@ -26,6 +26,7 @@ COMMANDS = {
     "report": "Render report.md / report.html from a stored run.",
     "nightly": "export -> validate -> bench -> report -> history -> regression check.",
     "history": "Show (and plot) stored nightly runs and trends.",
+    "run": "Image -> landmarks -> blendshapes: top scores and an overlay picture.",
 }
 
 
@@ -47,6 +48,11 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return p
 
 
+def one_line(msg: str) -> str:
+    """The message on one line: line breaks (e.g. from a file name) shown as \\n."""
+    return msg.replace("\r", "\\r").replace("\n", "\\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     cmd = next((a for a in argv if not a.startswith("-")), None)
@@ -57,11 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(_module(args.command).run(args) or 0)
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except FileNotFoundError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (BadInput, FileNotFoundError) as e:
+        print(f"error: {one_line(str(e))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -1,0 +1,273 @@
+"""Image -> face crop -> landmark model -> 146 subset -> blendshape model -> 52 scores + head rotation.
+
+Each model is a :class:`Stage`: a registered name (torch, shipped weights) or
+an exported file (``.onnx`` / ``.tflite``) run in-process on one of the
+harness backends, so the two stages may use different variants. The crop is a
+square resampled to 256x256: the image's centred square by default, or one
+made from a face box (``box``: x0, y0, x1, y1 in image pixels), squared and
+widened by ``margin`` (renders in training have the face box at about half
+the crop). Landmarks go back to image pixels through the same similarity
+(z scales with it).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from models.errors import BadInput
+
+CROP = 256
+FILE_BACKENDS = {".onnx": "onnxruntime", ".tflite": "litert"}
+
+
+# ---- images ---------------------------------------------------------------------------------
+def load_image(path: str | Path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB. Grayscale, palette, RGBA (alpha dropped), CMYK and 16-bit images are
+    converted; missing, empty, truncated and non-image files raise BadInput naming the file."""
+    from PIL import Image, UnidentifiedImageError
+    p = Path(path)
+    if not p.is_file():
+        raise BadInput(f"{p}: image file not found")
+    if p.stat().st_size == 0:
+        raise BadInput(f"{p}: empty file")
+    try:
+        with Image.open(p) as im:
+            im.load()
+            return to_rgb8(im, str(p))
+    except UnidentifiedImageError:
+        raise BadInput(f"{p}: not an image file (format not recognized)") from None
+    except (OSError, SyntaxError, ValueError) as e:
+        raise BadInput(f"{p}: unreadable or truncated image ({e})") from None
+
+
+def to_rgb8(im, name: str = "image") -> np.ndarray:
+    """A PIL image of any common mode as (H, W, 3) uint8 RGB."""
+    if im.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
+        a = np.asarray(im, np.float64)
+        top = 65535.0 if im.mode.startswith("I;16") or a.max() > 255 else 255.0
+        if im.mode == "F" and a.max() <= 1.0:
+            top = 1.0
+        a = np.clip(a / top * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        rgb = np.repeat(a[..., None], 3, -1)
+    else:
+        rgb = np.asarray(im.convert("RGB"), np.uint8)
+    return check_image(rgb, name)
+
+
+def check_image(img: np.ndarray, name: str = "image") -> np.ndarray:
+    a = np.asarray(img)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, -1)
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise BadInput(f"{name}: expected an (H, W, 3) RGB image, got shape {a.shape}")
+    if a.dtype == np.uint16:
+        a = (a.astype(np.float64) / 257.0 + 0.5).astype(np.uint8)
+    if a.dtype != np.uint8:
+        raise BadInput(f"{name}: expected uint8 (or uint16) pixels, got {a.dtype}")
+    if min(a.shape[:2]) < 16:
+        raise BadInput(f"{name}: image too small ({a.shape[1]}x{a.shape[0]} px, need at least 16x16)")
+    return np.ascontiguousarray(a[..., :3])
+
+
+# ---- crop -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Crop:
+    """Square region of the image: top-left corner (x0, y0) and side, in image pixels."""
+    x0: float
+    y0: float
+    side: float
+
+    @classmethod
+    def centre(cls, w: int, h: int) -> "Crop":
+        s = float(min(w, h))
+        return cls((w - s) / 2, (h - s) / 2, s)
+
+    @classmethod
+    def from_box(cls, box, margin: float = 1.8) -> "Crop":
+        x0, y0, x1, y1 = (float(v) for v in box)
+        if not (x1 > x0 and y1 > y0):
+            raise BadInput(f"--box {x0:g},{y0:g},{x1:g},{y1:g}: need x1 > x0 and y1 > y0")
+        s = max(x1 - x0, y1 - y0) * margin
+        return cls((x0 + x1) / 2 - s / 2, (y0 + y1) / 2 - s / 2, s)
+
+    def matrix(self) -> np.ndarray:
+        """(2, 3) image -> crop pixels (corner coordinates)."""
+        k = CROP / self.side
+        return np.array([[k, 0, -k * self.x0], [0, k, -k * self.y0]])
+
+    def apply(self, img: np.ndarray) -> np.ndarray:
+        """The (256, 256, 3) crop; outside the image is black. A large crop is first shrunk with
+        area averaging (no aliasing), the remaining similarity is one bilinear warp."""
+        import cv2
+        m = np.vstack([self.matrix(), [0, 0, 1]])
+        h, w = img.shape[:2]
+        f = self.side / CROP
+        if f > 1.5:
+            sw, sh = max(1, int(round(w / f))), max(1, int(round(h / f)))
+            img = cv2.resize(img, (sw, sh), interpolation=cv2.INTER_AREA)
+            m = m @ np.diag([w / sw, h / sh, 1.0])          # resized -> original -> crop
+        half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
+        mc = (np.linalg.inv(half) @ m @ half)[:2]
+        return cv2.warpAffine(img, mc, (CROP, CROP), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    def to_image(self, lm: np.ndarray) -> np.ndarray:
+        """(K, 3) crop landmarks -> image pixels (z in image pixels too)."""
+        k = self.side / CROP
+        out = np.asarray(lm, np.float64) * k
+        out[:, 0] += self.x0
+        out[:, 1] += self.y0
+        return out
+
+
+def parse_box(text: str) -> tuple[float, float, float, float]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise BadInput(f"--box {text!r}: expected four numbers x0,y0,x1,y1") from None
+    if len(vals) != 4:
+        raise BadInput(f"--box {text!r}: expected four numbers x0,y0,x1,y1, got {len(vals)}")
+    return vals
+
+
+# ---- stages ---------------------------------------------------------------------------------
+class Stage:
+    """One model: a registered name (torch) or an exported .onnx/.tflite file on a harness backend.
+    ``__call__(array)`` feeds the model's one input and returns its outputs in the registry's order."""
+
+    def __init__(self, ref: str, backend: str | None = None, threads: int = 1, checkpoint: str | None = None):
+        self.ref = ref
+        suffix = Path(ref).suffix
+        if suffix in FILE_BACKENDS:
+            from harness.backends import BACKENDS
+            name = backend or FILE_BACKENDS[suffix]
+            if name not in BACKENDS:
+                raise BadInput(f"--backend {name!r}: unknown; known: {', '.join(BACKENDS)}")
+            b = BACKENDS[name]()
+            ok, why = b.available()
+            if not ok:
+                raise BadInput(f"{ref}: backend {name} unavailable ({why})")
+            if not Path(ref).is_file():
+                raise BadInput(f"{ref}: model file not found")
+            b.load(Path(ref), threads)
+            self.kind = f"{name}:{Path(ref).name}"
+            self._in = b.input_meta()[0][0]
+            self._outs = b.output_names()
+            self._run = b.run
+        else:
+            import torch
+
+            from models.registry import get_model, load_model
+            torch.set_num_threads(threads)
+            try:
+                spec = get_model(ref)
+            except KeyError as e:
+                raise BadInput(str(e.args[0])) from None
+            try:
+                module = load_model(ref, checkpoint)
+            except ValueError as e:
+                raise BadInput(str(e)) from None
+            self.kind = f"torch:{ref}"
+            self._in = spec.inputs[0].name
+            self._outs = [t.name for t in spec.outputs]
+
+            def run(feeds):
+                with torch.inference_mode():
+                    outs = module(torch.from_numpy(feeds[self._in]))
+                return {n: o.numpy() for n, o in zip(self._outs, outs)}
+            self._run = run
+
+    def __call__(self, x: np.ndarray) -> list[np.ndarray]:
+        out = self._run({self._in: np.ascontiguousarray(x, np.float32)})
+        return [out[n] for n in self._outs]
+
+
+# ---- the pipeline ---------------------------------------------------------------------------
+@dataclass
+class Result:
+    landmarks: np.ndarray                 # (478, 3) image pixels
+    blendshapes: dict[str, float]         # 52 names -> score in [0, 1]
+    rotation: np.ndarray                  # (3, 3) camera-from-head
+    crop: Crop
+    crop_landmarks: np.ndarray            # (478, 3) crop pixels
+    ms: dict[str, float] = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {"landmarks": np.round(self.landmarks, 3).tolist(),
+                "blendshapes": {k: round(float(v), 6) for k, v in self.blendshapes.items()},
+                "rotation": np.round(self.rotation, 6).tolist()}
+
+    def top(self, k: int = 8) -> list[tuple[str, float]]:
+        items = [(n, s) for n, s in self.blendshapes.items() if n != "_neutral"]
+        return sorted(items, key=lambda t: -t[1])[:k]
+
+
+class Pipeline:
+    def __init__(self, landmarks: str = "landmarks", blendshapes: str = "blendshapes", backend: str | None = None,
+                 threads: int = 1, box=None, margin: float = 1.8):
+        from models.topology import blendshape_names, subset146
+        self.landmark_stage = Stage(landmarks, backend, threads)
+        self.blendshape_stage = Stage(blendshapes, backend, threads)
+        self.box, self.margin = box, margin
+        self.sub, self.names = subset146(), blendshape_names()
+
+    def crop_for(self, img: np.ndarray) -> Crop:
+        h, w = img.shape[:2]
+        return Crop.from_box(self.box, self.margin) if self.box is not None else Crop.centre(w, h)
+
+    def __call__(self, img: np.ndarray) -> Result:
+        import torch
+
+        from models.mixer import rotation_from_6d
+        t0 = time.perf_counter()
+        img = check_image(img)
+        crop = self.crop_for(img)
+        x = (crop.apply(img).astype(np.float32) * (1 / 255.0))[None]
+        t1 = time.perf_counter()
+        (lm,) = self.landmark_stage(x)
+        t2 = time.perf_counter()
+        lm = np.asarray(lm, np.float32).reshape(478, 3)
+        pts = np.ascontiguousarray(lm[self.sub, :2][None])
+        t3 = time.perf_counter()
+        coef, r6 = self.blendshape_stage(pts)
+        t4 = time.perf_counter()
+        scores = np.clip(np.asarray(coef, np.float64).reshape(-1), 0.0, 1.0)
+        rot = rotation_from_6d(torch.from_numpy(np.asarray(r6, np.float32).reshape(1, 6))).numpy()[0]
+        named = dict(zip(self.names, scores.tolist()))
+        t5 = time.perf_counter()
+        ms = {"pre": (t1 - t0) * 1e3, "landmarks": (t2 - t1) * 1e3, "subset": (t3 - t2) * 1e3,
+              "blendshapes": (t4 - t3) * 1e3, "post": (t5 - t4) * 1e3, "total": (t5 - t0) * 1e3}
+        return Result(crop.to_image(lm), named, rot.astype(np.float64), crop, lm, ms)
+
+
+def overlay(img: np.ndarray, landmarks: np.ndarray, crop: Crop | None = None, max_side: int = 768) -> np.ndarray:
+    """RGB uint8 picture of ``img`` with the 478 landmarks (iris and eye/lip points highlighted) and the crop."""
+    import cv2
+    from models.topology import LEFT_IRIS, RIGHT_IRIS, regions478
+    h, w = img.shape[:2]
+    k = min(1.0, max_side / max(h, w)) if max(h, w) > max_side else max(1.0, 384 / max(h, w))
+    out = cv2.resize(img, (int(round(w * k)), int(round(h * k))), interpolation=cv2.INTER_AREA if k < 1
+                     else cv2.INTER_LINEAR)
+    r = regions478()
+    special = set(r.lips.tolist()) | set(r.eyes.tolist())
+    iris = set(LEFT_IRIS) | set(RIGHT_IRIS)
+    rad = max(1, int(round(out.shape[1] / 300)))
+    for i, (x, y, _) in enumerate(np.asarray(landmarks)):
+        col = (255, 60, 60) if i in iris else (255, 220, 0) if i in special else (0, 255, 0)
+        cv2.circle(out, (int(round(x * k)), int(round(y * k))), rad, col, -1, lineType=cv2.LINE_AA)
+    if crop is not None:
+        p0 = (int(round(crop.x0 * k)), int(round(crop.y0 * k)))
+        p1 = (int(round((crop.x0 + crop.side) * k)), int(round((crop.y0 + crop.side) * k)))
+        cv2.rectangle(out, p0, p1, (80, 160, 255), 1)
+    return out
+
+
+def save_png(path: str | Path, rgb: np.ndarray) -> Path:
+    import cv2
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(p), np.ascontiguousarray(rgb[..., ::-1])):
+        raise BadInput(f"{p}: cannot write the overlay picture")
+    return p

@@ -1,0 +1,99 @@
+"""Pipeline: image -> crop -> landmarks -> 146 -> blendshapes; crop geometry; bad images; blendbench run."""
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from harness.cli import main
+from harness.pipeline import Crop, Pipeline, load_image
+from models.errors import BadInput
+
+TINY = ("landmarks-tiny", "blendshapes-tiny")
+
+
+@pytest.fixture(scope="module")
+def photo(tmp_path_factory):
+    import skimage.data
+    p = tmp_path_factory.mktemp("img") / "astronaut.png"
+    Image.fromarray(skimage.data.astronaut()).save(p)
+    return p
+
+
+@pytest.fixture(scope="module")
+def pipe():
+    return Pipeline(*TINY)
+
+
+def test_one_image_gives_52_scores_in_unit_range(pipe, photo):
+    res = pipe(load_image(photo))
+    assert len(res.blendshapes) == 52 and list(res.blendshapes)[0] == "_neutral"
+    v = np.array(list(res.blendshapes.values()))
+    assert ((v >= 0) & (v <= 1)).all()
+    assert res.landmarks.shape == (478, 3) and np.isfinite(res.landmarks).all()
+    assert np.allclose(res.rotation @ res.rotation.T, np.eye(3), atol=1e-5)
+
+
+def test_crop_maps_back_to_image_pixels():
+    ys, xs = np.mgrid[0:400, 0:600]
+    blob = np.exp(-((xs + 0.5 - 350.0) ** 2 + (ys + 0.5 - 180.0) ** 2) / (2 * 6.0 ** 2))
+    img = np.repeat((255 * blob)[..., None], 3, -1).astype(np.uint8)
+    for crop in (Crop.centre(600, 400), Crop.from_box((300, 120, 420, 260), 1.5), Crop(100.0, -50.0, 700.0)):
+        c = crop.apply(img)[..., 0].astype(float)
+        cy, cx = np.mgrid[0:256, 0:256]
+        centre = np.array([[(c * cx).sum() / c.sum() + 0.5, (c * cy).sum() / c.sum() + 0.5, 0.0]])
+        assert np.abs(crop.to_image(centre)[0, :2] - (350.0, 180.0)).max() < 0.3, crop
+
+
+def test_box_crop_is_used(photo):
+    p = Pipeline(*TINY, box=(150, 50, 300, 250), margin=1.0)
+    res = p(load_image(photo))
+    assert (res.crop.x0, res.crop.y0, res.crop.side) == (125.0, 50.0, 200.0)
+
+
+def test_image_modes_are_converted(tmp_path):
+    rng = np.random.default_rng(0)
+    cases = {"gray.png": Image.fromarray(rng.integers(0, 255, (64, 80), dtype=np.uint8)),
+             "rgba.png": Image.fromarray(rng.integers(0, 255, (64, 80, 4), dtype=np.uint8), "RGBA"),
+             "g16.png": Image.fromarray(rng.integers(0, 65535, (64, 80), dtype=np.uint16)),
+             "pal.gif": Image.fromarray(rng.integers(0, 255, (64, 80, 3), dtype=np.uint8)).convert("P")}
+    for name, im in cases.items():
+        im.save(tmp_path / name)
+        a = load_image(tmp_path / name)
+        assert a.shape == (64, 80, 3) and a.dtype == np.uint8, name
+    a16 = load_image(tmp_path / "g16.png")
+    assert a16.max() > 200                     # scaled from 16 bits, not clipped or truncated
+
+
+def test_bad_images_raise_badinput(tmp_path, photo):
+    (tmp_path / "empty.png").write_bytes(b"")
+    (tmp_path / "text.png").write_text("not a picture\n")
+    data = photo.read_bytes()
+    (tmp_path / "cut.png").write_bytes(data[: len(data) // 3])
+    Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(tmp_path / "tiny.png")
+    for name, words in (("missing.png", "not found"), ("empty.png", "empty"), ("text.png", "not an image"),
+                        ("cut.png", "truncated"), ("tiny.png", "too small")):
+        with pytest.raises(BadInput, match=words) as e:
+            load_image(tmp_path / name)
+        assert name in str(e.value) and "\n" not in str(e.value)
+
+
+def test_cli_json_and_overlay(tmp_path, photo, capsys):
+    ov = tmp_path / "ov.png"
+    assert main(["run", str(photo), "--landmarks", TINY[0], "--blendshapes", TINY[1], "--json",
+                 "--overlay", str(ov)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert np.array(doc["landmarks"]).shape == (478, 3)
+    assert len(doc["blendshapes"]) == 52 and np.array(doc["rotation"]).shape == (3, 3)
+    assert ov.is_file() and np.asarray(Image.open(ov)).shape[2] == 3
+
+
+def test_cli_text_output_and_bad_file(tmp_path, photo, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", str(photo), "--landmarks", TINY[0], "--blendshapes", TINY[1], "--top", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "overlay: astronaut.landmarks.png" in out and (tmp_path / "astronaut.landmarks.png").is_file()
+    (tmp_path / "bad.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")
+    assert main(["run", str(tmp_path / "bad.jpg"), "--landmarks", TINY[0], "--blendshapes", TINY[1]]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "bad.jpg" in err[0]
