@@ -3,7 +3,8 @@
 Per sample (each data-engine sample is its own identity):
 - skin albedo: a tone on a light-to-dark skin line (hue jitter), per-vertex
   variation (a few random low-frequency cosines over the neutral head), redder
-  lips, darker brows of random strength;
+  lips, darker brows of random strength, and (75 %) hair on the scalp with a
+  random hairline and colour;
 - iris colour from a brown/hazel/green/blue/grey palette, jittered;
 - one directional light from the camera's hemisphere, random colour
   temperature, intensity and ambient; random specular strength and shininess;
@@ -31,6 +32,9 @@ SKIN_LIGHT = np.array([0.95, 0.78, 0.67])
 SKIN_DARK = np.array([0.28, 0.17, 0.11])
 IRIS_PALETTE = np.array([[0.30, 0.18, 0.08], [0.42, 0.30, 0.14], [0.35, 0.42, 0.22],
                          [0.30, 0.45, 0.62], [0.45, 0.50, 0.52], [0.15, 0.09, 0.05]])
+HAIR_PALETTE = np.array([[0.05, 0.04, 0.03], [0.14, 0.09, 0.05], [0.30, 0.19, 0.10], [0.62, 0.50, 0.32],
+                         [0.50, 0.50, 0.50], [0.45, 0.20, 0.08]])
+HAIR_P = 0.75
 BACKGROUND_IMAGES = ("coffee", "chelsea", "rocket", "coins", "moon", "page", "text", "hubble_deep_field",
                      "immunohistochemistry", "brick", "grass", "gravel", "retina", "colorwheel", "cell", "clock")
 
@@ -84,10 +88,20 @@ def _region_weights() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return mesh.neutral, weight(["FACEMESH_LIPS"], 0.15), weight(["FACEMESH_LEFT_EYEBROW", "FACEMESH_RIGHT_EYEBROW"], 0.3)
 
 
+def _hair_weight(neutral: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Scalp coverage in [0, 1]: above a random hairline (MediaPipe's forehead point 10 is at y = 9.6 cm)
+    and behind the ears above their lower end."""
+    sig = lambda v: 1 / (1 + np.exp(-v))  # noqa: E731
+    y, z = neutral[:, 1], neutral[:, 2]
+    front = sig((y - (9.6 + rng.uniform(-0.8, 1.5))) / 0.4)
+    back = sig((rng.uniform(0.5, 2.5) - z) / 0.6) * sig((y - rng.uniform(-1.0, 2.0)) / 0.6)
+    return np.maximum(front, back).astype(np.float32)
+
+
 def skin_albedo(mesh: HeadMesh, rng: np.random.Generator) -> np.ndarray:
     """(V, 3) skin colour of one identity."""
     neutral, lips, brows = _region_weights()
-    t = rng.uniform() ** 0.8
+    t = rng.uniform() ** 1.3                                 # more light than dark tones, all reached
     tone = SKIN_LIGHT * (1 - t) + SKIN_DARK * t
     grey = tone.mean()
     tone = (grey + (tone - grey) * rng.uniform(0.7, 1.3)) * rng.uniform(0.9, 1.1)   # saturation, brightness
@@ -101,6 +115,11 @@ def skin_albedo(mesh: HeadMesh, rng: np.random.Generator) -> np.ndarray:
     lip_col = tone * np.array([1.0, 0.62, 0.62]) * rng.uniform(0.75, 1.0)
     skin = skin * (1 - lips[:, None]) + lip_col[None] * lips[:, None]
     skin = skin * (1 - rng.uniform(0.1, 0.6) * brows[:, None])
+    if rng.uniform() < HAIR_P:
+        hair = _hair_weight(neutral, rng)[:, None]
+        col = HAIR_PALETTE[rng.integers(len(HAIR_PALETTE))] * rng.uniform(0.8, 1.2)
+        strands = 1 + 0.15 * np.cos(neutral @ (rng.normal(size=3) * 4.0))[:, None]
+        skin = skin * (1 - hair) + np.clip(col[None] * strands, 0, 1) * hair
     skin[mesh.labels == GUMS] = tone * np.array([1.0, 0.55, 0.55])
     return np.clip(skin, 0, 1).astype(np.float32)
 
@@ -139,10 +158,12 @@ def sample_appearance(mesh: HeadMesh, rng: np.random.Generator, size: int = 256,
     spec = np.array([PART_SPECULAR[lab] for lab in range(7)], np.float32)[mesh.labels]
     spec[mesh.labels == SKIN] *= rng.uniform(0.2, 2.5)
     d = rng.normal(size=3)
-    d[2] = abs(d[2]) + 0.4                                    # from the camera's side
+    d[2] = abs(d[2]) + 0.8                                    # from the camera's side
     warm = rng.uniform(-0.15, 0.15)
-    color = rng.uniform(0.5, 1.0) * np.array([1 + warm, 1.0, 1 - warm])
-    ambient = rng.uniform(0.12, 0.5) * rng.uniform(0.9, 1.1, 3)
+    color = rng.uniform(0.6, 1.1) * np.array([1 + warm, 1.0, 1 - warm])
+    ambient = rng.uniform(0.18, 0.55) * rng.uniform(0.9, 1.1, 3)
+    exposure = rng.uniform(0.85, 1.35) / (ambient.mean() + 0.7 * color.mean())   # keep faces mostly well exposed
+    color, ambient = color * exposure, ambient * exposure
     return Appearance(base_albedo(mesh, skin_albedo(mesh, rng), np.clip(iris, 0, 1)), spec,
                       light_dir=d / np.linalg.norm(d), light_color=color, ambient=ambient,
                       shininess=float(rng.uniform(8, 48)), background=sample_background(rng, size, cfg))

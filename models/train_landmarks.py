@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -36,7 +36,7 @@ from .appearance import LookConfig, degrade, jitter_matrix, render_samples, warp
 from .errors import BadInput
 from .landmark_net import LandmarkConfig, LandmarkNet, count_params, flops
 from .topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
-from .train import _progress, lr_at
+from .train import TrainConfig, _progress, lr_at
 
 SHARD_SEED_STRIDE = 7919      # training shard k of seed s: generator seed s * stride + k (< 1e6, clear of eval seeds)
 
@@ -66,22 +66,8 @@ class LandmarkTrainConfig:
         d["model"] = self.model.to_dict()
         return d
 
-    @classmethod
-    def from_overrides(cls, overrides: dict) -> "LandmarkTrainConfig":
-        """Type-checked overrides; an unknown key fails loudly. ``model.x`` reaches LandmarkConfig."""
-        cfg = cls()
-        for key, raw in overrides.items():
-            target, name = (cfg.model, key[6:]) if key.startswith("model.") else (cfg, key)
-            known = {f.name: f for f in fields(target)}
-            if name not in known or name in ("model", "stages"):
-                raise BadInput(f"config: unknown key {key!r} (known: {', '.join(sorted(known))})")
-            cur = getattr(target, name)
-            try:
-                val = str(raw).lower() in ("1", "true", "yes") if isinstance(cur, bool) else type(cur)(raw)
-            except (TypeError, ValueError):
-                raise BadInput(f"config: {key}={raw!r} is not a {type(cur).__name__}") from None
-            setattr(target, name, val)
-        return cfg
+    # type-checked ``--set`` overrides (``model.x`` reaches LandmarkConfig): the blendshape trainer's own rule
+    from_overrides = classmethod(TrainConfig.from_overrides.__func__)
 
 
 # ---- the render cache -----------------------------------------------------------------------
@@ -206,6 +192,10 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
         step, wall, evals = ck["step"], ck.get("wall_seconds", 0.0), ck.get("evals", [])
         log(f"resumed {out} at step {step}")
     cache = ShardCache(ensure_shards(cfg, log))
+    if step == 0:   # start from the mean shape of the cache: the head only has to learn the offsets
+        with torch.no_grad():
+            mean = torch.from_numpy(np.concatenate(cache.landmarks).mean(0))
+            model.fc.bias.copy_(((mean - model.offset) / model.scale).reshape(-1))
     from .landmark_task import make_eval_set
     es = make_eval_set(cfg.eval_n, 0, False)
     log(f"model: {count_params(model):,} params, {flops(model) / 1e6:.0f} MFLOPs; cache {len(cache)} renders "
