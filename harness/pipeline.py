@@ -271,3 +271,33 @@ def save_png(path: str | Path, rgb: np.ndarray) -> Path:
     if not cv2.imwrite(str(p), np.ascontiguousarray(rgb[..., ::-1])):
         raise BadInput(f"{p}: cannot write the overlay picture")
     return p
+
+
+def measure_pre_post_ms(n: int = 300, frame: tuple[int, int] = (640, 480), seed: int = 0) -> dict:
+    """p90 / p50 of the full pipeline's app-side work per frame, without the two models: crop of a
+    ``frame``-sized RGB image to the [1, 256, 256, 3] float input, the 146 subset, scores -> names and
+    the 6D rotation -> 3x3 (what ``harness.budget`` adds to the stage latencies of the "full" pipeline)."""
+    import torch
+
+    from models.mixer import rotation_from_6d
+    from models.topology import blendshape_names, subset146
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 256, (frame[1], frame[0], 3), dtype=np.uint8)
+    crop = Crop.centre(*frame)
+    lm = rng.uniform(0, CROP, (478, 3)).astype(np.float32)
+    scores, r6 = rng.uniform(0, 1, 52), rng.normal(size=(1, 6)).astype(np.float32)
+    sub, names = subset146(), blendshape_names()
+    times = np.empty(n)
+    for i in range(n + 20):
+        t0 = time.perf_counter()
+        x = (crop.apply(img).astype(np.float32) * (1 / 255.0))[None]
+        pts = np.ascontiguousarray(lm[sub, :2][None])
+        named = dict(zip(names, np.clip(scores, 0, 1).tolist()))
+        rot = rotation_from_6d(torch.from_numpy(r6)).numpy()
+        back = crop.to_image(lm)
+        if i >= 20:
+            times[i - 20] = (time.perf_counter() - t0) * 1e3
+    assert x.shape == (1, CROP, CROP, 3) and pts.shape == (1, 146, 2) and len(named) == 52
+    assert rot.shape == (1, 3, 3) and back.shape == (478, 3)
+    return {"p90_ms": float(np.percentile(times, 90)), "p50_ms": float(np.median(times)), "n": n,
+            "frame": list(frame)}

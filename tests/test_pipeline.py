@@ -97,3 +97,9 @@ def test_cli_text_output_and_bad_file(tmp_path, photo, capsys, monkeypatch):
     assert main(["run", str(tmp_path / "bad.jpg"), "--landmarks", TINY[0], "--blendshapes", TINY[1]]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and "bad.jpg" in err[0]
+
+
+def test_pre_post_timing_for_the_budget():
+    from harness.pipeline import measure_pre_post_ms
+    t = measure_pre_post_ms(n=5)
+    assert t["n"] == 5 and 0 < t["p50_ms"] <= t["p90_ms"]
