@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -160,10 +161,10 @@ def landmark_loss(pred: torch.Tensor, true: torch.Tensor, w_z: float) -> dict[st
     return {"loss": l_xy + w_z * l_z, "xy": l_xy, "z": l_z, "mne146": 100 * d[:, sub].mean()}
 
 
-def save_checkpoint(path: Path, model, opt, step: int, rng: np.random.Generator, cfg, extra: dict):
+def save_checkpoint(path: Path, model, opt, step: int, rng_state: dict, cfg, extra: dict):
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save({"model": model.state_dict(), "optimizer": opt.state_dict() if opt else None, "step": step,
-                "rng": rng.bit_generator.state, "config": cfg.to_dict(), **extra}, tmp)
+                "rng": rng_state, "config": cfg.to_dict(), **extra}, tmp)
     os.replace(tmp, path)
 
 
@@ -204,11 +205,15 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
     model.train()
     t0 = time.time() - wall
     history = []
+    pool = ThreadPoolExecutor(1)      # the next batch is decoded/augmented (cv2 frees the GIL) while torch trains
+    nxt = pool.submit(cache.batch, cfg.batch, rng, look)
     with _progress(progress, cfg.steps, step) as bar:
         while step < cfg.steps:
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, cfg, time.time() - t0)
-            x, y = cache.batch(cfg.batch, rng, look)
+            x, y = nxt.result()
+            rng_state = rng.bit_generator.state        # sampler state before the batch after this one
+            nxt = pool.submit(cache.batch, cfg.batch, rng, look)
             (pred,) = model(x)
             ls = landmark_loss(pred, y, cfg.w_z)
             opt.zero_grad(set_to_none=True)
@@ -227,10 +232,11 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
                 evals.append({"step": step, "minutes": elapsed / 60, **m})
                 log(f"step {step}: held-out MNE lips {m['lips']:.2f} eyes {m['eyes']:.2f} avg {m['avg']:.2f} %")
             if step % cfg.ckpt_every == 0 or step == cfg.steps or timeout:
-                save_checkpoint(out, model, opt, step, rng, cfg, {"wall_seconds": elapsed, "evals": evals})
+                save_checkpoint(out, model, opt, step, rng_state, cfg, {"wall_seconds": elapsed, "evals": evals})
             if timeout:
                 log(f"time limit reached at step {step}")
                 break
+    pool.shutdown(wait=True, cancel_futures=True)
     return {"step": step, "wall_seconds": time.time() - t0, "last": history[-1] if history else None,
             "first": history[0] if history else None, "evals": evals}
 
