@@ -164,15 +164,18 @@ def compare(spec, sets: dict, ref: dict[str, dict[str, np.ndarray]], out: dict[s
 
 def evaluate(variants: list[Variant], backend_names, models: Models, n: int, seed: int, workdir: Path,
              timeout: float, on_step: Callable[[str], None] | None = None,
-             include_reference: bool = False) -> list[dict]:
+             include_reference: bool = False, runtimes_for: Callable | None = None) -> list[dict]:
     """Measure then compare every variant on every backend (names or classes)
     that loads its format; the torch reference of each model is run first.
 
     Returns one dict per (variant, backend): the variant's fields, "backend",
     "backend_version", "status" (ok/skipped/failed), "reason" and the
     :func:`compare` metrics (None when not ok). With ``include_reference``
-    the torch reference's own row (zero diffs, its MNE) comes first per model."""
+    the torch reference's own row (zero diffs, its MNE) comes first per model.
+    ``runtimes_for(fmt, backend_names) -> [class]`` picks the backends per
+    format (default ``harness.backends.backends_for``)."""
     from harness.backends import backends_for
+    runtimes_for = runtimes_for or backends_for
     workdir = Path(workdir)
     rows: list[dict] = []
     by_model: dict[str, list[Variant]] = {}
@@ -195,7 +198,7 @@ def evaluate(variants: list[Variant], backend_names, models: Models, n: int, see
             else:
                 rows.append({**row, "status": "ok", "reason": "", "metrics": compare(spec, sets, ref_out, ref_out)})
         for v in vs:
-            for cls in backends_for(v.format, backend_names):
+            for cls in runtimes_for(v.format, backend_names):
                 b = cls()
                 row = {**v.to_dict(), "backend": b.name, "metrics": None}
                 ok, why = b.available()

@@ -132,7 +132,23 @@ def _merge_accuracy(row: dict, acc: dict | None) -> None:
     m = acc["metrics"]
     row.update(mne_lips=m["mne_lips"], mne_eyes=m["mne_eyes"], mne_avg=m["mne_avg"],
                mne_avg_noisy=m["mne_avg_noisy"], dmne=m["dmne"], dmne_noisy=m["dmne_noisy"],
-               max_abs=m["max_abs"], mean_abs=m["mean_abs"], cosine=m["cosine"])
+               max_abs=m["max_abs"], mean_abs=m["mean_abs"], cosine=m["cosine"], cosine_min=m["cosine_min"])
+
+
+def _wrong_numbers(row: dict, thresholds: Mapping) -> str | None:
+    """Why the row's outputs are wrong (validation thresholds of its precision), None if they are not. Pure."""
+    from harness.validate import check
+    bounds = thresholds.get(row["precision"])
+    if row.get("max_abs") is None or not bounds:
+        return None
+    m = {"max_abs": row["max_abs"], "mean_abs": row.get("mean_abs"), "cosine_min": row.get("cosine_min"),
+         "dmne_clean": row.get("dmne"), "dmne_noisy": row.get("dmne_noisy")}
+    bad = [c for c in check(m, bounds) if not c["passed"]]
+    if not bad:
+        return None
+    return "wrong numbers: " + "; ".join(
+        f"{c['metric']} = {'nan' if c['value'] is None or c['value'] != c['value'] else format(c['value'], '.4g')}"
+        f" (needs {c['op']} {c['threshold']:g})" for c in bad)
 
 
 def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, threads: Sequence[int] = (1, 2),
@@ -156,9 +172,14 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     "protocol": {...}}``. A row has every key of the CONTRACTS.md row schema
     (``ROW_KEYS``; ``gflops`` and ``device`` are None here) plus "bytes",
     "repeats", "repeat_p50_ms", "repeat_mean_ms", "bare_p50_ms",
-    "overhead_pct", "backend_version", "max_abs", "mean_abs", "cosine".
+    "overhead_pct", "backend_version", "max_abs", "mean_abs", "cosine", "cosine_min".
     Failed configurations (crash, hang, load error) and unavailable backends
-    are rows with status "failed" / "skipped" and the reason; the run goes on.
+    are rows with status "failed" / "skipped" and the reason; an engine whose
+    load says "unsupported: ..." (an OpenCL engine that cannot run this graph)
+    gives a "skipped" row with reason "skipped: unsupported: ...". A row whose
+    outputs miss the validation thresholds of its precision (NaN, zeros, wrong
+    numbers) is "failed" with reason "wrong numbers: <metric> = <value> (needs
+    ...)", its latency kept. The run goes on.
     """
     artifact_dir = Path(artifact_dir)
     cfg = {**(QUICK if quick else FULL), **(protocol or {})}
@@ -184,11 +205,16 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
 
     with tempfile.TemporaryDirectory(prefix="bb-bench-") as tmp:
         work = Path(tmp)
+        model_names = list(dict.fromkeys(v.model for v in variants))
         try:
-            refs = [registry.reference(m, work) for m in dict.fromkeys(v.model for v in variants)]
+            for m in model_names:
+                registry.spec(m)
+            # the torch reference (which needs the weights) only when torch rows are asked for;
+            # accuracy builds its own reference in evaluate()
+            refs = [registry.reference(m, work) for m in model_names] if want_torch else []
         except KeyError as e:
             raise BadInput(f"{artifact_dir / 'manifest.json'}: {e.args[0]}") from None
-        all_variants = (refs if want_torch else []) + variants
+        all_variants = refs + variants
         rows: list[dict] = []
         configs: list[tuple[dict, Variant, object]] = []
         for v in all_variants:
@@ -222,6 +248,10 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                     job = {"artifact": v.path, "threads": row["threads"], "inputs": v.inputs,
                            "outputs": v.outputs, "latency": {**cfg, "feed": str(feeds[v.model]), "bare": True}}
                     res = run_worker(b, job, timeout=timeout, workdir=work)
+                    if res.get("unsupported"):
+                        row.update(status="skipped", reason=f"skipped: {res['unsupported']}",
+                                   loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
+                        continue
                     if res.get("status") != "ok":
                         row.update(status="failed", reason=res.get("reason", "failed"),
                                    loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
@@ -232,12 +262,17 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                 for a in evaluate(ok_variants, names, registry, n_eval, seed, work, timeout, on_step=step,
                                   include_reference=want_torch):
                     acc_rows[(a["name"], a["backend"])] = a
+    from harness.validate import load_thresholds
+    limits = load_thresholds() if accuracy else {}
     for row in rows:
         reps = results.get(id(row))
         if row["status"] == "ok" and reps:
             _merge_latency(row, reps)
         if row["status"] != "skipped":
             _merge_accuracy(row, acc_rows.get((row["variant"], row["backend"])))
+        wrong = _wrong_numbers(row, limits) if row["status"] == "ok" else None
+        if wrong:   # a fast row of wrong numbers is a failure, never reported as right
+            row.update(status="failed", reason=wrong)
     ovh = [{"variant": r["variant"], "backend": r["backend"], "threads": r["threads"], "p50_ms": r["p50_ms"],
             "bare_p50_ms": r.get("bare_p50_ms"), "overhead_pct": r.get("overhead_pct")}
            for r in rows if r["status"] == "ok" and r.get("overhead_pct") is not None]

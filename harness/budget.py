@@ -15,6 +15,7 @@ benchmarked ok, one entry:
 from __future__ import annotations
 
 import itertools
+import math
 import time
 import tomllib
 from dataclasses import dataclass
@@ -38,10 +39,22 @@ class DeviceProfile:
 def load_config(path: Path = DEVICES_TOML) -> dict:
     try:
         cfg = tomllib.loads(Path(path).read_text())
-    except tomllib.TOMLDecodeError as e:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise BadInput(f"{path}: not valid TOML ({e})") from None
-    if "profiles" not in cfg or not cfg["profiles"]:
+    except OSError as e:
+        raise BadInput(f"{path}: cannot read the device profiles ({e.strerror or type(e).__name__})") from None
+    profiles = cfg.get("profiles")
+    if not isinstance(profiles, dict) or not profiles:
         raise BadInput(f"{path}: no [profiles.<name>] table")
+    bad = [k for k, v in profiles.items() if not isinstance(v, dict)]
+    if bad:
+        raise BadInput(f"{path}: profiles.{bad[0]} must be a table (budget_ms, fps_target, description)")
+    if not isinstance(cfg.get("default", ""), str):
+        raise BadInput(f"{path}: default must be a profile name (string)")
+    pipes = cfg.get("pipelines", {})
+    if not isinstance(pipes, dict) or not all(isinstance(v, list) and all(isinstance(m, str) for m in v)
+                                               for v in pipes.values()):
+        raise BadInput(f"{path}: [pipelines] must map a pipeline name to a list of model names")
     return cfg
 
 
@@ -52,13 +65,16 @@ def device_profile(name: str | None = None, path: Path = DEVICES_TOML) -> Device
         raise BadInput(f"{path}: unknown device profile {name!r}; known: {', '.join(sorted(cfg['profiles']))}")
     p = cfg["profiles"][name]
     try:
+        if isinstance(p.get("budget_ms"), bool) or isinstance(p.get("fps_target"), bool):
+            raise TypeError("a boolean is not a number")
         budget = float(p["budget_ms"])
-        fps = float(p.get("fps_target", 1000.0 / budget))
-    except (KeyError, TypeError, ValueError) as e:
+        fps = float(p.get("fps_target", 1000.0 / budget if budget else 0.0))
+    except (KeyError, TypeError, ValueError, OverflowError) as e:
         raise BadInput(f"{path}: profile {name!r} needs a numeric budget_ms ({e})") from None
-    if budget <= 0:
-        raise BadInput(f"{path}: profile {name!r}: budget_ms must be > 0, got {budget}")
-    return DeviceProfile(name, budget, fps, p.get("description", ""))
+    if not (math.isfinite(budget) and budget > 0 and math.isfinite(fps) and fps > 0):
+        raise BadInput(f"{path}: profile {name!r}: budget_ms must be > 0 and finite, and fps_target too; "
+                       f"got {budget:g} and {fps:g}")
+    return DeviceProfile(name, budget, fps, str(p.get("description", "")))
 
 
 def pipelines(path: Path = DEVICES_TOML) -> dict[str, list[str]]:

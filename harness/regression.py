@@ -12,6 +12,23 @@ the other rows). Working in log-latency:
   spread of stored run levels over what their own repeats explain (estimated
   from up to ``noise_window`` stored runs; zero until there are 3).
 
+Common mode: most run-to-run noise hits every row of a run at once (machine
+load, frequency, thermal state). Before the test, every run's per-repeat
+medians (current, baseline and noise runs alike) are divided by the common-mode
+factor of their round-robin pass (:func:`normalize_runs`, :func:`common_mode_repeats`:
+repeat i of every row ran in pass i; the factor is the median over the rows of
+their i-th repeat relative to the row's median level over all runs compared;
+needs ``MIN_COMMON_ROWS`` shared rows, else no normalization). A slowdown of a
+few rows barely moves a median over ~24 rows. A slowdown of *every* row alike
+is divided away too: it is reported as its own finding (kind
+"latency:common-mode", variant "* (common mode of all rows)", the same test on
+the per-pass factors) with verdict "shift: slower" / "shift: faster" / "ok",
+which never fails a run: measured on this machine, the whole-run level moves
+with machine noise far beyond what the short history can bound (A/A alarms
+5.4 % at the per-row alpha of a 24-row nightly, docs/regression.md), so as a
+verdict it would break the run's false-alarm budget. Read it as "every row
+moved together; machine or shared code".
+
 A latency regression is a one-sided lower confidence bound of the slowdown
 above zero (normal bound with the bootstrap SE): the margin is whatever the
 measured noise makes it, never a fixed percentage. ``alpha`` is family-wise
@@ -38,6 +55,9 @@ DEFAULT_ALPHA = 0.05     # family-wise per run: split over the latency rows comp
 DEFAULT_BOOT = 2000
 NOISE_WINDOW = 10
 MIN_REPEATS = 3          # fewer repeats than this and < 3 stored runs: no latency verdict
+CM_NOTE = " divided by the common-mode factor of their round-robin pass"
+PER_REPEAT = True        # normalize each repeat by its own pass's common-mode factor
+MIN_COMMON_ROWS = 4      # rows a run shares with the others before its common-mode factor is estimated
 # row field -> metric name in harness.validate.load_thresholds() (from harness/thresholds.toml)
 ACCURACY_METRICS = {"dmne": "dmne_clean", "dmne_noisy": "dmne_noisy"}
 
@@ -52,6 +72,61 @@ def repeat_medians(row: dict) -> list[float]:
     if reps:
         return [float(x) for x in reps if x is not None and x > 0]
     return [float(row["p50_ms"])] if row.get("p50_ms") else []
+
+
+def _levels_and_ref(runs: list[dict]) -> tuple[list[dict], dict]:
+    """Per run {key: median log latency}; per key the median of those over the runs having it (>= 2)."""
+    levels = [{k: float(np.median(np.log(np.asarray(v, dtype=float)))) for k, v in run.items() if len(v)}
+              for run in runs]
+    by_key: dict = {}
+    for lv in levels:
+        for k, x in lv.items():
+            by_key.setdefault(k, []).append(x)
+    return levels, {k: float(np.median(xs)) for k, xs in by_key.items() if len(xs) >= 2}
+
+
+def common_mode_repeats(runs: list[dict]) -> list[list[float]]:
+    """Per run, the common-mode factor of each repeat index (repeat i of every row ran in the same
+    round-robin pass): exp(median over rows of log(repeat i) - the row's reference level); [] when
+    the run shares fewer than ``MIN_COMMON_ROWS`` rows. What the whole-run shift is tested on. Pure."""
+    _levels, ref = _levels_and_ref(runs)
+    out = []
+    for run in runs:
+        rows = {k: np.log(np.asarray(v, dtype=float)) - ref[k] for k, v in run.items() if k in ref and len(v)}
+        if len(rows) < MIN_COMMON_ROWS:
+            out.append([])
+            continue
+        n = min(len(v) for v in rows.values())
+        out.append([math.exp(float(np.median([v[i] for v in rows.values()]))) for i in range(n)])
+    return out
+
+
+def common_mode_factors(runs: list[dict]) -> list[float]:
+    """Common-mode factor of each run: ``runs`` is ``[{row key: per-repeat medians (ms)}]``.
+
+    Level of a row in a run = median of its log repeat medians; reference of a row
+    = median of its levels over the runs that have it; a run's log factor = median
+    over its rows (those in at least 2 runs) of level - reference, 0 with fewer
+    than ``MIN_COMMON_ROWS`` such rows. Returns the factors (not logs). Pure."""
+    levels, ref = _levels_and_ref(runs)
+    out = []
+    for lv in levels:
+        d = [x - ref[k] for k, x in lv.items() if k in ref]
+        out.append(math.exp(float(np.median(d))) if len(d) >= MIN_COMMON_ROWS else 1.0)
+    return out
+
+
+def normalize_runs(runs: list[dict], per_repeat: bool = PER_REPEAT) -> tuple[list[dict], list[float]]:
+    """Each run's repeat medians divided by its common-mode factor (:func:`common_mode_factors`);
+    with ``per_repeat``, repeat i of every row by the factor of repeat i (:func:`common_mode_repeats`:
+    the rows' i-th repeats ran in the same round-robin pass), repeats past the shortest row by the
+    run's factor. Returns (normalized runs, run factors). Pure."""
+    factors = common_mode_factors(runs)
+    per = common_mode_repeats(runs) if per_repeat else [[] for _ in runs]
+    out = []
+    for run, f, fr in zip(runs, factors, per):
+        out.append({k: [x / (fr[i] if i < len(fr) else f) for i, x in enumerate(v)] for k, v in run.items()})
+    return out, factors
 
 
 def _median_boot(logs: np.ndarray, rng: np.random.Generator, n_boot: int) -> np.ndarray:
@@ -106,18 +181,37 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
             "run_sd_pct": None if s_run is None else pct(s_run), "verdict": verdict}
 
 
+def _repeat_maps(current_rows: list[dict], runs: list[dict], common_mode: bool):
+    """{key: repeat medians} of the current run and of each stored run (by run_id), normalized by
+    each run's common-mode factor when asked; the factors {"current": f, run_id: f}; and each run's
+    per-repeat common-mode factors (:func:`common_mode_repeats`; {} when not normalizing)."""
+    maps = {"current": {row_key(r): repeat_medians(r) for r in current_rows if r.get("status") == "ok"}}
+    for run in runs:
+        maps.setdefault(run["run_id"], {row_key(r): repeat_medians(r) for r in run["rows"]
+                                        if r.get("status") == "ok"})
+    ids = list(maps)
+    if not common_mode:
+        return maps, dict.fromkeys(ids, 1.0), {}
+    normed, factors = normalize_runs([maps[i] for i in ids])
+    return dict(zip(ids, normed)), dict(zip(ids, factors)), dict(zip(ids, common_mode_repeats([maps[i] for i in ids])))
+
+
 def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dict | None = None,
-            alpha: float = DEFAULT_ALPHA, n_boot: int = DEFAULT_BOOT, noise_runs: list[dict] | None = None) -> dict:
+            alpha: float = DEFAULT_ALPHA, n_boot: int = DEFAULT_BOOT, noise_runs: list[dict] | None = None,
+            common_mode: bool = True) -> dict:
     """Findings for one run; ``thresholds`` as from ``harness.validate.load_thresholds()``.
 
     ``baseline_runs``: ``[{"run_id", "rows": [...]}]`` newest first (the last k);
-    ``noise_runs``: the longer window used for run-to-run noise (defaults to the baseline).
+    ``noise_runs``: the longer window used for run-to-run noise (defaults to the baseline);
+    ``common_mode``: divide each run's latencies by its common-mode factor first (module docstring).
     """
     thresholds = thresholds or {}
     noise_runs = noise_runs if noise_runs is not None else baseline_runs
     findings, latency = [], []
     base_ok = [{row_key(r): r for r in run["rows"] if r.get("status") == "ok"} for run in baseline_runs]
-    noise_ok = [{row_key(r): r for r in run["rows"] if r.get("status") == "ok"} for run in noise_runs]
+    reps, factors, cm_reps = _repeat_maps(current_rows, list(baseline_runs) + list(noise_runs), common_mode)
+    base_reps = [reps[run["run_id"]] for run in baseline_runs]
+    noise_reps = [reps[run["run_id"]] for run in noise_runs]
     for r in sorted(current_rows, key=row_key):
         key = row_key(r)
         where = dict(zip(("model", "variant", "backend", "threads"), key))
@@ -134,32 +228,51 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
                                  "bound": lim[metric], "verdict": "regression" if bad else "ok",
                                  "detail": f"{field} {r[field]:.4f} {'>' if bad else '<='} {metric} threshold "
                                            f"{lim[metric]:g}"})
-        cur = repeat_medians(r)
-        base = [b for b in (repeat_medians(b[key]) for b in base_ok if key in b) if b]
+        cur = reps["current"].get(key, [])
+        base = [b[key] for b in base_reps if b.get(key)]
         if not cur:
             continue
         if not base:
             findings.append({"kind": "latency", **where, "current": r.get("p50_ms"),
                              "verdict": "no baseline", "detail": "no ok row for this key in the baseline runs"})
             continue
-        hist = [h for h in (repeat_medians(b[key]) for b in noise_ok if key in b) if h]
+        hist = [h[key] for h in noise_reps if h.get(key)]
         latency.append((key, where, cur, base, hist))
+    # the whole-run shift that normalization divides out is tested on its own, as one more "row"
+    cm_base = [cm_reps[run["run_id"]] for run in baseline_runs if cm_reps.get(run["run_id"])]
+    if cm_reps.get("current") and cm_base:
+        cm_hist = [cm_reps[run["run_id"]] for run in noise_runs if cm_reps.get(run["run_id"])]
+        latency.append((("*", "* (common mode of all rows)", "*", 0),
+                        {"model": "*", "variant": "* (common mode of all rows)", "backend": "*", "threads": 0},
+                        cm_reps["current"], cm_base, cm_hist))
     per_row_alpha = alpha / max(1, len(latency))
     for key, where, cur, base, hist in latency:
         t = latency_test(cur, base, hist, alpha=per_row_alpha, n_boot=n_boot, seed=zlib.crc32(repr(key).encode()))
-        findings.append({"kind": "latency", **where, "baseline": t["baseline_ms"], "current": t["current_ms"],
+        kind, verdict = "latency", t["verdict"]
+        if key[0] == "*":     # the whole-run shift: reported, never a regression (module docstring)
+            kind = "latency:common-mode"
+            verdict = {"regression": "shift: slower", "improvement": "shift: faster"}.get(verdict, verdict)
+        findings.append({"kind": kind, **where, "baseline": t["baseline_ms"], "current": t["current_ms"],
                          "change": f"{t['change_pct']:+.1f}%", "bound": f"[{t['lower_pct']:+.1f}%, "
-                         f"{t['upper_pct']:+.1f}%]", "verdict": t["verdict"],
+                         f"{t['upper_pct']:+.1f}%]", "verdict": verdict,
                          "detail": f"{len(base)} baseline runs, {len(cur)} repeats, run-to-run noise "
                                    + ("unknown" if t["run_sd_pct"] is None else f"{t['run_sd_pct']:.1f}%"),
                          "stats": t})
     regressions = [f for f in findings if f["verdict"] == "regression"]
+    shift = next((f for f in findings if f["kind"] == "latency:common-mode" and f["verdict"].startswith("shift")),
+                 None)
+    cm = {"applied": common_mode, "current_pct": round(100.0 * (factors["current"] - 1.0), 3),
+          "runs_pct": {i: round(100.0 * (f - 1.0), 3) for i, f in factors.items() if i != "current"},
+          "shift": shift and {"verdict": shift["verdict"], "change": shift["change"], "bound": shift["bound"]}}
+    summary = summarize(regressions, baseline_runs)
+    if shift:
+        summary += f"; every row moved together ({shift['verdict']}, {shift['change']}, not a verdict)"
     return {"k": len(baseline_runs), "alpha": alpha, "baseline_runs": [b["run_id"] for b in baseline_runs],
-            "findings": findings, "regressions": len(regressions), "summary": summarize(regressions, baseline_runs),
-            "per_row_alpha": per_row_alpha,
+            "findings": findings, "regressions": len(regressions), "summary": summary,
+            "per_row_alpha": per_row_alpha, "common_mode": cm,
             "method": f"latency: one-sided bound (alpha {alpha:g} per run, {per_row_alpha:.2g} per row) on per-repeat "
-                      f"medians vs the median of the last {len(baseline_runs)} runs, bootstrap SE plus measured "
-                      f"run-to-run noise; accuracy: ΔMNE vs thresholds.toml; status: ok -> failed"}
+                      f"medians{CM_NOTE if common_mode else ''} vs the median of the last {len(baseline_runs)} runs, "
+                      f"bootstrap SE plus measured run-to-run noise; accuracy: ΔMNE vs thresholds.toml; status: ok -> failed"}
 
 
 def summarize(regressions: list[dict], baseline_runs: list[dict]) -> str:

@@ -21,6 +21,8 @@ from pathlib import Path
 from harness.backends import backend_ref
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+# RLIMIT_DATA of every worker: far above what any engine here needs, far below a runaway's appetite
+DEFAULT_MEM_LIMIT_MB = int(os.environ.get("BLENDBENCH_WORKER_MEM_MB", "8192"))
 
 
 def _tail(path: Path, n: int = 6) -> str:
@@ -47,9 +49,11 @@ def _sys_path_for(cls: type) -> list[str]:
 
 def run_worker(backend, job: dict, timeout: float, workdir: Path | None = None) -> dict:
     """Run ``job`` for ``backend`` (an instance) in a subprocess; never raises
-    for what happens inside it."""
+    for what happens inside it. The worker's memory is capped at
+    ``job["mem_limit_mb"]`` (default ``DEFAULT_MEM_LIMIT_MB``; 0 = no cap)."""
     cls = type(backend)
     job = dict(job)
+    job.setdefault("mem_limit_mb", DEFAULT_MEM_LIMIT_MB)
     job["backend"] = backend_ref(cls)
     job["module"] = cls.__module__
     job.setdefault("sys_path", _sys_path_for(cls))

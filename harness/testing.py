@@ -9,7 +9,10 @@ regression checks of nightly can inject a crash, a hang or a slowdown:
 - :class:`SlowedBackend` wraps a real backend and makes every ``run`` (and
   bare call) slower by ``BLENDBENCH_SLOWDOWN`` (default 0.15 = 15 %);
 - :class:`SkewedBackend` loads and runs but returns wrong numbers;
-- :class:`MissingBackend` is never available.
+- :class:`MissingBackend` is never available;
+- :class:`NaNBackend` / :class:`ZerosBackend` return NaN / all zeros of the right shape;
+- :class:`OOMBackend` allocates far past the worker's memory limit in ``run``;
+- :class:`UnsupportedBackend` says "unsupported: ..." in ``load`` (like an OpenCL engine).
 
 torch is imported only by :func:`tiny_spec`.
 """
@@ -138,3 +141,37 @@ class SlowedBackend(OnnxRuntimeBackend):
 
     def bare(self, inputs):
         return self._slow(super().bare(inputs))
+
+
+class NaNBackend(OnnxRuntimeBackend):
+    """onnxruntime whose outputs are all NaN (right shape, right dtype)."""
+    name = "test-nan"
+
+    def run(self, inputs):
+        return {k: np.full_like(v, np.nan) for k, v in super().run(inputs).items()}
+
+
+class ZerosBackend(OnnxRuntimeBackend):
+    """onnxruntime whose outputs are all zeros (right shape, right dtype)."""
+    name = "test-zeros"
+
+    def run(self, inputs):
+        return {k: np.zeros_like(v) for k, v in super().run(inputs).items()}
+
+
+class OOMBackend(OnnxRuntimeBackend):
+    """Loads, then tries to hold 64 GiB in ``run``: the worker's memory limit
+    (``mem_limit_mb``) must turn it into a failed row, not a dead machine."""
+    name = "test-oom"
+
+    def run(self, inputs):
+        hog = np.ones(8 * 2**30, dtype=np.float64)
+        return {**super().run(inputs), "_hog": hog[:1]}
+
+
+class UnsupportedBackend(OnnxRuntimeBackend):
+    """An engine that cannot run the graph: its rows are "skipped: unsupported: ..."."""
+    name = "test-unsupported"
+
+    def load(self, path: Path, threads: int) -> None:
+        raise RuntimeError("unsupported: test engine has no kernel for this graph")

@@ -1,4 +1,21 @@
-"""``blendbench validate``: every exported variant on every runtime that loads it, vs torch fp32.
+"""``blendbench validate``: every exported variant on its validation runtimes, vs torch fp32.
+
+Runtimes (``harness.backends.VALIDATION_RUNTIMES``): ONNX on onnxruntime;
+TFLite on litert (ai-edge-litert) and tflite-runtime. The OpenCL engines are
+bench-only.
+
+Pass / fail rule (one verdict per variant × runtime, the run's exit code from them):
+
+* the numbers are off (any threshold of ``thresholds.toml`` missed, NaN) on a
+  runtime that loaded and ran the file → FAIL, and the run fails, whichever
+  runtime it is (tflite-runtime's silently wrong int8 included);
+* the primary runtime of the format (``PRIMARY``: onnxruntime, litert) cannot
+  load or run the file → FAIL, and the run fails;
+* a secondary runtime (tflite-runtime) cannot load or run the file (e.g. 2.14:
+  "Type INT8 is unsupported by op Sqrt") → FAIL on that runtime with the
+  reason, reported in the table as "FAIL (secondary: cannot run)", but the
+  run does not fail for it;
+* a runtime missing on this machine → skip (never fails).
 
 :func:`validate_dir` is the library entry point (nightly builds on it);
 :func:`check` applies the thresholds and :func:`format_table` renders the
@@ -17,6 +34,7 @@ from typing import Mapping, Sequence
 from models.errors import BadInput
 
 from harness.accuracy import Models, evaluate, manifest_variants
+from harness.backends import validation_runtimes
 from harness.progress import Steps
 
 DEFAULT_THRESHOLDS = Path(__file__).with_name("thresholds.toml")
@@ -26,24 +44,39 @@ _KEYS = set(UPPER) | set(LOWER) | {"dmne"}
 
 
 def _read_toml(path: Path) -> dict:
+    from quantization.variants import PRECISIONS
     try:
         data = tomllib.loads(Path(path).read_text())
     except FileNotFoundError:
         raise BadInput(f"{path}: thresholds file not found") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise BadInput(f"{path}: not valid TOML ({e})") from None
+    except OSError as e:
+        raise BadInput(f"{path}: cannot read the thresholds file ({e.strerror or type(e).__name__})") from None
     out = {}
     for prec, table in data.items():
+        if prec not in PRECISIONS:
+            raise BadInput(f"{path}: unknown precision table [{prec!r}] (known: {', '.join(PRECISIONS)})")
         if not isinstance(table, dict):
             raise BadInput(f"{path}: [{prec}] must be a table of metric = bound")
         for k, v in table.items():
             if k not in _KEYS:
                 raise BadInput(f"{path}: [{prec}] unknown metric {k!r} (known: {', '.join(sorted(_KEYS))})")
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise BadInput(f"{path}: [{prec}] {k} must be a finite number, got {v!r}")
+            if not _finite_number(v):
+                raise BadInput(f"{path}: [{prec}] {k} must be a finite number, got {str(v)[:40]!r}")
         out[prec] = {m: float(b) for k, b in table.items()
                      for m in (("dmne_clean", "dmne_noisy") if k == "dmne" else (k,))}
     return out
+
+
+def _finite_number(v) -> bool:
+    """A TOML int or float that is a finite double (bools and huge ints are not)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
 
 
 def load_thresholds(path: str | Path | None = None) -> dict[str, dict[str, float]]:
@@ -92,17 +125,36 @@ def _entry(row: dict, thresholds: dict) -> dict:
                                         for c in e["checks"] if not c["passed"])
     else:
         e["passed"] = None if row["status"] == "skipped" else False
+    # wrong numbers fail the run on any runtime; "cannot run" only on the primary one
+    e["primary"] = _is_primary(row["format"], row["backend"])
+    e["gating"] = e["passed"] is False and (e["primary"] or row["status"] == "ok")
     return e
+
+
+def _is_primary(fmt: str, runtime: str) -> bool:
+    """The format's primary runtime, or a runtime outside the registry (test-only backends)."""
+    from harness.backends import BACKENDS, PRIMARY
+    return runtime == PRIMARY.get(fmt) or runtime not in BACKENDS
+
+
+def verdict(e: dict) -> str:
+    """PASS / FAIL / "FAIL (secondary: cannot run)" / skip for one entry (pure)."""
+    if e["passed"] is None:
+        return "skip"
+    if e["passed"]:
+        return "PASS"
+    return "FAIL" if e.get("gating", True) else "FAIL (secondary: cannot run)"
 
 
 def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, config: str | Path | None = None,
                  backends: Sequence | None = None, models: Mapping | None = None, timeout: float = 300.0,
                  progress: bool = False, report_dir: str | Path | None = None) -> dict:
-    """Validate every variant of ``artifact_dir/manifest.json`` on every runtime that loads its format.
+    """Validate every variant of ``artifact_dir/manifest.json`` on its format's validation runtimes.
 
     ``n`` held-out samples per set (clean and noisy, ``spec.eval_set(n, seed, noisy)``);
     ``config`` a thresholds TOML overriding ``harness/thresholds.toml``;
-    ``backends`` names/classes to restrict to (default: all of ``BACKENDS``);
+    ``backends`` names/classes to restrict to (default: ``VALIDATION_RUNTIMES``; registered
+    runtimes outside it, the OpenCL engines, are dropped; test-only classes are kept);
     ``models`` {model name: ModelSpec} to use instead of the registry (tests);
     ``timeout`` seconds per worker; ``report_dir``: also write validation.md / .json there.
 
@@ -110,8 +162,9 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
     "variants": [{"name", "model", "format", "precision", "runtime", "runtime_version", "bytes",
     "status" (ok/failed/skipped), "reason", "max_abs", "mean_abs", "cosine", "cosine_min",
     "mne_clean", "mne_noisy", "ref_mne_clean", "ref_mne_noisy", "dmne_clean", "dmne_noisy",
-    "passed" (bool; None when skipped), "checks": [{metric, value, threshold, op, passed}], ...}]}``.
-    ``passed`` is False if any variant failed on any runtime (skipped runtimes do not fail).
+    "passed" (bool; None when skipped), "primary" (the format's primary runtime), "gating" (this
+    failure fails the run), "checks": [{metric, value, threshold, op, passed}], ...}]}``.
+    ``passed`` is False if any entry is gating (see the module docstring for the rule).
     Raises BadInput for a bad manifest / thresholds file / model I/O mismatch.
     """
     from quantization.manifest import load_manifest
@@ -125,9 +178,10 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
     with tempfile.TemporaryDirectory(prefix="bb-validate-") as tmp:
         total = sum(1 + len(_runtimes(v, backends)) for v in variants)
         with Steps(progress, total, "validate") as step:
-            rows = evaluate(variants, backends, registry, n, seed, Path(tmp), timeout, on_step=step)
+            rows = evaluate(variants, backends, registry, n, seed, Path(tmp), timeout, on_step=step,
+                            runtimes_for=validation_runtimes)
     entries = [_entry(r, thresholds) for r in rows]
-    result = {"passed": all(e["passed"] is not False for e in entries), "n": n, "seed": seed,
+    result = {"passed": not any(e["gating"] for e in entries), "n": n, "seed": seed,
               "thresholds": thresholds, "variants": entries}
     if report_dir is not None:
         write_report(result, report_dir)
@@ -135,8 +189,7 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
 
 
 def _runtimes(v, backends):
-    from harness.backends import backends_for
-    return backends_for(v.format, backends)
+    return validation_runtimes(v.format, backends)
 
 
 def _check_io(v, registry: Models) -> None:
@@ -168,36 +221,46 @@ def format_table(result: dict) -> str:
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for e in result["variants"]:
         bounds = ", ".join(f"{c['metric']} {c['op']} {c['threshold']:g}" for c in e["checks"]) or "-"
-        verdict = {True: "PASS", False: "FAIL", None: "skip"}[e["passed"]]
         lines.append(f"| {e['name']} | {e['runtime']} | {_fmt(e['bytes'], 'd')} | {_fmt(e['max_abs'])} "
                      f"| {_fmt(e['mean_abs'])} | {_fmt(e['cosine_min'], '.6f')} | {_fmt(e['mne_clean'], '.3f')} "
-                     f"| {_fmt(e['dmne_clean'], '+.4f')} | {_fmt(e['dmne_noisy'], '+.4f')} | {bounds} | {verdict} |")
-    fails = [e for e in result["variants"] if e["passed"] is False]
+                     f"| {_fmt(e['dmne_clean'], '+.4f')} | {_fmt(e['dmne_noisy'], '+.4f')} | {bounds} | {verdict(e)} |")
+    fails = [e for e in result["variants"] if e["passed"] is False and e.get("gating", True)]
+    secondary = [e for e in result["variants"] if e["passed"] is False and not e.get("gating", True)]
     skips = [e for e in result["variants"] if e["passed"] is None]
     if fails:
-        lines += ["", "Failures:"]
-        for e in fails:
-            bad = [c for c in e["checks"] if not c["passed"]]
-            if bad:
-                for c in bad:
-                    lines.append(f"- {e['name']} on {e['runtime']}: {c['metric']} = {_fmt(c['value'], '.4g')} "
-                                 f"(threshold {c['op']} {c['threshold']:g})")
-            else:
-                reason = e["reason"] if len(e["reason"]) <= 240 else e["reason"][:237] + "..."
-                lines.append(f"- {e['name']} on {e['runtime']}: {e['status']}: {reason}")
+        lines += ["", "Failures (these fail the run: wrong numbers, or the primary runtime cannot run it):"]
+        lines += _failure_lines(fails)
+    if secondary:
+        lines += ["", "Fails on a secondary runtime that cannot run the file (reported; does not fail the run):"]
+        lines += _failure_lines(secondary)
     if skips:
         lines += ["", "Skipped:"] + [f"- {e['name']} on {e['runtime']}: {e['reason']}" for e in skips]
     lines += ["", f"{'PASSED' if result['passed'] else 'FAILED'}: "
                   f"{sum(e['passed'] is True for e in result['variants'])} passed, {len(fails)} failed, "
+                  f"{len(secondary)} failed on a secondary runtime (not gating), "
                   f"{len(skips)} skipped (n = {result['n']} per set, seed {result['seed']})"]
     return "\n".join(lines)
+
+
+def _failure_lines(entries: list[dict]) -> list[str]:
+    lines = []
+    for e in entries:
+        bad = [c for c in e["checks"] if not c["passed"]]
+        if bad:
+            for c in bad:
+                lines.append(f"- {e['name']} on {e['runtime']}: {c['metric']} = {_fmt(c['value'], '.4g')} "
+                             f"(threshold {c['op']} {c['threshold']:g})")
+        else:
+            reason = e["reason"] if len(e["reason"]) <= 240 else e["reason"][:237] + "..."
+            lines.append(f"- {e['name']} on {e['runtime']}: {e['status']}: {reason}")
+    return lines
 
 
 def json_summary(result: dict) -> dict:
     """The ``--json`` document: {"passed", "variants": [...]} without per-output detail."""
     keep = ("name", "model", "format", "precision", "runtime", "runtime_version", "bytes", "status", "reason",
             "max_abs", "mean_abs", "cosine", "cosine_min", "mne_clean", "mne_noisy", "dmne_clean", "dmne_noisy",
-            "passed", "checks")
+            "passed", "primary", "gating", "checks")
     return {"passed": result["passed"], "n": result["n"], "seed": result["seed"],
             "variants": [{k: e.get(k) for k in keep} for e in result["variants"]]}
 

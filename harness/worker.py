@@ -16,10 +16,14 @@ the worker writes to ``job["result"]`` (stdout when absent). Job keys:
               "min_s", "max_s", "max_runs", "block", "bare": bool}``
 ``run``       optional list of ``[inputs.npz, outputs.npz]``: every sample
               (axis 0) is run alone and the outputs stacked along axis 0
+``mem_limit_mb``  optional cap on the worker's data segment (RLIMIT_DATA: heap and
+              anonymous mappings); an allocation past it is a failed result
+              "out of memory", not a machine brought down
 
 The result: ``{"status": "ok"|"failed", "reason", "version", "load_ms",
 "latency": {...stats, "times_ms", "bare": {...}, "overhead_pct"}, "peak_rss_mb",
-"io_mapping"}``. A Python error becomes ``status="failed"`` with the reason;
+"io_mapping"}``, plus ``"unsupported": <engine's reason>`` when ``load`` raised an
+error starting with ``"unsupported:"`` (the engine cannot run this graph). A Python error becomes ``status="failed"`` with the reason;
 a crash or hang is seen by the parent.
 """
 from __future__ import annotations
@@ -198,8 +202,19 @@ def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     os.replace(tmp, path)
 
 
+def limit_memory(mb: float | None) -> None:
+    """Cap this process's data segment at ``mb`` MiB (None / 0: no cap)."""
+    if mb:
+        limit = int(mb * 2**20)
+        _soft, hard = resource.getrlimit(resource.RLIMIT_DATA)
+        if hard != resource.RLIM_INFINITY:
+            limit = min(limit, hard)
+        resource.setrlimit(resource.RLIMIT_DATA, (limit, hard))
+
+
 def execute(job: dict) -> dict:
     res: dict = {"status": "ok", "reason": "", "pid": os.getpid()}
+    limit_memory(job.get("mem_limit_mb"))
     try:
         backend = _load_backend(job)
         res["version"] = backend.version()
@@ -212,7 +227,10 @@ def execute(job: dict) -> dict:
         backend.load(artifact, threads)
     except Exception as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        return {**res, "status": "failed", "reason": f"{artifact}: cannot load: {type(e).__name__}: {msg}"[:500]}
+        out = {**res, "status": "failed", "reason": f"{artifact}: cannot load: {type(e).__name__}: {msg}"[:500]}
+        if msg.startswith("unsupported:"):
+            out["unsupported"] = msg[:500]   # the engine says it cannot run this graph (not a fault)
+        return out
     res["load_ms"] = (time.perf_counter() - t0) * 1e3
     res["rss_after_load_mb"] = peak_rss_mb()
     try:
@@ -234,6 +252,9 @@ def execute(job: dict) -> dict:
             res["profile"] = prof
     except InputError as e:
         return {**res, "status": "failed", "reason": f"bad input: {e}"}
+    except MemoryError as e:
+        return {**res, "status": "failed",
+                "reason": f"out of memory (limit {job.get('mem_limit_mb')} MB): MemoryError: {e}"[:400]}
     except Exception as e:
         tb = traceback.format_exc(limit=3).strip().splitlines()[-1]
         return {**res, "status": "failed", "reason": f"{type(e).__name__}: {e}"[:400], "traceback": tb}
@@ -249,8 +270,22 @@ def _json_default(o):
     return str(o)
 
 
+def die_with_parent() -> None:
+    """Linux: SIGKILL this worker when the harness process dies (a kill -9 of a nightly must not
+    leave a hanging engine behind); a no-op elsewhere."""
+    try:
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, 9)                    # PR_SET_PDEATHSIG, SIGKILL
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:                   # the parent died before prctl took effect
+        os._exit(1)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    die_with_parent()
     job = json.loads(Path(argv[0]).read_text() if argv else sys.stdin.read())
     res = execute(job)
     text = json.dumps(res, default=_json_default)

@@ -26,7 +26,8 @@ from models.errors import BadInput
 from models.registry import ModelSpec, get_model, load_checkpoint_module
 
 from .calibration import CalibrationConfig, calibration_samples
-from .manifest import MANIFEST, SCHEMA, atomic_write, load_manifest, sha256_bytes, sha256_file, write_manifest
+from .manifest import (MANIFEST, SCHEMA, atomic_write, load_manifest, remove_stale_temp_files, sha256_bytes,
+                       sha256_file, write_manifest)
 from .variants import ExportJob, Variant, select
 
 LOG = "export.log"
@@ -41,7 +42,10 @@ def export_all(out_dir: str | Path, models: list[str | ModelSpec], checkpoint: s
 
     ``models`` holds registered names or ModelSpec objects; ``checkpoint``
     overrides the shipped weights (one model only). Entries of an existing
-    valid manifest that this run does not rebuild are kept.
+    valid manifest that this run does not rebuild are kept. The manifest is
+    rewritten (atomically) before the first artifact and after each one, so
+    an export killed midway leaves only complete, listed artifacts (and
+    stale temp files, removed by the next export).
     """
     out = Path(out_dir)
     calib = CalibrationConfig(calib_n, calib_seed, method)
@@ -52,7 +56,20 @@ def export_all(out_dir: str | Path, models: list[str | ModelSpec], checkpoint: s
         raise BadInput(f"--checkpoint {checkpoint}: give exactly one model with it, not {len(models)}")
     specs = [_spec(m) for m in models]
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temp_files(out)
     previous = _previous_entries(out)
+    rebuilt = {v.name(spec.name) for spec in specs for v in chosen}
+    kept = [e for e in previous if e["name"] not in rebuilt]
+    created = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    git_sha = _git_sha()
+
+    def save(entries: list[dict]) -> dict:
+        manifest = {"schema": SCHEMA, "created": created, "git_sha": git_sha, "variants": kept + entries}
+        write_manifest(out, manifest)
+        return manifest
+    # Unlist what is about to be rebuilt, then list each artifact as soon as it is written: a run
+    # killed at any point leaves a manifest whose every entry matches its file.
+    save([])
     total = len(specs) * len(chosen)
     report = _rich_progress(total) if progress is True else contextlib.nullcontext(progress or None)
     entries: list[dict] = []
@@ -71,13 +88,11 @@ def export_all(out_dir: str | Path, models: list[str | ModelSpec], checkpoint: s
                 entry = _entry(spec, v, data, ckpt_sha, calib)
                 atomic_write(out / entry["path"], data)
                 entries.append(entry)
+                save(entries)
                 if tick:
                     tick("done", name, entry)
-    built = {e["name"] for e in entries}
-    manifest = {"schema": SCHEMA, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                "git_sha": _git_sha(), "variants": [e for e in previous if e["name"] not in built] + entries}
-    write_manifest(out, manifest)
-    return manifest
+    return save(entries)
+
 
 
 def _spec(m: str | ModelSpec) -> ModelSpec:

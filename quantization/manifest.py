@@ -43,6 +43,16 @@ def atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+def remove_stale_temp_files(out: Path) -> list[Path]:
+    """Delete the temp files of :func:`atomic_write` (``.<name>.*.tmp``) a killed process left in ``out``."""
+    gone = []
+    for p in Path(out).rglob(".*.tmp"):
+        if p.is_file():
+            p.unlink(missing_ok=True)
+            gone.append(p)
+    return gone
+
+
 def sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
@@ -73,6 +83,10 @@ def load_manifest(out_dir: str | Path) -> dict:
         m = json.loads(mpath.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise BadInput(f"{mpath}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise BadInput(f"{mpath}: not valid JSON (nested too deeply)") from None
+    except OSError as e:
+        raise BadInput(f"{mpath}: cannot read ({e.strerror or type(e).__name__})") from None
     if not isinstance(m, dict):
         raise BadInput(f"{mpath}: top level must be an object")
     if m.get("schema") != SCHEMA:
@@ -115,33 +129,39 @@ def _check_artifact(root: Path, e: dict, where: str) -> None:
         raise BadInput(f"{where}: path {e['path']!r} is absolute; it must be relative to {root}")
     if ".." in rel.parts or "\\" in e["path"]:
         raise BadInput(f"{where}: path {e['path']!r} leaves {root}")
+    if any(not c.isprintable() for c in e["path"]):
+        raise BadInput(f"{where}: path {e['path']!r} has control characters")
     path = root / rel
-    if not path.resolve().is_relative_to(root.resolve()):
-        raise BadInput(f"{where}: path {e['path']!r} leaves {root} (symlink)")
-    if not path.is_file():
-        raise BadInput(f"{path}: artifact missing (listed in {root / MANIFEST})")
-    size = path.stat().st_size
-    if size != e["bytes"]:
-        raise BadInput(f"{path}: {size} bytes, manifest says {e['bytes']} (truncated or replaced)")
-    digest = sha256_file(path)
+    try:
+        if not path.resolve().is_relative_to(root.resolve()):
+            raise BadInput(f"{where}: path {e['path']!r} leaves {root} (symlink)")
+        if not path.is_file():
+            raise BadInput(f"{path}: artifact missing (listed in {root / MANIFEST})")
+        size = path.stat().st_size
+        if size != e["bytes"]:
+            raise BadInput(f"{path}: {size} bytes, manifest says {e['bytes']} (truncated or replaced)")
+        digest = sha256_file(path)
+        data = path.read_bytes()
+    except OSError as err:
+        raise BadInput(f"{where}: path {e['path']!r}: cannot read ({err.strerror or type(err).__name__})") from None
     if digest != e["sha256"]:
         raise BadInput(f"{path}: sha256 {digest[:12]}… does not match the manifest's {e['sha256'][:12]}…")
-    check_artifact_bytes(path, e["format"], path.read_bytes())
+    check_artifact_bytes(path, e["format"], data, e)
 
 
-def check_artifact_bytes(path: Path, fmt: str, data: bytes) -> None:
-    """The file parses as its format (catches a corrupt file whose manifest was regenerated)."""
+def check_artifact_bytes(path: Path, fmt: str, data: bytes, entry: dict | None = None) -> None:
+    """The file parses as its format and every part of it lies inside the file (catches a
+    corrupt or truncated file whose manifest was regenerated); with the manifest ``entry``,
+    its input/output counts (and ONNX names) must match the entry's."""
+    want_io = None
+    if entry is not None and isinstance(entry.get("inputs"), list) and isinstance(entry.get("outputs"), list):
+        want_io = ([t.get("name") for t in entry["inputs"] if isinstance(t, dict)],
+                   [t.get("name") for t in entry["outputs"] if isinstance(t, dict)])
     if fmt == "tflite":
-        if len(data) < 8 or data[4:8] != b"TFL3":
-            raise BadInput(f"{path}: not a TFLite flatbuffer (no TFL3 identifier)")
-        from ai_edge_litert import schema_py_generated as s
-        try:
-            m = s.Model.GetRootAs(data, 0)
-            ok = m.SubgraphsLength() > 0 and m.Subgraphs(0).OperatorsLength() > 0
-        except Exception as err:  # flatbuffers raises struct/index errors on garbage offsets
-            raise BadInput(f"{path}: corrupt TFLite flatbuffer ({type(err).__name__})") from None
-        if not ok:
-            raise BadInput(f"{path}: TFLite model has no operators")
+        got_io = _check_tflite(path, data)
+        if want_io is not None and tuple(map(len, got_io)) != tuple(map(len, want_io)):
+            raise BadInput(f"{path}: TFLite model has {len(got_io[0])} inputs / {len(got_io[1])} outputs, "
+                           f"the manifest lists {len(want_io[0])} / {len(want_io[1])}")
     else:
         import onnx
         from google.protobuf.message import DecodeError
@@ -151,3 +171,54 @@ def check_artifact_bytes(path: Path, fmt: str, data: bytes) -> None:
             raise BadInput(f"{path}: not a readable ONNX model ({type(err).__name__})") from None
         if not model.graph.node:
             raise BadInput(f"{path}: ONNX model has an empty graph")
+        try:
+            onnx.checker.check_model(model)
+        except (onnx.checker.ValidationError, ValueError, RuntimeError) as err:
+            first = " ".join(str(err).split())[:200]
+            raise BadInput(f"{path}: ONNX model fails onnx.checker ({first})") from None
+        inits = {i.name for i in model.graph.initializer}
+        got_io = ([i.name for i in model.graph.input if i.name not in inits], [o.name for o in model.graph.output])
+        if want_io is not None and got_io != want_io:
+            raise BadInput(f"{path}: ONNX model has inputs {got_io[0]} / outputs {got_io[1]}, "
+                           f"the manifest lists {want_io[0]} / {want_io[1]}")
+
+
+def _check_tflite(path: Path, data: bytes) -> tuple[list[int], list[int]]:
+    """Walk the flatbuffer (subgraphs, tensors, operators, buffers); ([inputs], [outputs]) of subgraph 0."""
+    if len(data) < 8 or data[4:8] != b"TFL3":
+        raise BadInput(f"{path}: not a TFLite flatbuffer (no TFL3 identifier)")
+    from ai_edge_litert import schema_py_generated as s
+    n = len(data)
+    try:
+        m = s.Model.GetRootAs(data, 0)
+        if m.SubgraphsLength() == 0 or m.Subgraphs(0).OperatorsLength() == 0:
+            raise BadInput(f"{path}: TFLite model has no operators")
+        for i in range(m.SubgraphsLength()):
+            g = m.Subgraphs(i)
+            for j in range(g.TensorsLength()):
+                t = g.Tensors(j)
+                if not 0 <= t.Buffer() < max(1, m.BuffersLength()):
+                    raise BadInput(f"{path}: tensor {j} points at buffer {t.Buffer()} of {m.BuffersLength()}")
+            for j in range(g.OperatorsLength()):
+                op = g.Operators(j)
+                if not 0 <= op.OpcodeIndex() < m.OperatorCodesLength():
+                    raise BadInput(f"{path}: operator {j} has opcode {op.OpcodeIndex()} "
+                                   f"of {m.OperatorCodesLength()}")
+                for k in list(op.InputsAsNumpy() if op.InputsLength() else []) + \
+                        list(op.OutputsAsNumpy() if op.OutputsLength() else []):
+                    if not -1 <= int(k) < g.TensorsLength():
+                        raise BadInput(f"{path}: operator {j} uses tensor {int(k)} of {g.TensorsLength()}")
+        for b in range(m.BuffersLength()):
+            buf = m.Buffers(b)
+            if buf.DataLength():
+                buf.DataAsNumpy()
+            if buf.Offset() > 1 and buf.Offset() + buf.Size() > n:
+                raise BadInput(f"{path}: buffer {b} ends at byte {buf.Offset() + buf.Size()} of {n} (truncated)")
+        g0 = m.Subgraphs(0)
+        ins = [int(x) for x in (g0.InputsAsNumpy() if g0.InputsLength() else [])]
+        outs = [int(x) for x in (g0.OutputsAsNumpy() if g0.OutputsLength() else [])]
+    except BadInput:
+        raise
+    except Exception as err:  # flatbuffers raises struct/index/value errors on garbage offsets
+        raise BadInput(f"{path}: corrupt TFLite flatbuffer ({type(err).__name__})") from None
+    return ins, outs

@@ -186,9 +186,12 @@ def test_nightly_records_failures_and_still_writes_the_report(tmp_path, monkeypa
     fake["quantization.export"].export_all = lambda out, models, **kw: {"schema": 1, "variants": []}
     fake["harness.validate"].validate_dir = lambda d, **kw: (_ for _ in ()).throw(RuntimeError("validator exploded"))
     fake["harness.validate"].load_thresholds = lambda: {"fp32": {"dmne_clean": 0.01, "dmne_noisy": 0.01}}
+    def one_row_slower(seed):       # row 0 at level["x"], the other rows unchanged
+        rows = make_run("x", seed=seed)["rows"]
+        rows[0]["repeat_p50_ms"] = [x * level["x"] for x in rows[0]["repeat_p50_ms"]]
+        return rows
     fake["harness.bench"].run_bench = lambda d, **kw: {
-        "rows": make_run("x", level=level["x"], seed=next(counter))["rows"], "machine": {"cpu": "test"},
-        "versions": {}}
+        "rows": one_row_slower(next(counter)), "machine": {"cpu": "test"}, "versions": {}}
     for name, mod in fake.items():
         monkeypatch.setitem(sys.modules, name, mod)
     args = ["nightly", "--db", str(tmp_path / "h.sqlite"), "--reports", str(tmp_path / "reports"),
@@ -217,3 +220,33 @@ def test_nightly_records_failures_and_still_writes_the_report(tmp_path, monkeypa
 def test_no_latency_verdict_without_any_noise_estimate():
     assert latency_test([1.5], [[1.0]], [])["verdict"] == "insufficient data"
     assert latency_test([1.5], [[1.0], [1.01], [0.99]])["verdict"] == "regression"   # 3 runs: noise known
+
+
+def test_common_mode_factor_divides_out_a_whole_run_shift_not_one_row():
+    from harness.regression import common_mode_factors, normalize_runs
+    rng = np.random.default_rng(5)
+    levels = {f"row{i}": float(np.exp(rng.normal(0, 1))) for i in range(8)}
+
+    def run(shift, slow_row=None):
+        return {k: list(v * shift * (1.15 if k == slow_row else 1.0) * np.exp(rng.normal(0, 0.005, 5)))
+                for k, v in levels.items()}
+    runs = [run(1.0), run(1.1), run(0.95), run(1.05, slow_row="row3")]
+    f = common_mode_factors(runs)
+    assert f[1] / f[0] == pytest.approx(1.1, rel=0.02) and f[2] / f[0] == pytest.approx(0.95, rel=0.02)
+    normed, _ = normalize_runs(runs)
+    assert np.median(normed[3]["row3"]) / np.median(normed[0]["row3"]) == pytest.approx(1.15, rel=0.03)
+    assert np.median(normed[1]["row0"]) / np.median(normed[0]["row0"]) == pytest.approx(1.0, abs=0.02)
+    assert common_mode_factors([{"a": [1.0]}, {"a": [2.0]}]) == [1.0, 1.0]      # too few rows: no factor
+
+
+def test_a_whole_run_shift_is_reported_not_failed():
+    base = [{"run_id": f"r0{i}", "rows": make_run(f"r0{i}", seed=i)["rows"]} for i in range(3)]
+    cur = make_run("r10", seed=10)["rows"]
+    for r in cur:
+        r["repeat_p50_ms"] = [x * 1.3 for x in r["repeat_p50_ms"]]             # every row 30 % slower
+    c = compare(cur, base, {})
+    assert c["common_mode"]["applied"] and c["common_mode"]["current_pct"] > 10 and c["regressions"] == 0
+    shift = next(f for f in c["findings"] if f["kind"] == "latency:common-mode")
+    assert shift["verdict"] == "shift: slower" and "every row moved together (shift: slower" in c["summary"]
+    raw = compare(cur, base, {}, common_mode=False)
+    assert raw["common_mode"]["current_pct"] == 0.0 and raw["regressions"] == 4

@@ -56,9 +56,22 @@ def test_tflite_runtime_rows_are_reported_not_hidden(result):
             assert "setup-runtimes" in e["reason"] and e["passed"] is None
         elif e["status"] == "failed":                 # e.g. int8-static: INT8 SQRT unsupported in 2.14
             assert e["passed"] is False and "cannot load" in e["reason"]
-            assert result["passed"] is False
+            assert e["gating"] is False and e["primary"] is False
+            assert f"| {e['name']} | tflite-runtime |" in format_table(result)
+            assert "FAIL (secondary: cannot run)" in format_table(result)
         else:
             assert e["max_abs"] is not None and e["passed"] in (True, False)
+            assert e["gating"] is (e["passed"] is False)      # wrong numbers fail the run on any runtime
+    assert result["passed"] is not any(e["gating"] for e in result["variants"])
+
+
+def test_validation_runs_on_the_named_runtimes_only():
+    from harness.backends import BACKENDS, validation_runtimes
+    from harness.testing import SkewedBackend
+    assert [c.name for c in validation_runtimes("onnx")] == ["onnxruntime"]
+    assert [c.name for c in validation_runtimes("tflite")] == ["litert", "tflite-runtime"]
+    assert validation_runtimes("onnx", ["opencl-opencv", "onnxruntime"]) == [BACKENDS["onnxruntime"]]
+    assert validation_runtimes("tflite", [SkewedBackend]) == [SkewedBackend]
 
 
 def test_table_names_variant_runtime_metric_value_threshold(result):
@@ -114,7 +127,7 @@ def test_bad_input_is_one_clear_line(artifacts, tmp_path, capsys):
     odd = tmp_path / "odd"
     shutil.copytree(artifacts, odd)
     (odd / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(BadInput, match=r"inputs \['image'\].*expects \['landmarks'\]"):
+    with pytest.raises(BadInput, match=r"onnx_fp32.onnx: ONNX model has inputs \['landmarks'\].*manifest lists \['image'\]"):
         validate_dir(odd, n=4)
 
 

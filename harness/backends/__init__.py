@@ -33,6 +33,8 @@ BACKENDS: dict[str, type] = {
 
 # The runtime that must pass a variant of each format (the others are reported too).
 PRIMARY = {"torch": "torch", "onnx": "onnxruntime", "tflite": "litert"}
+# The runtimes `blendbench validate` runs each format on (the OpenCL engines are bench-only).
+VALIDATION_RUNTIMES = {"onnx": ("onnxruntime",), "tflite": ("litert", "tflite-runtime")}
 
 
 def resolve_backend(ref: str | type) -> type:
@@ -61,3 +63,12 @@ def backends_for(fmt: str, names=None) -> list[type]:
     restricted to ``names`` (names or classes) when given."""
     pool = [resolve_backend(n) for n in names] if names is not None else list(BACKENDS.values())
     return [c for c in pool if fmt in c.formats]
+
+
+def validation_runtimes(fmt: str, names=None) -> list[type]:
+    """Backend classes `validate` runs artifacts of ``fmt`` on: the registered
+    runtimes of ``VALIDATION_RUNTIMES[fmt]`` (restricted to ``names`` when given)
+    plus any unregistered (test-only ``"module:Class"``) backend in ``names``."""
+    allowed = {BACKENDS[n] for n in VALIDATION_RUNTIMES.get(fmt, ())}
+    registered = set(BACKENDS.values())
+    return [c for c in backends_for(fmt, names) if c in allowed or c not in registered]

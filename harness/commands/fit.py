@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+MAX_COORD = 1e6   # |landmark| bound: pixels of any real image, or cm of a head
+
 
 def register(sub):
     p = sub.add_parser("fit", help="Offline L-BFGS fit of blendshape coefficients (+ rigid pose) to landmarks.",
@@ -32,10 +34,24 @@ def _load(path: Path):
     if "landmarks146" not in data:
         raise BadInput(f"{path}: no array 'landmarks146'")
     lm = check_landmarks(data["landmarks146"], f"{path}:landmarks146", 146)
-    ident = data.get("identity")
-    if ident is not None and (ident.shape != (len(lm), 100) or not np.isfinite(ident).all()):
-        raise BadInput(f"{path}: 'identity' must be finite with shape ({len(lm)}, 100), got {ident.shape}")
-    return lm, ident, data.get("coeffs")
+    if len(lm) == 0:
+        raise BadInput(f"{path}:landmarks146: no samples (shape {lm.shape})")
+    if np.abs(lm).max() > MAX_COORD:
+        raise BadInput(f"{path}:landmarks146: values up to {np.abs(lm).max():.3g}, beyond ±{MAX_COORD:g} "
+                       f"(pixels or cm expected)")
+    return lm, _optional(data, "identity", (len(lm), 100), path), _optional(data, "coeffs", (len(lm), 52), path)
+
+
+def _optional(data: dict, key: str, shape: tuple, path: Path):
+    """``data[key]`` as a finite float32 array of ``shape``, None when absent; BadInput otherwise."""
+    from models.errors import BadInput
+    a = data.get(key)
+    if a is None:
+        return None
+    if a.dtype.kind not in "fiu" or a.shape != shape or not np.isfinite(a).all():
+        raise BadInput(f"{path}: '{key}' must be a finite numeric array of shape {shape}, "
+                       f"got {a.dtype} {a.shape}")
+    return a.astype(np.float32)
 
 
 def run(args) -> int:

@@ -9,6 +9,10 @@ with a one-line summary.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import shutil
+import tempfile
 import time
 import traceback
 from pathlib import Path
@@ -17,6 +21,7 @@ from harness.history import DEFAULT_DB, History, nightly_lock
 from harness.regression import DEFAULT_ALPHA, DEFAULT_K, NOISE_WINDOW, compare
 
 DEFAULT_MODELS = ["blendshapes"]
+SCRATCH = ".nightly-tmp"
 
 
 def register(subparsers) -> None:
@@ -46,6 +51,8 @@ def register(subparsers) -> None:
     p.add_argument("--alpha", type=float, default=DEFAULT_ALPHA,
                    help=f"false-alarm level of the latency check per run, split over its rows "
                         f"(Bonferroni; default: {DEFAULT_ALPHA})")
+    p.add_argument("--variants", default="*",
+                   help="export only these format.precision globs, e.g. 'onnx.fp32,tflite.*' (default: all)")
     p.add_argument("--lock-wait", type=float, default=10.0,
                    help="seconds to wait for another nightly's lock before refusing (default: 10)")
 
@@ -116,7 +123,8 @@ def nightly(args: argparse.Namespace, console) -> dict:
     def export():
         from quantization.export import export_all
 
-        return export_all(out_dir, args.models, calib_n=64 if args.quick else 256, progress=True)
+        return export_all(out_dir, args.models, calib_n=64 if args.quick else 256, variants=args.variants,
+                          progress=True)
 
     manifest = steps.run("export", export)
     no_artifacts = None if manifest else "export failed"
@@ -128,9 +136,9 @@ def nightly(args: argparse.Namespace, console) -> dict:
 
     validation = steps.run("validate", validate, skip_reason=no_artifacts)
     if validation is not None and not validation.get("passed"):
-        bad = [v for v in validation.get("variants", []) if not v.get("passed", True)]
-        steps.mark("validate", "failed", f"validation failed for {len(bad)} of "
-                                         f"{len(validation.get('variants', []))} variant checks")
+        checks = validation.get("variants", [])
+        bad = [v for v in checks if v.get("passed") is False and v.get("gating", True)]
+        steps.mark("validate", "failed", f"validation failed for {len(bad)} of {len(checks)} variant checks")
 
     def bench():
         from harness.bench import run_bench
@@ -179,13 +187,55 @@ def nightly(args: argparse.Namespace, console) -> dict:
             "failed_steps": steps.failed()}
 
 
+def clean_stale(out_dir: Path, reports_dir: Path) -> list[Path]:
+    """What a killed nightly left behind: temp files of atomic writes in the artifact and report
+    folders, and the previous nightly's scratch folder. Call with the nightly lock held."""
+    from quantization.manifest import remove_stale_temp_files
+
+    gone = remove_stale_temp_files(out_dir) if out_dir.is_dir() else []
+    if reports_dir.is_dir():
+        for p in [*reports_dir.glob(".*.tmp*"), *reports_dir.glob("*/.*.tmp*")]:
+            if p.is_file() or p.is_symlink():
+                p.unlink(missing_ok=True)
+                gone.append(p)
+    scratch = reports_dir / SCRATCH
+    if scratch.exists():
+        shutil.rmtree(scratch, ignore_errors=True)
+        gone.append(scratch)
+    return gone
+
+
+@contextlib.contextmanager
+def scratch_dir(reports_dir: Path):
+    """Temp files of this nightly (its own and its workers', via TMPDIR) in ``<reports>/.nightly-tmp``,
+    so a kill -9 leaves them where the next nightly finds and removes them."""
+    scratch = reports_dir / SCRATCH
+    scratch.mkdir(parents=True, exist_ok=True)
+    saved_env, saved_dir = os.environ.get("TMPDIR"), tempfile.tempdir
+    os.environ["TMPDIR"], tempfile.tempdir = str(scratch.resolve()), str(scratch.resolve())
+    try:
+        yield scratch
+    finally:
+        tempfile.tempdir = saved_dir
+        if saved_env is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = saved_env
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     console = Console(stderr=True)
     t0 = time.perf_counter()
     with nightly_lock(args.db, wait_s=args.lock_wait):
-        res = nightly(args, console)
+        gone = clean_stale(Path(args.out), Path(args.reports))
+        if gone:
+            console.print(f"[yellow]removed {len(gone)} leftover(s) of an interrupted run: "
+                          f"{', '.join(p.name for p in gone[:3])}{' ...' if len(gone) > 3 else ''}[/]")
+        with scratch_dir(Path(args.reports)):
+            res = nightly(args, console)
     from harness.report import failure_summary
 
     rep, cmp_ = res["report"], res["comparison"]

@@ -9,18 +9,23 @@ from harness.validate import format_table, json_clean, json_summary, validate_di
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "validate", help="Check every exported variant on every runtime against torch fp32.",
-        description="Run every variant in DIR/manifest.json on every runtime that loads it (ONNX: onnxruntime; "
-                    "TFLite: litert and tflite-runtime) next to torch fp32 on the same held-out samples "
-                    "(clean and noisy). Reports max/mean abs diff, cosine of the coefficient vectors and "
-                    "ΔMNE (pp), checks them against thresholds per precision (defaults: harness/thresholds.toml) "
-                    "and exits 1 if any variant fails on any runtime (2 on bad input).")
+        "validate", help="Check every exported variant on its validation runtimes against torch fp32.",
+        description="Run every variant in DIR/manifest.json on its validation runtimes (ONNX: onnxruntime; "
+                    "TFLite: litert and tflite-runtime; the OpenCL engines are bench-only) next to torch fp32 on "
+                    "the same held-out samples (clean and noisy). Reports max/mean abs diff, cosine of the "
+                    "coefficient vectors and ΔMNE (pp) and checks them against thresholds per precision "
+                    "(defaults: harness/thresholds.toml). Exit code 1 when a runtime that ran the file gives "
+                    "numbers outside the thresholds (any runtime), or when the primary runtime (onnxruntime, "
+                    "litert) cannot load or run it. A secondary runtime (tflite-runtime) that cannot load a "
+                    "variant is reported as FAIL on that runtime with its reason, marked "
+                    "'FAIL (secondary: cannot run)', and does not change the exit code. Missing runtimes are "
+                    "skipped. Exit code 2 on bad input.")
     p.add_argument("dir", help="artifact directory written by `blendbench export --out DIR`")
     p.add_argument("--json", action="store_true", help='print {"variants": [...]} as JSON instead of the table')
     p.add_argument("--config", metavar="TOML", help="thresholds file overriding the defaults key by key")
     p.add_argument("--n", type=int, default=256, metavar="M", help="held-out samples per set (default 256)")
     p.add_argument("--seed", type=int, default=7, help="seed of the held-out sets (default 7)")
-    p.add_argument("--backend", metavar="A,B", help="only these runtimes (default: all that load each format)")
+    p.add_argument("--backend", metavar="A,B", help="only these runtimes (default: onnxruntime, litert, tflite-runtime)")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds per runtime subprocess (default 300)")
     p.add_argument("--report-dir", metavar="DIR", help="also write validation.md and validation.json there")
 
@@ -31,10 +36,11 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput(f"--n {args.n}: must be at least 1")
     backends = [b.strip() for b in args.backend.split(",") if b.strip()] if args.backend else None
     if backends is not None:
-        from harness.backends import BACKENDS
-        unknown = [b for b in backends if b not in BACKENDS]
+        from harness.backends import VALIDATION_RUNTIMES
+        known = list(dict.fromkeys(r for rs in VALIDATION_RUNTIMES.values() for r in rs))
+        unknown = [b for b in backends if b not in known]
         if unknown:
-            raise BadInput(f"--backend: unknown {', '.join(unknown)} (known: {', '.join(BACKENDS)})")
+            raise BadInput(f"--backend: {', '.join(unknown)} is not a validation runtime (known: {', '.join(known)})")
     result = validate_dir(args.dir, n=args.n, seed=args.seed, config=args.config, backends=backends,
                           timeout=args.timeout, progress=not args.json, report_dir=args.report_dir)
     if args.json:
