@@ -116,14 +116,25 @@ class FaceModel:
             self._sub_cache[points] = (b, torch.tensor(iris_l, dtype=torch.long), torch.tensor(iris_r, dtype=torch.long))
         return self._sub_cache[points]
 
-    def landmarks(self, identity: torch.Tensor, coeffs: torch.Tensor, points=None) -> torch.Tensor:
-        """(B, K, 3) landmarks in head coordinates; ``points`` indexes the 478 (default all)."""
+    def identity_part(self, identity: torch.Tensor, points=None):
+        """What depends only on identity: (neutral + identity) landmarks (B, K, 3) and eyeball pivots (B, 2, 3).
+        Reused across the iterations of a fit, where the identity is fixed."""
+        points = tuple(range(478)) if points is None else tuple(int(q) for q in points)
+        b, _, _ = self._subset(points)
+        one = torch.ones(identity.shape[0], 1, dtype=identity.dtype)
+        w = torch.cat([one, identity], 1)
+        x = (w @ b[:1 + N_ID]).reshape(len(w), len(points), 3)
+        piv = torch.einsum("bk,kec->bec", w, self.pivot_basis[:1 + N_ID])
+        return x, piv
+
+    def landmarks(self, identity: torch.Tensor, coeffs: torch.Tensor, points=None, id_part=None) -> torch.Tensor:
+        """(B, K, 3) landmarks in head coordinates; ``points`` indexes the 478 (default all).
+        ``id_part`` (from :meth:`identity_part` with the same points) skips the identity product."""
         points = tuple(range(478)) if points is None else tuple(int(q) for q in points)
         b, il, ir = self._subset(points)
-        w = self.weights(identity, coeffs)
-        x = (w @ b).reshape(len(w), len(points), 3)
+        x_id, piv = id_part if id_part is not None else self.identity_part(identity, points)
+        x = x_id + ((coeffs @ self.A) @ b[1 + N_ID:]).reshape(len(coeffs), len(points), 3)
         if len(il) or len(ir):
-            piv = torch.einsum("bk,kec->bec", w, self.pivot_basis)        # (B, 2, 3)
             rot = self.gaze_rotations(coeffs)
             x = x.clone()
             for e, idx in ((0, il), (1, ir)):

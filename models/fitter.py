@@ -69,10 +69,10 @@ class Fitter:
         self.engine = engine or DataEngine()
         self.cfg = cfg or FitConfig()
 
-    def _model(self, x, w, t, log_s, ident, three_d: bool):
+    def _model(self, x, w, t, log_s, ident, three_d: bool, id_part=None):
         eng = self.engine
         c = torch.cat([(1 - x.clamp(0, 1).max(1, keepdim=True).values), x], 1)
-        p = eng.face.landmarks(ident, c, eng.sub)
+        p = eng.face.landmarks(ident, c, eng.sub, id_part=id_part)
         r = axis_angle_to_matrix(w)
         if three_d:
             return torch.exp(log_s)[:, None, None] * p @ r.transpose(1, 2) + t[:, None], c
@@ -109,16 +109,18 @@ class Fitter:
                                       -dist - head_c[:, 2]], 1)
         n_id = 100 if cfg.fit_identity else 0
 
-        def unpack(z):
-            x, w, t, log_s = z[:, :51], z[:, 51:54], t_init + z[:, 54:57], z[:, 57]
-            ident = ident0 + z[:, 58:] if n_id else ident0
-            return x, w, t, log_s, ident
+        fixed_id = None if n_id else eng.face.identity_part(ident0, eng.sub)
 
-        def objective(z, with_coeffs: bool):
-            x, w, t, log_s, ident = unpack(z)
-            pred, _ = self._model(x if with_coeffs else torch.zeros_like(x), w, t, log_s, ident, three_d)
+        def objective(z, idx, with_coeffs: bool):
+            """Per-face objective of the faces ``idx`` (all when None)."""
+            sel = (lambda a: a) if idx is None else (lambda a: a[idx])  # noqa: E731
+            x, w, t, log_s = z[:, :51], z[:, 51:54], sel(t_init) + z[:, 54:57], z[:, 57]
+            ident = sel(ident0) + z[:, 58:] if n_id else sel(ident0)
+            part = None if fixed_id is None else (sel(fixed_id[0]), sel(fixed_id[1]))
+            pred, _ = self._model(x if with_coeffs else torch.zeros_like(x), w, t, log_s, ident, three_d, part)
+            yy, ii = sel(y), sel(iod)
             # squared error in % of the inter-ocular distance: O(1) values for the line search
-            err = (((pred - y) / iod[:, None, None] * 100) ** 2).sum(-1).mean(1) + 1e-2 * log_s ** 2
+            err = (((pred - yy) / ii[:, None, None] * 100) ** 2).sum(-1).mean(1) + 1e-2 * log_s ** 2
             if with_coeffs:
                 err = err + cfg.rho * (torch.relu(-x) ** 2 + torch.relu(x - 1) ** 2).sum(1) \
                     + cfg.ridge * (x ** 2).sum(1)
@@ -128,9 +130,10 @@ class Fitter:
 
         z = torch.zeros(n, 58 + n_id)
         z[:, 51:54] = 1e-3
-        z = lbfgs_batched(lambda q: objective(q, False), z, iters=cfg.rigid_iters)
-        z = lbfgs_batched(lambda q: objective(q, True), z, iters=cfg.iters)
-        x, w, t, log_s, ident = unpack(z)
+        z = lbfgs_batched(lambda q, i: objective(q, i, False), z, iters=cfg.rigid_iters)
+        z = lbfgs_batched(lambda q, i: objective(q, i, True), z, iters=cfg.iters)
+        x, w, t, log_s = z[:, :51], z[:, 51:54], t_init + z[:, 54:57], z[:, 57]
+        ident = ident0 + z[:, 58:] if n_id else ident0
 
         with torch.no_grad():
             pred, c = self._model(x.clamp(0, 1), w, t, log_s, ident, three_d)
