@@ -10,9 +10,10 @@ instead of ``args_0`` / ``output_0``.
   compute), as MediaPipe ships its models.
 - int8-dynamic: ``recipe.dynamic_wi8_afp32()`` (per-channel int8 weights,
   activations quantized at run time).
-- int8-static: ``recipe.static_wi8_ai8()`` over every supported op, except the
-  graph's INPUT/OUTPUT virtual ops, so the file keeps fp32 I/O with a QUANTIZE
-  after the input and DEQUANTIZE before each output. Calibration: min/max.
+- int8-static: static int8 weights and activations (``static_wi8_ai8``'s
+  settings) on every CONV_2D, the rest in fp32, so the file keeps fp32 I/O;
+  calibration: min/max. Quantizing every op put the pixel input and its
+  normalization in int8 and cost the trained model 0.52 pp of MNE.
   The torch-side PT2E route (torchao prepare/convert_pt2e +
   ``litert_torch.convert(quant_config=...)``) fails on the Mixer in litert-torch
   0.10.0: lowering the converted graph breaks the (1, T)-kernel head conv
@@ -77,7 +78,11 @@ def int8_static(job: ExportJob) -> bytes:
     from ai_edge_quantizer.algorithm_manager import AlgorithmName
 
     rm = recipe_manager.RecipeManager()
-    rm.add_static_config(regex=".*", operation_name=qtyping.TFLOperationName.ALL_SUPPORTED,
+    # Convolutions only (as the ONNX QDQ variant): with every op quantized, the raw pixel input
+    # and its centroid/scale normalization ran in int8 (1 px steps, ~1.5 % of the inter-ocular
+    # distance) and SQRT in int8 (which tflite-runtime 2.14 cannot run): the trained model's
+    # ΔMNE was 0.52 pp on LiteRT, over the 0.3 pp threshold.
+    rm.add_static_config(regex=".*", operation_name=qtyping.TFLOperationName.CONV_2D,
                          activation_num_bits=8, weight_num_bits=8)
     for io in (qtyping.TFLOperationName.INPUT, qtyping.TFLOperationName.OUTPUT):
         rm.add_quantization_config(regex=".*", operation_name=io, algorithm_key=AlgorithmName.NO_QUANTIZE)
