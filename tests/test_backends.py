@@ -185,3 +185,14 @@ def test_torch_backend_loads_a_registered_model_by_name(tmp_path):
     assert res["status"] == "ok", res["reason"]
     with np.load(tmp_path / "y.npz") as z:
         assert z["blendshapes"].shape == (3, 52) and z["rotation6d"].shape == (3, 6)
+
+
+def test_bench_without_torch_or_accuracy_needs_no_weights(artifacts):
+    """The torch reference (which loads the weights) is built only when torch rows or accuracy are asked for."""
+    import dataclasses
+
+    from models.registry import get_model
+    spec = dataclasses.replace(get_model(MODEL), weights=Path("/nonexistent/blendshapes.pt"))
+    res = run_bench(artifacts, backends=["onnxruntime"], threads=(1,), quick=True, accuracy=False, progress=False,
+                    models={MODEL: spec}, protocol={"min_runs": 5, "min_s": 0.01})
+    assert [r["status"] for r in res["rows"]] == ["ok"], [r["reason"] for r in res["rows"]]
