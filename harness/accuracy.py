@@ -224,3 +224,11 @@ def evaluate(variants: list[Variant], backend_names, models: Models, n: int, see
                 rows.append({**row, "status": "ok", "reason": "", "metrics": metrics,
                              "io_mapping": res.get("io_mapping")})
     return rows
+
+
+def bounds_for(thresholds: dict, model: str, precision: str) -> dict | None:
+    """The precision's bounds with the model's own overrides applied (None: no bounds at all)."""
+    base, own = thresholds.get(precision), thresholds.get(f"{model}.{precision}")
+    if base is None and own is None:
+        return None
+    return {**(base or {}), **(own or {})}

@@ -137,8 +137,9 @@ def _merge_accuracy(row: dict, acc: dict | None) -> None:
 
 def _wrong_numbers(row: dict, thresholds: Mapping) -> str | None:
     """Why the row's outputs are wrong (validation thresholds of its precision), None if they are not. Pure."""
+    from harness.accuracy import bounds_for
     from harness.validate import check
-    bounds = thresholds.get(row["precision"])
+    bounds = bounds_for(thresholds, row.get("model") or "", row["precision"])
     if row.get("max_abs") is None or not bounds:
         return None
     m = {"max_abs": row["max_abs"], "mean_abs": row.get("mean_abs"), "cosine_min": row.get("cosine_min"),

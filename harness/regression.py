@@ -220,7 +220,8 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
                              "verdict": "regression", "detail": r.get("reason")})
         if r.get("status") != "ok":
             continue
-        lim = thresholds.get(r.get("precision") or "", {})
+        from harness.accuracy import bounds_for
+        lim = bounds_for(thresholds, r.get("model") or "", r.get("precision") or "") or {}
         for field, metric in ACCURACY_METRICS.items():
             if lim.get(metric) is not None and r.get(field) is not None:
                 bad = r[field] > lim[metric]

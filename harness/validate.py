@@ -33,7 +33,7 @@ from typing import Mapping, Sequence
 
 from models.errors import BadInput
 
-from harness.accuracy import Models, evaluate, manifest_variants
+from harness.accuracy import Models, bounds_for, evaluate, manifest_variants
 from harness.backends import validation_runtimes
 from harness.progress import Steps
 
@@ -44,6 +44,9 @@ _KEYS = set(UPPER) | set(LOWER) | {"dmne"}
 
 
 def _read_toml(path: Path) -> dict:
+    """{precision: bounds} and {"<model>.<precision>": bounds} (a ``[<model>.<precision>]`` table
+    overrides the precision's bounds for that model only: the landmark model's outputs are pixels)."""
+    from models.registry import list_models
     from quantization.variants import PRECISIONS
     try:
         data = tomllib.loads(Path(path).read_text())
@@ -53,18 +56,28 @@ def _read_toml(path: Path) -> dict:
         raise BadInput(f"{path}: not valid TOML ({e})") from None
     except OSError as e:
         raise BadInput(f"{path}: cannot read the thresholds file ({e.strerror or type(e).__name__})") from None
+    tables = []
+    for key, table in data.items():
+        if key in PRECISIONS:
+            tables.append((key, key, table))
+        elif key in list_models() and isinstance(table, dict):
+            for prec, sub in table.items():
+                if prec not in PRECISIONS:
+                    raise BadInput(f"{path}: unknown precision table [{key}.{prec}] (known: {', '.join(PRECISIONS)})")
+                tables.append((f"{key}.{prec}", f"{key}.{prec}", sub))
+        else:
+            raise BadInput(f"{path}: unknown table [{key!r}] (known: {', '.join(PRECISIONS)}, "
+                           f"or <model>.<precision> for a model of the registry)")
     out = {}
-    for prec, table in data.items():
-        if prec not in PRECISIONS:
-            raise BadInput(f"{path}: unknown precision table [{prec!r}] (known: {', '.join(PRECISIONS)})")
+    for name, label, table in tables:
         if not isinstance(table, dict):
-            raise BadInput(f"{path}: [{prec}] must be a table of metric = bound")
+            raise BadInput(f"{path}: [{label}] must be a table of metric = bound")
         for k, v in table.items():
             if k not in _KEYS:
-                raise BadInput(f"{path}: [{prec}] unknown metric {k!r} (known: {', '.join(sorted(_KEYS))})")
+                raise BadInput(f"{path}: [{label}] unknown metric {k!r} (known: {', '.join(sorted(_KEYS))})")
             if not _finite_number(v):
-                raise BadInput(f"{path}: [{prec}] {k} must be a finite number, got {str(v)[:40]!r}")
-        out[prec] = {m: float(b) for k, b in table.items()
+                raise BadInput(f"{path}: [{label}] {k} must be a finite number, got {str(v)[:40]!r}")
+        out[name] = {m: float(b) for k, b in table.items()
                      for m in (("dmne_clean", "dmne_noisy") if k == "dmne" else (k,))}
     return out
 
@@ -113,7 +126,7 @@ def _entry(row: dict, thresholds: dict) -> dict:
          "dmne_clean": m.get("dmne"), "dmne_noisy": m.get("dmne_noisy"),
          "per_output": m.get("per_output"), "checks": []}
     if row["status"] == "ok":
-        bounds = thresholds.get(row["precision"])
+        bounds = bounds_for(thresholds, row["model"], row["precision"])
         if bounds is None:
             e["status"], e["reason"] = "failed", f"no thresholds for precision {row['precision']!r}"
             e["passed"] = False

@@ -13,7 +13,7 @@ from .mixer import rotation_from_6d
 from .mne import mne, per_sample
 from .pairwise import pairwise_difference
 from .registry import load_model
-from .topology import blendshape_names
+from .topology import blendshape_names, regions146
 
 PAPER_TABLE1 = {
     "annotators": {"lips": 2.51, "eyes": 2.15, "avg": 2.33},
@@ -130,11 +130,13 @@ def yaw_sweep(model, yaws=tuple(range(-45, 46, 15)), n: int = 256, seed: int = 0
     return {"rows": rows, "frontal": front, "worst": worst, "worst_ratio": worst / front}
 
 
-def offline_fit_row(n: int = 500, seed: int = 0, fit_identity: bool = False) -> dict:
-    es = make_eval_set(n, seed, noisy=False)
+def offline_fit_row(n: int = 500, seed: int = 0, fit_identity: bool = False, noisy: bool = False) -> dict:
+    """The fitter on held-out samples; ``noisy`` fits the jittered inputs (the real-time model's
+    noisy row), scored against the clean truth: what an optimizer alone recovers from that noise."""
+    es = make_eval_set(n, seed, noisy=noisy)
     b = es.extra["batch"]
     fitter = Fitter(engine(), FitConfig(fit_identity=fit_identity))
-    r = fitter.fit(b.landmarks146, None if fit_identity else b.identity)
+    r = fitter.fit(torch.as_tensor(es.inputs["landmarks"]), None if fit_identity else b.identity)
     with torch.no_grad():
         # rebuilt on the true identity and pose, like the real-time rows
         m = mne(rebuild(r.coeffs, es), b.landmarks146)
@@ -160,3 +162,55 @@ def table1(checkpoint=None, n: int = 2000, n_fit: int = 500, seed: int = 0) -> d
     return {"rows": rows, "paper": PAPER_TABLE1, "n": n, "n_fit": n_fit, "seed": seed,
             "fit_faces_per_s": fit["faces_per_s"], "rotation_deg": ev["rotation_deg_clean"],
             "noisy_input_mne": ev["noisy_input_mne"]}
+
+
+@torch.no_grad()
+def identifiability(yaw_deg: float = 0.0) -> dict[str, dict[str, float]]:
+    """How well the 146 2D landmarks can tell each blendshape apart, on the mean identity.
+
+    Per shape: ``motion`` = mean 2D landmark displacement of 0 -> 1, % of IOD; ``unique`` = the share of
+    that displacement no non-negative mix of the other 50 shapes plus a small rigid motion (rotation,
+    translation, scale) explains (non-negative least squares after projecting out the rigid motion).
+    A shape with a small ``unique`` is one the landmarks barely distinguish from others: a model
+    trained with an L2 loss splits it among its look-alikes. ``distinct_pct`` = motion x unique: the
+    part of the motion that is the shape's own, % of IOD (compare: the noisy row's input landmarks are
+    off by 2.4 % of IOD each)."""
+    from scipy.optimize import nnls
+
+    eng, names = engine(), blendshape_names()
+    ident = torch.zeros(1, 100)
+    rot = euler_to_matrix(torch.tensor([math.radians(yaw_deg)]), torch.zeros(1), torch.zeros(1))
+    base = torch.zeros(1, 52)
+    p0 = eng.face.landmarks(ident, base, eng.sub)
+    c = (p0 @ rot.transpose(1, 2)).mean(1)
+    t = torch.stack([-c[:, 0], -c[:, 1], -60 - c[:, 2]], 1)
+    x0 = eng.project(p0, rot, t)[0, :, :2]
+    r = regions146()
+    iod = float((x0[r.left_outer] - x0[r.right_outer]).norm())
+    cols = []
+    for k in range(1, 52):
+        cc = base.clone()
+        cc[0, k] = 1
+        cols.append((eng.project(eng.face.landmarks(ident, cc, eng.sub), rot, t)[0, :, :2] - x0).reshape(-1))
+    d = torch.stack(cols, 1).double() / iod                                   # (292, 51)
+    eps, rigid = 1e-3, []
+    for axis in range(3):
+        w = torch.zeros(3)
+        w[axis] = eps
+        rr = euler_to_matrix(w[:1], w[1:2], w[2:]) @ rot
+        rigid.append((eng.project(p0, rr, t)[0, :, :2] - x0).reshape(-1) / eps)
+    for axis in range(2):
+        rigid.append(torch.zeros_like(x0).index_fill_(1, torch.tensor([axis]), 1.0).reshape(-1))
+    rigid.append((x0 - x0.mean(0)).reshape(-1))
+    q, _ = torch.linalg.qr(torch.stack(rigid, 1).double() / iod)
+    d_perp = d - q @ (q.T @ d)
+    out = {}
+    for j, name in enumerate(names[1:]):
+        others = torch.cat([d_perp[:, :j], d_perp[:, j + 1:]], 1).numpy()
+        _, res = nnls(others, d_perp[:, j].numpy())
+        motion = float(d[:, j].reshape(-1, 2).norm(dim=1).mean()) * 100
+        norm = float(d[:, j].norm())
+        unique = res / norm if norm > 0 else 0.0
+        out[name] = {"motion_pct": round(motion, 3), "unique": round(unique, 3),
+                     "distinct_pct": round(motion * unique, 3)}
+    return out

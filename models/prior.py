@@ -58,6 +58,7 @@ class PriorConfig:
     p_cheeks: float = 0.35
     p_symmetric: float = 0.5       # L/R pair gets one value (else independent)
     p_side_active: float = 0.75    # independent pair: each side active with this probability
+    p_isolated: float = 0.0        # one blendshape (or a symmetric L/R pair) alone at U(0, 1); training-only
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -86,6 +87,25 @@ class BlendshapePrior:
             self._pair(c, name[:-1], on, g)
         else:
             c[:, self.idx[name]] = torch.where(on, torch.rand(on.shape[0], generator=g), c[:, self.idx[name]])
+
+    def _isolated(self, n: int, g: torch.Generator) -> torch.Tensor:
+        """One of the 51 shapes alone (half of the L/R ones with their twin at the same value): the
+        prior's mixtures rarely show a weak shape on its own, so without these a model shrinks it."""
+        c = torch.zeros(n, len(self.names))
+        k = torch.randint(1, len(self.names), (n,), generator=g)
+        v = torch.rand(n, generator=g)
+        c[torch.arange(n), k] = v
+        twin = torch.tensor([self.idx.get(self._twin(nm), i) for i, nm in enumerate(self.names)])[k]
+        both = torch.rand(n, generator=g) < 0.5
+        c[torch.arange(n)[both], twin[both]] = v[both]
+        return c
+
+    @staticmethod
+    def _twin(name: str) -> str:
+        for a, b in (("Left", "Right"), ("Right", "Left")):
+            if name.endswith(a):
+                return name[: -len(a)] + b
+        return name
 
     def sample(self, n: int, generator: torch.Generator) -> torch.Tensor:
         g, cfg = generator, self.cfg
@@ -150,5 +170,7 @@ class BlendshapePrior:
         c = torch.where((u < cfg.p_neutral)[:, None], 0.0, c)
         near = (u >= cfg.p_neutral) & (u < cfg.p_neutral + cfg.p_near_neutral)
         c = torch.where(near[:, None], c * cfg.near_neutral_max, c)
+        if cfg.p_isolated:
+            c = torch.where((rnd() < cfg.p_isolated)[:, None], self._isolated(n, g), c)
         c[:, 0] = 1.0 - c[:, 1:].max(1).values
         return c

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 from .blendshape_task import NOISE_SIGMA_IOD, engine
+from .data_engine import DataEngine, EngineConfig
 from .errors import BadInput
 from .mixer import BlendshapeMixer, MixerConfig, count_params, rotation_from_6d
 from .topology import regions146
@@ -45,6 +46,9 @@ class TrainConfig:
     compile: bool = True           # torch.compile fuses the elementwise ops (~2x on CPU)
     ckpt_every: int = 200
     max_minutes: float = 0.0       # stop (and checkpoint) after this wall time; 0 = no limit
+    p_isolated: float = 0.15       # share of samples with one shape (or L/R pair) alone: teaches weak shapes
+    yaw_deg: float = 45.0          # training yaw range (eval stays at the data engine's +-45)
+    init: str = ""                 # start from these weights (fine-tune: fresh optimizer and schedule)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -78,6 +82,13 @@ def lr_at(step: int, cfg: TrainConfig, elapsed_s: float = 0.0) -> float:
         t = max(t, elapsed_s / (cfg.max_minutes * 60))
     t = min(1.0, t)
     return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * t))
+
+
+def train_engine(cfg: TrainConfig) -> DataEngine:
+    """The data engine of training: the default one plus isolated shapes and the training yaw range."""
+    ec = EngineConfig()
+    ec.prior.p_isolated, ec.pose.yaw_deg = cfg.p_isolated, cfg.yaw_deg
+    return DataEngine(ec, face=engine().face)
 
 
 def rot6d_target(r: torch.Tensor) -> torch.Tensor:
@@ -116,6 +127,12 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     step, wall = 0, 0.0
+    if cfg.init and not (resume and out.exists()):
+        ck = torch.load(cfg.init, map_location="cpu", weights_only=False)
+        if ck.get("config", {}).get("model") != cfg.model.to_dict():
+            raise BadInput(f"{cfg.init}: weights have a different model config than this run")
+        model.load_state_dict(ck["model"])
+        log(f"initialised from {cfg.init} (step {ck.get('step')})")
     if resume and out.exists():
         ck = torch.load(out, map_location="cpu", weights_only=False)
         if ck.get("config", {}).get("model") != cfg.model.to_dict():
@@ -127,7 +144,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
         step, wall = ck["step"], ck.get("wall_seconds", 0.0)
         log(f"resumed {out} at step {step}")
     log(f"model: {count_params(model):,} params; data seed {cfg.seed}; {cfg.steps} steps x batch {cfg.batch}")
-    eng = engine()
+    eng = train_engine(cfg)
     model.train()
     fwd = torch.compile(model) if cfg.compile else model
     t0 = time.time() - wall

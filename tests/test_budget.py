@@ -72,6 +72,20 @@ def test_pre_post_processing_is_measured():
     assert 0 < m["p50_ms"] <= m["p90_ms"] < 5.0 and m["n"] == 50
 
 
+def test_nightly_budget_adds_image_pre_processing_to_the_full_pipeline():
+    from harness.commands.nightly import _budget
+    rows = [row("landmarks", "landmarks.tflite.fp32", "litert", 1, 5.0),
+            row("blendshapes", "blendshapes.tflite.fp32", "litert", 1, 0.5)]
+    for r in rows:
+        r["format"], r["precision"] = "tflite", "fp32"
+    entries, meta = _budget(rows, None)
+    by = {e["pipeline"]: e for e in entries}
+    assert set(by) == {"blendshapes", "full"}
+    assert meta["pre_post"]["full"]["frame"] == [640, 480]          # crop + scale of a camera frame
+    assert by["full"]["pre_post_ms"] == pytest.approx(meta["pre_post"]["full"]["p90_ms"], abs=1e-3)
+    assert by["full"]["p90_ms"] == pytest.approx(5.5 + by["full"]["pre_post_ms"], abs=1e-3)
+
+
 def test_a_stage_names_a_model_family():
     prof = DeviceProfile("dev", 33.3, 30.0)
     rows = [row("blendshapes-tiny", "blendshapes-tiny.onnx.fp32", "onnxruntime", 1, 0.1),

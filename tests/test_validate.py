@@ -148,3 +148,22 @@ def test_thresholds_defaults_override_and_check(tmp_path):
                 {"max_abs": 1e-4, "dmne_clean": 1.0, "cosine_min": 0.95})
     assert [c["passed"] for c in res] == [False, False, False]
     assert check({"max_abs": 0.0}, {"max_abs": 1e-4})[0]["passed"] is True
+
+
+def test_per_model_thresholds_override_one_model_only(tmp_path):
+    from harness.accuracy import bounds_for
+    th = load_thresholds()
+    assert bounds_for(th, "landmarks", "fp32")["max_abs"] == 1e-3        # pixels, not coefficients
+    assert bounds_for(th, "blendshapes", "fp32")["max_abs"] == 1e-4
+    assert bounds_for(th, "landmarks", "fp16") == th["fp16"]
+    assert bounds_for(th, "landmarks", "fp64") is None
+    cfg = tmp_path / "t.toml"
+    cfg.write_text("[blendshapes.int8-static]\ndmne = 0.5\n")
+    assert bounds_for(load_thresholds(cfg), "blendshapes", "int8-static")["dmne_noisy"] == 0.5
+    assert bounds_for(load_thresholds(cfg), "landmarks", "int8-static")["dmne_noisy"] == 0.3
+    for text, msg in (("[nosuchmodel.fp32]\nmax_abs = 1\n", "unknown table"),
+                      ("[landmarks.fp64]\nmax_abs = 1\n", "unknown precision table"),
+                      ("[landmarks.fp32]\nspeed = 1\n", r"\[landmarks.fp32\] unknown metric")):
+        cfg.write_text(text)
+        with pytest.raises(BadInput, match=msg):
+            load_thresholds(cfg)

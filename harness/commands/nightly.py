@@ -20,7 +20,7 @@ from pathlib import Path
 from harness.history import DEFAULT_DB, History, nightly_lock
 from harness.regression import DEFAULT_ALPHA, DEFAULT_K, NOISE_WINDOW, compare
 
-DEFAULT_MODELS = ["blendshapes"]
+DEFAULT_MODELS = ["landmarks", "blendshapes"]
 SCRATCH = ".nightly-tmp"
 
 
@@ -104,11 +104,16 @@ def _roofline(out_dir: Path, manifest: dict, rows: list[dict], threads) -> dict:
 
 
 def _budget(rows: list[dict], device: str | None) -> tuple[list[dict], dict]:
+    from harness import pipeline as image_pipeline
     from harness.budget import device_profile, evaluate, measure_pre_post_ms, pipelines
 
     prof = device_profile(device)
-    pre_post = measure_pre_post_ms()
-    return evaluate(rows, prof, {p: pre_post["p90_ms"] for p in pipelines()}), {"pre_post": pre_post,
+    # app-side work per frame: from landmarks for the blendshape model alone; from the camera frame
+    # (crop, scale to [0, 1]) for a pipeline that starts at the landmark model
+    measured = {"landmarks": measure_pre_post_ms(), "image": image_pipeline.measure_pre_post_ms()}
+    pre_post = {p: measured["image" if stages[0] == "landmarks" else "landmarks"]
+                for p, stages in pipelines().items()}
+    return evaluate(rows, prof, {p: m["p90_ms"] for p, m in pre_post.items()}), {"pre_post": pre_post,
                                                                                   "device": prof.name}
 
 
