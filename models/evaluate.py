@@ -22,6 +22,8 @@ PAPER_TABLE1 = {
     "pairwise_diff": {"lips": 8.50, "eyes": 8.40, "avg": 8.45},
     "realtime_clean": {"lips": 3.76, "eyes": 3.95, "avg": 3.88},
     "realtime_noisy": {"lips": 3.76, "eyes": 3.95, "avg": 3.88},
+    "landmark_model": {"lips": 2.42, "eyes": 2.39, "avg": 2.41},
+    "realtime_from_landmark_model": {"lips": 3.76, "eyes": 3.95, "avg": 3.88},
 }
 
 
@@ -147,7 +149,35 @@ def offline_fit_row(n: int = 500, seed: int = 0, fit_identity: bool = False, noi
             "mae_mean": float(mae[1:].mean()), "mae_per_blendshape": dict(zip(names, mae.tolist()))}
 
 
-def table1(checkpoint=None, n: int = 2000, n_fit: int = 500, seed: int = 0) -> dict:
+@torch.no_grad()
+def end_to_end(n: int = 100, seed: int = 0, blendshapes_ckpt=None, landmarks_ckpt=None,
+               artefacts: bool = False) -> dict:
+    """Image -> landmark model -> 146 subset -> blendshape model -> rebuilt on the true identity and pose.
+
+    Held-out renders of the landmark model's eval seeds (``landmark_task``), random looks; ``artefacts``
+    adds the camera artefacts (blur, noise, JPEG) but no crop jitter, so the true pose still holds.
+    Returns {"landmark_model": MNE of its 146 points, "realtime_from_landmarks": MNE of the rebuilt
+    landmarks, "realtime_true_landmarks": the same model fed the true landmarks} (lips / eyes / avg, %)."""
+    from .appearance import LookConfig, degrade, render_samples
+    from .landmark_task import EVAL_SEED_OFFSET, predict, renderer
+    from .topology import subset146
+
+    s = seed + EVAL_SEED_OFFSET
+    batch = engine().sample(n, torch.Generator().manual_seed(s), full=True)
+    rng = np.random.default_rng(s)
+    imgs, lms = render_samples(renderer(), batch, rng, augment=False)
+    if artefacts:
+        imgs = np.stack([degrade(im, rng, LookConfig()) for im in imgs])
+    lm_model = load_model("landmarks", landmarks_ckpt)
+    pred = torch.from_numpy(predict(lm_model, imgs.astype(np.float32) / 255.0)[:, subset146(), :2])
+    truth = torch.from_numpy(lms[:, subset146(), :2])
+    bs = load_model("blendshapes", blendshapes_ckpt)
+    rebuilt = lambda x: engine().rebuild146(bs(x)[0], batch.identity, batch.rotation, batch.translation)  # noqa: E731
+    return {"landmark_model": mne(pred, truth), "realtime_from_landmarks": mne(rebuilt(pred), truth),
+            "realtime_true_landmarks": mne(rebuilt(truth), truth), "n": n, "seed": seed, "artefacts": artefacts}
+
+
+def table1(checkpoint=None, n: int = 2000, n_fit: int = 500, seed: int = 0, n_images: int = 100) -> dict:
     model = load_model("blendshapes", checkpoint)
     ev = evaluate_model(model, n, seed)
     fit = offline_fit_row(n_fit, seed)
@@ -159,7 +189,16 @@ def table1(checkpoint=None, n: int = 2000, n_fit: int = 500, seed: int = 0) -> d
         "realtime_clean": ev["mne_clean"],
         "realtime_noisy": ev["mne_noisy"],
     }
-    return {"rows": rows, "paper": PAPER_TABLE1, "n": n, "n_fit": n_fit, "seed": seed,
+    notes = {}
+    if n_images:
+        try:
+            e2e = end_to_end(n_images, seed, checkpoint)
+            rows["landmark_model"] = e2e["landmark_model"]
+            rows["realtime_from_landmark_model"] = e2e["realtime_from_landmarks"]
+        except Exception as e:   # no EGL / no landmark weights: the landmark rows are left out, with the reason
+            notes["landmark_rows"] = f"skipped: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+    return {"rows": rows, "paper": PAPER_TABLE1, "n": n, "n_fit": n_fit, "seed": seed, "n_images": n_images,
+            "notes": notes,
             "fit_faces_per_s": fit["faces_per_s"], "rotation_deg": ev["rotation_deg_clean"],
             "noisy_input_mne": ev["noisy_input_mne"]}
 

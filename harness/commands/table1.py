@@ -14,6 +14,8 @@ ROW_TITLES = {
     "offline_fit": "Offline registration (L-BFGS fit)",
     "realtime_clean": "Real-time model, clean input",
     "realtime_noisy": "Real-time model, noisy input (~2.4 % MNE)",
+    "landmark_model": "Landmark model on held-out renders (paper: face mesh model)",
+    "realtime_from_landmark_model": "Real-time model fed by our landmark model (image -> coefficients)",
 }
 
 
@@ -26,6 +28,8 @@ def register(sub):
     p.add_argument("--n", type=int, default=2000, help="held-out samples for the real-time rows (default 2000)")
     p.add_argument("--n-fit", type=int, default=500, help="held-out samples for the offline fit (default 500)")
     p.add_argument("--seed", type=int, default=0, help="held-out seed (default 0)")
+    p.add_argument("--n-images", type=int, default=100,
+                   help="held-out renders for the landmark-model rows (default 100; 0 leaves them out)")
     p.add_argument("--out-dir", type=Path, default=REPO_ROOT / "reports", help="where table1.md/json go")
 
 
@@ -51,8 +55,9 @@ def run(args) -> int:
     torch.set_num_threads(2)
     ckpt = args.checkpoint or get_model("blendshapes").weights
     if ckpt is not None and Path(ckpt).is_file():
-        res = table1(ckpt, n=args.n, n_fit=args.n_fit, seed=args.seed)
-        note = f"from {Path(ckpt).name}, {args.n} held-out samples (seed {args.seed}), fit on {args.n_fit}"
+        res = table1(ckpt, n=args.n, n_fit=args.n_fit, seed=args.seed, n_images=args.n_images)
+        note = (f"from {Path(ckpt).name}, {args.n} held-out samples (seed {args.seed}), fit on {args.n_fit}; "
+                f"landmark rows on {args.n_images} held-out renders (clean, random looks)")
     else:
         res = {"rows": {"pairwise_diff": pairwise_difference(),
                         "pairwise_diff_no_mouthClose": pairwise_difference(exclude=("mouthClose",))},
@@ -61,6 +66,8 @@ def run(args) -> int:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     md = f"# Table 1 (MNE %, ours on ICT-FaceKit synthetic data vs the paper)\n\n{note}\n\n" \
          f"Command: `blendbench table1`\n\n{to_markdown(res)}\n"
+    for why in res.get("notes", {}).values():
+        md += f"\nLandmark rows {why}\n"
     for name, text in (("table1.md", md), ("table1.json", json.dumps(res, indent=1))):
         tmp = args.out_dir / (name + ".tmp")
         tmp.write_text(text)
