@@ -11,6 +11,7 @@ the crop). Landmarks go back to image pixels through the same similarity
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,21 +25,47 @@ FILE_BACKENDS = {".onnx": "onnxruntime", ".tflite": "litert"}
 
 
 # ---- images ---------------------------------------------------------------------------------
+IMAGE_FORMATS = ("PNG", "JPEG", "BMP", "GIF", "TIFF", "WEBP", "PPM")    # PIL decoders tried (JPEG covers MPO)
+MAX_PIXELS = 1 << 26                  # 8192 x 8192; a larger declared size is refused before decoding
+
+
 def load_image(path: str | Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB. Grayscale, palette, RGBA (alpha dropped), CMYK and 16-bit images are
-    converted; missing, empty, truncated and non-image files raise BadInput naming the file."""
+    converted; missing, empty, truncated, non-image, too large (declared size over ``MAX_PIXELS``,
+    e.g. a decompression bomb) and too small files, and float images with NaN/inf, raise BadInput
+    naming the file. Only ``IMAGE_FORMATS`` are decoded (no EPS/Ghostscript or other exotic
+    decoders); PIL's warnings about odd files are silenced, the file either loads or is refused."""
+    import warnings
+
     from PIL import Image, UnidentifiedImageError
     p = Path(path)
-    if not p.is_file():
-        raise BadInput(f"{p}: image file not found")
-    if p.stat().st_size == 0:
-        raise BadInput(f"{p}: empty file")
     try:
-        with Image.open(p) as im:
-            im.load()
-            return to_rgb8(im, str(p))
+        if not p.exists():
+            raise BadInput(f"{p}: image file not found")
+        if p.is_dir():
+            raise BadInput(f"{p}: is a directory, not an image file")
+        if not p.is_file():
+            raise BadInput(f"{p}: not a regular file")           # a FIFO would block, a device never end
+        if p.stat().st_size == 0:
+            raise BadInput(f"{p}: empty file")
+    except OSError as e:                                           # e.g. a name too long
+        raise BadInput(f"{p}: cannot access ({e.strerror or e})") from None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")                 # DecompressionBombWarning, corrupt EXIF, ...
+            with Image.open(p, formats=IMAGE_FORMATS) as im:
+                w, h = im.size
+                if w * h > MAX_PIXELS:
+                    raise BadInput(f"{p}: image too large ({w}x{h} px declared, limit {MAX_PIXELS} px)")
+                im.load()
+                return to_rgb8(im, str(p))
+    except BadInput:
+        raise
+    except Image.DecompressionBombError:                    # PIL refuses in open() above 2x its own limit
+        raise BadInput(f"{p}: image too large (declared size over {2 * Image.MAX_IMAGE_PIXELS} px)") from None
     except UnidentifiedImageError:
-        raise BadInput(f"{p}: not an image file (format not recognized)") from None
+        raise BadInput(f"{p}: not an image file blendbench can read (format not recognized or not one of "
+                       f"{'/'.join(IMAGE_FORMATS)}, or a pixel type PIL cannot decode, e.g. float RGB)") from None
     except (OSError, SyntaxError, ValueError) as e:
         raise BadInput(f"{p}: unreadable or truncated image ({e})") from None
 
@@ -47,6 +74,8 @@ def to_rgb8(im, name: str = "image") -> np.ndarray:
     """A PIL image of any common mode as (H, W, 3) uint8 RGB."""
     if im.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
         a = np.asarray(im, np.float64)
+        if not np.isfinite(a).all():
+            raise BadInput(f"{name}: float pixels include NaN or infinity")
         top = 65535.0 if im.mode.startswith("I;16") or a.max() > 255 else 255.0
         if im.mode == "F" and a.max() <= 1.0:
             top = 1.0
@@ -88,9 +117,19 @@ class Crop:
     @classmethod
     def from_box(cls, box, margin: float = 1.8) -> "Crop":
         x0, y0, x1, y1 = (float(v) for v in box)
+        b = f"--box {x0:g},{y0:g},{x1:g},{y1:g}"
+        if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
+            raise BadInput(f"{b}: the four values must be finite numbers")
         if not (x1 > x0 and y1 > y0):
-            raise BadInput(f"--box {x0:g},{y0:g},{x1:g},{y1:g}: need x1 > x0 and y1 > y0")
+            raise BadInput(f"{b}: need x1 > x0 and y1 > y0")
+        margin = float(margin)
+        if not (math.isfinite(margin) and margin > 0):
+            raise BadInput(f"--margin {margin:g}: must be a positive number")
         s = max(x1 - x0, y1 - y0) * margin
+        if not math.isfinite(s):
+            raise BadInput(f"{b}: box too large")
+        if s < 1:
+            raise BadInput(f"{b}: crop side {s:g} px (box side x margin {margin:g}) is under one pixel")
         return cls((x0 + x1) / 2 - s / 2, (y0 + y1) / 2 - s / 2, s)
 
     def matrix(self) -> np.ndarray:
@@ -130,6 +169,20 @@ def parse_box(text: str) -> tuple[float, float, float, float]:
     if len(vals) != 4:
         raise BadInput(f"--box {text!r}: expected four numbers x0,y0,x1,y1, got {len(vals)}")
     return vals
+
+
+def crop_for(img: np.ndarray, box=None, margin: float = 1.8, name: str = "image") -> Crop:
+    """The crop of ``img``: its centred square, or the square made from ``box`` (x0, y0, x1, y1 in
+    image pixels, see :meth:`Crop.from_box`). A box may stick out of the image (the crop is padded
+    black) but must overlap it."""
+    h, w = img.shape[:2]
+    if box is None:
+        return Crop.centre(w, h)
+    crop = Crop.from_box(box, margin)
+    x0, y0, x1, y1 = (float(v) for v in box)
+    if x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
+        raise BadInput(f"--box {x0:g},{y0:g},{x1:g},{y1:g}: outside the image ({name} is {w}x{h} px)")
+    return crop
 
 
 # ---- stages ---------------------------------------------------------------------------------
@@ -214,8 +267,7 @@ class Pipeline:
         self.sub, self.names = subset146(), blendshape_names()
 
     def crop_for(self, img: np.ndarray) -> Crop:
-        h, w = img.shape[:2]
-        return Crop.from_box(self.box, self.margin) if self.box is not None else Crop.centre(w, h)
+        return crop_for(img, self.box, self.margin)
 
     def __call__(self, img: np.ndarray) -> Result:
         import torch

@@ -29,10 +29,11 @@ def register(sub):
 def run(args) -> int:
     import numpy as np
 
-    from harness.pipeline import Pipeline, load_image, overlay, parse_box, save_png
+    from harness.pipeline import Pipeline, crop_for, load_image, overlay, parse_box, save_png
 
     img = load_image(args.image)
-    box = parse_box(args.box) if args.box else None
+    box = parse_box(args.box) if args.box is not None else None
+    crop_for(img, box, args.margin, str(args.image))        # a bad --box/--margin fails before the models load
     pipe = Pipeline(args.landmarks, args.blendshapes, args.backend, args.threads, box, args.margin)
     res = pipe(img)
     want_overlay = not args.no_overlay and (args.overlay is not None or not args.json)
