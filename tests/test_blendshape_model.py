@@ -146,10 +146,15 @@ def test_shipped_weights_reproduce_model_card():
 
 def test_table1_json_cli(tmp_path):
     r = subprocess.run([sys.executable, "-m", "harness.cli", "table1", "--json", "--n", "200", "--n-fit", "32",
-                        "--out-dir", str(tmp_path)], capture_output=True, text=True, timeout=600)
+                        "--n-images", "8", "--out-dir", str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     rows = json.loads(r.stdout.strip().splitlines()[-1])["rows"]
     assert set(rows["pairwise_diff"]) == {"lips", "eyes", "avg"}
     if shipped.exists():
         assert {"neutral_baseline", "offline_fit", "realtime_clean", "realtime_noisy"} <= set(rows)
+    notes = json.loads((tmp_path / "table1.json").read_text())["notes"]
+    if "landmark_rows" not in notes:     # rendered: both landmark rows are there
+        assert {"landmark_model", "realtime_from_landmark_model"} <= set(rows)
+    else:
+        assert notes["landmark_rows"].startswith("skipped: ")
     assert (tmp_path / "table1.md").exists() and (tmp_path / "table1.json").exists()
