@@ -291,4 +291,7 @@ def summarize(regressions: list[dict], baseline_runs: list[dict]) -> str:
         else:
             parts.append(f"{what} {f['detail']}")
     more = f" and {len(regressions) - 4} more" if len(regressions) > 4 else ""
-    return f"{len(regressions)} regression(s): " + "; ".join(parts) + more
+    unsure = sum(1 for f in regressions if f["kind"] == "latency" and (f.get("stats") or {}).get("run_sd_pct") is None)
+    note = (f" ({unsure} latency verdict(s) provisional: run-to-run noise is unknown until 3 stored runs, "
+            f"so only the repeats within a run bound them)") if unsure else ""
+    return f"{len(regressions)} regression(s): " + "; ".join(parts) + more + note
