@@ -1,0 +1,102 @@
+"""Turn a landmark-training checkpoint into the shipped weights + model card.
+
+    python scripts/ship_landmarks.py runs/landmarks.ckpt
+
+writes models/weights/landmarks.pt (weights + config + training evals, no optimizer state),
+models/weights/landmarks.json (the measured metrics) and models/weights/landmarks.md (the card).
+Every number in the card is measured here, on held-out renders (eval seeds clear of the training shards).
+"""
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.evaluate import end_to_end
+from models.landmark_net import LandmarkConfig, LandmarkNet, count_params, flops
+from models.landmark_task import make_eval_set, predict, score
+from models.registry import WEIGHTS_DIR, load_model
+from models.train_landmarks import export_weights
+
+N_EVAL, N_E2E, SEED = 200, 100, 0
+
+
+def main(ckpt: Path) -> None:
+    torch.set_num_threads(2)
+    dst = WEIGHTS_DIR / "landmarks.pt"
+    meta = export_weights(ckpt, dst)
+    model = load_model("landmarks", dst)
+    t0 = time.time()
+    sets = {}
+    for noisy in (False, True):
+        es = make_eval_set(N_EVAL, SEED, noisy)
+        sets["noisy" if noisy else "clean"] = score({"landmarks": predict(model, es.inputs["image"])}, es)
+    e2e = end_to_end(N_E2E, SEED)
+    e2e_art = end_to_end(N_E2E, SEED, artefacts=True)
+    x = torch.from_numpy(make_eval_set(1, SEED, False).inputs["image"])
+    torch.set_num_threads(1)
+    with torch.inference_mode():
+        for _ in range(5):
+            model(x)
+        ts = []
+        for _ in range(50):
+            t = time.perf_counter()
+            model(x)
+            ts.append((time.perf_counter() - t) * 1e3)
+    cfg = meta["config"]
+    mc = LandmarkConfig(**{k: tuple(tuple(s) for s in v) if k == "stages" else v for k, v in cfg["model"].items()})
+    net = LandmarkNet(mc)
+    card = {
+        "model": "landmarks", "weights": dst.name,
+        "sha256": __import__("hashlib").sha256(dst.read_bytes()).hexdigest(),
+        "params": count_params(net), "flops": flops(net),
+        "train": {"steps": meta["step"], "wall_minutes": round((meta.get("wall_seconds") or 0) / 60, 1),
+                  "config": cfg, "evals": meta.get("evals", [])},
+        "eval": {"n": N_EVAL, "n_end_to_end": N_E2E, "seed": SEED, "seconds": round(time.time() - t0, 1)},
+        "metrics": {"mne_clean": sets["clean"], "mne_noisy": sets["noisy"],
+                    "end_to_end": e2e["realtime_from_landmarks"], "end_to_end_artefacts": e2e_art["realtime_from_landmarks"],
+                    "landmarks_e2e_set": e2e["landmark_model"], "realtime_true_landmarks": e2e["realtime_true_landmarks"]},
+        "torch_ms_1_thread": {"p50": float(np.median(ts)), "p90": float(np.percentile(ts, 90))},
+    }
+    (WEIGHTS_DIR / "landmarks.json").write_text(json.dumps(card, indent=1))
+    f = lambda d: f"{d['lips']:.2f} | {d['eyes']:.2f} | {d['avg']:.2f}"  # noqa: E731
+    curve = ", ".join(f"{e['step']} {e['avg']:.2f}" for e in card["train"]["evals"])
+    md = f"""# landmarks: MobileNetV2 face landmark model (shipped weights)
+
+`models/weights/landmarks.pt`: registry name `landmarks` (`models/landmark_task.py`); architecture
+`models/landmark_net.py`, config `{json.dumps(cfg['model'])}`.
+
+| | |
+|---|---|
+| input | `image` [1, 256, 256, 3] float32 in [0, 1], NHWC RGB face crop |
+| output | `landmarks` [1, 478, 3]: x, y in crop pixels, z relative depth |
+| params / FLOPs | {card['params']:,} / {card['flops'] / 1e6:.0f} MFLOPs per image |
+| data | {cfg['shards']} cached shards x {cfg['shard_size']} renders (`{cfg['data_dir']}`, shard k drawn with seed (data seed, k)), data seed {cfg['seed']}, camera artefacts + crop jitter on the fly |
+| loss | mean 2D point distance / true IOD (146-subset points counted twice) + {cfg['w_z']} x L1 depth / IOD (why: `models/train_landmarks.py`) |
+| optimizer | AdamW lr {cfg['lr']} -> {cfg['lr_min']}, warm-up {cfg['warmup']}, wall-time cosine (budget {cfg['max_minutes']} min), batch {cfg['batch']}, weight decay {cfg['weight_decay']} |
+| steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores (two stages: 1,200 steps in a 31-min budget, then resumed with a {cfg['max_minutes']}-min budget, a warm restart of the cosine) |
+| command | `blendbench train --model landmarks --set shards={cfg['shards']} --set steps=100000 --set max_minutes={cfg['max_minutes']} --set threads={cfg['threads']}` then `python scripts/ship_landmarks.py runs/landmarks.ckpt` |
+
+## Measured (`python scripts/ship_landmarks.py`; held-out renders, seed {SEED}; 146-subset MNE in %)
+
+| set | lips | eyes | avg |
+|---|---|---|---|
+| clean renders (n = {N_EVAL}) | {f(sets['clean'])} |
+| noisy: camera artefacts + crop jitter (n = {N_EVAL}) | {f(sets['noisy'])} |
+| end-to-end: image -> landmarks -> `blendshapes` -> 146 rebuilt on the true identity/pose (clean, n = {N_E2E}) | {f(e2e['realtime_from_landmarks'])} |
+| end-to-end with camera artefacts (no crop jitter, so the true pose holds; n = {N_E2E}) | {f(e2e_art['realtime_from_landmarks'])} |
+| (the same `blendshapes` fed the true landmarks) | {f(e2e['realtime_true_landmarks'])} |
+
+Training curve (held-out MNE avg % on {cfg['eval_n']} renders, by step): {curve}.
+
+torch, 1 thread, this machine (shared): p50 {card['torch_ms_1_thread']['p50']:.1f} ms, p90 {card['torch_ms_1_thread']['p90']:.1f} ms
+per image. Per-variant accuracy and latency (ONNX / TFLite, fp32 / fp16 / int8) are in the nightly report.
+"""
+    (WEIGHTS_DIR / "landmarks.md").write_text(md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1] if len(sys.argv) > 1 else "runs/landmarks.ckpt"))
