@@ -112,7 +112,7 @@ def _stage_line(i: int, st: dict) -> str:
         extra.append(f"{100 * c['p_isolated']:.0f} % isolated-shape samples")
     if c.get("yaw_deg", 45.0) != 45.0:
         extra.append(f"yaw +-{c['yaw_deg']:g} deg")
-    sets = [f"max_minutes={c.get('max_minutes')}", f"lr={c['lr']}", f"seed={c['seed']}"]
+    sets = [f"steps={c['steps']}", f"max_minutes={c.get('max_minutes')}", f"lr={c['lr']}", f"seed={c['seed']}"]
     if c.get("init"):
         sets.append(f"init={c['init']}")
     return (f"  {i}. {st['steps']} steps, {st['wall_minutes']} min, lr {c['lr']} -> {c['lr_min']}, data seed {c['seed']}"
