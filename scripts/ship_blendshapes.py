@@ -113,6 +113,10 @@ def _stage_line(i: int, st: dict) -> str:
     if c.get("yaw_deg", 45.0) != 45.0:
         extra.append(f"yaw +-{c['yaw_deg']:g} deg")
     sets = [f"steps={c['steps']}", f"max_minutes={c.get('max_minutes')}", f"lr={c['lr']}", f"seed={c['seed']}"]
+    if c.get("p_isolated") is not None:
+        sets.append(f"p_isolated={c['p_isolated']}")
+    if c.get("yaw_deg", 45.0) != 45.0:
+        sets.append(f"yaw_deg={c['yaw_deg']}")
     if c.get("init"):
         sets.append(f"init={c['init']}")
     return (f"  {i}. {st['steps']} steps, {st['wall_minutes']} min, lr {c['lr']} -> {c['lr_min']}, data seed {c['seed']}"
