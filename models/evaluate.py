@@ -73,6 +73,12 @@ def evaluate_model(model, n: int = 2000, seed: int = 0) -> dict:
     return out
 
 
+def _in_front(p_head: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
+    """Translation that puts the rotated landmarks' centroid 60 cm straight in front of the camera."""
+    c = (p_head @ rot.transpose(1, 2)).mean(1)
+    return torch.stack([-c[:, 0], -c[:, 1], -60 - c[:, 2]], 1)
+
+
 def responsiveness(model, n: int = 64, seed: int = 0) -> dict[str, float]:
     """Per blendshape: mean prediction at true value 1 minus at 0 (others neutral), held-out identities,
     mild random poses."""
@@ -87,8 +93,7 @@ def responsiveness(model, n: int = 64, seed: int = 0) -> dict[str, float]:
     small = torch.Generator().manual_seed(seed + 78)
     yaw, pitch, roll = [(torch.rand(n, generator=small) * 2 - 1) * math.radians(15) for _ in range(3)]
     rot = euler_to_matrix(yaw, pitch, roll)
-    c = (p0 @ rot.transpose(1, 2)).mean(1)
-    t = torch.stack([-c[:, 0], -c[:, 1], -60 - c[:, 2]], 1)
+    t = _in_front(p0, rot)
     with torch.no_grad():
         pred0 = model(eng.project(p0, rot, t)[..., :2])[0]
         for k, name in enumerate(names):
@@ -115,8 +120,7 @@ def yaw_sweep(model, yaws=tuple(range(-45, 46, 15)), n: int = 256, seed: int = 0
     for yaw in yaws:
         z = torch.zeros(n)
         rot = euler_to_matrix(torch.full((n,), math.radians(yaw)), z, z)
-        c = (p @ rot.transpose(1, 2)).mean(1)
-        t = torch.stack([-c[:, 0], -c[:, 1], -60 - c[:, 2]], 1)
+        t = _in_front(p, rot)
         x = eng.project(p, rot, t)[..., :2]
         with torch.no_grad():
             pc = model(x)[0]
@@ -221,8 +225,7 @@ def identifiability(yaw_deg: float = 0.0) -> dict[str, dict[str, float]]:
     rot = euler_to_matrix(torch.tensor([math.radians(yaw_deg)]), torch.zeros(1), torch.zeros(1))
     base = torch.zeros(1, 52)
     p0 = eng.face.landmarks(ident, base, eng.sub)
-    c = (p0 @ rot.transpose(1, 2)).mean(1)
-    t = torch.stack([-c[:, 0], -c[:, 1], -60 - c[:, 2]], 1)
+    t = _in_front(p0, rot)
     x0 = eng.project(p0, rot, t)[0, :, :2]
     r = regions146()
     iod = float((x0[r.left_outer] - x0[r.right_outer]).norm())

@@ -46,8 +46,7 @@ def main(ckpt: Path) -> None:
             model(x)
             ts.append((time.perf_counter() - t) * 1e3)
     cfg = meta["config"]
-    mc = LandmarkConfig(**{k: tuple(tuple(s) for s in v) if k == "stages" else v for k, v in cfg["model"].items()})
-    net = LandmarkNet(mc)
+    net = LandmarkNet(LandmarkConfig.from_dict(cfg["model"]))
     card = {
         "model": "landmarks", "weights": dst.name,
         "sha256": __import__("hashlib").sha256(dst.read_bytes()).hexdigest(),
