@@ -11,8 +11,9 @@ instead of ``args_0`` / ``output_0``.
 - int8-dynamic: ``recipe.dynamic_wi8_afp32()`` (per-channel int8 weights,
   activations quantized at run time).
 - int8-static: static int8 weights and activations (``static_wi8_ai8``'s
-  settings) on every CONV_2D, the rest in fp32, so the file keeps fp32 I/O;
-  calibration: min/max. Quantizing every op put the pixel input and its
+  settings) on every CONV_2D and DEPTHWISE_CONV_2D but the output head
+  (``head_tensors``: int8 weights, float activations), the rest in fp32, so the
+  file keeps fp32 I/O; calibration: min/max. Quantizing every op put the pixel input and its
   normalization in int8 and cost the trained model 0.52 pp of MNE.
   The torch-side PT2E route (torchao prepare/convert_pt2e +
   ``litert_torch.convert(quant_config=...)``) fails on the Mixer in litert-torch
@@ -22,6 +23,7 @@ instead of ``args_0`` / ``output_0``.
 """
 from __future__ import annotations
 
+import re
 from collections import Counter
 from typing import TYPE_CHECKING
 
@@ -77,16 +79,54 @@ def int8_static(job: ExportJob) -> bytes:
     from ai_edge_quantizer import qtyping, recipe_manager
     from ai_edge_quantizer.algorithm_manager import AlgorithmName
 
+    ops = qtyping.TFLOperationName
     rm = recipe_manager.RecipeManager()
     # Convolutions only (as the ONNX QDQ variant): with every op quantized, the raw pixel input
     # and its centroid/scale normalization ran in int8 (1 px steps, ~1.5 % of the inter-ocular
     # distance) and SQRT in int8 (which tflite-runtime 2.14 cannot run): the trained model's
     # ΔMNE was 0.52 pp on LiteRT, over the 0.3 pp threshold.
-    rm.add_static_config(regex=".*", operation_name=qtyping.TFLOperationName.CONV_2D,
-                         activation_num_bits=8, weight_num_bits=8)
-    for io in (qtyping.TFLOperationName.INPUT, qtyping.TFLOperationName.OUTPUT):
+    for op in (ops.CONV_2D, ops.DEPTHWISE_CONV_2D):
+        rm.add_static_config(regex=".*", operation_name=op, activation_num_bits=8, weight_num_bits=8)
+    # The output head stays float in its activations (int8 weights, dynamic range): the landmark
+    # model's last conv has the pixel scale folded in, so an int8 output there is a 1-pixel grid
+    # over the 256-pixel crop (ΔMNE +0.50 pp on the trained model). A scope is its output names + ";".
+    for name in head_tensors(job.base("tflite")):
+        rm.add_dynamic_config(regex=re.escape(name) + ";$", operation_name=ops.CONV_2D, num_bits=8)
+    for io in (ops.INPUT, ops.OUTPUT):
         rm.add_quantization_config(regex=".*", operation_name=io, algorithm_key=AlgorithmName.NO_QUANTIZE)
     return _quantize(job, rm.get_quantization_recipe(), calibrate=True)
+
+
+# ops a graph output may pass through after the head's last convolution
+_PASS_THROUGH = {"RESHAPE", "ADD", "MUL", "SUB", "LOGISTIC", "TRANSPOSE", "SQUEEZE", "CONCATENATION"}
+
+
+def head_tensors(data: bytes) -> list[str]:
+    """Output tensor names of the convolutions that feed a graph output through
+    element-wise/shape ops only (the model's output head)."""
+    s = _schema()
+    op_names = {v: k for k, v in vars(s.BuiltinOperator).items() if not k.startswith("_")}
+    m = s.Model.GetRootAs(data, 0)
+    sg = m.Subgraphs(0)
+    producer = {}
+    for j in range(sg.OperatorsLength()):
+        op = sg.Operators(j)
+        oc = m.OperatorCodes(op.OpcodeIndex())
+        name = op_names.get(max(oc.BuiltinCode(), oc.DeprecatedBuiltinCode()), "CUSTOM")
+        for t in op.OutputsAsNumpy():
+            producer[int(t)] = (name, op)
+    heads, todo, seen = [], [int(t) for t in sg.OutputsAsNumpy()], set()
+    while todo:
+        t = todo.pop()
+        if t in seen or t not in producer:
+            continue
+        seen.add(t)
+        name, op = producer[t]
+        if name in ("CONV_2D", "FULLY_CONNECTED"):
+            heads.append(sg.Tensors(t).Name().decode())
+        elif name in _PASS_THROUGH:
+            todo.extend(int(i) for i in op.InputsAsNumpy() if i >= 0)
+    return sorted(heads)
 
 
 def _quantize(job: ExportJob, recipe, calibrate: bool) -> bytes:

@@ -73,6 +73,8 @@ def test_quantized_files_are_small_and_quantized(exported):
     assert {"QuantizeLinear", "DequantizeLinear"} <= ops["onnx", "int8-static"]
     assert "CONV_2D[float32,int8]" in ops["tflite", "int8-dynamic"]
     assert {"CONV_2D[int8]", "QUANTIZE", "DEQUANTIZE[int8]"} <= ops["tflite", "int8-static"]
+    # the two output heads keep float activations (int8 weights): an int8 head output is a coarse grid
+    assert by["tflite", "int8-static"]["op_counts"]["CONV_2D[float32,int8]"] == 2
     assert by["onnx", "int8-static"]["calibration"] == {"n": 32, "seed": 0, "method": "minmax"}
 
 
