@@ -1,6 +1,7 @@
 """Evaluation of the blendshape model and the Table-1 rows on held-out identities."""
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -153,6 +154,20 @@ def offline_fit_row(n: int = 500, seed: int = 0, fit_identity: bool = False, noi
             "mae_mean": float(mae[1:].mean()), "mae_per_blendshape": dict(zip(names, mae.tolist()))}
 
 
+@functools.lru_cache(maxsize=1)
+def _held_out_renders(n: int, seed: int):
+    """The end-to-end renders of (n, seed), kept so the clean and the artefact rows render them once."""
+    from .appearance import render_samples
+    from .landmark_task import EVAL_SEED_OFFSET, renderer
+
+    s = seed + EVAL_SEED_OFFSET
+    batch = engine().sample(n, torch.Generator().manual_seed(s), full=True)
+    rng = np.random.default_rng(s)
+    imgs, lms = render_samples(renderer(), batch, rng, augment=False)
+    imgs.setflags(write=False)
+    return batch, imgs, lms, rng.bit_generator.state
+
+
 @torch.no_grad()
 def end_to_end(n: int = 100, seed: int = 0, blendshapes_ckpt=None, landmarks_ckpt=None,
                artefacts: bool = False) -> dict:
@@ -162,14 +177,13 @@ def end_to_end(n: int = 100, seed: int = 0, blendshapes_ckpt=None, landmarks_ckp
     adds the camera artefacts (blur, noise, JPEG) but no crop jitter, so the true pose still holds.
     Returns {"landmark_model": MNE of its 146 points, "realtime_from_landmarks": MNE of the rebuilt
     landmarks, "realtime_true_landmarks": the same model fed the true landmarks} (lips / eyes / avg, %)."""
-    from .appearance import LookConfig, degrade, render_samples
-    from .landmark_task import EVAL_SEED_OFFSET, predict, renderer
+    from .appearance import LookConfig, degrade
+    from .landmark_task import predict
     from .topology import subset146
 
-    s = seed + EVAL_SEED_OFFSET
-    batch = engine().sample(n, torch.Generator().manual_seed(s), full=True)
-    rng = np.random.default_rng(s)
-    imgs, lms = render_samples(renderer(), batch, rng, augment=False)
+    batch, imgs, lms, rng_state = _held_out_renders(n, seed)
+    rng = np.random.default_rng()
+    rng.bit_generator.state = rng_state   # as if the artefacts were drawn right after the render
     if artefacts:
         imgs = np.stack([degrade(im, rng, LookConfig()) for im in imgs])
     lm_model = load_model("landmarks", landmarks_ckpt)
@@ -199,7 +213,9 @@ def table1(checkpoint=None, n: int = 2000, n_fit: int = 500, seed: int = 0, n_im
             e2e = end_to_end(n_images, seed, checkpoint)
             rows["landmark_model"] = e2e["landmark_model"]
             rows["realtime_from_landmark_model"] = e2e["realtime_from_landmarks"]
-        except Exception as e:   # no EGL / no landmark weights: the landmark rows are left out, with the reason
+        # no EGL (BadInput), no moderngl (ImportError), missing/corrupt landmark weights (OSError, ValueError):
+        # the landmark rows are left out, with the reason; anything else is a bug and propagates
+        except (ValueError, OSError, ImportError) as e:
             notes["landmark_rows"] = f"skipped: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
     return {"rows": rows, "paper": PAPER_TABLE1, "n": n, "n_fit": n_fit, "seed": seed, "n_images": n_images,
             "notes": notes,
