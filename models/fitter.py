@@ -30,6 +30,7 @@ class FitConfig:
     iters: int = 200
     rho: float = 1e4             # slack penalty on coefficients outside [0, 1]
     ridge: float = 1e-3          # tiny pull toward 0 for shapes the landmarks cannot tell apart
+    l1: float = 0.0              # sparsity prior l1 * sum(c): on noisy landmarks most shapes are near 0
     fit_identity: bool = False
     lambda_id: float = 1e-1
 
@@ -123,7 +124,7 @@ class Fitter:
             err = (((pred - yy) / ii[:, None, None] * 100) ** 2).sum(-1).mean(1) + 1e-2 * log_s ** 2
             if with_coeffs:
                 err = err + cfg.rho * (torch.relu(-x) ** 2 + torch.relu(x - 1) ** 2).sum(1) \
-                    + cfg.ridge * (x ** 2).sum(1)
+                    + cfg.ridge * (x ** 2).sum(1) + cfg.l1 * x.clamp_min(0).sum(1)
                 if n_id:
                     err = err + cfg.lambda_id * (z[:, 58:] ** 2).sum(1) / 100
             return err

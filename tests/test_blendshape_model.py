@@ -98,6 +98,20 @@ def test_fitter_recovers_clean_samples():
     assert float((r.coeffs - b.coeffs)[:, 1:].abs().mean()) < 0.1
 
 
+def test_fitter_sparsity_prior_pulls_coefficients_down():
+    es = make_eval_set(16, seed=4, noisy=True)
+    y, ident = torch.as_tensor(es.inputs["landmarks"]), es.extra["batch"].identity
+    plain = Fitter(engine(), FitConfig(iters=60)).fit(y, ident).coeffs
+    sparse = Fitter(engine(), FitConfig(iters=60, l1=1.0)).fit(y, ident).coeffs
+    assert float(sparse[:, 1:].sum()) < float(plain[:, 1:].sum())
+
+
+def test_fit_cli_rejects_negative_l1():
+    r = subprocess.run([sys.executable, "-m", "harness.cli", "fit", "--n", "4", "--l1", "-1"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "--l1" in r.stderr
+
+
 def test_fitter_rejects_bad_landmarks():
     f = Fitter(engine())
     with pytest.raises(BadInput, match="NaN"):

@@ -20,6 +20,11 @@ def register(sub):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--iters", type=int, default=200, help="L-BFGS iterations (default 200)")
     p.add_argument("--fit-identity", action="store_true", help="also fit identity weights (neutral-shape prior)")
+    p.add_argument("--l1", type=float, default=0.0,
+                   help="sparsity prior l1 * sum(coefficients); 0.3 suits landmarks with ~2.4 %% MNE noise "
+                        "(default 0: clean landmarks)")
+    p.add_argument("--noisy", action="store_true",
+                   help="fresh samples only: fit the jittered landmarks (2.4 %% MNE) and score against the clean truth")
     p.add_argument("--out", type=Path, help="write coefficients/rotation/translation to this .npz")
 
 
@@ -63,18 +68,31 @@ def run(args) -> int:
     from models.mne import mne
 
     torch.set_num_threads(2)
+    if not (args.l1 >= 0 and np.isfinite(args.l1)):
+        raise BadInput(f"--l1: must be a finite number >= 0, got {args.l1}")
+    if args.noisy and args.input:
+        raise BadInput("--noisy: only for fresh samples (no input file)")
+    truth = None
     if args.input:
         lm, ident, true_c = _load(args.input)
         if ident is None and not args.fit_identity:
             raise BadInput(f"{args.input}: no 'identity' array; pass --fit-identity")
     else:
-        b = make_eval_set(args.n, args.seed, noisy=False).extra["batch"]
-        lm, ident, true_c = b.landmarks146.numpy(), b.identity.numpy(), b.coeffs.numpy()
-    fitter = Fitter(engine(), FitConfig(iters=args.iters, fit_identity=args.fit_identity))
+        es = make_eval_set(args.n, args.seed, noisy=args.noisy)
+        b = es.extra["batch"]
+        lm, ident, true_c = es.inputs["landmarks"], b.identity.numpy(), b.coeffs.numpy()
+        truth = b.landmarks146 if args.noisy else None
+    fitter = Fitter(engine(), FitConfig(iters=args.iters, fit_identity=args.fit_identity, l1=args.l1))
     r = fitter.fit(torch.from_numpy(lm), None if ident is None or args.fit_identity else torch.from_numpy(ident))
     m = mne(r.landmarks, lm)
     print(f"fitted {len(lm)} faces in {r.seconds:.1f} s ({len(lm) / r.seconds:.0f} faces/s)")
     print(f"MNE of the fit: lips {m['lips']:.3f} / eyes {m['eyes']:.3f} / avg {m['avg']:.3f} %")
+    if truth is not None:   # the real-time model's noisy row: rebuilt on the true identity and pose vs clean truth
+        from models.blendshape_task import rebuild
+        with torch.no_grad():
+            m = mne(rebuild(r.coeffs, es), truth)
+        print(f"MNE vs the clean truth (true identity/pose): lips {m['lips']:.3f} / eyes {m['eyes']:.3f} / "
+              f"avg {m['avg']:.3f} %")
     if true_c is not None:
         mae = np.abs(r.coeffs.numpy() - true_c)[:, 1:].mean()
         print(f"coefficient MAE vs truth: {mae:.4f}")
