@@ -76,3 +76,18 @@ def test_loss_falls_on_a_fixed_batch():
         opt.step()
         losses.append(float(loss.detach()))
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:3]), losses
+
+
+@needs_egl
+def test_int8_static_tflite_keeps_the_pixel_head_float(tmp_path):
+    """The head conv has the pixel scale folded in: int8 activations there would be a 1-pixel grid."""
+    from models.registry import get_model
+    from quantization.export import export_all
+    from quantization.export_tflite import head_tensors
+    m = export_all(tmp_path, [get_model("landmarks-tiny")], calib_n=8, calib_seed=0, method="minmax",
+                   variants="tflite.fp32,tflite.int8-static", progress=False)
+    by = {e["precision"]: e for e in m["variants"]}
+    heads = head_tensors((tmp_path / by["fp32"]["path"]).read_bytes())
+    assert len(heads) == 1 and "Conv2d_fc" in heads[0]
+    assert by["int8-static"]["op_counts"]["CONV_2D[float32,int8]"] == 1
+    assert by["int8-static"]["op_counts"]["DEPTHWISE_CONV_2D[int8]"] >= 1
