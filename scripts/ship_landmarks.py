@@ -22,6 +22,17 @@ from models.train_landmarks import export_weights
 
 N_EVAL, N_E2E, SEED = 200, 100, 0
 
+# How the shipped weights were trained: each stage resumed the same checkpoint (runs/landmarks.ckpt) with a
+# longer wall-time budget, so the cosine restarts from where that budget's fraction puts it (a warm restart).
+BASE = "blendbench train --model landmarks --set steps=100000"
+STAGES = [
+    ("0 -> 1,200", f"{BASE} --set shards=23 --set max_minutes=31 --set eval_every=200"),
+    ("1,200 -> 7,560", f"{BASE} --set shards=40 --set max_minutes=146 --set threads=1"),
+    ("7,560 -> 8,600", f"{BASE} --set shards=40 --set max_minutes=261 --set threads=2 --set lr=1.5e-3 "
+                       "(stopped by hand to shorten the budget)"),
+    ("8,600 -> end", f"{BASE} --set shards=40 --set max_minutes=244 --set threads=2 --set lr=1.5e-3"),
+]
+
 
 def main(ckpt: Path) -> None:
     torch.set_num_threads(2)
@@ -61,6 +72,7 @@ def main(ckpt: Path) -> None:
     }
     (WEIGHTS_DIR / "landmarks.json").write_text(json.dumps(card, indent=1))
     f = lambda d: f"{d['lips']:.2f} | {d['eyes']:.2f} | {d['avg']:.2f}"  # noqa: E731
+    stages = "\n".join(f"- {steps}: `{cmd}`" for steps, cmd in STAGES)
     curve = ", ".join(f"{e['step']} {e['avg']:.2f}" for e in card["train"]["evals"])
     md = f"""# landmarks: MobileNetV2 face landmark model (shipped weights)
 
@@ -75,8 +87,12 @@ def main(ckpt: Path) -> None:
 | data | {cfg['shards']} cached shards x {cfg['shard_size']} renders (`{cfg['data_dir']}`, shard k drawn with seed (data seed, k)), data seed {cfg['seed']}, camera artefacts + crop jitter on the fly |
 | loss | mean 2D point distance / true IOD (146-subset points counted twice) + {cfg['w_z']} x L1 depth / IOD (why: `models/train_landmarks.py`) |
 | optimizer | AdamW lr {cfg['lr']} -> {cfg['lr_min']}, warm-up {cfg['warmup']}, wall-time cosine (budget {cfg['max_minutes']} min), batch {cfg['batch']}, weight decay {cfg['weight_decay']} |
-| steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores (two stages: 1,200 steps in a 31-min budget, then resumed with a {cfg['max_minutes']}-min budget, a warm restart of the cosine) |
-| command | `blendbench train --model landmarks --set shards={cfg['shards']} --set steps=100000 --set max_minutes={cfg['max_minutes']} --set threads={cfg['threads']}` then `python scripts/ship_landmarks.py runs/landmarks.ckpt` |
+| steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores, in {len(STAGES)} stages resuming one checkpoint (below) |
+| command | the stages below, then `python scripts/ship_landmarks.py runs/landmarks.ckpt` |
+
+Stages (steps: command):
+
+{stages}
 
 ## Measured (`python scripts/ship_landmarks.py`; held-out renders, seed {SEED}; 146-subset MNE in %)
 
