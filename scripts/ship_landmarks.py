@@ -22,15 +22,15 @@ from models.train_landmarks import export_weights
 
 N_EVAL, N_E2E, SEED = 200, 100, 0
 
-# How the shipped weights were trained: each stage resumed the same checkpoint (runs/landmarks.ckpt) with a
+# How the shipped weights were trained (steps, command, note): each stage resumed the same checkpoint (runs/landmarks.ckpt) with a
 # longer wall-time budget, so the cosine restarts from where that budget's fraction puts it (a warm restart).
 BASE = "blendbench train --model landmarks --set steps=100000"
 STAGES = [
-    ("0 -> 1,200", f"{BASE} --set shards=23 --set max_minutes=31 --set eval_every=200"),
-    ("1,200 -> 7,560", f"{BASE} --set shards=40 --set max_minutes=146 --set threads=1"),
-    ("7,560 -> 8,600", f"{BASE} --set shards=40 --set max_minutes=261 --set threads=2 --set lr=1.5e-3 "
-                       "(stopped by hand to shorten the budget)"),
-    ("8,600 -> end", f"{BASE} --set shards=40 --set max_minutes=244 --set threads=2 --set lr=1.5e-3"),
+    ("0 -> 1,200", f"{BASE} --set shards=23 --set max_minutes=31 --set eval_every=200", ""),
+    ("1,200 -> 7,560", f"{BASE} --set shards=40 --set max_minutes=146 --set threads=1", ""),
+    ("7,560 -> 8,600", f"{BASE} --set shards=40 --set max_minutes=261 --set threads=2 --set lr=1.5e-3",
+     " (stopped by hand at a checkpoint to shorten the budget to the next line's)"),
+    ("8,600 -> end", f"{BASE} --set shards=40 --set max_minutes=244 --set threads=2 --set lr=1.5e-3", ""),
 ]
 
 
@@ -72,7 +72,7 @@ def main(ckpt: Path) -> None:
     }
     (WEIGHTS_DIR / "landmarks.json").write_text(json.dumps(card, indent=1))
     f = lambda d: f"{d['lips']:.2f} | {d['eyes']:.2f} | {d['avg']:.2f}"  # noqa: E731
-    stages = "\n".join(f"- {steps}: `{cmd}`" for steps, cmd in STAGES)
+    stages = "\n".join(f"- {steps}: `{cmd}`{note}" for steps, cmd, note in STAGES)
     curve = ", ".join(f"{e['step']} {e['avg']:.2f}" for e in card["train"]["evals"])
     md = f"""# landmarks: MobileNetV2 face landmark model (shipped weights)
 
