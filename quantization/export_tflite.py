@@ -105,16 +105,14 @@ def head_tensors(data: bytes) -> list[str]:
     """Output tensor names of the convolutions that feed a graph output through
     element-wise/shape ops only (the model's output head)."""
     s = _schema()
-    op_names = {v: k for k, v in vars(s.BuiltinOperator).items() if not k.startswith("_")}
+    names = _builtin_names(s)
     m = s.Model.GetRootAs(data, 0)
     sg = m.Subgraphs(0)
     producer = {}
     for j in range(sg.OperatorsLength()):
         op = sg.Operators(j)
-        oc = m.OperatorCodes(op.OpcodeIndex())
-        name = op_names.get(max(oc.BuiltinCode(), oc.DeprecatedBuiltinCode()), "CUSTOM")
         for t in op.OutputsAsNumpy():
-            producer[int(t)] = (name, op)
+            producer[int(t)] = (_op_name(m, op, names), op)
     heads, todo, seen = [], [int(t) for t in sg.OutputsAsNumpy()], set()
     while todo:
         t = todo.pop()
@@ -143,15 +141,28 @@ def _schema():
     return s
 
 
+def _builtin_names(s) -> dict[int, str]:
+    return {v: k for k, v in vars(s.BuiltinOperator).items() if not k.startswith("_")}
+
+
+def _code(oc) -> int:
+    """An op code's builtin code: codes >= 127 live only in the extended field."""
+    return max(oc.BuiltinCode(), oc.DeprecatedBuiltinCode())
+
+
+def _op_name(m, op, names: dict[int, str]) -> str:
+    return names.get(_code(m.OperatorCodes(op.OpcodeIndex())), "CUSTOM")
+
+
 def op_codes(data: bytes) -> dict[str, int]:
     """``{op name: builtin code}`` of every op code the model declares."""
     s = _schema()
-    names = {v: k for k, v in vars(s.BuiltinOperator).items() if not k.startswith("_")}
+    names = _builtin_names(s)
     m = s.Model.GetRootAs(data, 0)
     out = {}
     for i in range(m.OperatorCodesLength()):
         oc = m.OperatorCodes(i)
-        code = max(oc.BuiltinCode(), oc.DeprecatedBuiltinCode())
+        code = _code(oc)
         out[names.get(code, f"CUSTOM:{oc.CustomCode()!r}" if code == 32 else f"CODE_{code}")] = code
     return out
 
@@ -161,7 +172,7 @@ def op_counts(data: bytes) -> dict[str, int]:
     tensors aside) is keyed ``OP[dtypes]``, e.g. ``CONV_2D[float32,int8]`` for
     dynamic-range and ``CONV_2D[int8]`` for full-integer convolutions."""
     s = _schema()
-    op_names = {v: k for k, v in vars(s.BuiltinOperator).items() if not k.startswith("_")}
+    op_names = _builtin_names(s)
     type_names = {v: k.lower() for k, v in vars(s.TensorType).items() if not k.startswith("_")}
     m = s.Model.GetRootAs(data, 0)
     c: Counter = Counter()
@@ -169,8 +180,7 @@ def op_counts(data: bytes) -> dict[str, int]:
         sg = m.Subgraphs(g)
         for j in range(sg.OperatorsLength()):
             op = sg.Operators(j)
-            oc = m.OperatorCodes(op.OpcodeIndex())
-            name = op_names.get(max(oc.BuiltinCode(), oc.DeprecatedBuiltinCode()), "CUSTOM")
+            name = _op_name(m, op, op_names)
             types = {type_names[sg.Tensors(int(i)).Type()] for i in op.InputsAsNumpy() if i >= 0} - {"int32"}
             c[name if types <= {"float32"} else f"{name}[{','.join(sorted(types))}]"] += 1
     return dict(sorted(c.items()))
