@@ -137,12 +137,14 @@ def yaw_sweep(model, yaws=tuple(range(-45, 46, 15)), n: int = 256, seed: int = 0
     return {"rows": rows, "frontal": front, "worst": worst, "worst_ratio": worst / front}
 
 
-def offline_fit_row(n: int = 500, seed: int = 0, fit_identity: bool = False, noisy: bool = False) -> dict:
+def offline_fit_row(n: int = 500, seed: int = 0, fit_identity: bool = False, noisy: bool = False,
+                    l1: float = 0.0) -> dict:
     """The fitter on held-out samples; ``noisy`` fits the jittered inputs (the real-time model's
-    noisy row), scored against the clean truth: what an optimizer alone recovers from that noise."""
+    noisy row), scored against the clean truth: what an optimizer alone recovers from that noise;
+    ``l1`` is the fitter's sparsity prior (``FitConfig.l1``)."""
     es = make_eval_set(n, seed, noisy=noisy)
     b = es.extra["batch"]
-    fitter = Fitter(engine(), FitConfig(fit_identity=fit_identity))
+    fitter = Fitter(engine(), FitConfig(fit_identity=fit_identity, l1=l1))
     r = fitter.fit(torch.as_tensor(es.inputs["landmarks"]), None if fit_identity else b.identity)
     with torch.no_grad():
         # rebuilt on the true identity and pose, like the real-time rows

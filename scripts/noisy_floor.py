@@ -18,9 +18,8 @@ import json
 
 import torch
 
-from models.blendshape_task import NOISE_SIGMA_IOD, make_eval_set, rebuild
-from models.evaluate import neutral_baseline
-from models.fitter import FitConfig, Fitter
+from models.blendshape_task import NOISE_SIGMA_IOD, engine, make_eval_set, rebuild
+from models.evaluate import neutral_baseline, offline_fit_row
 from models.mne import mne
 from models.topology import regions146
 
@@ -37,7 +36,7 @@ def fit(es, lam: float, iters: int = 60) -> torch.Tensor:
     def closure():
         opt.zero_grad()
         c = x.clamp(0, 1)
-        pred = es_engine.rebuild146(c, b.identity, b.rotation, b.translation)
+        pred = engine().rebuild146(c, b.identity, b.rotation, b.translation)   # differentiable, unlike rebuild()
         nll = (((pred - y) / iod * 100) ** 2).sum((1, 2)) / (2 * sigma ** 2)
         loss = (nll + lam * c.sum(1)).sum()
         loss.backward()
@@ -54,9 +53,6 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
     torch.set_num_threads(1)
-    global es_engine
-    from models.blendshape_task import engine
-    es_engine = engine()
     es = make_eval_set(a.n, a.seed, noisy=True)
     truth = es.extra["batch"].landmarks146
     neutral = neutral_baseline(a.n, a.seed)["avg"]
@@ -71,10 +67,7 @@ def main() -> None:
     best = min(rows, key=lambda k: rows[k]["avg"])
     fits = {}
     for l1 in (0.0, 0.1, 0.3, 0.5):
-        r = Fitter(es_engine, FitConfig(l1=l1)).fit(torch.as_tensor(es.inputs["landmarks"]), es.extra["batch"].identity)
-        with torch.no_grad():
-            m = mne(rebuild(r.coeffs, es), truth)
-        fits[l1] = m
+        fits[l1] = m = offline_fit_row(a.n, a.seed, noisy=True, l1=l1)["mne"]
         print(f"fitter, pose fitted, l1 {l1:.1f}: lips {m['lips']:.2f} eyes {m['eyes']:.2f} avg {m['avg']:.2f} %  "
               f"({100 * m['avg'] / neutral:.0f} % of neutral)", flush=True)
     print(json.dumps({"n": a.n, "seed": a.seed, "neutral_avg": neutral, "best_lam": best, "best": rows[best],
