@@ -6,8 +6,12 @@ harness backends, so the two stages may use different variants. The crop is a
 square resampled to 256x256: the image's centred square by default, or one
 made from a face box (``box``: x0, y0, x1, y1 in image pixels), squared and
 widened by ``margin`` (renders in training have the face box at about half
-the crop). Landmarks go back to image pixels through the same similarity
-(z scales with it).
+the crop). On a still image the landmarks of that box crop then define a
+tracked crop (``TrackedCrop``: eyes level, face centred and scaled, as
+MediaPipe's tracker crops) and a second landmark pass on it gives the result.
+Landmarks go back to image pixels through the crop's similarity (z scales with
+it); the blendshape model reads the 146 points in image pixels (it removes
+shift and scale itself), so its rotation is the camera's.
 """
 from __future__ import annotations
 
@@ -138,19 +142,8 @@ class Crop:
         return np.array([[k, 0, -k * self.x0], [0, k, -k * self.y0]])
 
     def apply(self, img: np.ndarray) -> np.ndarray:
-        """The (256, 256, 3) crop; outside the image is black. A large crop is first shrunk with
-        area averaging (no aliasing), the remaining similarity is one bilinear warp."""
-        import cv2
-        m = np.vstack([self.matrix(), [0, 0, 1]])
-        h, w = img.shape[:2]
-        f = self.side / CROP
-        if f > 1.5:
-            sw, sh = max(1, int(round(w / f))), max(1, int(round(h / f)))
-            img = cv2.resize(img, (sw, sh), interpolation=cv2.INTER_AREA)
-            m = m @ np.diag([w / sw, h / sh, 1.0])          # resized -> original -> crop
-        half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
-        mc = (np.linalg.inv(half) @ m @ half)[:2]
-        return cv2.warpAffine(img, mc, (CROP, CROP), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        """The (256, 256, 3) crop; outside the image is black."""
+        return warp_to_crop(img, self.matrix())
 
     def to_image(self, lm: np.ndarray) -> np.ndarray:
         """(K, 3) crop landmarks -> image pixels (z in image pixels too)."""
@@ -159,6 +152,69 @@ class Crop:
         out[:, 0] += self.x0
         out[:, 1] += self.y0
         return out
+
+    def corners(self) -> np.ndarray:
+        """(4, 2) corners in image pixels, clockwise from the top left."""
+        return np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float64) * self.side + [self.x0, self.y0]
+
+    def describe(self) -> str:
+        return f"box crop x0={self.x0:.0f} y0={self.y0:.0f} side={self.side:.0f}"
+
+
+@dataclass(frozen=True)
+class TrackedCrop:
+    """The crop a previous pass's landmarks define (``models.tracking``): eyes level, face centred and
+    scaled; ``m`` is the (2, 3) image -> crop similarity."""
+    m: tuple
+
+    @classmethod
+    def from_landmarks(cls, lm_image: np.ndarray) -> "TrackedCrop":
+        """Raises ValueError on landmarks no crop can be made from (non-finite, all at one point)."""
+        from models.tracking import align_matrix
+        m = align_matrix(lm_image, size=CROP)
+        if not np.isfinite(m).all():
+            raise ValueError("tracked crop: non-finite similarity")
+        return cls(tuple(map(tuple, m.tolist())))
+
+    def matrix(self) -> np.ndarray:
+        return np.asarray(self.m, np.float64)
+
+    def apply(self, img: np.ndarray) -> np.ndarray:
+        return warp_to_crop(img, self.matrix())
+
+    def to_image(self, lm: np.ndarray) -> np.ndarray:
+        from models.tracking import invert, map_points
+        return map_points(lm, invert(self.matrix())).astype(np.float64)
+
+    def corners(self) -> np.ndarray:
+        from models.tracking import invert
+        c = np.array([[0, 0], [CROP, 0], [CROP, CROP], [0, CROP]], np.float64)
+        mi = invert(self.matrix())
+        return c @ mi[:, :2].T + mi[:, 2]
+
+    def describe(self) -> str:
+        m = self.matrix()
+        scale = float(np.sqrt(abs(np.linalg.det(m[:, :2]))))
+        roll = float(np.degrees(np.arctan2(m[1, 0], m[0, 0])))
+        cx, cy = self.corners().mean(0)
+        return f"tracked crop centre=({cx:.0f},{cy:.0f}) side={CROP / scale:.0f} roll={-roll:.1f} deg"
+
+
+def warp_to_crop(img: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """The (256, 256, 3) crop of ``img`` through the (2, 3) image -> crop similarity ``m`` (corner
+    coordinates); outside the image is black. A strong shrink first goes through area averaging (no
+    aliasing), the remaining similarity is one bilinear warp."""
+    import cv2
+    m = np.vstack([m, [0, 0, 1]])
+    h, w = img.shape[:2]
+    f = 1.0 / float(np.sqrt(abs(np.linalg.det(m[:2, :2]))))
+    if f > 1.5:
+        sw, sh = max(1, int(round(w / f))), max(1, int(round(h / f)))
+        img = cv2.resize(img, (sw, sh), interpolation=cv2.INTER_AREA)
+        m = m @ np.diag([w / sw, h / sh, 1.0])          # resized -> original -> crop
+    half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
+    mc = (np.linalg.inv(half) @ m @ half)[:2]
+    return cv2.warpAffine(img, mc, (CROP, CROP), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 
 def parse_box(text: str) -> tuple[float, float, float, float]:
@@ -243,9 +299,10 @@ class Result:
     landmarks: np.ndarray                 # (478, 3) image pixels
     blendshapes: dict[str, float]         # 52 names -> score in [0, 1]
     rotation: np.ndarray                  # (3, 3) camera-from-head
-    crop: Crop
+    crop: "Crop | TrackedCrop"
     crop_landmarks: np.ndarray            # (478, 3) crop pixels
     ms: dict[str, float] = field(default_factory=dict)
+    passes: int = 1                       # landmark passes behind the result (2: on the tracked crop)
 
     def to_json(self) -> dict:
         return {"landmarks": np.round(self.landmarks, 3).tolist(),
@@ -258,16 +315,28 @@ class Result:
 
 
 class Pipeline:
+    """``passes=2`` (default, a still image): the box crop's landmarks define a tracked crop (eyes level,
+    face centred and scaled, ``models.tracking``) and a second landmark pass on it gives the result, as
+    MediaPipe's tracker feeds its mesh model; in a video the previous frame's landmarks would make that
+    crop, so a frame costs one landmark pass. ``passes=1``: the box crop only. If the first pass gives
+    landmarks no crop can be made from, the first pass is the result (``Result.passes`` says which)."""
+
     def __init__(self, landmarks: str = "landmarks", blendshapes: str = "blendshapes", backend: str | None = None,
-                 threads: int = 1, box=None, margin: float = 1.8):
+                 threads: int = 1, box=None, margin: float = 1.8, passes: int = 2):
         from models.topology import blendshape_names, subset146
+        if passes not in (1, 2):
+            raise BadInput(f"--passes {passes}: must be 1 (box crop) or 2 (box crop, then tracked crop)")
         self.landmark_stage = Stage(landmarks, backend, threads)
         self.blendshape_stage = Stage(blendshapes, backend, threads)
-        self.box, self.margin = box, margin
+        self.box, self.margin, self.passes = box, margin, passes
         self.sub, self.names = subset146(), blendshape_names()
 
     def crop_for(self, img: np.ndarray) -> Crop:
         return crop_for(img, self.box, self.margin)
+
+    def _landmarks(self, img: np.ndarray, crop) -> np.ndarray:
+        (lm,) = self.landmark_stage((crop.apply(img).astype(np.float32) * (1 / 255.0))[None])
+        return np.asarray(lm, np.float32).reshape(478, 3)
 
     def __call__(self, img: np.ndarray) -> Result:
         import torch
@@ -276,25 +345,32 @@ class Pipeline:
         t0 = time.perf_counter()
         img = check_image(img)
         crop = self.crop_for(img)
-        x = (crop.apply(img).astype(np.float32) * (1 / 255.0))[None]
+        lm = self._landmarks(img, crop)
         t1 = time.perf_counter()
-        (lm,) = self.landmark_stage(x)
+        ms = {"landmarks": (t1 - t0) * 1e3}
+        passes = 1
+        if self.passes == 2:
+            try:
+                tracked = TrackedCrop.from_landmarks(crop.to_image(lm))
+            except ValueError:
+                tracked = None
+            if tracked is not None:
+                crop, lm, passes = tracked, self._landmarks(img, tracked), 2
+                ms["landmarks_tracked"] = (time.perf_counter() - t1) * 1e3
         t2 = time.perf_counter()
-        lm = np.asarray(lm, np.float32).reshape(478, 3)
-        pts = np.ascontiguousarray(lm[self.sub, :2][None])
-        t3 = time.perf_counter()
+        lm_image = crop.to_image(lm)
+        pts = np.ascontiguousarray(lm_image[self.sub, :2][None], np.float32)   # the model normalizes scale/shift
         coef, r6 = self.blendshape_stage(pts)
-        t4 = time.perf_counter()
+        t3 = time.perf_counter()
         scores = np.clip(np.asarray(coef, np.float64).reshape(-1), 0.0, 1.0)
         rot = rotation_from_6d(torch.from_numpy(np.asarray(r6, np.float32).reshape(1, 6))).numpy()[0]
         named = dict(zip(self.names, scores.tolist()))
-        t5 = time.perf_counter()
-        ms = {"pre": (t1 - t0) * 1e3, "landmarks": (t2 - t1) * 1e3, "subset": (t3 - t2) * 1e3,
-              "blendshapes": (t4 - t3) * 1e3, "post": (t5 - t4) * 1e3, "total": (t5 - t0) * 1e3}
-        return Result(crop.to_image(lm), named, rot.astype(np.float64), crop, lm, ms)
+        t4 = time.perf_counter()
+        ms.update(blendshapes=(t3 - t2) * 1e3, post=(t4 - t3) * 1e3, total=(t4 - t0) * 1e3)
+        return Result(lm_image, named, rot.astype(np.float64), crop, lm, ms, passes)
 
 
-def overlay(img: np.ndarray, landmarks: np.ndarray, crop: Crop | None = None, max_side: int = 768) -> np.ndarray:
+def overlay(img: np.ndarray, landmarks: np.ndarray, crop=None, max_side: int = 768) -> np.ndarray:
     """RGB uint8 picture of ``img`` with the 478 landmarks (iris and eye/lip points highlighted) and the crop."""
     import cv2
     from models.topology import LEFT_IRIS, RIGHT_IRIS, regions478
@@ -310,9 +386,8 @@ def overlay(img: np.ndarray, landmarks: np.ndarray, crop: Crop | None = None, ma
         col = (255, 60, 60) if i in iris else (255, 220, 0) if i in special else (0, 255, 0)
         cv2.circle(out, (int(round(x * k)), int(round(y * k))), rad, col, -1, lineType=cv2.LINE_AA)
     if crop is not None:
-        p0 = (int(round(crop.x0 * k)), int(round(crop.y0 * k)))
-        p1 = (int(round((crop.x0 + crop.side) * k)), int(round((crop.y0 + crop.side) * k)))
-        cv2.rectangle(out, p0, p1, (80, 160, 255), 1)
+        poly = np.round(crop.corners() * k).astype(np.int32)
+        cv2.polylines(out, [poly], True, (80, 160, 255), 1, lineType=cv2.LINE_AA)
     return out
 
 
@@ -326,27 +401,30 @@ def save_png(path: str | Path, rgb: np.ndarray) -> Path:
 
 
 def measure_pre_post_ms(n: int = 300, frame: tuple[int, int] = (640, 480), seed: int = 0) -> dict:
-    """p90 / p50 of the full pipeline's app-side work per frame, without the two models: crop of a
-    ``frame``-sized RGB image to the [1, 256, 256, 3] float input, the 146 subset, scores -> names and
-    the 6D rotation -> 3x3 (what ``harness.budget`` adds to the stage latencies of the "full" pipeline)."""
+    """p90 / p50 of the full pipeline's app-side work per video frame, without the two models: the
+    tracked crop from the previous frame's landmarks and its warp of a ``frame``-sized RGB image to the
+    [1, 256, 256, 3] float input, landmarks back to the image, the 146 subset, scores -> names and the 6D
+    rotation -> 3x3 (what ``harness.budget`` adds to the stage latencies of the "full" pipeline, which
+    counts one landmark pass per frame: a still image's first, box-crop pass is not a frame's cost)."""
     import torch
 
     from models.mixer import rotation_from_6d
     from models.topology import blendshape_names, subset146
     rng = np.random.default_rng(seed)
     img = rng.integers(0, 256, (frame[1], frame[0], 3), dtype=np.uint8)
-    crop = Crop.centre(*frame)
     lm = rng.uniform(0, CROP, (478, 3)).astype(np.float32)
+    prev = Crop.centre(*frame).to_image(lm)
     scores, r6 = rng.uniform(0, 1, 52), rng.normal(size=(1, 6)).astype(np.float32)
     sub, names = subset146(), blendshape_names()
     times = np.empty(n)
     for i in range(n + 20):
         t0 = time.perf_counter()
+        crop = TrackedCrop.from_landmarks(prev)
         x = (crop.apply(img).astype(np.float32) * (1 / 255.0))[None]
-        pts = np.ascontiguousarray(lm[sub, :2][None])
+        back = crop.to_image(lm)
+        pts = np.ascontiguousarray(back[sub, :2][None], np.float32)
         named = dict(zip(names, np.clip(scores, 0, 1).tolist()))
         rot = rotation_from_6d(torch.from_numpy(r6)).numpy()
-        back = crop.to_image(lm)
         if i >= 20:
             times[i - 20] = (time.perf_counter() - t0) * 1e3
     assert x.shape == (1, CROP, CROP, 3) and pts.shape == (1, 146, 2) and len(named) == 52

@@ -27,6 +27,7 @@ import numpy as np
 from .face_model import face_model
 from .renderer import (GUMS, PART_SPECULAR, SKIN, Appearance, HeadMesh, base_albedo)
 from .topology import connections
+from .tracking import map_points
 
 SKIN_LIGHT = np.array([0.95, 0.78, 0.67])
 SKIN_DARK = np.array([0.28, 0.17, 0.11])
@@ -206,10 +207,7 @@ def warp(img: np.ndarray, landmarks: np.ndarray, m: np.ndarray) -> tuple[np.ndar
     half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
     mc = (np.linalg.inv(half) @ np.vstack([m, [0, 0, 1]]) @ half)[:2]
     out = cv2.warpAffine(img, mc, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)
-    lm = np.asarray(landmarks, np.float32).copy()
-    lm[:, :2] = lm[:, :2] @ m[:, :2].T.astype(np.float32) + m[:, 2].astype(np.float32)
-    lm[:, 2] *= float(m[0, 0])
-    return out, lm
+    return out, map_points(landmarks, m)
 
 
 def render_samples(renderer, batch, rng: np.random.Generator, cfg: LookConfig | None = None,

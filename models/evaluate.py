@@ -173,7 +173,8 @@ def _held_out_renders(n: int, seed: int):
 @torch.no_grad()
 def end_to_end(n: int = 100, seed: int = 0, blendshapes_ckpt=None, landmarks_ckpt=None,
                artefacts: bool = False) -> dict:
-    """Image -> landmark model -> 146 subset -> blendshape model -> rebuilt on the true identity and pose.
+    """Image -> landmark model (two passes: box crop, then tracked crop) -> 146 subset -> blendshape model
+    -> rebuilt on the true identity and pose.
 
     Held-out renders of the landmark model's eval seeds (``landmark_task``), random looks; ``artefacts``
     adds the camera artefacts (blur, noise, JPEG) but no crop jitter, so the true pose still holds.
@@ -182,6 +183,7 @@ def end_to_end(n: int = 100, seed: int = 0, blendshapes_ckpt=None, landmarks_ckp
     from .appearance import LookConfig, degrade
     from .landmark_task import predict
     from .topology import subset146
+    from .tracking import two_pass
 
     batch, imgs, lms, rng_state = _held_out_renders(n, seed)
     rng = np.random.default_rng()
@@ -189,7 +191,8 @@ def end_to_end(n: int = 100, seed: int = 0, blendshapes_ckpt=None, landmarks_ckp
     if artefacts:
         imgs = np.stack([degrade(im, rng, LookConfig()) for im in imgs])
     lm_model = load_model("landmarks", landmarks_ckpt)
-    pred = torch.from_numpy(predict(lm_model, imgs.astype(np.float32) / 255.0)[:, subset146(), :2])
+    lm, _ = two_pass(lambda x: predict(lm_model, x), imgs.astype(np.float32) / 255.0)   # as the pipeline does
+    pred = torch.from_numpy(lm[:, subset146(), :2])
     truth = torch.from_numpy(lms[:, subset146(), :2])
     bs = load_model("blendshapes", blendshapes_ckpt)
     rebuilt = lambda x: engine().rebuild146(bs(x)[0], batch.identity, batch.rotation, batch.translation)  # noqa: E731

@@ -3,7 +3,8 @@
 Input ``image`` [1, 256, 256, 3] float32 in [0, 1] (NHWC); output
 ``landmarks`` [1, 478, 3] (crop pixels, relative depth). Held-out sets are
 renders of fresh data-engine samples (seeds clear of the training shards) with
-random looks; ``noisy`` adds the camera artefacts and crop jitter of training.
+random looks, on tracked crops (``models.tracking``: eyes level, face centred and
+scaled, as the pipeline feeds the model); ``noisy`` adds the camera artefacts.
 Score = MNE (lips / eyes / avg, %) of the 146-subset 2D points, predicted vs
 true, normalized by the true inter-ocular distance (``models.mne``).
 """
@@ -17,6 +18,7 @@ from .landmark_net import LandmarkConfig, LandmarkNet
 from .mne import mne
 from .registry import WEIGHTS_DIR, EvalSet, ModelSpec, TensorSpec, register_model
 from .topology import subset146
+from .tracking import TrackJitter, jittered_align_matrix
 
 INPUTS = (TensorSpec("image", (1, 256, 256, 3)),)
 OUTPUTS = (TensorSpec("landmarks", (1, 478, 3)),)
@@ -24,6 +26,8 @@ TINY = LandmarkConfig(width=0.25, head_channels=16,
                       stages=((1, 16, 1, 1), (2, 24, 1, 2), (2, 32, 1, 2), (2, 64, 1, 2), (2, 160, 1, 2)))
 EVAL_SEED_OFFSET = 3 * HELDOUT_SEED_OFFSET
 CALIB_SEED_OFFSET = 4 * HELDOUT_SEED_OFFSET
+TRACK_STREAM = 7                      # rng stream of the tracked-crop perturbation
+EVAL_TRACK_JITTER = TrackJitter(shift_px=0.8, scale_sd=0.016, roll_deg=1.8)   # a first pass's measured error
 
 _RENDERER = None
 
@@ -37,24 +41,36 @@ def renderer():
     return _RENDERER
 
 
-def render_set(n: int, seed: int, augment: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(n, 256, 256, 3) float32 images in [0, 1] and (n, 478, 3) true landmarks for one seed."""
-    from .appearance import render_samples
+def render_set(n: int, seed: int, augment: bool, tracked: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 256, 256, 3) float32 images in [0, 1] and (n, 478, 3) true landmarks for one seed.
+
+    Box crops (``tracked=False``): the renders as the camera framed them, ``augment`` adds the camera
+    artefacts and the crop jitter of training. Tracked crops: each render warped to the crop a first
+    pass would give (``models.tracking``, true landmarks perturbed by ``EVAL_TRACK_JITTER``), then the
+    artefacts if ``augment``."""
+    from .appearance import degrade, render_samples, warp
     g = torch.Generator().manual_seed(seed)
     batch = engine().sample(n, g, full=True)
-    imgs, lms = render_samples(renderer(), batch, np.random.default_rng(seed), augment=augment)
+    imgs, lms = render_samples(renderer(), batch, np.random.default_rng(seed), augment=augment and not tracked)
+    if tracked:
+        rng = np.random.default_rng([seed, TRACK_STREAM])
+        out = [warp(im, lm, jittered_align_matrix(lm, rng, EVAL_TRACK_JITTER)) for im, lm in zip(imgs, lms)]
+        imgs = np.stack([degrade(im, rng) if augment else im for im, _ in out]) if out else imgs
+        lms = np.stack([lm for _, lm in out]) if out else lms
     return imgs.astype(np.float32) / 255.0, lms
 
 
-def make_eval_set(n: int, seed: int, noisy: bool) -> EvalSet:
-    imgs, lms = render_set(n, seed + EVAL_SEED_OFFSET, augment=noisy)
-    return EvalSet(inputs={"image": imgs}, extra={"landmarks": lms, "noisy": noisy, "seed": seed})
+def make_eval_set(n: int, seed: int, noisy: bool, tracked: bool = True) -> EvalSet:
+    """The held-out set the harness scores: tracked crops (the model's input in the pipeline);
+    ``tracked=False`` gives the box crops (the first pass of a still image)."""
+    imgs, lms = render_set(n, seed + EVAL_SEED_OFFSET, augment=noisy, tracked=tracked)
+    return EvalSet(inputs={"image": imgs}, extra={"landmarks": lms, "noisy": noisy, "seed": seed, "tracked": tracked})
 
 
 def calibration(n: int, seed: int) -> dict[str, np.ndarray]:
-    """Renders over the full pose range; half of them with the camera artefacts."""
+    """Renders over the full pose range: half tracked crops with the camera artefacts, half clean box crops."""
     half = n // 2
-    a, _ = render_set(half, seed + CALIB_SEED_OFFSET, augment=True)
+    a, _ = render_set(half, seed + CALIB_SEED_OFFSET, augment=True, tracked=True)
     b, _ = render_set(n - half, seed + CALIB_SEED_OFFSET + 1, augment=False)
     return {"image": np.concatenate([a, b])}
 

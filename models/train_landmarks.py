@@ -37,6 +37,7 @@ from .appearance import LookConfig, degrade, jitter_matrix, render_samples, warp
 from .errors import BadInput
 from .landmark_net import LandmarkConfig, LandmarkNet, count_params, flops
 from .topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
+from .tracking import jittered_align_matrix
 from .train import TrainConfig, _progress, lr_at
 
 SHARD_SEED_STRIDE = 7919      # training shard k of seed s: generator seed s * stride + k (< 1e6, clear of eval seeds)
@@ -61,6 +62,7 @@ class LandmarkTrainConfig:
     eval_n: int = 64
     ckpt_every: int = 100
     max_minutes: float = 0.0       # stop (and checkpoint) after this wall time; 0 = no limit
+    p_tracked: float = 0.0         # share of batch samples on tracked crops (models.tracking), the rest box crops
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -140,11 +142,14 @@ class ShardCache:
         img = cv2.imdecode(self.jpeg[s][o[i]:o[i + 1]], cv2.IMREAD_COLOR)[..., ::-1]
         return np.ascontiguousarray(img), self.landmarks[s][i]
 
-    def batch(self, n: int, rng: np.random.Generator, look: LookConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    def batch(self, n: int, rng: np.random.Generator, look: LookConfig,
+              p_tracked: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         xs, ys = [], []
         for k in rng.integers(0, len(self), n):
             img, lm = self.image(int(k))
-            img, lm = warp(img, lm, jitter_matrix(rng, img.shape[0], look))
+            tracked = p_tracked > 0 and rng.random() < p_tracked
+            m = jittered_align_matrix(lm, rng) if tracked else jitter_matrix(rng, img.shape[0], look)
+            img, lm = warp(img, lm, m)
             xs.append(degrade(img, rng, look))
             ys.append(lm)
         x = torch.from_numpy(np.stack(xs)).float().div_(255.0)
@@ -206,14 +211,14 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
     t0 = time.time() - wall
     history = []
     pool = ThreadPoolExecutor(1)      # the next batch is decoded/augmented (cv2 frees the GIL) while torch trains
-    nxt = pool.submit(cache.batch, cfg.batch, rng, look)
+    nxt = pool.submit(cache.batch, cfg.batch, rng, look, cfg.p_tracked)
     with _progress(progress, cfg.steps, step) as bar:
         while step < cfg.steps:
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, cfg, time.time() - t0)
             x, y = nxt.result()
             rng_state = rng.bit_generator.state        # sampler state before the batch after this one
-            nxt = pool.submit(cache.batch, cfg.batch, rng, look)
+            nxt = pool.submit(cache.batch, cfg.batch, rng, look, cfg.p_tracked)
             (pred,) = model(x)
             ls = landmark_loss(pred, y, cfg.w_z)
             opt.zero_grad(set_to_none=True)

@@ -18,6 +18,7 @@ from models.evaluate import end_to_end
 from models.landmark_net import LandmarkConfig, LandmarkNet, count_params, flops
 from models.landmark_task import make_eval_set, predict, score
 from models.registry import WEIGHTS_DIR, load_model
+from models.tracking import TRACK_RADIUS, two_pass
 from models.train_landmarks import export_weights
 
 N_EVAL, N_E2E, SEED = 200, 100, 0
@@ -30,7 +31,11 @@ STAGES = [
     ("1,200 -> 7,560", f"{BASE} --set shards=40 --set max_minutes=146 --set threads=1", ""),
     ("7,560 -> 8,600", f"{BASE} --set shards=40 --set max_minutes=261 --set threads=2 --set lr=1.5e-3",
      " (stopped by hand at a checkpoint to shorten the budget to the next line's)"),
-    ("8,600 -> end", f"{BASE} --set shards=40 --set max_minutes=244 --set threads=2 --set lr=1.5e-3", ""),
+    ("8,600 -> 14,055", f"{BASE} --set shards=40 --set max_minutes=244 --set threads=2 --set lr=1.5e-3", ""),
+    ("14,055 -> 14,300", f"{BASE} --set shards=40 --set max_minutes=344 --set threads=2 --set lr=3e-3",
+     " (stopped to switch on the tracked crops)"),
+    ("14,300 -> end", f"{BASE} --set shards=40 --set max_minutes=365 --set threads=2 --set lr=3e-3 --set p_tracked=0.7",
+     " (70 % of the samples on tracked crops; the held-out curve is on tracked crops from here)"),
 ]
 
 
@@ -41,9 +46,15 @@ def main(ckpt: Path) -> None:
     model = load_model("landmarks", dst)
     t0 = time.time()
     sets = {}
+    run = lambda x: predict(model, x)  # noqa: E731
     for noisy in (False, True):
+        key = "noisy" if noisy else "clean"
         es = make_eval_set(N_EVAL, SEED, noisy)
-        sets["noisy" if noisy else "clean"] = score({"landmarks": predict(model, es.inputs["image"])}, es)
+        sets[key] = score({"landmarks": run(es.inputs["image"])}, es)
+        box = make_eval_set(N_EVAL, SEED, noisy, tracked=False)
+        second, first = two_pass(run, box.inputs["image"])
+        sets[f"box_{key}_one_pass"] = score({"landmarks": first}, box)
+        sets[f"box_{key}_two_passes"] = score({"landmarks": second}, box)
     e2e = end_to_end(N_E2E, SEED)
     e2e_art = end_to_end(N_E2E, SEED, artefacts=True)
     x = torch.from_numpy(make_eval_set(1, SEED, False).inputs["image"])
@@ -66,6 +77,7 @@ def main(ckpt: Path) -> None:
                   "config": cfg, "evals": meta.get("evals", [])},
         "eval": {"n": N_EVAL, "n_end_to_end": N_E2E, "seed": SEED, "seconds": round(time.time() - t0, 1)},
         "metrics": {"mne_clean": sets["clean"], "mne_noisy": sets["noisy"],
+                    **{f"mne_{k}": v for k, v in sets.items() if k.startswith("box_")},
                     "end_to_end": e2e["realtime_from_landmarks"], "end_to_end_artefacts": e2e_art["realtime_from_landmarks"],
                     "landmarks_e2e_set": e2e["landmark_model"], "realtime_true_landmarks": e2e["realtime_true_landmarks"]},
         "torch_ms_1_thread": {"p50": float(np.median(ts)), "p90": float(np.percentile(ts, 90))},
@@ -84,7 +96,7 @@ def main(ckpt: Path) -> None:
 | input | `image` [1, 256, 256, 3] float32 in [0, 1], NHWC RGB face crop |
 | output | `landmarks` [1, 478, 3]: x, y in crop pixels, z relative depth |
 | params / FLOPs | {card['params']:,} / {card['flops'] / 1e6:.0f} MFLOPs per image |
-| data | {cfg['shards']} cached shards x {cfg['shard_size']} renders (`{cfg['data_dir']}`, shard k drawn with seed (data seed, k)), data seed {cfg['seed']}, camera artefacts + crop jitter on the fly |
+| data | {cfg['shards']} cached shards x {cfg['shard_size']} renders (`{cfg['data_dir']}`, shard k drawn with seed (data seed, k)), data seed {cfg['seed']}, camera artefacts on the fly; each sample on a box crop (crop jitter) or, with probability `p_tracked` = {cfg.get('p_tracked', 0.0)}, on a tracked crop (`models/tracking.py`: eyes level, landmark RMS radius {TRACK_RADIUS:g} px, perturbed) |
 | loss | mean 2D point distance / true IOD (146-subset points counted twice) + {cfg['w_z']} x L1 depth / IOD (why: `models/train_landmarks.py`) |
 | optimizer | AdamW lr {cfg['lr']} -> {cfg['lr_min']}, warm-up {cfg['warmup']}, wall-time cosine (budget {cfg['max_minutes']} min), batch {cfg['batch']}, weight decay {cfg['weight_decay']} |
 | steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores, in {len(STAGES)} stages resuming one checkpoint (below) |
@@ -98,13 +110,23 @@ Stages (steps: command):
 
 | set | lips | eyes | avg |
 |---|---|---|---|
-| clean renders (n = {N_EVAL}) | {f(sets['clean'])} |
-| noisy: camera artefacts + crop jitter (n = {N_EVAL}) | {f(sets['noisy'])} |
+| **tracked crops** (the model's input in the pipeline), clean renders (n = {N_EVAL}) | {f(sets['clean'])} |
+| tracked crops, camera artefacts (n = {N_EVAL}) | {f(sets['noisy'])} |
+| box crops (the renders as framed), clean, one pass | {f(sets['box_clean_one_pass'])} |
+| box crops, clean, two passes (box, then the tracked crop the first pass defines: `blendbench run`) | {f(sets['box_clean_two_passes'])} |
+| box crops, camera artefacts + crop jitter, one pass | {f(sets['box_noisy_one_pass'])} |
+| box crops, camera artefacts + crop jitter, two passes | {f(sets['box_noisy_two_passes'])} |
 | end-to-end: image -> landmarks -> `blendshapes` -> 146 rebuilt on the true identity/pose (clean, n = {N_E2E}) | {f(e2e['realtime_from_landmarks'])} |
 | end-to-end with camera artefacts (no crop jitter, so the true pose holds; n = {N_E2E}) | {f(e2e_art['realtime_from_landmarks'])} |
 | (the same `blendshapes` fed the true landmarks) | {f(e2e['realtime_true_landmarks'])} |
 
-Training curve (held-out MNE avg % on {cfg['eval_n']} renders, by step): {curve}.
+Tracked crop: the similarity that puts the eye line level, the landmarks' centroid at the crop centre and their RMS
+radius at {TRACK_RADIUS:g} px, made from the first pass's landmarks (from the last frame's in a video); the held-out
+tracked sets make it from the true landmarks perturbed as much as a first pass errs (centre 0.8 px, scale 1.6 %,
+roll 1.8 deg, one s.d.). The end-to-end rows run both passes.
+
+Training curve (held-out MNE avg % on {cfg['eval_n']} renders, by step; box crops up to step 14,300, tracked crops
+after): {curve}.
 
 torch, 1 thread, this machine (shared): p50 {card['torch_ms_1_thread']['p50']:.1f} ms, p90 {card['torch_ms_1_thread']['p90']:.1f} ms
 per image. Per-variant accuracy and latency (ONNX / TFLite, fp32 / fp16 / int8) are in the nightly report.

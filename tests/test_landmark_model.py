@@ -49,6 +49,13 @@ def test_tiny_training_lowers_loss_and_resumes(tmp_path):
     assert len(cache) == 8
     img, lm = cache.image(0)
     assert img.shape == (256, 256, 3) and lm.shape == (478, 3)
+    from models.appearance import LookConfig
+    from models.tracking import TRACK_RADIUS
+    _, y = cache.batch(6, np.random.default_rng(0), LookConfig(), p_tracked=1.0)     # tracked crops only
+    c = y[..., :2].mean(1, keepdim=True)
+    radius = (y[..., :2] - c).norm(dim=-1).pow(2).mean(1).sqrt()
+    assert (c - 128).abs().max() < 8 and ((radius / TRACK_RADIUS - 1).abs() < 0.15).all()
+    cfg.p_tracked = 0.5
     out = tmp_path / "lm.ckpt"
     res = train(cfg, out, progress=False, log=lambda *_: None)
     assert res["step"] == 12 and out.is_file()
@@ -91,3 +98,15 @@ def test_int8_static_tflite_keeps_the_pixel_head_float(tmp_path):
     assert len(heads) == 1 and "Conv2d_fc" in heads[0]
     assert by["int8-static"]["op_counts"]["CONV_2D[float32,int8]"] == 1
     assert by["int8-static"]["op_counts"]["DEPTHWISE_CONV_2D[int8]"] >= 1
+
+
+@needs_egl
+def test_shipped_weights_reproduce_the_card():
+    import json
+
+    from models.landmark_task import make_eval_set, predict, score
+    from models.registry import WEIGHTS_DIR, load_model
+    card = json.loads((WEIGHTS_DIR / "landmarks.json").read_text())
+    es = make_eval_set(32, card["eval"]["seed"], False)
+    got = score({"landmarks": predict(load_model("landmarks"), es.inputs["image"])}, es)
+    assert abs(got["avg"] - card["metrics"]["mne_clean"]["avg"]) < 0.5, (got, card["metrics"]["mne_clean"])

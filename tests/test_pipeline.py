@@ -46,7 +46,7 @@ def test_crop_maps_back_to_image_pixels():
 
 
 def test_box_crop_is_used(photo):
-    p = Pipeline(*TINY, box=(150, 50, 300, 250), margin=1.0)
+    p = Pipeline(*TINY, box=(150, 50, 300, 250), margin=1.0, passes=1)
     res = p(load_image(photo))
     assert (res.crop.x0, res.crop.y0, res.crop.side) == (125.0, 50.0, 200.0)
 

@@ -8,13 +8,15 @@ from pathlib import Path
 def register(sub):
     p = sub.add_parser("run", help="Image -> landmarks -> blendshapes: top scores and an overlay picture.",
                        description="Crops the face (centred square by default, or --box), runs the landmark model "
-                                   "and the blendshape model (registered names on torch, or exported .onnx/.tflite "
+                                   "(twice: then on the tracked crop its first landmarks define) and the blendshape model (registered names on torch, or exported .onnx/.tflite "
                                    "files on a harness backend), prints the top blendshapes and saves the "
                                    "landmarks drawn on the image. --json prints landmarks (image pixels, 478x3), "
                                    "the 52 scores and the 3x3 head rotation instead.")
     p.add_argument("image", type=Path, help="picture file (PNG, JPEG, ...)")
     p.add_argument("--box", help="face box x0,y0,x1,y1 in image pixels (default: centred square crop)")
     p.add_argument("--margin", type=float, default=1.8, help="crop side = margin x the box's longer side")
+    p.add_argument("--passes", type=int, default=2, choices=(1, 2),
+                   help="landmark passes: 2 = box crop, then the tracked crop its landmarks define (default); 1 = box crop")
     p.add_argument("--landmarks", default="landmarks", help="registered model name or .onnx/.tflite file")
     p.add_argument("--blendshapes", default="blendshapes", help="registered model name or .onnx/.tflite file")
     p.add_argument("--backend", help="backend for model files (default: onnxruntime for .onnx, litert for .tflite)")
@@ -34,7 +36,7 @@ def run(args) -> int:
     img = load_image(args.image)
     box = parse_box(args.box) if args.box is not None else None
     crop_for(img, box, args.margin, str(args.image))        # a bad --box/--margin fails before the models load
-    pipe = Pipeline(args.landmarks, args.blendshapes, args.backend, args.threads, box, args.margin)
+    pipe = Pipeline(args.landmarks, args.blendshapes, args.backend, args.threads, box, args.margin, args.passes)
     res = pipe(img)
     want_overlay = not args.no_overlay and (args.overlay is not None or not args.json)
     out_path = args.overlay or Path(f"{args.image.stem}.landmarks.png")
@@ -52,8 +54,7 @@ def run(args) -> int:
         print(json.dumps(doc))
         return 0
     h, w = img.shape[:2]
-    c = res.crop
-    print(f"{args.image}: {w}x{h}, crop x0={c.x0:.0f} y0={c.y0:.0f} side={c.side:.0f}; "
+    print(f"{args.image}: {w}x{h}, {res.crop.describe()} ({res.passes} landmark pass{'es' if res.passes > 1 else ''}); "
           f"models {pipe.landmark_stage.kind} + {pipe.blendshape_stage.kind}")
     for name, score in res.top(args.top):
         print(f"  {name:<22} {score:.3f}  {'#' * int(round(score * 30))}")
@@ -62,7 +63,8 @@ def run(args) -> int:
     pitch = float(np.degrees(np.arctan2(r[2, 1], r[2, 2])))
     roll = float(np.degrees(np.arctan2(r[1, 0], r[0, 0])))
     print(f"  head yaw {yaw:+.0f}, pitch {pitch:+.0f}, roll {roll:+.0f} deg; {res.ms['total']:.1f} ms "
-          f"(landmarks {res.ms['landmarks']:.1f}, blendshapes {res.ms['blendshapes']:.1f})")
+          f"(landmarks {res.ms['landmarks'] + res.ms.get('landmarks_tracked', 0.0):.1f}, "
+          f"blendshapes {res.ms['blendshapes']:.1f})")
     if timing:
         print("  timing over", args.time, "runs (p50 / p90 ms): " +
               ", ".join(f"{k} {a:.2f}/{b:.2f}" for k, (a, b) in timing.items()))
