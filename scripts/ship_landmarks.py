@@ -34,8 +34,11 @@ STAGES = [
     ("8,600 -> 14,055", f"{BASE} --set shards=40 --set max_minutes=244 --set threads=2 --set lr=1.5e-3", ""),
     ("14,055 -> 14,300", f"{BASE} --set shards=40 --set max_minutes=344 --set threads=2 --set lr=3e-3",
      " (stopped to switch on the tracked crops)"),
-    ("14,300 -> end", f"{BASE} --set shards=40 --set max_minutes=365 --set threads=2 --set lr=3e-3 --set p_tracked=0.7",
-     " (70 % of the samples on tracked crops; the held-out curve is on tracked crops from here)"),
+    ("14,300 -> 15,900", f"{BASE} --set shards=40 --set max_minutes=365 --set threads=2 --set lr=3e-3 --set p_tracked=0.7",
+     " (70 % of the samples on tracked crops; the held-out curve is on tracked crops from here; stopped to shorten"
+     " the budget to the next line's)"),
+    ("15,900 -> end", f"{BASE} --set shards=40 --set max_minutes=355 --set threads=2 --set lr=3e-3 --set p_tracked=0.7",
+     ""),
 ]
 
 

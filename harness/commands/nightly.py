@@ -34,8 +34,9 @@ def register(subparsers) -> None:
                     "check the frame budget, write reports/<run-id>/report.{json,md,html}, store the run in the "
                     "SQLite history (one transaction) and compare it with the median of the last k stored runs "
                     "of the same mode. Exits 1 on a regression, a validation failure or a failed step, with a "
-                    "one-line summary; the report is written in every case. Default settings finish in about "
-                    "10 minutes on 2 cores; --quick in 1-2.",
+                    "one-line summary; the report is written in every case. With the two shipped models the "
+                    "default settings take about 30 minutes on 2 cores (the benchmark is 26 of them); "
+                    "--quick a few.",
     )
     p.add_argument("--quick", action="store_true", help="short smoke run (fewer timed runs and repeats)")
     p.add_argument("--out", default="artifacts", help="artifact folder for export (default: artifacts/)")
