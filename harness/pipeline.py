@@ -10,8 +10,9 @@ the crop). On a still image the landmarks of that box crop then define a
 tracked crop (``TrackedCrop``: eyes level, face centred and scaled, as
 MediaPipe's tracker crops) and a second landmark pass on it gives the result.
 Landmarks go back to image pixels through the crop's similarity (z scales with
-it); the blendshape model reads the 146 points in image pixels (it removes
-shift and scale itself), so its rotation is the camera's.
+it); the blendshape model reads the 146 points in an upright frame (image
+pixels shifted and scaled as the crop is, not rotated), so its rotation is the
+camera's.
 """
 from __future__ import annotations
 
@@ -192,12 +193,24 @@ class TrackedCrop:
         mi = invert(self.matrix())
         return c @ mi[:, :2].T + mi[:, 2]
 
+    @property
+    def side(self) -> float:
+        """Side in image pixels."""
+        return CROP / float(np.sqrt(abs(np.linalg.det(self.matrix()[:, :2]))))
+
     def describe(self) -> str:
         m = self.matrix()
-        scale = float(np.sqrt(abs(np.linalg.det(m[:, :2]))))
         roll = float(np.degrees(np.arctan2(m[1, 0], m[0, 0])))
         cx, cy = self.corners().mean(0)
-        return f"tracked crop centre=({cx:.0f},{cy:.0f}) side={CROP / scale:.0f} roll={-roll:.1f} deg"
+        return f"tracked crop centre=({cx:.0f},{cy:.0f}) side={self.side:.0f} roll={-roll:.1f} deg"
+
+
+def upright_points(pts: np.ndarray, crop) -> np.ndarray:
+    """(K, 2) image points shifted and scaled as the crop is, not rotated, as a [1, K, 2] float32 array: the
+    blendshape model's input stays in crop-sized numbers (fp16 variants keep their precision on large photos)
+    and its head rotation stays the camera's."""
+    c = crop.corners().mean(0)
+    return np.ascontiguousarray(((pts[:, :2] - c) * (CROP / crop.side) + CROP / 2)[None], np.float32)
 
 
 def warp_to_crop(img: np.ndarray, m: np.ndarray) -> np.ndarray:
@@ -359,7 +372,7 @@ class Pipeline:
                 ms["landmarks_tracked"] = (time.perf_counter() - t1) * 1e3
         t2 = time.perf_counter()
         lm_image = crop.to_image(lm)
-        pts = np.ascontiguousarray(lm_image[self.sub, :2][None], np.float32)   # the model normalizes scale/shift
+        pts = upright_points(lm_image[self.sub], crop)
         coef, r6 = self.blendshape_stage(pts)
         t3 = time.perf_counter()
         scores = np.clip(np.asarray(coef, np.float64).reshape(-1), 0.0, 1.0)
@@ -422,7 +435,7 @@ def measure_pre_post_ms(n: int = 300, frame: tuple[int, int] = (640, 480), seed:
         crop = TrackedCrop.from_landmarks(prev)
         x = (crop.apply(img).astype(np.float32) * (1 / 255.0))[None]
         back = crop.to_image(lm)
-        pts = np.ascontiguousarray(back[sub, :2][None], np.float32)
+        pts = upright_points(back[sub], crop)
         named = dict(zip(names, np.clip(scores, 0, 1).tolist()))
         rot = rotation_from_6d(torch.from_numpy(r6)).numpy()
         if i >= 20:

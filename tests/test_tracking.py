@@ -107,3 +107,13 @@ def test_pipeline_falls_back_to_one_pass_on_degenerate_landmarks():
     import skimage.data
     res = Pipeline(*TINY)(skimage.data.astronaut())     # the tiny random model puts every point at one place
     assert res.passes == 1 and np.isfinite(res.landmarks).all()
+
+
+def test_blendshape_input_is_upright_and_crop_sized():
+    from harness.pipeline import upright_points
+    lm = face(roll_deg=25.0, scale=12.0, centre=(2500.0, 1800.0))     # a big photo
+    crop = TrackedCrop.from_landmarks(lm)
+    pts = upright_points(lm, crop)[0]
+    assert np.abs(pts.mean(0) - 128).max() < 1e-2 and pts.max() < 256 and pts.min() > 0
+    e = pts[LEFT_EYE_OUTER] - pts[RIGHT_EYE_OUTER]
+    assert np.degrees(np.arctan2(e[1], e[0])) == pytest.approx(np.degrees(np.arctan2(*(lm[LEFT_EYE_OUTER, 1::-1] - lm[RIGHT_EYE_OUTER, 1::-1]))), abs=1e-3)
