@@ -205,6 +205,11 @@ class TrackedCrop:
         return f"tracked crop centre=({cx:.0f},{cy:.0f}) side={self.side:.0f} roll={-roll:.1f} deg"
 
 
+def crop_input(img: np.ndarray, crop) -> np.ndarray:
+    """The landmark model's [1, 256, 256, 3] float32 input in [0, 1] of ``img`` through ``crop``."""
+    return (crop.apply(img).astype(np.float32) * (1 / 255.0))[None]
+
+
 def upright_points(pts: np.ndarray, crop) -> np.ndarray:
     """(K, 2) image points shifted and scaled as the crop is, not rotated, as a [1, K, 2] float32 array: the
     blendshape model's input stays in crop-sized numbers (fp16 variants keep their precision on large photos)
@@ -348,7 +353,7 @@ class Pipeline:
         return crop_for(img, self.box, self.margin)
 
     def _landmarks(self, img: np.ndarray, crop) -> np.ndarray:
-        (lm,) = self.landmark_stage((crop.apply(img).astype(np.float32) * (1 / 255.0))[None])
+        (lm,) = self.landmark_stage(crop_input(img, crop))
         return np.asarray(lm, np.float32).reshape(478, 3)
 
     def __call__(self, img: np.ndarray) -> Result:
@@ -433,7 +438,7 @@ def measure_pre_post_ms(n: int = 300, frame: tuple[int, int] = (640, 480), seed:
     for i in range(n + 20):
         t0 = time.perf_counter()
         crop = TrackedCrop.from_landmarks(prev)
-        x = (crop.apply(img).astype(np.float32) * (1 / 255.0))[None]
+        x = crop_input(img, crop)
         back = crop.to_image(lm)
         pts = upright_points(back[sub], crop)
         named = dict(zip(names, np.clip(scores, 0, 1).tolist()))

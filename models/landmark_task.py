@@ -81,6 +81,18 @@ def score(outputs: dict[str, np.ndarray], es: EvalSet) -> dict[str, float]:
     return mne(torch.from_numpy(pred[:, sub, :2]), torch.from_numpy(es.extra["landmarks"][:, sub, :2]))
 
 
+def score_passes(run, n: int, seed: int, noisy: bool) -> dict[str, dict[str, float]]:
+    """MNE of a landmark predictor ``run`` ((N, 256, 256, 3) -> (N, 478, 3)) on held-out renders three ways:
+    ``tracked`` (the harness's set), ``box_one_pass`` and ``box_two_passes`` (``models.tracking.two_pass``)."""
+    from .tracking import two_pass
+    tracked = make_eval_set(n, seed, noisy)
+    box = make_eval_set(n, seed, noisy, tracked=False)
+    second, first = two_pass(run, box.inputs["image"])
+    return {"tracked": score({"landmarks": run(tracked.inputs["image"])}, tracked),
+            "box_one_pass": score({"landmarks": first}, box),
+            "box_two_passes": score({"landmarks": second}, box)}
+
+
 def predict(model, images: np.ndarray, batch: int = 16) -> np.ndarray:
     """(N, 478, 3) landmarks of (N, 256, 256, 3) float images with a torch module."""
     model.eval()

@@ -147,7 +147,7 @@ class ShardCache:
         xs, ys = [], []
         for k in rng.integers(0, len(self), n):
             img, lm = self.image(int(k))
-            tracked = p_tracked > 0 and rng.random() < p_tracked
+            tracked = p_tracked > 0 and rng.random() < p_tracked    # no draw at 0: older stages' streams hold
             m = jittered_align_matrix(lm, rng) if tracked else jitter_matrix(rng, img.shape[0], look)
             img, lm = warp(img, lm, m)
             xs.append(degrade(img, rng, look))

@@ -9,9 +9,8 @@ import argparse
 
 import torch
 
-from models.landmark_task import make_eval_set, predict, score
+from models.landmark_task import predict, score_passes
 from models.registry import load_model
-from models.tracking import two_pass
 
 
 def main() -> None:
@@ -22,13 +21,9 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(2)
     model = load_model("landmarks", a.checkpoint)
-    run = lambda x: predict(model, x)  # noqa: E731
-    box = make_eval_set(a.n, a.seed, False, tracked=False)
-    second, first = two_pass(run, box.inputs["image"])
-    tracked = make_eval_set(a.n, a.seed, False)
-    rows = {"box crop, one pass": score({"landmarks": first}, box),
-            "box crop, two passes": score({"landmarks": second}, box),
-            "tracked crop": score({"landmarks": run(tracked.inputs["image"])}, tracked)}
+    r = score_passes(lambda x: predict(model, x), a.n, a.seed, False)
+    rows = {"box crop, one pass": r["box_one_pass"], "box crop, two passes": r["box_two_passes"],
+            "tracked crop": r["tracked"]}
     print(f"{a.checkpoint or 'shipped weights'}: {a.n} clean held-out renders, seed {a.seed} (MNE %, lips / eyes / avg)")
     for k, v in rows.items():
         print(f"  {k:<22} {v['lips']:.2f} / {v['eyes']:.2f} / {v['avg']:.2f}")

@@ -16,9 +16,9 @@ import torch
 
 from models.evaluate import end_to_end
 from models.landmark_net import LandmarkConfig, LandmarkNet, count_params, flops
-from models.landmark_task import make_eval_set, predict, score
+from models.landmark_task import make_eval_set, predict, score_passes
 from models.registry import WEIGHTS_DIR, load_model
-from models.tracking import TRACK_RADIUS, two_pass
+from models.tracking import TRACK_RADIUS
 from models.train_landmarks import export_weights
 
 N_EVAL, N_E2E, SEED = 200, 100, 0
@@ -52,12 +52,9 @@ def main(ckpt: Path) -> None:
     run = lambda x: predict(model, x)  # noqa: E731
     for noisy in (False, True):
         key = "noisy" if noisy else "clean"
-        es = make_eval_set(N_EVAL, SEED, noisy)
-        sets[key] = score({"landmarks": run(es.inputs["image"])}, es)
-        box = make_eval_set(N_EVAL, SEED, noisy, tracked=False)
-        second, first = two_pass(run, box.inputs["image"])
-        sets[f"box_{key}_one_pass"] = score({"landmarks": first}, box)
-        sets[f"box_{key}_two_passes"] = score({"landmarks": second}, box)
+        r = score_passes(run, N_EVAL, SEED, noisy)
+        sets[key] = r["tracked"]
+        sets[f"box_{key}_one_pass"], sets[f"box_{key}_two_passes"] = r["box_one_pass"], r["box_two_passes"]
     e2e = end_to_end(N_E2E, SEED)
     e2e_art = end_to_end(N_E2E, SEED, artefacts=True)
     x = torch.from_numpy(make_eval_set(1, SEED, False).inputs["image"])
