@@ -7,7 +7,7 @@ import math
 import numpy as np
 import torch
 
-from .blendshape_task import engine, make_eval_set, rebuild
+from .blendshape_task import NOISE_SIGMA_IOD, add_noise, engine, make_eval_set, rebuild
 from .data_engine import euler_to_matrix
 from .fitter import FitConfig, Fitter
 from .mixer import rotation_from_6d
@@ -154,6 +154,52 @@ def offline_fit_row(n: int = 500, seed: int = 0, fit_identity: bool = False, noi
     names = blendshape_names()
     return {"mne": m, "mne_own_pose": m_fit, "faces_per_s": n / r.seconds, "seconds": r.seconds,
             "mae_mean": float(mae[1:].mean()), "mae_per_blendshape": dict(zip(names, mae.tolist()))}
+
+
+def oracle_fit(es, lam: float, sigma_iod: float, known_identity: bool = True, iters: int = 60) -> torch.Tensor:
+    """Coefficients fitted to ``es``'s inputs given the TRUE rigid pose and, if ``known_identity``,
+    the TRUE identity (more than any model is given): L-BFGS on the Gaussian negative log-likelihood
+    (noise ``sigma_iod`` x IOD per coordinate) plus a sparsity prior ``lam * sum(c)`` (MAP under a
+    Laplace-like prior; lam = 0 is least squares), projected to [0, 1]. Without the identity, the 100
+    identity weights are fitted too under the data engine's own N(0, identity_std^2) prior. A
+    yardstick for what the input leaves recoverable, not a proof of a floor (a posterior mean under
+    the exact prior could do somewhat better)."""
+    b = es.extra["batch"]
+    y = torch.as_tensor(es.inputs["landmarks"])
+    reg = regions146()
+    iod = (y[:, reg.left_outer] - y[:, reg.right_outer]).norm(dim=-1)[:, None, None]
+    sigma = max(sigma_iod, 0.2 * NOISE_SIGMA_IOD) * 100    # % of IOD; clean input still needs a prior weight (0.2: best of 0.05 / 0.1 / 0.2 on clean)
+    x = torch.full((len(y), 52), 0.05, requires_grad=True)
+    z = torch.zeros(len(y), b.identity.shape[1], requires_grad=not known_identity)
+    std = engine().cfg.identity_std
+    opt = torch.optim.LBFGS([x] if known_identity else [x, z], lr=1, max_iter=iters, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        c = x.clamp(0, 1)
+        identity = b.identity if known_identity else z
+        pred = engine().rebuild146(c, identity, b.rotation, b.translation)   # differentiable, unlike rebuild()
+        nll = (((pred - y) / iod * 100) ** 2).sum((1, 2)) / (2 * sigma ** 2)
+        loss = nll + lam * c.sum(1)
+        if not known_identity:
+            loss = loss + 0.5 * ((z / std) ** 2).sum(1)
+        loss = loss.sum()
+        loss.backward()
+        return loss
+
+    for _ in range(3 if known_identity else 4):
+        opt.step(closure)
+    return x.detach().clamp(0, 1)
+
+
+def noise_level_set(n: int, seed: int, level: float):
+    """The held-out set of (n, seed) with Gaussian jitter of ``level`` x the 2.4 %-MNE noise
+    (level 1 has the noisy row's strength; level 0 is the clean row)."""
+    es = make_eval_set(n, seed, noisy=False)
+    g = torch.Generator().manual_seed(seed + 7919 + int(round(level * 1000)))
+    x = add_noise(es.extra["batch"].landmarks146, g, level * NOISE_SIGMA_IOD)
+    es.inputs["landmarks"] = x.numpy().astype(np.float32)
+    return es
 
 
 @functools.lru_cache(maxsize=1)

@@ -18,33 +18,9 @@ import json
 
 import torch
 
-from models.blendshape_task import NOISE_SIGMA_IOD, engine, make_eval_set, rebuild
-from models.evaluate import neutral_baseline, offline_fit_row
+from models.blendshape_task import NOISE_SIGMA_IOD, make_eval_set, rebuild
+from models.evaluate import neutral_baseline, offline_fit_row, oracle_fit
 from models.mne import mne
-from models.topology import regions146
-
-
-def fit(es, lam: float, iters: int = 60) -> torch.Tensor:
-    b = es.extra["batch"]
-    y = torch.as_tensor(es.inputs["landmarks"])
-    reg = regions146()
-    iod = (y[:, reg.left_outer] - y[:, reg.right_outer]).norm(dim=-1)[:, None, None]
-    sigma = NOISE_SIGMA_IOD * 100                      # noise per coordinate, % of IOD
-    x = torch.full((len(y), 52), 0.05, requires_grad=True)
-    opt = torch.optim.LBFGS([x], lr=1, max_iter=iters, line_search_fn="strong_wolfe")
-
-    def closure():
-        opt.zero_grad()
-        c = x.clamp(0, 1)
-        pred = engine().rebuild146(c, b.identity, b.rotation, b.translation)   # differentiable, unlike rebuild()
-        nll = (((pred - y) / iod * 100) ** 2).sum((1, 2)) / (2 * sigma ** 2)
-        loss = (nll + lam * c.sum(1)).sum()
-        loss.backward()
-        return loss
-
-    for _ in range(3):
-        opt.step(closure)
-    return x.detach().clamp(0, 1)
 
 
 def main() -> None:
@@ -58,7 +34,7 @@ def main() -> None:
     neutral = neutral_baseline(a.n, a.seed)["avg"]
     rows = {}
     for lam in (0.0, 1.0, 3.0, 10.0, 30.0, 100.0):
-        c = fit(es, lam)
+        c = oracle_fit(es, lam, NOISE_SIGMA_IOD)
         with torch.no_grad():
             m = mne(rebuild(c, es), truth)
         rows[lam] = m

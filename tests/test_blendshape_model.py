@@ -127,6 +127,26 @@ def test_eval_set_noise_level_matches_face_mesh_level():
     assert m["avg"] == pytest.approx(2.4, abs=0.15)
 
 
+def test_noise_level_set_scales_the_jitter():
+    from models.evaluate import noise_level_set
+    clean = make_eval_set(200, 0, False).inputs["landmarks"]
+    assert np.array_equal(noise_level_set(200, 0, 0.0).inputs["landmarks"], clean)
+    half = mne(noise_level_set(200, 0, 0.5).inputs["landmarks"], clean)["avg"]
+    assert half == pytest.approx(1.2, abs=0.1)
+
+
+def test_oracle_fit_knows_more_with_the_identity():
+    from models.evaluate import noise_level_set, oracle_fit
+    from models.blendshape_task import NOISE_SIGMA_IOD, rebuild
+    es = noise_level_set(24, 5, 0.5)
+    truth = es.extra["batch"].landmarks146
+    with torch.no_grad():
+        known = mne(rebuild(oracle_fit(es, 10.0, 0.5 * NOISE_SIGMA_IOD, iters=30), es), truth)["avg"]
+        unknown = mne(rebuild(oracle_fit(es, 10.0, 0.5 * NOISE_SIGMA_IOD, known_identity=False, iters=30), es),
+                      truth)["avg"]
+    assert known < unknown < 2.0
+
+
 def test_cli_data_bench_and_write(tmp_path):
     out = tmp_path / "d.npz"
     r = subprocess.run([sys.executable, "-m", "harness.cli", "data", "--n", "300", "--seed", "4", "--out", str(out)],
