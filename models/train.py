@@ -23,6 +23,7 @@ import torch
 from .blendshape_task import NOISE_SIGMA_IOD, engine
 from .data_engine import DataEngine, EngineConfig
 from .errors import BadInput
+from . import stages
 from .mixer import BlendshapeMixer, MixerConfig, count_params, rotation_from_6d
 from .topology import regions146
 
@@ -126,7 +127,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
     model = BlendshapeMixer(cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
-    step, wall = 0, 0.0
+    step, wall, history_stages = 0, 0.0, []
     if cfg.init and not (resume and out.exists()):
         ck = torch.load(cfg.init, map_location="cpu", weights_only=False)
         if ck.get("config", {}).get("model") != cfg.model.to_dict():
@@ -141,9 +142,10 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
         if ck.get("optimizer"):
             opt.load_state_dict(ck["optimizer"])
         gen.set_state(ck["generator"])
-        step, wall = ck["step"], ck.get("wall_seconds", 0.0)
+        step, wall, history_stages = ck["step"], ck.get("wall_seconds", 0.0), ck.get("stages", [])
         log(f"resumed {out} at step {step}")
     log(f"model: {count_params(model):,} params; data seed {cfg.seed}; {cfg.steps} steps x batch {cfg.batch}")
+    history_stages = stages.begin(history_stages, "blendshapes", cfg, step, out)
     eng = train_engine(cfg)
     model.train()
     fwd = torch.compile(model) if cfg.compile else model
@@ -167,7 +169,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
             elapsed = time.time() - t0
             timeout = cfg.max_minutes and elapsed > cfg.max_minutes * 60
             if step % cfg.ckpt_every == 0 or step == cfg.steps or timeout:
-                save_checkpoint(out, model, opt, step, gen, cfg, {"wall_seconds": elapsed})
+                history_stages = stages.update(history_stages, step, elapsed - wall)
+                save_checkpoint(out, model, opt, step, gen, cfg, {"wall_seconds": elapsed, "stages": history_stages})
             if timeout:
                 log(f"time limit reached at step {step}")
                 break
@@ -204,7 +207,7 @@ def export_weights(ckpt: Path, dst: Path) -> dict:
     """Strip a training checkpoint to the shipped form: weights + configs (no optimizer state)."""
     ck = torch.load(ckpt, map_location="cpu", weights_only=False)
     slim = {"model": ck["model"], "config": ck["config"], "step": ck["step"],
-            "wall_seconds": ck.get("wall_seconds")}
+            "wall_seconds": ck.get("wall_seconds"), "stages": ck.get("stages", [])}
     tmp = Path(str(dst) + ".tmp")
     torch.save(slim, tmp)
     os.replace(tmp, dst)

@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 import torch
 
+from . import stages
 from .appearance import LookConfig, degrade, jitter_matrix, render_samples, warp
 from .errors import BadInput
 from .landmark_net import LandmarkConfig, LandmarkNet, count_params, flops
@@ -186,7 +187,7 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
     model = LandmarkNet(cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 1 << 20])
-    step, wall, evals = 0, 0.0, []
+    step, wall, evals, history_stages = 0, 0.0, [], []
     if resume and out.exists():
         ck = torch.load(out, map_location="cpu", weights_only=False)
         if ck.get("config", {}).get("model") != cfg.model.to_dict():
@@ -196,7 +197,9 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
             opt.load_state_dict(ck["optimizer"])
         rng.bit_generator.state = ck["rng"]
         step, wall, evals = ck["step"], ck.get("wall_seconds", 0.0), ck.get("evals", [])
+        history_stages = ck.get("stages", [])
         log(f"resumed {out} at step {step}")
+    history_stages = stages.begin(history_stages, "landmarks", cfg, step, out)
     cache = ShardCache(ensure_shards(cfg, log))
     if step == 0:   # start from the mean shape of the cache: the head only has to learn the offsets
         with torch.no_grad():
@@ -237,7 +240,9 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
                 evals.append({"step": step, "minutes": elapsed / 60, **m})
                 log(f"step {step}: held-out MNE lips {m['lips']:.2f} eyes {m['eyes']:.2f} avg {m['avg']:.2f} %")
             if step % cfg.ckpt_every == 0 or step == cfg.steps or timeout:
-                save_checkpoint(out, model, opt, step, rng_state, cfg, {"wall_seconds": elapsed, "evals": evals})
+                history_stages = stages.update(history_stages, step, elapsed - wall)
+                save_checkpoint(out, model, opt, step, rng_state, cfg,
+                                {"wall_seconds": elapsed, "evals": evals, "stages": history_stages})
             if timeout:
                 log(f"time limit reached at step {step}")
                 break
@@ -250,7 +255,7 @@ def export_weights(ckpt: Path, dst: Path) -> dict:
     """The shipped form of a checkpoint: weights + config + provenance, no optimizer state."""
     ck = torch.load(ckpt, map_location="cpu", weights_only=False)
     slim = {"model": ck["model"], "config": ck["config"], "step": ck["step"],
-            "wall_seconds": ck.get("wall_seconds"), "evals": ck.get("evals", [])}
+            "wall_seconds": ck.get("wall_seconds"), "evals": ck.get("evals", []), "stages": ck.get("stages", [])}
     tmp = Path(str(dst) + ".tmp")
     torch.save(slim, tmp)
     os.replace(tmp, dst)

@@ -18,13 +18,16 @@ from models.evaluate import end_to_end
 from models.landmark_net import LandmarkConfig, LandmarkNet, count_params, flops
 from models.landmark_task import make_eval_set, predict, score_passes
 from models.registry import WEIGHTS_DIR, load_model
+from models.stages import lines as stage_lines
 from models.tracking import TRACK_RADIUS
 from models.train_landmarks import export_weights
 
 N_EVAL, N_E2E, SEED = 200, 100, 0
 
-# How the shipped weights were trained (steps, command, note): each stage resumed the same checkpoint (runs/landmarks.ckpt) with a
-# longer wall-time budget, so the cosine restarts from where that budget's fraction puts it (a warm restart).
+# How the shipped weights were trained (steps, command, note), for checkpoints from before the trainer recorded its
+# stages (models/stages.py; newer checkpoints carry them and the card lists those). Each stage resumed the same
+# checkpoint (runs/landmarks.ckpt) with a longer wall-time budget, so the cosine restarts from where that budget's
+# fraction puts it (a warm restart).
 BASE = "blendbench train --model landmarks --set steps=100000"
 STAGES = [
     ("0 -> 1,200", f"{BASE} --set shards=23 --set max_minutes=31 --set eval_every=200", ""),
@@ -84,7 +87,10 @@ def main(ckpt: Path) -> None:
     }
     (WEIGHTS_DIR / "landmarks.json").write_text(json.dumps(card, indent=1))
     f = lambda d: f"{d['lips']:.2f} | {d['eyes']:.2f} | {d['avg']:.2f}"  # noqa: E731
-    stages = "\n".join(f"- {steps}: `{cmd}`{note}" for steps, cmd, note in STAGES)
+    recorded = meta.get("stages") or []
+    stages = "\n".join(stage_lines(recorded) if recorded else
+                       [f"- {steps}: `{cmd}`{note}" for steps, cmd, note in STAGES])
+    n_stages = len(recorded or STAGES)
     curve = ", ".join(f"{e['step']} {e['avg']:.2f}" for e in card["train"]["evals"])
     md = f"""# landmarks: MobileNetV2 face landmark model (shipped weights)
 
@@ -99,7 +105,7 @@ def main(ckpt: Path) -> None:
 | data | {cfg['shards']} cached shards x {cfg['shard_size']} renders (`{cfg['data_dir']}`, shard k drawn with seed (data seed, k)), data seed {cfg['seed']}, camera artefacts on the fly; each sample on a box crop (crop jitter) or, with probability `p_tracked` = {cfg.get('p_tracked', 0.0)}, on a tracked crop (`models/tracking.py`: eyes level, landmark RMS radius {TRACK_RADIUS:g} px, perturbed) |
 | loss | mean 2D point distance / true IOD (146-subset points counted twice) + {cfg['w_z']} x L1 depth / IOD (why: `models/train_landmarks.py`) |
 | optimizer | AdamW lr {cfg['lr']} -> {cfg['lr_min']}, warm-up {cfg['warmup']}, wall-time cosine (budget {cfg['max_minutes']} min), batch {cfg['batch']}, weight decay {cfg['weight_decay']} |
-| steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores, in {len(STAGES)} stages resuming one checkpoint (below) |
+| steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores, in {n_stages} stages resuming one checkpoint (below) |
 | command | the stages below, then `python scripts/ship_landmarks.py runs/landmarks.ckpt` |
 
 Stages (steps: command):

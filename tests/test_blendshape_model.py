@@ -77,6 +77,9 @@ def test_tiny_training_loss_falls_and_resumes(tmp_path):
     msgs = []
     res2 = train(cfg, out, progress=False, log=msgs.append)
     assert res2["step"] == 70 and any("resumed" in m for m in msgs)
+    st = torch.load(out, weights_only=False)["stages"]   # each invocation is a stage, with its command
+    assert [(x["from_step"], x["to_step"]) for x in st] == [(0, 60), (60, 70)]
+    assert "--set steps=70" in st[1]["command"] and "--set model.channels=" in st[1]["command"]
 
 
 def test_losses_are_finite_and_rebuild_matches_truth():

@@ -63,6 +63,10 @@ def test_tiny_training_lowers_loss_and_resumes(tmp_path):
     cfg.steps = 14
     res2 = train(cfg, out, progress=False, log=lambda *_: None)
     assert res2["step"] == 14
+    from models.train_landmarks import export_weights
+    meta = export_weights(out, tmp_path / "lm.pt")     # the shipped file keeps the stage record for the card
+    assert [(x["from_step"], x["to_step"]) for x in meta["stages"]] == [(0, 12), (12, 14)]
+    assert "--model landmarks" in meta["stages"][1]["command"] and "--set p_tracked=0.5" in meta["stages"][1]["command"]
 
 
 @needs_egl
