@@ -13,7 +13,8 @@ instead of ``args_0`` / ``output_0``.
 - int8-static: static int8 weights and activations (``static_wi8_ai8``'s
   settings) on every CONV_2D and DEPTHWISE_CONV_2D but the output head
   (``head_tensors``: int8 weights, float activations), the rest in fp32, so the
-  file keeps fp32 I/O; calibration: min/max. Quantizing every op put the pixel input and its
+  file keeps fp32 I/O; residual ADDs and PADs fed only by int8 convs are int8 too
+  (``int8_chain``: no DEQUANTIZE/QUANTIZE pair between int8 convs); calibration: min/max. Quantizing every op put the pixel input and its
   normalization in int8 and cost the trained model 0.52 pp of MNE.
   The torch-side PT2E route (torchao prepare/convert_pt2e +
   ``litert_torch.convert(quant_config=...)``) fails on the Mixer in litert-torch
@@ -90,8 +91,14 @@ def int8_static(job: ExportJob) -> bytes:
     # The output head stays float in its activations (int8 weights, dynamic range): the landmark
     # model's last conv has the pixel scale folded in, so an int8 output there is a 1-pixel grid
     # over the 256-pixel crop (ΔMNE +0.50 pp on the trained model). A scope is its output names + ";".
-    for name in head_tensors(job.base("tflite")):
+    heads = head_tensors(job.base("tflite"))
+    for name in heads:
         rm.add_dynamic_config(regex=re.escape(name) + ";$", operation_name=ops.CONV_2D, num_bits=8)
+    # Residual ADDs and PADs whose inputs are all int8 convolutions (or such ADD/PADs) run in int8 too:
+    # left in float, each costs a DEQUANTIZE/QUANTIZE pair between int8 convs.
+    for op_name, name in int8_chain(job.base("tflite"), heads):
+        rm.add_static_config(regex=re.escape(name) + ";$", operation_name=getattr(ops, op_name),
+                             activation_num_bits=8, weight_num_bits=8)
     for io in (ops.INPUT, ops.OUTPUT):
         rm.add_quantization_config(regex=".*", operation_name=io, algorithm_key=AlgorithmName.NO_QUANTIZE)
     return _quantize(job, rm.get_quantization_recipe(), calibrate=True)
@@ -125,6 +132,38 @@ def head_tensors(data: bytes) -> list[str]:
         elif name in _PASS_THROUGH:
             todo.extend(int(i) for i in op.InputsAsNumpy() if i >= 0)
     return sorted(heads)
+
+
+_INT8_SOURCES = {"CONV_2D", "DEPTHWISE_CONV_2D"}
+_INT8_FOLLOWERS = {"ADD", "PAD"}
+
+
+def int8_chain(data: bytes, heads: list[str]) -> list[tuple[str, str]]:
+    """``(op, output tensor name)`` of the ADD/PAD ops whose every activation input comes from a
+    static-int8 convolution (not an output head) or from another such ADD/PAD; constant inputs
+    (paddings) do not count. A layer norm's ``var + eps`` or an ADD on the raw input stays float."""
+    s = _schema()
+    names = _builtin_names(s)
+    m = s.Model.GetRootAs(data, 0)
+    sg = m.Subgraphs(0)
+    int8, out = set(), []
+    for j in range(sg.OperatorsLength()):          # operators are stored in execution order
+        op = sg.Operators(j)
+        name = _op_name(m, op, names)
+        outs = [int(t) for t in op.OutputsAsNumpy()]
+        if name in _INT8_SOURCES:
+            if not any(sg.Tensors(t).Name().decode() in heads for t in outs):
+                int8.update(outs)
+        elif name in _INT8_FOLLOWERS:
+            acts = [int(i) for i in op.InputsAsNumpy() if i >= 0 and not _is_constant(m, sg, int(i))]
+            if acts and all(i in int8 for i in acts):
+                int8.update(outs)
+                out.append((name, sg.Tensors(outs[0]).Name().decode()))
+    return out
+
+
+def _is_constant(m, sg, t: int) -> bool:
+    return m.Buffers(sg.Tensors(t).Buffer()).DataLength() > 0
 
 
 def _quantize(job: ExportJob, recipe, calibrate: bool) -> bytes:

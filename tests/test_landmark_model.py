@@ -101,7 +101,11 @@ def test_int8_static_tflite_keeps_the_pixel_head_float(tmp_path):
     heads = head_tensors((tmp_path / by["fp32"]["path"]).read_bytes())
     assert len(heads) == 1 and "Conv2d_fc" in heads[0]
     assert by["int8-static"]["op_counts"]["CONV_2D[float32,int8]"] == 1
-    assert by["int8-static"]["op_counts"]["DEPTHWISE_CONV_2D[int8]"] >= 1
+    ops = by["int8-static"]["op_counts"]
+    assert ops["DEPTHWISE_CONV_2D[int8]"] >= 1
+    # residual ADDs and PADs between int8 convs stay int8: one QUANTIZE in, one DEQUANTIZE before the head
+    assert ops["ADD[int8]"] >= 1 and ops["PAD[int8]"] >= 1
+    assert ops["QUANTIZE"] == 1 and ops["DEQUANTIZE[int8]"] == 1
 
 
 @needs_egl
