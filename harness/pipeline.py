@@ -220,16 +220,29 @@ def upright_points(pts: np.ndarray, crop) -> np.ndarray:
 
 def warp_to_crop(img: np.ndarray, m: np.ndarray) -> np.ndarray:
     """The (256, 256, 3) crop of ``img`` through the (2, 3) image -> crop similarity ``m`` (corner
-    coordinates); outside the image is black. A strong shrink first goes through area averaging (no
+    coordinates); outside the image is black. A strong shrink first averages whole pixel blocks (no
     aliasing), the remaining similarity is one bilinear warp."""
     import cv2
     m = np.vstack([m, [0, 0, 1]])
     h, w = img.shape[:2]
     f = 1.0 / float(np.sqrt(abs(np.linalg.det(m[:2, :2]))))
-    if f > 1.5:
-        sw, sh = max(1, int(round(w / f))), max(1, int(round(h / f)))
-        img = cv2.resize(img, (sw, sh), interpolation=cv2.INTER_AREA)
-        m = m @ np.diag([w / sw, h / sh, 1.0])          # resized -> original -> crop
+    # Only the part of the image the crop covers is resampled: a small face in a large frame costs its own
+    # size, not the frame's. The margin keeps the area averaging and the bilinear taps of edge pixels inside.
+    corners = (np.linalg.inv(m) @ np.array([[0, CROP, CROP, 0], [0, 0, CROP, CROP], [1, 1, 1, 1]]))[:2]
+    pad = int(2 * f) + 2
+    x0, y0 = (max(0, int(np.floor(corners[i].min())) - pad) for i in (0, 1))
+    x1, y1 = min(w, int(np.ceil(corners[0].max())) + pad), min(h, int(np.ceil(corners[1].max())) + pad)
+    if x1 <= x0 or y1 <= y0:
+        return np.zeros((CROP, CROP) + img.shape[2:], img.dtype)
+    img, (h, w) = img[y0:y1, x0:x1], (y1 - y0, x1 - x0)
+    m = m @ np.array([[1, 0, x0], [0, 1, y0], [0, 0, 1]])         # region -> image -> crop
+    k = int(round(f))
+    if f > 1.5 and h >= k and w >= k:
+        # Shrink by a whole factor k (whole k x k blocks: cv2's exact box-filter path, ~20x faster than a
+        # fractional INTER_AREA), so the bilinear warp only has the remaining factor f / k in [0.75, 1.25].
+        h, w = h - h % k, w - w % k
+        img = cv2.resize(img[:h, :w], (w // k, h // k), interpolation=cv2.INTER_AREA)
+        m = m @ np.diag([k, k, 1.0])                    # shrunk -> region -> crop
     half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
     mc = (np.linalg.inv(half) @ m @ half)[:2]
     return cv2.warpAffine(img, mc, (CROP, CROP), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
@@ -418,20 +431,26 @@ def save_png(path: str | Path, rgb: np.ndarray) -> Path:
     return p
 
 
-def measure_pre_post_ms(n: int = 300, frame: tuple[int, int] = (640, 480), seed: int = 0) -> dict:
+def measure_pre_post_ms(n: int = 300, frame: tuple[int, int] = (640, 480), seed: int = 0,
+                        face_iod_px: float = 120.0) -> dict:
     """p90 / p50 of the full pipeline's app-side work per video frame, without the two models: the
     tracked crop from the previous frame's landmarks and its warp of a ``frame``-sized RGB image to the
     [1, 256, 256, 3] float input, landmarks back to the image, the 146 subset, scores -> names and the 6D
     rotation -> 3x3 (what ``harness.budget`` adds to the stage latencies of the "full" pipeline, which
-    counts one landmark pass per frame: a still image's first, box-crop pass is not a frame's cost)."""
+    counts one landmark pass per frame: a still image's first, box-crop pass is not a frame's cost).
+    The previous frame's face is MediaPipe's canonical mesh, frontal, centred, with ``face_iod_px``
+    between the outer eye corners (120 px: a front camera at arm's length; its tracked crop is ~440 px,
+    so the warp area-averages first, as most frames do)."""
     import torch
 
     from models.mixer import rotation_from_6d
-    from models.topology import blendshape_names, subset146
+    from models.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, blendshape_names, canonical_mesh, subset146
     rng = np.random.default_rng(seed)
     img = rng.integers(0, 256, (frame[1], frame[0], 3), dtype=np.uint8)
     lm = rng.uniform(0, CROP, (478, 3)).astype(np.float32)
-    prev = Crop.centre(*frame).to_image(lm)
+    v = canonical_mesh()[0].astype(np.float64)
+    k = face_iod_px / np.linalg.norm(v[LEFT_EYE_OUTER, :2] - v[RIGHT_EYE_OUTER, :2])
+    prev = np.stack([frame[0] / 2 + k * v[:, 0], frame[1] / 2 - k * v[:, 1], k * v[:, 2]], 1)
     scores, r6 = rng.uniform(0, 1, 52), rng.normal(size=(1, 6)).astype(np.float32)
     sub, names = subset146(), blendshape_names()
     times = np.empty(n)

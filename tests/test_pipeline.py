@@ -103,3 +103,39 @@ def test_pre_post_timing_for_the_budget():
     from harness.pipeline import measure_pre_post_ms
     t = measure_pre_post_ms(n=5)
     assert t["n"] == 5 and 0 < t["p50_ms"] <= t["p90_ms"]
+
+
+def _full_frame_warp(img, m):
+    """warp_to_crop as it was (whole frame, fractional INTER_AREA shrink): the reference."""
+    import cv2
+    from harness.pipeline import CROP
+    m = np.vstack([m, [0, 0, 1]])
+    h, w = img.shape[:2]
+    f = 1.0 / float(np.sqrt(abs(np.linalg.det(m[:2, :2]))))
+    if f > 1.5:
+        sw, sh = max(1, int(round(w / f))), max(1, int(round(h / f)))
+        img = cv2.resize(img, (sw, sh), interpolation=cv2.INTER_AREA)
+        m = m @ np.diag([w / sw, h / sh, 1.0])
+    half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
+    return cv2.warpAffine(img, (np.linalg.inv(half) @ m @ half)[:2], (CROP, CROP), flags=cv2.INTER_LINEAR)
+
+
+@pytest.mark.parametrize("side,roll", [(200, 0.0), (230, 20.0), (700, 0.0), (900, -35.0)])
+def test_region_warp_matches_the_full_frame_warp(side, roll):
+    """Only the crop's region is resampled, and a strong shrink averages whole pixel blocks: the same
+    pixels as warping the whole frame with fractional area averaging, within a grey level."""
+    from harness.pipeline import CROP, warp_to_crop
+    ys, xs = np.mgrid[0:960, 0:1280] / 40.0
+    img = np.stack([np.sin(xs) * np.cos(ys), np.sin(0.7 * xs + ys), np.cos(1.3 * ys - 0.4 * xs)], -1)
+    img = (127.5 + 127 * img).astype(np.uint8)         # smooth texture: sub-pixel grid shifts stay small
+    a, k = np.deg2rad(roll), CROP / side
+    r = k * np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+    m = np.hstack([r, (np.array([CROP / 2, CROP / 2]) - r @ [600, 500])[:, None]])
+    d = np.abs(warp_to_crop(img, m).astype(int) - _full_frame_warp(img, m).astype(int))
+    if side < 384:                                     # no shrink: the same bilinear taps
+        assert d.max() <= 1
+    else:                                              # whole-block vs fractional area averaging; the frame's
+        assert np.percentile(d, 99) <= 1 and d.mean() < 1.0   # edge (black beyond) may differ more
+    off = m.copy()
+    off[:, 2] += 5000                                  # the crop lies wholly outside the frame: black
+    assert not warp_to_crop(img, off).any()
