@@ -15,9 +15,12 @@ Each function takes an ``ExportJob`` and returns the artifact's bytes.
   per-channel int8 weights ran 2.24 ms. Rewriting 1x1 Conv to MatMul (for
   MatMulInteger) is not worth a custom graph pass at this model size.
 - int8-static: ``quant_pre_process`` then QDQ with per-channel int8 weights
-  and int8 activations around Conv only. Quantizing the norm/activation
-  Mul/Add too made the file 34.6 % of fp32 instead of 31.6 % (budget 35 %),
-  20 % slower and less accurate.
+  and int8 activations around Conv only, with a ReLU6 (Clip) after a conv folded
+  into it (left out, each conv's int8 output had to span its pre-clip range: the
+  landmark model lost 0.25 pp of MNE instead of 0.01) and the output head
+  (``head_nodes``) with int8 weights but float activations (``int8_weights``).
+  Quantizing the Mixer's norm/activation Mul/Add too made the file 34.6 % of
+  fp32 instead of 31.6 % (budget 35 %), 20 % slower and less accurate.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import onnx
 
 from .calibration import OrtDataReader, ort_method
@@ -76,12 +80,64 @@ def int8_static(job: ExportJob) -> bytes:
 
     with tempfile.TemporaryDirectory() as tmp:
         pre, out = _preprocessed(job, Path(tmp)), Path(tmp) / "out.onnx"
+        # The output head keeps float activations (int8 weights only), as in the TFLite int8-static file: the
+        # landmark model's last conv has the pixel scale folded in, so an int8 output is a ~1 px grid.
         quantize_static(str(pre), str(out), OrtDataReader(job.samples), quant_format=QuantFormat.QDQ,
                         per_channel=True, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=ort_method(job.calib.method), op_types_to_quantize=["Conv"])
-        model = onnx.load(str(out))
+                        calibrate_method=ort_method(job.calib.method), op_types_to_quantize=["Conv", "Clip", "Relu"],
+                        nodes_to_exclude=head_nodes(onnx.load(str(pre))))
+        model = int8_weights(onnx.load(str(out)), head_nodes(onnx.load(str(pre))))
     check(model, job)
     return model.SerializeToString()
+
+
+# ops a graph output may pass through after the head's last convolution (as export_tflite._PASS_THROUGH)
+_PASS_THROUGH = {"Reshape", "Add", "Mul", "Sub", "Sigmoid", "Transpose", "Squeeze", "Concat", "Flatten"}
+
+
+def head_nodes(model: onnx.ModelProto) -> list[str]:
+    """Names of the Conv/Gemm/MatMul nodes that feed a graph output through element-wise/shape ops only."""
+    producer = {o: n for n in model.graph.node for o in n.output}
+    heads, todo, seen = [], [o.name for o in model.graph.output], set()
+    while todo:
+        t = todo.pop()
+        if t in seen or t not in producer:
+            continue
+        seen.add(t)
+        node = producer[t]
+        if node.op_type in ("Conv", "Gemm", "MatMul"):
+            heads.append(node.name)
+        elif node.op_type in _PASS_THROUGH:
+            todo.extend(i for i in node.input if i)
+    return sorted(heads)
+
+
+def int8_weights(model: onnx.ModelProto, nodes: list[str]) -> onnx.ModelProto:
+    """Weight-only int8 for the named Conv nodes: per-output-channel symmetric int8 weights behind a
+    DequantizeLinear (the file stores int8; activations stay float)."""
+    from onnx import numpy_helper
+    inits = {i.name: i for i in model.graph.initializer}
+    dq_nodes = []
+    for node in model.graph.node:
+        if node.name not in nodes or node.op_type != "Conv" or node.input[1] not in inits:
+            continue
+        w = numpy_helper.to_array(inits[node.input[1]]).astype(np.float32)
+        scale = np.maximum(np.abs(w).reshape(len(w), -1).max(1), 1e-12) / 127.0
+        q = np.clip(np.round(w / scale.reshape(-1, *[1] * (w.ndim - 1))), -127, 127).astype(np.int8)
+        base = node.input[1]
+        model.graph.initializer.extend([numpy_helper.from_array(q, base + "_int8"),
+                                        numpy_helper.from_array(scale.astype(np.float32), base + "_scale"),
+                                        numpy_helper.from_array(np.zeros(len(w), np.int8), base + "_zero")])
+        dq_nodes.append(onnx.helper.make_node("DequantizeLinear", [base + "_int8", base + "_scale", base + "_zero"],
+                                              [base + "_dq"], name=base + "_DequantizeLinear", axis=0))
+        node.input[1] = base + "_dq"
+    used = {i for n in model.graph.node for i in n.input}
+    keep = [i for i in model.graph.initializer if i.name in used or i.name.endswith(("_int8", "_scale", "_zero"))]
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(keep)
+    for n in reversed(dq_nodes):             # constants first: the node list stays topologically sorted
+        model.graph.node.insert(0, n)
+    return model
 
 
 def _preprocessed(job: ExportJob, tmp: Path) -> Path:

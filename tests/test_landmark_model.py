@@ -96,8 +96,8 @@ def test_int8_static_tflite_keeps_the_pixel_head_float(tmp_path):
     from quantization.export import export_all
     from quantization.export_tflite import head_tensors
     m = export_all(tmp_path, [get_model("landmarks-tiny")], calib_n=8, calib_seed=0, method="minmax",
-                   variants="tflite.fp32,tflite.int8-static", progress=False)
-    by = {e["precision"]: e for e in m["variants"]}
+                   variants="tflite.fp32,tflite.int8-static,onnx.int8-static", progress=False)
+    by = {e["precision"]: e for e in m["variants"] if e["format"] == "tflite"}
     heads = head_tensors((tmp_path / by["fp32"]["path"]).read_bytes())
     assert len(heads) == 1 and "Conv2d_fc" in heads[0]
     assert by["int8-static"]["op_counts"]["CONV_2D[float32,int8]"] == 1
@@ -106,6 +106,15 @@ def test_int8_static_tflite_keeps_the_pixel_head_float(tmp_path):
     # residual ADDs and PADs between int8 convs stay int8: one QUANTIZE in, one DEQUANTIZE before the head
     assert ops["ADD[int8]"] >= 1 and ops["PAD[int8]"] >= 1
     assert ops["QUANTIZE"] == 1 and ops["DEQUANTIZE[int8]"] == 1
+    # ONNX QDQ: ReLU6 (Clip) folded into the int8 convs; the head conv gets int8 weights, float output
+    import onnx
+    (entry,) = [e for e in m["variants"] if e["format"] == "onnx"]
+    g = onnx.load(str(tmp_path / entry["path"])).graph
+    assert "Clip" not in entry["op_counts"]
+    producer = {o: n for n in g.node for o in n.output}
+    (head,) = [n for n in g.node if n.name == "/fc/Conv"]
+    assert producer[head.input[1]].op_type == "DequantizeLinear"
+    assert not [n for n in g.node if head.output[0] in n.input and n.op_type == "QuantizeLinear"]   # float out
 
 
 @needs_egl
