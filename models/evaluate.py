@@ -168,7 +168,8 @@ def oracle_fit(es, lam: float, sigma_iod: float, known_identity: bool = True, it
     y = torch.as_tensor(es.inputs["landmarks"])
     reg = regions146()
     iod = (y[:, reg.left_outer] - y[:, reg.right_outer]).norm(dim=-1)[:, None, None]
-    sigma = max(sigma_iod, 0.2 * NOISE_SIGMA_IOD) * 100    # % of IOD; clean input still needs a prior weight (0.2: best of 0.05 / 0.1 / 0.2 on clean)
+    # noise s.d. in % of IOD; clean input still needs a finite prior weight (floor 0.2x: best of 0.05 / 0.1 / 0.2)
+    sigma = max(sigma_iod, 0.2 * NOISE_SIGMA_IOD) * 100
     x = torch.full((len(y), 52), 0.05, requires_grad=True)
     z = torch.zeros(len(y), b.identity.shape[1], requires_grad=not known_identity)
     std = engine().cfg.identity_std
