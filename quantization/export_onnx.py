@@ -82,11 +82,12 @@ def int8_static(job: ExportJob) -> bytes:
         pre, out = _preprocessed(job, Path(tmp)), Path(tmp) / "out.onnx"
         # The output head keeps float activations (int8 weights only), as in the TFLite int8-static file: the
         # landmark model's last conv has the pixel scale folded in, so an int8 output is a ~1 px grid.
+        heads = head_nodes(onnx.load(str(pre)))
         quantize_static(str(pre), str(out), OrtDataReader(job.samples), quant_format=QuantFormat.QDQ,
                         per_channel=True, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
                         calibrate_method=ort_method(job.calib.method), op_types_to_quantize=["Conv", "Clip", "Relu"],
-                        nodes_to_exclude=head_nodes(onnx.load(str(pre))))
-        model = int8_weights(onnx.load(str(out)), head_nodes(onnx.load(str(pre))))
+                        nodes_to_exclude=heads)
+        model = int8_weights(onnx.load(str(out)), heads)
     check(model, job)
     return model.SerializeToString()
 
@@ -131,12 +132,12 @@ def int8_weights(model: onnx.ModelProto, nodes: list[str]) -> onnx.ModelProto:
         dq_nodes.append(onnx.helper.make_node("DequantizeLinear", [base + "_int8", base + "_scale", base + "_zero"],
                                               [base + "_dq"], name=base + "_DequantizeLinear", axis=0))
         node.input[1] = base + "_dq"
-    used = {i for n in model.graph.node for i in n.input}
-    keep = [i for i in model.graph.initializer if i.name in used or i.name.endswith(("_int8", "_scale", "_zero"))]
-    del model.graph.initializer[:]
-    model.graph.initializer.extend(keep)
     for n in reversed(dq_nodes):             # constants first: the node list stays topologically sorted
         model.graph.node.insert(0, n)
+    used = {i for n in model.graph.node for i in n.input}
+    keep = [i for i in model.graph.initializer if i.name in used]      # drops the replaced fp32 weights
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(keep)
     return model
 
 

@@ -14,8 +14,9 @@ instead of ``args_0`` / ``output_0``.
   settings) on every CONV_2D and DEPTHWISE_CONV_2D but the output head
   (``head_tensors``: int8 weights, float activations), the rest in fp32, so the
   file keeps fp32 I/O; residual ADDs and PADs fed only by int8 convs are int8 too
-  (``int8_chain``: no DEQUANTIZE/QUANTIZE pair between int8 convs); calibration: min/max. Quantizing every op put the pixel input and its
-  normalization in int8 and cost the trained model 0.52 pp of MNE.
+  (``int8_chain``: no DEQUANTIZE/QUANTIZE pair between int8 convs); calibration:
+  min/max. Quantizing every op put the pixel input and its normalization in int8
+  and cost the trained model 0.52 pp of MNE.
   The torch-side PT2E route (torchao prepare/convert_pt2e +
   ``litert_torch.convert(quant_config=...)``) fails on the Mixer in litert-torch
   0.10.0: lowering the converted graph breaks the (1, T)-kernel head conv
