@@ -33,6 +33,7 @@ import numpy as np
 import onnx
 
 from .calibration import OrtDataReader, ort_method
+from .graph import output_heads
 
 if TYPE_CHECKING:
     from .variants import ExportJob
@@ -98,19 +99,8 @@ _PASS_THROUGH = {"Reshape", "Add", "Mul", "Sub", "Sigmoid", "Transpose", "Squeez
 
 def head_nodes(model: onnx.ModelProto) -> list[str]:
     """Names of the Conv/Gemm/MatMul nodes that feed a graph output through element-wise/shape ops only."""
-    producer = {o: n for n in model.graph.node for o in n.output}
-    heads, todo, seen = [], [o.name for o in model.graph.output], set()
-    while todo:
-        t = todo.pop()
-        if t in seen or t not in producer:
-            continue
-        seen.add(t)
-        node = producer[t]
-        if node.op_type in ("Conv", "Gemm", "MatMul"):
-            heads.append(node.name)
-        elif node.op_type in _PASS_THROUGH:
-            todo.extend(i for i in node.input if i)
-    return sorted(heads)
+    producer = {o: (n.op_type, [i for i in n.input if i], n.name) for n in model.graph.node for o in n.output}
+    return output_heads([o.name for o in model.graph.output], producer, {"Conv", "Gemm", "MatMul"}, _PASS_THROUGH)
 
 
 def int8_weights(model: onnx.ModelProto, nodes: list[str]) -> onnx.ModelProto:

@@ -31,6 +31,8 @@ from typing import TYPE_CHECKING
 
 from torch import nn
 
+from .graph import output_heads
+
 if TYPE_CHECKING:
     from .variants import ExportJob
 
@@ -119,20 +121,11 @@ def head_tensors(data: bytes) -> list[str]:
     producer = {}
     for j in range(sg.OperatorsLength()):
         op = sg.Operators(j)
+        inputs = [int(i) for i in op.InputsAsNumpy() if i >= 0]
         for t in op.OutputsAsNumpy():
-            producer[int(t)] = (_op_name(m, op, names), op)
-    heads, todo, seen = [], [int(t) for t in sg.OutputsAsNumpy()], set()
-    while todo:
-        t = todo.pop()
-        if t in seen or t not in producer:
-            continue
-        seen.add(t)
-        name, op = producer[t]
-        if name in ("CONV_2D", "FULLY_CONNECTED"):
-            heads.append(sg.Tensors(t).Name().decode())
-        elif name in _PASS_THROUGH:
-            todo.extend(int(i) for i in op.InputsAsNumpy() if i >= 0)
-    return sorted(heads)
+            producer[int(t)] = (_op_name(m, op, names), inputs, sg.Tensors(int(t)).Name().decode())
+    return output_heads([int(t) for t in sg.OutputsAsNumpy()], producer, {"CONV_2D", "FULLY_CONNECTED"},
+                        _PASS_THROUGH)
 
 
 _INT8_SOURCES = {"CONV_2D", "DEPTHWISE_CONV_2D"}
