@@ -95,8 +95,8 @@ def measure_pre_post_ms(n: int = 500, seed: int = 0) -> dict:
     """
     import torch
 
-    from models.mixer import rotation_from_6d
-    from models.topology import N_MESH, blendshape_names, subset146
+    from models.blendshapes.mixer import rotation_from_6d
+    from models.face.topology import N_MESH, blendshape_names, subset146
 
     idx, names = subset146(), blendshape_names()
     rng = np.random.default_rng(seed)

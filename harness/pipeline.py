@@ -164,14 +164,14 @@ class Crop:
 
 @dataclass(frozen=True)
 class TrackedCrop:
-    """The crop a previous pass's landmarks define (``models.tracking``): eyes level, face centred and
+    """The crop a previous pass's landmarks define (``models.landmarks.tracking``): eyes level, face centred and
     scaled; ``m`` is the (2, 3) image -> crop similarity."""
     m: tuple
 
     @classmethod
     def from_landmarks(cls, lm_image: np.ndarray) -> "TrackedCrop":
         """Raises ValueError on landmarks no crop can be made from (non-finite, all at one point)."""
-        from models.tracking import align_matrix
+        from models.landmarks.tracking import align_matrix
         m = align_matrix(lm_image, size=CROP)
         if not np.isfinite(m).all():
             raise ValueError("tracked crop: non-finite similarity")
@@ -184,11 +184,11 @@ class TrackedCrop:
         return warp_to_crop(img, self.matrix())
 
     def to_image(self, lm: np.ndarray) -> np.ndarray:
-        from models.tracking import invert, map_points
+        from models.landmarks.tracking import invert, map_points
         return map_points(lm, invert(self.matrix())).astype(np.float64)
 
     def corners(self) -> np.ndarray:
-        from models.tracking import invert
+        from models.landmarks.tracking import invert
         c = np.array([[0, 0], [CROP, 0], [CROP, CROP], [0, CROP]], np.float64)
         mi = invert(self.matrix())
         return c @ mi[:, :2].T + mi[:, 2]
@@ -347,14 +347,14 @@ class Result:
 
 class Pipeline:
     """``passes=2`` (default, a still image): the box crop's landmarks define a tracked crop (eyes level,
-    face centred and scaled, ``models.tracking``) and a second landmark pass on it gives the result, as
+    face centred and scaled, ``models.landmarks.tracking``) and a second landmark pass on it gives the result, as
     MediaPipe's tracker feeds its mesh model; in a video the previous frame's landmarks would make that
     crop, so a frame costs one landmark pass. ``passes=1``: the box crop only. If the first pass gives
     landmarks no crop can be made from, the first pass is the result (``Result.passes`` says which)."""
 
     def __init__(self, landmarks: str = "landmarks", blendshapes: str = "blendshapes", backend: str | None = None,
                  threads: int = 1, box=None, margin: float = 1.8, passes: int = 2):
-        from models.topology import blendshape_names, subset146
+        from models.face.topology import blendshape_names, subset146
         if passes not in (1, 2):
             raise BadInput(f"--passes {passes}: must be 1 (box crop) or 2 (box crop, then tracked crop)")
         self.landmark_stage = Stage(landmarks, backend, threads)
@@ -372,7 +372,7 @@ class Pipeline:
     def __call__(self, img: np.ndarray) -> Result:
         import torch
 
-        from models.mixer import rotation_from_6d
+        from models.blendshapes.mixer import rotation_from_6d
         t0 = time.perf_counter()
         img = check_image(img)
         crop = self.crop_for(img)
@@ -404,7 +404,7 @@ class Pipeline:
 def overlay(img: np.ndarray, landmarks: np.ndarray, crop=None, max_side: int = 768) -> np.ndarray:
     """RGB uint8 picture of ``img`` with the 478 landmarks (iris and eye/lip points highlighted) and the crop."""
     import cv2
-    from models.topology import LEFT_IRIS, RIGHT_IRIS, regions478
+    from models.face.topology import LEFT_IRIS, RIGHT_IRIS, regions478
     h, w = img.shape[:2]
     k = min(1.0, max_side / max(h, w)) if max(h, w) > max_side else max(1.0, 384 / max(h, w))
     out = cv2.resize(img, (int(round(w * k)), int(round(h * k))), interpolation=cv2.INTER_AREA if k < 1
@@ -443,8 +443,8 @@ def measure_pre_post_ms(n: int = 300, frame: tuple[int, int] = (640, 480), seed:
     so the warp area-averages first, as most frames do)."""
     import torch
 
-    from models.mixer import rotation_from_6d
-    from models.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, blendshape_names, canonical_mesh, subset146
+    from models.blendshapes.mixer import rotation_from_6d
+    from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, blendshape_names, canonical_mesh, subset146
     rng = np.random.default_rng(seed)
     img = rng.integers(0, 256, (frame[1], frame[0], 3), dtype=np.uint8)
     lm = rng.uniform(0, CROP, (478, 3)).astype(np.float32)

@@ -51,7 +51,7 @@ def tiny_spec(name: str = "tiny-mixer", config: dict | None = None):
     mean |pred - target| in % over the first 26 coefficients ("lips") and the
     rest ("eyes"); targets are fixed uniform draws per sample."""
     import torch
-    from models.mixer import BlendshapeMixer, MixerConfig
+    from models.blendshapes.mixer import BlendshapeMixer, MixerConfig
     from models.registry import EvalSet, ModelSpec, TensorSpec
 
     def build():

@@ -4,7 +4,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .errors import BadInput
+from models.errors import BadInput
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 

@@ -7,6 +7,10 @@ tuple in ``spec.outputs`` order.
 from __future__ import annotations
 
 import fnmatch
+import importlib
+import importlib.util
+import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -15,8 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-
+from models.errors import BadInput
 
 @dataclass(frozen=True)
 class TensorSpec:
@@ -107,6 +110,30 @@ def load_checkpoint_module(path: Path, build: Callable[[], nn.Module]) -> nn.Mod
     return m
 
 
+# The folders under models/ that are models: each has a ``task.py`` that registers it.
+MODEL_PACKAGES = ("blendshapes", "landmarks")
+# Extra modules that register models, comma-separated: import paths or ``.py`` files (e.g. the tests'
+# tiny models); the harness's worker subprocesses inherit them through the environment.
+PLUGINS_ENV = "BLENDBENCH_MODEL_PLUGINS"
+
+
 def _load_builtin() -> None:
-    from . import blendshape_task  # noqa: F401  (registers "blendshapes", "blendshapes-tiny")
-    from . import landmark_task  # noqa: F401  (registers "landmarks", "landmarks-tiny")
+    for pkg in MODEL_PACKAGES:
+        importlib.import_module(f"models.{pkg}.task")
+    for entry in filter(None, (m.strip() for m in os.environ.get(PLUGINS_ENV, "").split(","))):
+        _load_plugin(entry)
+
+
+def _load_plugin(entry: str) -> None:
+    if not entry.endswith(".py"):
+        importlib.import_module(entry)
+        return
+    name = Path(entry).stem
+    if name in sys.modules:
+        return
+    spec = importlib.util.spec_from_file_location(name, entry)
+    if spec is None or not Path(entry).is_file():
+        raise BadInput(f"{PLUGINS_ENV}: {entry}: no such model plugin file")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)

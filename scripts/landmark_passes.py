@@ -9,7 +9,7 @@ import argparse
 
 import torch
 
-from models.landmark_task import predict, score_passes
+from models.landmarks.task import predict, score_passes
 from models.registry import load_model
 
 

@@ -1,10 +1,10 @@
 """Write reports/prior_histogram.png and reports/landmarks_on_ict*.png."""
 import torch
 
-from models.figures import draw_landmarks_on_ict, write_prior_histogram
+from models.face.figures import draw_landmarks_on_ict, write_prior_histogram
 from models.paths import REPO_ROOT
-from models.prior import BlendshapePrior
-from models.topology import blendshape_names
+from models.face.prior import BlendshapePrior
+from models.face.topology import blendshape_names
 
 if __name__ == "__main__":
     rep = REPO_ROOT / "reports"

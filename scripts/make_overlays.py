@@ -26,9 +26,9 @@ def main() -> None:
     import skimage.data
 
     from harness.pipeline import Pipeline, overlay, save_png
-    from models.landmark_task import make_eval_set
-    from models.mne import mne
-    from models.topology import subset146
+    from models.landmarks.task import make_eval_set
+    from models.face.mne import mne
+    from models.face.topology import subset146
 
     es = make_eval_set(1, 0, False)
     img = (es.inputs["image"][0] * 255).round().astype(np.uint8)

@@ -3,13 +3,13 @@
 For input jitter of 0 ... 1.5 x the noisy row's strength (2.4 % input MNE at 1 x), on the held-out
 identities: the real-time model's MNE (coefficients rebuilt on the true identity and pose, as in
 Table 1) and the oracle fit's (true identity AND pose given, best sparsity prior of a sweep; see
-``models.evaluate.oracle_fit``) and, closer to what the model is given, the oracle fit with the true
+``models.blendshapes.evaluate.oracle_fit``) and, closer to what the model is given, the oracle fit with the true
 pose but the identity fitted under the data's own prior, beside the all-neutral baseline and the issue's 25 %-of-neutral bar.
 It answers two questions: how good must a landmark model be for the blendshape model to reach a
 given accuracy, and at which input error an optimizer that knows the identity and pose stops
 meeting the bar.
 
-    python scripts/noise_curve.py [--n 300] [--seed 0] [--weights models/weights/blendshapes.pt]
+    python scripts/noise_curve.py [--n 300] [--seed 0] [--weights models/blendshapes/weights/blendshapes.pt]
 
 writes reports/noise_curve.json and reports/noise_curve.png.
 """
@@ -24,9 +24,9 @@ import torch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from models.blendshape_task import NOISE_SIGMA_IOD, rebuild
-from models.evaluate import neutral_baseline, noise_level_set, oracle_fit, predict
-from models.mne import mne
+from models.blendshapes.task import NOISE_SIGMA_IOD, rebuild
+from models.blendshapes.evaluate import neutral_baseline, noise_level_set, oracle_fit, predict
+from models.face.mne import mne
 from models.registry import load_model
 
 LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
@@ -102,7 +102,7 @@ def main() -> None:
     torch.set_num_threads(1)
     t0 = time.time()
     res = curve(load_model("blendshapes", a.weights), a.n, a.seed)
-    res["weights"] = a.weights or "models/weights/blendshapes.pt"
+    res["weights"] = a.weights or "models/blendshapes/weights/blendshapes.pt"
     res["seconds"] = round(time.time() - t0, 1)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -18,9 +18,9 @@ import json
 
 import torch
 
-from models.blendshape_task import NOISE_SIGMA_IOD, make_eval_set, rebuild
-from models.evaluate import neutral_baseline, offline_fit_row, oracle_fit
-from models.mne import mne
+from models.blendshapes.task import NOISE_SIGMA_IOD, make_eval_set, rebuild
+from models.blendshapes.evaluate import neutral_baseline, offline_fit_row, oracle_fit
+from models.face.mne import mne
 
 
 def main() -> None:

@@ -2,7 +2,7 @@
 
     python scripts/opencl_probe.py [--runs 200] [--threads 2] [--json out.json]
 
-Exports models.mixer.MixerConfig() (random init, seed 0) to ONNX opset 20, then
+Exports models.blendshapes.mixer.MixerConfig() (random init, seed 0) to ONNX opset 20, then
 runs each engine in its own child process: ORT CPU EP, opencl-opencv and
 opencl-tinygrad, the OpenCL ones twice: with an empty kernel cache (cold: the
 full kernel compile) and again with the cache the first run filled (warm).
@@ -83,7 +83,7 @@ def main() -> int:
     import torch
 
     from harness.backends.opencl_device import pick_device
-    from models.mixer import BlendshapeMixer, MixerConfig, flops_per_sample
+    from models.blendshapes.mixer import BlendshapeMixer, MixerConfig, flops_per_sample
 
     dev, reason = pick_device()
     work = Path(tempfile.mkdtemp(prefix="opencl_probe_"))

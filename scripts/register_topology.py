@@ -1,4 +1,4 @@
-"""Regenerate models/data/mediapipe_on_ict.npz (MediaPipe's 478 landmarks on the ICT head)."""
+"""Regenerate models/face/data/mediapipe_on_ict.npz (MediaPipe's 478 landmarks on the ICT head)."""
 import json
 
 from models import registration

@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from models.blendshape_task import engine, make_eval_set
-from models.fitter import FitConfig, Fitter
-from models.mixer import BlendshapeMixer, MixerConfig, count_params, flops_per_sample, rotation_from_6d
-from models.mne import mne
+from models.blendshapes.task import make_eval_set
+from models.face.data_engine import shared_engine
+from models.blendshapes.fitter import FitConfig, Fitter
+from models.blendshapes.mixer import BlendshapeMixer, MixerConfig, count_params, flops_per_sample, rotation_from_6d
+from models.face.mne import mne
 from models.registry import get_model, load_model
-from models.train import TrainConfig, losses, lr_at, train
+from models.blendshapes.train import TrainConfig, losses, lr_at, train
 from models.errors import BadInput
 
 TINY = dict(tokens=16, channels=16, blocks=1, token_hidden=32, channel_hidden=32, head_channels=4)
@@ -84,8 +85,8 @@ def test_tiny_training_loss_falls_and_resumes(tmp_path):
 
 def test_losses_are_finite_and_rebuild_matches_truth():
     cfg = TrainConfig()
-    b = engine().sample(8, torch.Generator().manual_seed(0))
-    rebuilt = engine().rebuild146(b.coeffs, b.identity, b.rotation, b.translation)
+    b = shared_engine().sample(8, torch.Generator().manual_seed(0))
+    rebuilt = shared_engine().rebuild146(b.coeffs, b.identity, b.rotation, b.translation)
     assert torch.allclose(rebuilt, b.landmarks146, atol=1e-3)
     m = BlendshapeMixer(MixerConfig(**TINY))
     ls = losses(m, b, torch.Generator().manual_seed(1), cfg)
@@ -95,7 +96,7 @@ def test_losses_are_finite_and_rebuild_matches_truth():
 def test_fitter_recovers_clean_samples():
     es = make_eval_set(64, seed=3, noisy=False)
     b = es.extra["batch"]
-    r = Fitter(engine(), FitConfig(iters=300)).fit(b.landmarks146, b.identity)
+    r = Fitter(shared_engine(), FitConfig(iters=300)).fit(b.landmarks146, b.identity)
     assert r.coeffs.min() >= 0 and r.coeffs.max() <= 1
     assert mne(r.landmarks, b.landmarks146)["avg"] < 0.3
     assert float((r.coeffs - b.coeffs)[:, 1:].abs().mean()) < 0.1
@@ -104,8 +105,8 @@ def test_fitter_recovers_clean_samples():
 def test_fitter_sparsity_prior_pulls_coefficients_down():
     es = make_eval_set(16, seed=4, noisy=True)
     y, ident = torch.as_tensor(es.inputs["landmarks"]), es.extra["batch"].identity
-    plain = Fitter(engine(), FitConfig(iters=60)).fit(y, ident).coeffs
-    sparse = Fitter(engine(), FitConfig(iters=60, l1=1.0)).fit(y, ident).coeffs
+    plain = Fitter(shared_engine(), FitConfig(iters=60)).fit(y, ident).coeffs
+    sparse = Fitter(shared_engine(), FitConfig(iters=60, l1=1.0)).fit(y, ident).coeffs
     assert float(sparse[:, 1:].sum()) < float(plain[:, 1:].sum())
 
 
@@ -116,7 +117,7 @@ def test_fit_cli_rejects_negative_l1():
 
 
 def test_fitter_rejects_bad_landmarks():
-    f = Fitter(engine())
+    f = Fitter(shared_engine())
     with pytest.raises(BadInput, match="NaN"):
         f.fit(torch.full((2, 146, 2), float("nan")), torch.zeros(2, 100))
     with pytest.raises(BadInput, match="expected"):
@@ -131,7 +132,7 @@ def test_eval_set_noise_level_matches_face_mesh_level():
 
 
 def test_noise_level_set_scales_the_jitter():
-    from models.evaluate import noise_level_set
+    from models.blendshapes.evaluate import noise_level_set
     clean = make_eval_set(200, 0, False).inputs["landmarks"]
     assert np.array_equal(noise_level_set(200, 0, 0.0).inputs["landmarks"], clean)
     half = mne(noise_level_set(200, 0, 0.5).inputs["landmarks"], clean)["avg"]
@@ -139,8 +140,8 @@ def test_noise_level_set_scales_the_jitter():
 
 
 def test_oracle_fit_knows_more_with_the_identity():
-    from models.evaluate import noise_level_set, oracle_fit
-    from models.blendshape_task import NOISE_SIGMA_IOD, rebuild
+    from models.blendshapes.evaluate import noise_level_set, oracle_fit
+    from models.blendshapes.task import NOISE_SIGMA_IOD, rebuild
     es = noise_level_set(24, 5, 0.5)
     truth = es.extra["batch"].landmarks146
     with torch.no_grad():
@@ -174,7 +175,7 @@ needs_weights = pytest.mark.skipif(not shipped.exists(), reason=f"shipped weight
 def test_shipped_weights_reproduce_model_card():
     card = json.loads((shipped.parent / "blendshapes.json").read_text())
     m = load_model("blendshapes")
-    from models.evaluate import evaluate_model
+    from models.blendshapes.evaluate import evaluate_model
     res = evaluate_model(m, n=card["eval"]["n"], seed=card["eval"]["seed"])
     for k in ("lips", "eyes", "avg"):
         assert res["mne_clean"][k] == pytest.approx(card["metrics"]["mne_clean"][k], abs=0.02)

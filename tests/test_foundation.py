@@ -3,14 +3,14 @@ import numpy as np
 import pytest
 import torch
 
-from models.checks import alignment_to_canonical
-from models.data_engine import DataEngine
-from models.face_model import face_model
-from models.mne import check_landmarks, mne, per_sample
+from models.face.checks import alignment_to_canonical
+from models.face.data_engine import DataEngine
+from models.face.face_model import face_model
+from models.face.mne import check_landmarks, mne, per_sample
 from models.errors import BadInput
-from models.pairwise import frontal_pose
-from models.prior import BlendshapePrior
-from models.topology import blendshape_names, subset146
+from models.face.pairwise import frontal_pose
+from models.face.prior import BlendshapePrior
+from models.face.topology import blendshape_names, subset146
 
 NAMES = blendshape_names()
 
@@ -82,7 +82,7 @@ def prior_samples():
 
 
 def test_prior_rules_hold(prior_samples):
-    from models.prior import MOUTH_BASICS
+    from models.face.prior import MOUTH_BASICS
     c = prior_samples
     i = {n: k for k, n in enumerate(NAMES)}
     assert c.min() >= 0 and c.max() <= 1
@@ -113,7 +113,7 @@ def test_prior_rules_hold(prior_samples):
 
 
 def test_prior_histogram_written(prior_samples, tmp_path):
-    from models.figures import write_prior_histogram
+    from models.face.figures import write_prior_histogram
     out = write_prior_histogram(prior_samples, tmp_path / "hist.png")
     assert out.stat().st_size > 10_000
 
@@ -167,6 +167,6 @@ def test_mne_rejects_bad_input():
 
 
 def test_pairwise_row_scale():
-    from models.pairwise import pairwise_difference
+    from models.face.pairwise import pairwise_difference
     r = pairwise_difference()
     assert 1.0 < r["avg"] < 8.45 and r["lips"] > r["eyes"] > 0.3

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.renderer import egl_available
+from models.landmarks.renderer import egl_available
 
 ok, why = egl_available()
 needs_egl = pytest.mark.skipif(not ok, reason=f"EGL unavailable: {why}")
@@ -24,7 +24,7 @@ def test_contract_and_output_range():
 def test_only_export_friendly_modules():
     from torch import nn
 
-    from models.landmark_net import LandmarkNet
+    from models.landmarks.network import LandmarkNet
     allowed = (nn.Conv2d, nn.BatchNorm2d, nn.ReLU6, nn.Sequential)
     names = {type(m).__name__ for m in LandmarkNet().modules()}
     assert all(isinstance(m, allowed) or type(m).__name__ in ("LandmarkNet", "InvertedResidual")
@@ -32,7 +32,7 @@ def test_only_export_friendly_modules():
 
 
 def test_flops_and_params_reported():
-    from models.landmark_net import LandmarkConfig, LandmarkNet, count_params, flops
+    from models.landmarks.network import LandmarkConfig, LandmarkNet, count_params, flops
     m = LandmarkNet(LandmarkConfig())
     assert 0.5e6 < count_params(m) < 3e6
     assert 50e6 < flops(m) < 400e6
@@ -40,8 +40,8 @@ def test_flops_and_params_reported():
 
 @needs_egl
 def test_tiny_training_lowers_loss_and_resumes(tmp_path):
-    from models.landmark_task import TINY
-    from models.train_landmarks import LandmarkTrainConfig, ShardCache, ensure_shards, train
+    from tiny_models import TINY_LANDMARKS as TINY
+    from models.landmarks.train import LandmarkTrainConfig, ShardCache, ensure_shards, train
     cfg = LandmarkTrainConfig(model=TINY, steps=12, batch=4, lr=3e-3, warmup=1, shards=1, shard_size=8,
                               eval_every=12, eval_n=2, ckpt_every=6, data_dir=str(tmp_path / "shards"))
     paths = ensure_shards(cfg, log=lambda *_: None)
@@ -49,8 +49,8 @@ def test_tiny_training_lowers_loss_and_resumes(tmp_path):
     assert len(cache) == 8
     img, lm = cache.image(0)
     assert img.shape == (256, 256, 3) and lm.shape == (478, 3)
-    from models.appearance import LookConfig
-    from models.tracking import TRACK_RADIUS
+    from models.landmarks.appearance import LookConfig
+    from models.landmarks.tracking import TRACK_RADIUS
     _, y = cache.batch(6, np.random.default_rng(0), LookConfig(), p_tracked=1.0)     # tracked crops only
     c = y[..., :2].mean(1, keepdim=True)
     radius = (y[..., :2] - c).norm(dim=-1).pow(2).mean(1).sqrt()
@@ -63,7 +63,7 @@ def test_tiny_training_lowers_loss_and_resumes(tmp_path):
     cfg.steps = 14
     res2 = train(cfg, out, progress=False, log=lambda *_: None)
     assert res2["step"] == 14
-    from models.train_landmarks import export_weights
+    from models.landmarks.train import export_weights
     meta = export_weights(out, tmp_path / "lm.pt")     # the shipped file keeps the stage record for the card
     assert [(x["from_step"], x["to_step"]) for x in meta["stages"]] == [(0, 12), (12, 14)]
     assert "--model landmarks" in meta["stages"][1]["command"] and "--set p_tracked=0.5" in meta["stages"][1]["command"]
@@ -71,9 +71,10 @@ def test_tiny_training_lowers_loss_and_resumes(tmp_path):
 
 @needs_egl
 def test_loss_falls_on_a_fixed_batch():
-    from models.landmark_task import TINY, render_set
-    from models.landmark_net import LandmarkNet
-    from models.train_landmarks import landmark_loss
+    from models.landmarks.task import render_set
+    from tiny_models import TINY_LANDMARKS as TINY
+    from models.landmarks.network import LandmarkNet
+    from models.landmarks.train import landmark_loss
     torch.manual_seed(0)
     x, y = render_set(4, 123, augment=False)
     x, y = torch.from_numpy(x), torch.from_numpy(y)
@@ -121,8 +122,9 @@ def test_int8_static_tflite_keeps_the_pixel_head_float(tmp_path):
 def test_shipped_weights_reproduce_the_card():
     import json
 
-    from models.landmark_task import make_eval_set, predict, score
-    from models.registry import WEIGHTS_DIR, load_model
+    from models.landmarks.task import make_eval_set, predict, score
+    from models.landmarks.task import WEIGHTS_DIR
+    from models.registry import load_model
     card = json.loads((WEIGHTS_DIR / "landmarks.json").read_text())
     es = make_eval_set(32, card["eval"]["seed"], False)
     got = score({"landmarks": predict(load_model("landmarks"), es.inputs["image"])}, es)

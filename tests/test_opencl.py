@@ -65,7 +65,7 @@ def models(tmp_path_factory):
     import onnxruntime as ort
     import torch
 
-    from models.mixer import BlendshapeMixer, MixerConfig
+    from models.blendshapes.mixer import BlendshapeMixer, MixerConfig
 
     d = tmp_path_factory.mktemp("opencl")
     torch.manual_seed(0)

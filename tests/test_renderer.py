@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.renderer import egl_available
+from models.landmarks.renderer import egl_available
 
 ok, why = egl_available()
 pytestmark = pytest.mark.skipif(not ok, reason=f"EGL unavailable: {why}")
@@ -11,8 +11,8 @@ pytestmark = pytest.mark.skipif(not ok, reason=f"EGL unavailable: {why}")
 
 @pytest.fixture(scope="module")
 def scene():
-    from models.data_engine import DataEngine
-    from models.renderer import Renderer
+    from models.face.data_engine import DataEngine
+    from models.landmarks.renderer import Renderer
     eng = DataEngine()
     g = torch.Generator().manual_seed(5)
     b = eng.sample(6, g, full=True)
@@ -28,7 +28,7 @@ def test_shape_dtype_and_background(scene):
 
 
 def test_landmarks_land_on_the_face(scene):
-    from models.renderer import plain_appearance
+    from models.landmarks.renderer import plain_appearance
     _, b, r = scene
     for i in range(3):
         rgba = r.render_rgba(b.identity[i], b.coeffs[i], b.rotation[i], b.translation[i], plain_appearance(r.mesh))
@@ -39,8 +39,8 @@ def test_landmarks_land_on_the_face(scene):
 
 
 def test_iris_centre_darker_than_sclera():
-    from models.data_engine import DataEngine
-    from models.renderer import Appearance, Renderer, plain_appearance
+    from models.face.data_engine import DataEngine
+    from models.landmarks.renderer import Appearance, Renderer, plain_appearance
     eng = DataEngine()
     n = 1
     coeffs = torch.zeros(n, 52)
@@ -65,7 +65,7 @@ def test_iris_centre_darker_than_sclera():
 
 
 def test_crop_jitter_moves_landmarks_with_the_image():
-    from models.appearance import jitter_matrix, warp
+    from models.landmarks.appearance import jitter_matrix, warp
     rng = np.random.default_rng(0)
     for _ in range(5):
         ys, xs = np.mgrid[0:256, 0:256]
@@ -80,7 +80,7 @@ def test_crop_jitter_moves_landmarks_with_the_image():
 
 
 def test_random_looks_render(scene):
-    from models.appearance import render_samples
+    from models.landmarks.appearance import render_samples
     _, b, r = scene
     imgs, lms = render_samples(r, b, np.random.default_rng(0))
     assert imgs.shape == (len(b), 256, 256, 3) and imgs.dtype == np.uint8

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from harness.pipeline import Pipeline, TrackedCrop
-from models.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, canonical_mesh
-from models.tracking import TRACK_RADIUS, align_matrix, invert, jittered_align_matrix, map_points, two_pass
+from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, canonical_mesh
+from models.landmarks.tracking import TRACK_RADIUS, align_matrix, invert, jittered_align_matrix, map_points, two_pass
 
 TINY = ("landmarks-tiny", "blendshapes-tiny")
 

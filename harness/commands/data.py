@@ -25,7 +25,7 @@ def register(sub):
 def run(args) -> int:
     import torch
 
-    from models.data_engine import DataEngine
+    from models.face.data_engine import DataEngine
     from models.errors import BadInput
 
     if args.n <= 0:

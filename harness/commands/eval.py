@@ -21,7 +21,7 @@ def register(sub):
 def run(args) -> int:
     import torch
 
-    from models.evaluate import evaluate_model, neutral_baseline, responsiveness, yaw_sweep
+    from models.blendshapes.evaluate import evaluate_model, neutral_baseline, responsiveness, yaw_sweep
     from models.registry import load_model
 
     torch.set_num_threads(2)

@@ -30,7 +30,7 @@ def register(sub):
 
 def _load(path: Path):
     from models.errors import BadInput
-    from models.mne import check_landmarks
+    from models.face.mne import check_landmarks
     try:
         with np.load(path) as z:
             data = {k: z[k] for k in z.files}
@@ -62,10 +62,11 @@ def _optional(data: dict, key: str, shape: tuple, path: Path):
 def run(args) -> int:
     import torch
 
-    from models.blendshape_task import engine, make_eval_set
+    from models.blendshapes.task import make_eval_set
+    from models.face.data_engine import shared_engine
     from models.errors import BadInput
-    from models.fitter import FitConfig, Fitter
-    from models.mne import mne
+    from models.blendshapes.fitter import FitConfig, Fitter
+    from models.face.mne import mne
 
     torch.set_num_threads(2)
     if not (args.l1 >= 0 and np.isfinite(args.l1)):
@@ -82,13 +83,13 @@ def run(args) -> int:
         b = es.extra["batch"]
         lm, ident, true_c = es.inputs["landmarks"], b.identity.numpy(), b.coeffs.numpy()
         truth = b.landmarks146 if args.noisy else None
-    fitter = Fitter(engine(), FitConfig(iters=args.iters, fit_identity=args.fit_identity, l1=args.l1))
+    fitter = Fitter(shared_engine(), FitConfig(iters=args.iters, fit_identity=args.fit_identity, l1=args.l1))
     r = fitter.fit(torch.from_numpy(lm), None if ident is None or args.fit_identity else torch.from_numpy(ident))
     m = mne(r.landmarks, lm)
     print(f"fitted {len(lm)} faces in {r.seconds:.1f} s ({len(lm) / r.seconds:.0f} faces/s)")
     print(f"MNE of the fit: lips {m['lips']:.3f} / eyes {m['eyes']:.3f} / avg {m['avg']:.3f} %")
     if truth is not None:   # the real-time model's noisy row: rebuilt on the true identity and pose vs clean truth
-        from models.blendshape_task import rebuild
+        from models.blendshapes.task import rebuild
         with torch.no_grad():
             m = mne(rebuild(r.coeffs, es), truth)
         print(f"MNE vs the clean truth (true identity/pose): lips {m['lips']:.3f} / eyes {m['eyes']:.3f} / "

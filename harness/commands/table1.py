@@ -48,8 +48,8 @@ def to_markdown(res: dict) -> str:
 def run(args) -> int:
     import torch
 
-    from models.evaluate import PAPER_TABLE1, table1
-    from models.pairwise import pairwise_difference
+    from models.blendshapes.evaluate import PAPER_TABLE1, table1
+    from models.face.pairwise import pairwise_difference
     from models.registry import get_model
 
     torch.set_num_threads(2)

@@ -11,21 +11,21 @@ def register(sub):
                                    "resumes from --out if it exists. Overrides: --set key=value (e.g. steps=3000, "
                                    "batch=512, lr=1e-3, noise_max=1.25, max_minutes=80, model.blocks=4).")
     p.add_argument("--model", default="blendshapes", choices=["blendshapes", "landmarks"],
-                   help="which model (default blendshapes; landmarks trains on cached renders, models/train_landmarks.py)")
+                   help="which model (default blendshapes; landmarks trains on cached renders, models/landmarks/train.py)")
     p.add_argument("--out", type=Path, default=None, help="checkpoint path (default runs/<model>.ckpt)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     p.add_argument("--no-resume", action="store_true", help="start fresh even if --out exists")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--ship", type=Path, help="after training, write slim weights here (e.g. models/weights/blendshapes.pt)")
+    p.add_argument("--ship", type=Path, help="after training, write slim weights here (e.g. models/blendshapes/weights/blendshapes.pt)")
 
 
 def run(args) -> int:
     from models.errors import BadInput
     if args.model == "landmarks":
-        from models.train_landmarks import LandmarkTrainConfig as TrainConfig
-        from models.train_landmarks import export_weights, train
+        from models.landmarks.train import LandmarkTrainConfig as TrainConfig
+        from models.landmarks.train import export_weights, train
     else:
-        from models.train import TrainConfig, export_weights, train
+        from models.blendshapes.train import TrainConfig, export_weights, train
 
     overrides = {}
     for kv in args.set:

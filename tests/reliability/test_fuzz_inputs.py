@@ -8,7 +8,7 @@ through the CLI in a subprocess: exit code 2, one ``error:`` line on stderr,
 no traceback.
 
 Loaders: dataset .npz (``blendbench fit FILE``), landmark arrays
-(``models.mne.check_landmarks``), the worker's feed checks
+(``models.face.mne.check_landmarks``), the worker's feed checks
 (``harness.worker.check_arrays``), thresholds TOML (``--config``), device
 profiles TOML, manifests (missing fields, wrong types, wrong sha256, paths
 with ``..`` / absolute / control characters, random JSON), model files (zero
@@ -83,7 +83,7 @@ def arrays(draw):
 @FUZZ
 @given(arrays())
 def test_fuzz_check_landmarks(a):
-    from models.mne import check_landmarks
+    from models.face.mne import check_landmarks
     out = outcome("landmark arrays", check_landmarks, a, "landmarks", 146, names="landmarks")
     if not isinstance(out, BadInput):
         assert out.dtype == np.float32 and out.ndim == 3 and out.shape[1] == 146 and np.isfinite(out).all()

@@ -6,8 +6,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from .errors import BadInput
-from .paths import data_dir
+from models.errors import BadInput
+from models.paths import data_dir
 
 FACE_POLYS = range(0, 9230)            # polygons of the full face area
 LEFT_EYEBALL = range(21451, 23021)     # sclera 21451-22220, iris 22221-23020

@@ -1,9 +1,9 @@
 """Turn a landmark-training checkpoint into the shipped weights + model card.
 
-    python scripts/ship_landmarks.py runs/landmarks.ckpt
+    python models/landmarks/ship.py runs/landmarks.ckpt
 
-writes models/weights/landmarks.pt (weights + config + training evals, no optimizer state),
-models/weights/landmarks.json (the measured metrics) and models/weights/landmarks.md (the card).
+writes models/landmarks/weights/landmarks.pt (weights + config + training evals, no optimizer state),
+models/landmarks/weights/landmarks.json (the measured metrics) and models/landmarks/weights/landmarks.md (the card).
 Every number in the card is measured here, on held-out renders (eval seeds clear of the training shards).
 """
 import json
@@ -14,13 +14,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.evaluate import end_to_end
-from models.landmark_net import LandmarkConfig, LandmarkNet, count_params, flops
-from models.landmark_task import make_eval_set, predict, score_passes
-from models.registry import WEIGHTS_DIR, load_model
+from models.blendshapes.evaluate import end_to_end
+from models.landmarks.network import LandmarkConfig, LandmarkNet, count_params, flops
+from models.landmarks.task import make_eval_set, predict, score_passes
+from models.landmarks.task import WEIGHTS_DIR
+from models.registry import load_model
 from models.stages import lines as stage_lines
-from models.tracking import TRACK_RADIUS
-from models.train_landmarks import export_weights
+from models.landmarks.tracking import TRACK_RADIUS
+from models.landmarks.train import export_weights
 
 N_EVAL, N_E2E, SEED = 200, 100, 0
 
@@ -94,25 +95,25 @@ def main(ckpt: Path) -> None:
     curve = ", ".join(f"{e['step']} {e['avg']:.2f}" for e in card["train"]["evals"])
     md = f"""# landmarks: MobileNetV2 face landmark model (shipped weights)
 
-`models/weights/landmarks.pt`: registry name `landmarks` (`models/landmark_task.py`); architecture
-`models/landmark_net.py`, config `{json.dumps(cfg['model'])}`.
+`models/landmarks/weights/landmarks.pt`: registry name `landmarks` (`models/landmarks/task.py`); architecture
+`models/landmarks/network.py`, config `{json.dumps(cfg['model'])}`.
 
 | | |
 |---|---|
 | input | `image` [1, 256, 256, 3] float32 in [0, 1], NHWC RGB face crop |
 | output | `landmarks` [1, 478, 3]: x, y in crop pixels, z relative depth |
 | params / FLOPs | {card['params']:,} / {card['flops'] / 1e6:.0f} MFLOPs per image |
-| data | {cfg['shards']} cached shards x {cfg['shard_size']} renders (`{cfg['data_dir']}`, shard k drawn with seed (data seed, k)), data seed {cfg['seed']}, camera artefacts on the fly; each sample on a box crop (crop jitter) or, with probability `p_tracked` = {cfg.get('p_tracked', 0.0)}, on a tracked crop (`models/tracking.py`: eyes level, landmark RMS radius {TRACK_RADIUS:g} px, perturbed) |
-| loss | mean 2D point distance / true IOD (146-subset points counted twice) + {cfg['w_z']} x L1 depth / IOD (why: `models/train_landmarks.py`) |
+| data | {cfg['shards']} cached shards x {cfg['shard_size']} renders (`{cfg['data_dir']}`, shard k drawn with seed (data seed, k)), data seed {cfg['seed']}, camera artefacts on the fly; each sample on a box crop (crop jitter) or, with probability `p_tracked` = {cfg.get('p_tracked', 0.0)}, on a tracked crop (`models/landmarks/tracking.py`: eyes level, landmark RMS radius {TRACK_RADIUS:g} px, perturbed) |
+| loss | mean 2D point distance / true IOD (146-subset points counted twice) + {cfg['w_z']} x L1 depth / IOD (why: `models/landmarks/train.py`) |
 | optimizer | AdamW lr {cfg['lr']} -> {cfg['lr_min']}, warm-up {cfg['warmup']}, wall-time cosine (budget {cfg['max_minutes']} min), batch {cfg['batch']}, weight decay {cfg['weight_decay']} |
 | steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores, in {n_stages} stages resuming one checkpoint (below) |
-| command | the stages below, then `python scripts/ship_landmarks.py runs/landmarks.ckpt` |
+| command | the stages below, then `python models/landmarks/ship.py runs/landmarks.ckpt` |
 
 Stages (steps: command):
 
 {stages}
 
-## Measured (`python scripts/ship_landmarks.py`; held-out renders, seed {SEED}; 146-subset MNE in %)
+## Measured (`python models/landmarks/ship.py`; held-out renders, seed {SEED}; 146-subset MNE in %)
 
 | set | lips | eyes | avg |
 |---|---|---|---|

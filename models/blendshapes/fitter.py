@@ -18,10 +18,10 @@ from dataclasses import dataclass
 
 import torch
 
-from .data_engine import IOD_CM, DataEngine
-from .errors import BadInput
-from .lbfgs import lbfgs_batched
-from .topology import regions146
+from models.face.data_engine import IOD_CM, DataEngine
+from models.errors import BadInput
+from models.blendshapes.lbfgs import lbfgs_batched
+from models.face.topology import regions146
 
 
 @dataclass

@@ -4,12 +4,12 @@ The image uses exactly the data engine's camera: ``p_cam = R p_head + t``, the
 camera looks down -z, ``u = cx + f x / (-z)``, ``v = cy - f y / (-z)`` with
 pixel (0, 0) the top-left corner of the top-left pixel. In clip space that is
 ``(f/cx * x, f/cy * y, ., -z)``; GL's rows run bottom-up, so the read-back is
-flipped. The 478 landmarks of :class:`models.data_engine.DataEngine` for the
+flipped. The 478 landmarks of :class:`models.face.data_engine.DataEngine` for the
 same identity, coefficients and pose therefore sit exactly on the rendered face.
 
 Geometry (ICT polygon ranges): face, head and neck (skin), eye sockets,
 optionally mouth socket, gums/tongue and teeth, and both eyeballs. The eyeball
-vertices are rotated by the gaze exactly as :class:`models.face_model.FaceModel`
+vertices are rotated by the gaze exactly as :class:`models.face.face_model.FaceModel`
 rotates the iris landmarks (``gaze_rotations`` about the ``pivot_basis``
 centres). ICT's eyeball is two spheres: the outer one (sclera + cornea bulge)
 and an inner one whose front cap is the iris, with a hole at the pupil; the
@@ -29,10 +29,10 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from . import ict
-from .data_engine import CameraConfig
-from .errors import BadInput
-from .face_model import _fit_sphere_centre, face_model
+from models.face import ict
+from models.face.data_engine import CameraConfig
+from models.errors import BadInput
+from models.face.face_model import _fit_sphere_centre, face_model
 
 # vertex ranges (ICT README, inclusive ends + 1)
 SKIN_VERTS = range(0, 11248)

@@ -1,10 +1,10 @@
-"""Train the landmark model on rendered faces (one readable loop, as models/train.py).
+"""Train the landmark model on rendered faces (one readable loop, as models/blendshapes/train.py).
 
 Data: shards of clean renders cached on disk (``data_dir/shard_XXXX.npz``:
 JPEG q95 images, 478 true landmarks), each shard drawn from its own seed
 ``(seed, index)`` so a cache is reproducible and can grow. Every step draws a
 batch from the cache and applies the random artefacts and crop jitter of
-:mod:`models.appearance` on the fly, so one render is seen under many
+:mod:`models.landmarks.appearance` on the fly, so one render is seen under many
 cameras. Held-out renders (``landmark_task.make_eval_set``) are scored every
 ``eval_every`` steps.
 
@@ -17,7 +17,7 @@ constant-size gradient like L1 (and wing loss' linear part), is isotropic in
 x/y unlike L1, and is exactly the reported metric. Wing loss would further
 boost sub-pixel errors, which an under-trained run never reaches.
 
-AdamW with warm-up + cosine (``models.train.lr_at``, wall-time aware);
+AdamW with warm-up + cosine (``models.blendshapes.train.lr_at``, wall-time aware);
 checkpoints hold model, optimizer, step, sampler state and the resolved
 config, so ``train`` resumes where it stopped.
 """
@@ -33,13 +33,13 @@ import cv2
 import numpy as np
 import torch
 
-from . import stages
-from .appearance import LookConfig, degrade, jitter_matrix, render_samples, warp
-from .errors import BadInput
-from .landmark_net import LandmarkConfig, LandmarkNet, count_params, flops
-from .topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
-from .tracking import jittered_align_matrix
-from .train import TrainConfig, _progress, lr_at
+from models import stages
+from models.landmarks.appearance import LookConfig, degrade, jitter_matrix, render_samples, warp
+from models.errors import BadInput
+from models.landmarks.network import LandmarkConfig, LandmarkNet, count_params, flops
+from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
+from models.landmarks.tracking import jittered_align_matrix
+from models.training import TrainProgress, apply_overrides, lr_at
 
 SHARD_SEED_STRIDE = 7919      # training shard k of seed s: generator seed s * stride + k (< 1e6, clear of eval seeds)
 
@@ -63,15 +63,17 @@ class LandmarkTrainConfig:
     eval_n: int = 64
     ckpt_every: int = 100
     max_minutes: float = 0.0       # stop (and checkpoint) after this wall time; 0 = no limit
-    p_tracked: float = 0.0         # share of batch samples on tracked crops (models.tracking), the rest box crops
+    p_tracked: float = 0.0         # share of batch samples on tracked crops (models.landmarks.tracking), the rest box crops
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["model"] = self.model.to_dict()
         return d
 
-    # type-checked ``--set`` overrides (``model.x`` reaches LandmarkConfig): the blendshape trainer's own rule
-    from_overrides = classmethod(TrainConfig.from_overrides.__func__)
+    @classmethod
+    def from_overrides(cls, overrides: dict) -> "LandmarkTrainConfig":
+        """Type-checked ``--set`` overrides (``model.x`` reaches LandmarkConfig)."""
+        return apply_overrides(cls(), overrides)
 
 
 # ---- the render cache -----------------------------------------------------------------------
@@ -81,11 +83,11 @@ def shard_path(data_dir: Path, index: int) -> Path:
 
 def render_shard(path: Path, index: int, size: int, seed: int, renderer=None) -> Path:
     """Render ``size`` clean samples of seed ``(seed, index)`` into one shard file (atomic)."""
-    from .blendshape_task import engine
-    from .renderer import Renderer
+    from models.face.data_engine import shared_engine
+    from models.landmarks.renderer import Renderer
     g = torch.Generator().manual_seed(seed * SHARD_SEED_STRIDE + index)
     rng = np.random.default_rng([seed, index])
-    batch = engine().sample(size, g, full=True)
+    batch = shared_engine().sample(size, g, full=True)
     own = renderer is None
     renderer = renderer or Renderer()
     try:
@@ -109,7 +111,7 @@ def ensure_shards(cfg: LandmarkTrainConfig, log=print) -> list[Path]:
     paths = [shard_path(Path(cfg.data_dir), k) for k in range(cfg.shards)]
     missing = [k for k, p in enumerate(paths) if not p.is_file()]
     if missing:
-        from .renderer import Renderer
+        from models.landmarks.renderer import Renderer
         log(f"rendering {len(missing)} shard(s) x {cfg.shard_size} into {cfg.data_dir}")
         with Renderer() as r:
             for k in missing:
@@ -175,7 +177,7 @@ def save_checkpoint(path: Path, model, opt, step: int, rng_state: dict, cfg, ext
 
 
 def evaluate(model, es) -> dict[str, float]:
-    from .landmark_task import predict, score
+    from models.landmarks.task import predict, score
     return score({"landmarks": predict(model, es.inputs["image"])}, es)
 
 
@@ -205,7 +207,7 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
         with torch.no_grad():
             mean = torch.from_numpy(np.concatenate(cache.landmarks).mean(0))
             model.fc.bias.copy_(((mean - model.offset) / model.scale).reshape(-1))
-    from .landmark_task import make_eval_set
+    from models.landmarks.task import make_eval_set
     es = make_eval_set(cfg.eval_n, 0, False)
     log(f"model: {count_params(model):,} params, {flops(model) / 1e6:.0f} MFLOPs; cache {len(cache)} renders "
         f"(data seed {cfg.seed}); {cfg.steps} steps x batch {cfg.batch}")
@@ -215,7 +217,7 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
     history = []
     pool = ThreadPoolExecutor(1)      # the next batch is decoded/augmented (cv2 frees the GIL) while torch trains
     nxt = pool.submit(cache.batch, cfg.batch, rng, look, cfg.p_tracked)
-    with _progress(progress, cfg.steps, step) as bar:
+    with TrainProgress(progress, cfg.steps, step) as bar:
         while step < cfg.steps:
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, cfg, time.time() - t0)

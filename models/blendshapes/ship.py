@@ -1,13 +1,13 @@
 """Turn a training checkpoint into the shipped weights + model card.
 
-    python scripts/ship_blendshapes.py runs/blendshapes.ckpt
+    python models/blendshapes/ship.py runs/blendshapes.ckpt
 
 A checkpoint of a fine-tune (``init`` = the shipped weights) keeps the shipped card's training record
 as its earlier stage(s), so the card lists every stage and the total wall time.
 
-writes models/weights/blendshapes.pt (weights + configs, no optimizer state),
-models/weights/blendshapes.json (the measured metrics, read by the tests) and
-models/weights/blendshapes.md (the model card).
+writes models/blendshapes/weights/blendshapes.pt (weights + configs, no optimizer state),
+models/blendshapes/weights/blendshapes.json (the measured metrics, read by the tests) and
+models/blendshapes/weights/blendshapes.md (the model card).
 """
 import json
 import sys
@@ -16,11 +16,12 @@ from pathlib import Path
 
 import torch
 
-from models.evaluate import (evaluate_model, identifiability, neutral_baseline, offline_fit_row,
+from models.blendshapes.evaluate import (evaluate_model, identifiability, neutral_baseline, offline_fit_row,
                              responsiveness, yaw_sweep)
-from models.mixer import BlendshapeMixer, MixerConfig, count_params, flops_per_sample
-from models.registry import WEIGHTS_DIR, load_model
-from models.train import export_weights
+from models.blendshapes.mixer import BlendshapeMixer, MixerConfig, count_params, flops_per_sample
+from models.blendshapes.task import WEIGHTS_DIR
+from models.registry import load_model
+from models.blendshapes.train import export_weights
 
 EVAL_N, EVAL_SEED = 2000, 0
 
@@ -74,7 +75,7 @@ def main(ckpt: Path) -> None:
   on 2 CPU cores shared with other work; loss {tc['w_coef']} x L2(coeffs) + {tc['w_lm']} x L2(rebuilt landmarks / IOD)
   + {tc['w_rot']} x L2(rotation), AdamW, batch {tc['batch']}, cosine lr (time-budgeted):
 {stage_lines}
-- Ship: `python scripts/ship_blendshapes.py <checkpoint>`.
+- Ship: `python models/blendshapes/ship.py <checkpoint>`.
 
 ## Metrics (held-out identities, n={EVAL_N}, seed {EVAL_SEED}; `blendbench eval --full`)
 
@@ -88,7 +89,7 @@ def main(ckpt: Path) -> None:
   noisy mean {ev['rotation_deg_noisy']['mean']:.2f} deg.
 - Coefficient MAE (51 shapes): clean {ev['mae_clean']['mean']:.4f}, noisy {ev['mae_noisy']['mean']:.4f}.
 - Responsiveness (true 0 -> 1, others neutral): {51 - len(weak)}/51 outputs rise by >= 0.5; weak: {weak or 'none'}.
-- Why some shapes are weak (`models.evaluate.identifiability`, mean identity, frontal): the share of a shape's
+- Why some shapes are weak (`models.blendshapes.evaluate.identifiability`, mean identity, frontal): the share of a shape's
   2D landmark motion that no non-negative mix of the other shapes plus a small rigid motion explains, times
   the motion, in % of IOD. The 12 least distinct: {', '.join(f"{k} {ident[k]['distinct_pct']:.2f}" for k in hard)}
   (jawOpen, for scale: {ident['jawOpen']['distinct_pct']:.2f}; the noisy input is off by 2.4 % per landmark).

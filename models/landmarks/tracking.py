@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER
+from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER
 
 TRACK_RADIUS = 44.0     # px in the 256 crop; the renders' true radii span 26-59 px (median 38)
 SIZE = 256
@@ -73,7 +73,7 @@ def two_pass(predict, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     a first pass on the crop as given, then a second on the tracked crop the first pass's landmarks
     define (warped from the same crop), mapped back. ``predict``: (N, 256, 256, 3) -> (N, 478, 3).
     Returns (second-pass landmarks, first-pass landmarks), both in the given crops' pixels."""
-    from .appearance import warp
+    from models.landmarks.appearance import warp
     first = predict(images)
     ms = [align_matrix(lm, size=images.shape[1]) for lm in first]
     tracked = np.stack([warp(im, lm, m)[0] for im, lm, m in zip(images, first, ms)])

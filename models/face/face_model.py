@@ -11,7 +11,7 @@ rotated here about each eyeball's centre:
 
 Head coordinates are ICT's: cm, +x subject's left, +y up, +z out of the face.
 The 478 MediaPipe landmarks are barycentric combinations of ICT vertices
-(``models/data/mediapipe_on_ict.npz``), so they are linear in identity and
+(``models/face/data/mediapipe_on_ict.npz``), so they are linear in identity and
 expression weights; only the iris points need the rotation.
 """
 from __future__ import annotations
@@ -21,8 +21,10 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-from . import ict, registration
-from .topology import LEFT_IRIS, RIGHT_IRIS, blendshape_names
+from models.face import ict
+
+from models.face import registration
+from models.face.topology import LEFT_IRIS, RIGHT_IRIS, blendshape_names
 
 GAZE_H_DEG = 30.0
 GAZE_V_DEG = 25.0

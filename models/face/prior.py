@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from .topology import blendshape_names
+from models.face.topology import blendshape_names
 
 _SIDES = ("Left", "Right")
 

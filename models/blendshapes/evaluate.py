@@ -7,14 +7,15 @@ import math
 import numpy as np
 import torch
 
-from .blendshape_task import NOISE_SIGMA_IOD, add_noise, engine, make_eval_set, rebuild
-from .data_engine import euler_to_matrix
-from .fitter import FitConfig, Fitter
-from .mixer import rotation_from_6d
-from .mne import mne, per_sample
-from .pairwise import pairwise_difference
-from .registry import load_model
-from .topology import blendshape_names, regions146
+from models.blendshapes.task import NOISE_SIGMA_IOD, add_noise, make_eval_set, rebuild
+from models.face.data_engine import shared_engine
+from models.face.data_engine import euler_to_matrix
+from models.blendshapes.fitter import FitConfig, Fitter
+from models.blendshapes.mixer import rotation_from_6d
+from models.face.mne import mne, per_sample
+from models.face.pairwise import pairwise_difference
+from models.registry import load_model
+from models.face.topology import blendshape_names, regions146
 
 PAPER_TABLE1 = {
     "annotators": {"lips": 2.51, "eyes": 2.15, "avg": 2.33},
@@ -83,7 +84,7 @@ def _in_front(p_head: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
 def responsiveness(model, n: int = 64, seed: int = 0) -> dict[str, float]:
     """Per blendshape: mean prediction at true value 1 minus at 0 (others neutral), held-out identities,
     mild random poses."""
-    eng = engine()
+    eng = shared_engine()
     g = torch.Generator().manual_seed(seed + 77)
     ident = torch.randn(n, 100, generator=g)
     names = blendshape_names()
@@ -110,7 +111,7 @@ def responsiveness(model, n: int = 64, seed: int = 0) -> dict[str, float]:
 
 def yaw_sweep(model, yaws=tuple(range(-45, 46, 15)), n: int = 256, seed: int = 0) -> dict:
     """MNE of a fixed set of expressions over a yaw sweep, and L/R blink confusion under yaw."""
-    eng = engine()
+    eng = shared_engine()
     g = torch.Generator().manual_seed(seed + 91)
     ident = torch.randn(n, 100, generator=g)
     coeffs = eng.prior.sample(n, g)
@@ -144,7 +145,7 @@ def offline_fit_row(n: int = 500, seed: int = 0, fit_identity: bool = False, noi
     ``l1`` is the fitter's sparsity prior (``FitConfig.l1``)."""
     es = make_eval_set(n, seed, noisy=noisy)
     b = es.extra["batch"]
-    fitter = Fitter(engine(), FitConfig(fit_identity=fit_identity, l1=l1))
+    fitter = Fitter(shared_engine(), FitConfig(fit_identity=fit_identity, l1=l1))
     r = fitter.fit(torch.as_tensor(es.inputs["landmarks"]), None if fit_identity else b.identity)
     with torch.no_grad():
         # rebuilt on the true identity and pose, like the real-time rows
@@ -172,14 +173,14 @@ def oracle_fit(es, lam: float, sigma_iod: float, known_identity: bool = True, it
     sigma = max(sigma_iod, 0.2 * NOISE_SIGMA_IOD) * 100
     x = torch.full((len(y), 52), 0.05, requires_grad=True)
     z = torch.zeros(len(y), b.identity.shape[1], requires_grad=not known_identity)
-    std = engine().cfg.identity_std
+    std = shared_engine().cfg.identity_std
     opt = torch.optim.LBFGS([x] if known_identity else [x, z], lr=1, max_iter=iters, line_search_fn="strong_wolfe")
 
     def closure():
         opt.zero_grad()
         c = x.clamp(0, 1)
         identity = b.identity if known_identity else z
-        pred = engine().rebuild146(c, identity, b.rotation, b.translation)   # differentiable, unlike rebuild()
+        pred = shared_engine().rebuild146(c, identity, b.rotation, b.translation)   # differentiable, unlike rebuild()
         nll = (((pred - y) / iod * 100) ** 2).sum((1, 2)) / (2 * sigma ** 2)
         loss = nll + lam * c.sum(1)
         if not known_identity:
@@ -206,11 +207,11 @@ def noise_level_set(n: int, seed: int, level: float):
 @functools.lru_cache(maxsize=1)
 def _held_out_renders(n: int, seed: int):
     """The end-to-end renders of (n, seed), kept so the clean and the artefact rows render them once."""
-    from .appearance import render_samples
-    from .landmark_task import EVAL_SEED_OFFSET, renderer
+    from models.landmarks.appearance import render_samples
+    from models.landmarks.task import EVAL_SEED_OFFSET, renderer
 
     s = seed + EVAL_SEED_OFFSET
-    batch = engine().sample(n, torch.Generator().manual_seed(s), full=True)
+    batch = shared_engine().sample(n, torch.Generator().manual_seed(s), full=True)
     rng = np.random.default_rng(s)
     imgs, lms = render_samples(renderer(), batch, rng, augment=False)
     imgs.setflags(write=False)
@@ -227,10 +228,10 @@ def end_to_end(n: int = 100, seed: int = 0, blendshapes_ckpt=None, landmarks_ckp
     adds the camera artefacts (blur, noise, JPEG) but no crop jitter, so the true pose still holds.
     Returns {"landmark_model": MNE of its 146 points, "realtime_from_landmarks": MNE of the rebuilt
     landmarks, "realtime_true_landmarks": the same model fed the true landmarks} (lips / eyes / avg, %)."""
-    from .appearance import LookConfig, degrade
-    from .landmark_task import predict
-    from .topology import subset146
-    from .tracking import two_pass
+    from models.landmarks.appearance import LookConfig, degrade
+    from models.landmarks.task import predict
+    from models.face.topology import subset146
+    from models.landmarks.tracking import two_pass
 
     batch, imgs, lms, rng_state = _held_out_renders(n, seed)
     rng = np.random.default_rng()
@@ -242,7 +243,7 @@ def end_to_end(n: int = 100, seed: int = 0, blendshapes_ckpt=None, landmarks_ckp
     pred = torch.from_numpy(lm[:, subset146(), :2])
     truth = torch.from_numpy(lms[:, subset146(), :2])
     bs = load_model("blendshapes", blendshapes_ckpt)
-    rebuilt = lambda x: engine().rebuild146(bs(x)[0], batch.identity, batch.rotation, batch.translation)  # noqa: E731
+    rebuilt = lambda x: shared_engine().rebuild146(bs(x)[0], batch.identity, batch.rotation, batch.translation)  # noqa: E731
     return {"landmark_model": mne(pred, truth), "realtime_from_landmarks": mne(rebuilt(pred), truth),
             "realtime_true_landmarks": mne(rebuilt(truth), truth), "n": n, "seed": seed, "artefacts": artefacts}
 
@@ -288,7 +289,7 @@ def identifiability(yaw_deg: float = 0.0) -> dict[str, dict[str, float]]:
     off by 2.4 % of IOD each)."""
     from scipy.optimize import nnls
 
-    eng, names = engine(), blendshape_names()
+    eng, names = shared_engine(), blendshape_names()
     ident = torch.zeros(1, 100)
     rot = euler_to_matrix(torch.tensor([math.radians(yaw_deg)]), torch.zeros(1), torch.zeros(1))
     base = torch.zeros(1, 52)

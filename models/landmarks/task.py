@@ -3,27 +3,28 @@
 Input ``image`` [1, 256, 256, 3] float32 in [0, 1] (NHWC); output
 ``landmarks`` [1, 478, 3] (crop pixels, relative depth). Held-out sets are
 renders of fresh data-engine samples (seeds clear of the training shards) with
-random looks, on tracked crops (``models.tracking``: eyes level, face centred and
+random looks, on tracked crops (``models.landmarks.tracking``: eyes level, face centred and
 scaled, as the pipeline feeds the model); ``noisy`` adds the camera artefacts.
 Score = MNE (lips / eyes / avg, %) of the 146-subset 2D points, predicted vs
-true, normalized by the true inter-ocular distance (``models.mne``).
+true, normalized by the true inter-ocular distance (``models.face.mne``).
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from .blendshape_task import HELDOUT_SEED_OFFSET, engine
-from .landmark_net import LandmarkConfig, LandmarkNet
-from .mne import mne
-from .registry import WEIGHTS_DIR, EvalSet, ModelSpec, TensorSpec, register_model
-from .topology import subset146
-from .tracking import TrackJitter, jittered_align_matrix
+from pathlib import Path
 
+from models.face.data_engine import HELDOUT_SEED_OFFSET, shared_engine
+from models.landmarks.network import LandmarkConfig, LandmarkNet
+from models.face.mne import mne
+from models.registry import EvalSet, ModelSpec, TensorSpec, register_model
+from models.face.topology import subset146
+from models.landmarks.tracking import TrackJitter, jittered_align_matrix
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 INPUTS = (TensorSpec("image", (1, 256, 256, 3)),)
 OUTPUTS = (TensorSpec("landmarks", (1, 478, 3)),)
-TINY = LandmarkConfig(width=0.25, head_channels=16,
-                      stages=((1, 16, 1, 1), (2, 24, 1, 2), (2, 32, 1, 2), (2, 64, 1, 2), (2, 160, 1, 2)))
 EVAL_SEED_OFFSET = 3 * HELDOUT_SEED_OFFSET
 CALIB_SEED_OFFSET = 4 * HELDOUT_SEED_OFFSET
 TRACK_STREAM = 7                      # rng stream of the tracked-crop perturbation
@@ -36,7 +37,7 @@ def renderer():
     """The process's renderer (one EGL context, made on first use)."""
     global _RENDERER
     if _RENDERER is None:
-        from .renderer import Renderer
+        from models.landmarks.renderer import Renderer
         _RENDERER = Renderer()
     return _RENDERER
 
@@ -46,11 +47,11 @@ def render_set(n: int, seed: int, augment: bool, tracked: bool = False) -> tuple
 
     Box crops (``tracked=False``): the renders as the camera framed them, ``augment`` adds the camera
     artefacts and the crop jitter of training. Tracked crops: each render warped to the crop a first
-    pass would give (``models.tracking``, true landmarks perturbed by ``EVAL_TRACK_JITTER``), then the
+    pass would give (``models.landmarks.tracking``, true landmarks perturbed by ``EVAL_TRACK_JITTER``), then the
     artefacts if ``augment``."""
-    from .appearance import degrade, render_samples, warp
+    from models.landmarks.appearance import degrade, render_samples, warp
     g = torch.Generator().manual_seed(seed)
-    batch = engine().sample(n, g, full=True)
+    batch = shared_engine().sample(n, g, full=True)
     imgs, lms = render_samples(renderer(), batch, np.random.default_rng(seed), augment=augment and not tracked)
     if tracked:
         rng = np.random.default_rng([seed, TRACK_STREAM])
@@ -83,8 +84,8 @@ def score(outputs: dict[str, np.ndarray], es: EvalSet) -> dict[str, float]:
 
 def score_passes(run, n: int, seed: int, noisy: bool) -> dict[str, dict[str, float]]:
     """MNE of a landmark predictor ``run`` ((N, 256, 256, 3) -> (N, 478, 3)) on held-out renders three ways:
-    ``tracked`` (the harness's set), ``box_one_pass`` and ``box_two_passes`` (``models.tracking.two_pass``)."""
-    from .tracking import two_pass
+    ``tracked`` (the harness's set), ``box_one_pass`` and ``box_two_passes`` (``models.landmarks.tracking.two_pass``)."""
+    from models.landmarks.tracking import two_pass
     tracked = make_eval_set(n, seed, noisy)
     box = make_eval_set(n, seed, noisy, tracked=False)
     second, first = two_pass(run, box.inputs["image"])
@@ -103,23 +104,12 @@ def predict(model, images: np.ndarray, batch: int = 16) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _tiny() -> LandmarkNet:
-    with torch.random.fork_rng():
-        torch.manual_seed(0)
-        return LandmarkNet(TINY)
-
-
-def _spec(name, build, weights, description) -> ModelSpec:
+def spec(name, build, weights, description) -> ModelSpec:
     return ModelSpec(name=name, build=build, inputs=INPUTS, outputs=OUTPUTS, weights=weights, channel_last=True,
                      calibration=calibration, eval_set=make_eval_set, score=score, description=description)
 
 
 @register_model("landmarks")
 def landmarks() -> ModelSpec:
-    return _spec("landmarks", lambda: LandmarkNet(LandmarkConfig()), WEIGHTS_DIR / "landmarks.pt",
+    return spec("landmarks", lambda: LandmarkNet(LandmarkConfig()), WEIGHTS_DIR / "landmarks.pt",
                  "MobileNetV2 (width 0.35), 256x256 face crop -> 478 landmarks (shipped weights)")
-
-
-@register_model("landmarks-tiny")
-def landmarks_tiny() -> ModelSpec:
-    return _spec("landmarks-tiny", _tiny, None, "tiny MobileNetV2 with seeded random weights, for tests")

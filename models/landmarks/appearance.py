@@ -24,10 +24,10 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from .face_model import face_model
-from .renderer import (GUMS, PART_SPECULAR, SKIN, Appearance, HeadMesh, base_albedo)
-from .topology import connections
-from .tracking import map_points
+from models.face.face_model import face_model
+from models.landmarks.renderer import (GUMS, PART_SPECULAR, SKIN, Appearance, HeadMesh, base_albedo)
+from models.face.topology import connections
+from models.landmarks.tracking import map_points
 
 SKIN_LIGHT = np.array([0.95, 0.78, 0.67])
 SKIN_DARK = np.array([0.28, 0.17, 0.11])
@@ -76,7 +76,7 @@ def background_bank() -> tuple[np.ndarray, ...]:
 def _region_weights() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(neutral vertices, lip weight, brow weight) on the render vertices, from distances to the
     neutral MediaPipe lip / eyebrow landmarks."""
-    from .renderer import head_mesh
+    from models.landmarks.renderer import head_mesh
     mesh = head_mesh()
     lm = face_model().basis[0].numpy()                       # neutral landmarks (478, 3)
     c = connections()

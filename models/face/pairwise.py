@@ -11,8 +11,8 @@ import itertools
 
 import torch
 
-from .data_engine import DataEngine, euler_to_matrix, IOD_CM
-from .mne import per_sample
+from models.face.data_engine import DataEngine, euler_to_matrix, IOD_CM
+from models.face.mne import per_sample
 
 
 def frontal_pose(engine: DataEngine, n: int, p_head: torch.Tensor):

@@ -20,12 +20,13 @@ from pathlib import Path
 
 import torch
 
-from .blendshape_task import NOISE_SIGMA_IOD, engine
-from .data_engine import DataEngine, EngineConfig
-from .errors import BadInput
-from . import stages
-from .mixer import BlendshapeMixer, MixerConfig, count_params, rotation_from_6d
-from .topology import regions146
+from models.blendshapes.task import NOISE_SIGMA_IOD
+from models.face.data_engine import DataEngine, EngineConfig, shared_engine
+from models.errors import BadInput
+from models import stages
+from models.training import TrainProgress, apply_overrides, lr_at
+from models.blendshapes.mixer import BlendshapeMixer, MixerConfig, count_params, rotation_from_6d
+from models.face.topology import regions146
 
 
 @dataclass
@@ -57,39 +58,15 @@ class TrainConfig:
     @classmethod
     def from_overrides(cls, overrides: dict) -> "TrainConfig":
         """Type-checked overrides; an unknown key fails loudly. ``model.x`` reaches MixerConfig."""
-        cfg = cls()
-        for key, raw in overrides.items():
-            target, name = (cfg.model, key[6:]) if key.startswith("model.") else (cfg, key)
-            known = {f.name: f for f in fields(target)}
-            if name not in known or name == "model":
-                raise BadInput(f"config: unknown key {key!r} (known: {', '.join(sorted(known))})")
-            cur = getattr(target, name)
-            try:
-                val = type(cur)(raw) if not isinstance(cur, bool) else str(raw).lower() in ("1", "true", "yes")
-            except (TypeError, ValueError):
-                raise BadInput(f"config: {key}={raw!r} is not a {type(cur).__name__}") from None
-            setattr(target, name, val)
-        return cfg
+        return apply_overrides(cls(), overrides)
 
-
-def lr_at(step: int, cfg: TrainConfig, elapsed_s: float = 0.0) -> float:
-    """Linear warm-up, then cosine to lr_min over the run's progress: the larger of
-    the step fraction and (with ``max_minutes``) the wall-time fraction, so a
-    time-budgeted run still anneals fully."""
-    if step < cfg.warmup:
-        return cfg.lr * (step + 1) / cfg.warmup
-    t = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
-    if cfg.max_minutes:
-        t = max(t, elapsed_s / (cfg.max_minutes * 60))
-    t = min(1.0, t)
-    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * t))
 
 
 def train_engine(cfg: TrainConfig) -> DataEngine:
     """The data engine of training: the default one plus isolated shapes and the training yaw range."""
     ec = EngineConfig()
     ec.prior.p_isolated, ec.pose.yaw_deg = cfg.p_isolated, cfg.yaw_deg
-    return DataEngine(ec, face=engine().face)
+    return DataEngine(ec, face=shared_engine().face)
 
 
 def rot6d_target(r: torch.Tensor) -> torch.Tensor:
@@ -97,7 +74,7 @@ def rot6d_target(r: torch.Tensor) -> torch.Tensor:
 
 
 def losses(model, batch, g: torch.Generator, cfg: TrainConfig) -> dict[str, torch.Tensor]:
-    eng, reg = engine(), regions146()
+    eng, reg = shared_engine(), regions146()
     x = batch.landmarks146
     iod = (x[:, reg.left_outer] - x[:, reg.right_outer]).norm(dim=-1)
     n = len(x)
@@ -151,7 +128,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
     fwd = torch.compile(model) if cfg.compile else model
     t0 = time.time() - wall
     history = []
-    ctx = _progress(progress, cfg.steps, step)
+    ctx = TrainProgress(progress, cfg.steps, step)
     with ctx as bar:
         while step < cfg.steps:
             for group in opt.param_groups:
@@ -177,30 +154,6 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
     return {"step": step, "wall_seconds": time.time() - t0, "last": history[-1] if history else None,
             "first": history[0] if history else None}
 
-
-class _progress:
-    """A rich progress bar with the running loss (or nothing when disabled)."""
-
-    def __init__(self, enabled: bool, total: int, start: int):
-        self.enabled, self.total, self.start = enabled, total, start
-
-    def __enter__(self):
-        if self.enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-            self.p = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                              TextColumn("{task.fields[info]}"))
-            self.p.__enter__()
-            self.task = self.p.add_task("train", total=self.total, completed=self.start, info="")
-        return self
-
-    def update(self, step: int, rec: dict):
-        if self.enabled and (step % 10 == 0 or step == self.total):
-            info = " ".join(f"{k} {v:.4g}" for k, v in rec.items())
-            self.p.update(self.task, completed=step, info=info)
-
-    def __exit__(self, *exc):
-        if self.enabled:
-            self.p.__exit__(*exc)
 
 
 def export_weights(ckpt: Path, dst: Path) -> dict:

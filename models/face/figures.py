@@ -10,9 +10,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from . import ict  # noqa: E402
-from .data_engine import DataEngine, euler_to_matrix  # noqa: E402
-from .topology import blendshape_names, regions478  # noqa: E402
+from models.face import ict  # noqa: E402
+from models.face.data_engine import DataEngine, euler_to_matrix  # noqa: E402
+from models.face.topology import blendshape_names, regions478  # noqa: E402
 
 
 def write_prior_histogram(coeffs: torch.Tensor, out: Path) -> Path:

@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import RBFInterpolator
 
-from . import ict
-from .geometry import closest_on_segments, closest_on_triangles, umeyama
-from .paths import data_dir
-from .topology import canonical_mesh, connections
+from models.face import ict
+from models.face.geometry import closest_on_segments, closest_on_triangles, umeyama
+from models.paths import data_dir
+from models.face.topology import canonical_mesh, connections
 
 OUT = Path(__file__).resolve().parent / "data" / "mediapipe_on_ict.npz"
 

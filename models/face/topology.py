@@ -7,7 +7,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .paths import data_dir
+from models.paths import data_dir
 
 N_MESH = 478
 LEFT_EYE_OUTER, RIGHT_EYE_OUTER = 263, 33   # subject's left / right outer eye corner

@@ -17,16 +17,18 @@ batch is one matrix product plus the iris rotation.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from dataclasses import asdict, dataclass, field
 from typing import Iterator
 
 import numpy as np
 import torch
 
-from .face_model import FaceModel, face_model
-from .prior import BlendshapePrior, PriorConfig
-from .topology import subset146
+from models.face.face_model import FaceModel, face_model
+from models.face.prior import BlendshapePrior, PriorConfig
+from models.face.topology import subset146
 
+HELDOUT_SEED_OFFSET = 1_000_003    # eval seeds never collide with training stream seeds 0..1e6
 IOD_CM = 8.92   # ICT neutral, outer eye corners: converts a pixel IOD target into a distance
 
 
@@ -153,3 +155,10 @@ class DataEngine:
         g = torch.Generator().manual_seed(seed)
         while True:
             yield self.sample(batch_size, g, full=full)
+
+
+@lru_cache(maxsize=1)
+def shared_engine() -> DataEngine:
+    """The default-config engine the tasks' held-out and calibration sets draw from (built once: the
+    ICT head takes a second to load). Code that needs another configuration makes its own DataEngine."""
+    return DataEngine()

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .face_model import face_model
-from .geometry import umeyama
-from .topology import canonical_mesh, regions146, subset146
+from models.face.face_model import face_model
+from models.face.geometry import umeyama
+from models.face.topology import canonical_mesh, regions146, subset146
 
 
 def alignment_to_canonical() -> dict[str, float]:

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .errors import BadInput
-from .topology import Regions, regions146, regions478
+from models.errors import BadInput
+from models.face.topology import Regions, regions146, regions478
 
 REGION_NAMES = ("lips", "eyes", "avg")
 
