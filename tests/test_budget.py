@@ -73,12 +73,12 @@ def test_pre_post_processing_is_measured():
 
 
 def test_nightly_budget_adds_image_pre_processing_to_the_full_pipeline():
-    from harness.commands.nightly import _budget
+    from harness.nightly import budget_step
     rows = [row("landmarks", "landmarks.tflite.fp32", "litert", 1, 5.0),
             row("blendshapes", "blendshapes.tflite.fp32", "litert", 1, 0.5)]
     for r in rows:
         r["format"], r["precision"] = "tflite", "fp32"
-    entries, meta = _budget(rows, None)
+    entries, meta = budget_step(rows, None)
     by = {e["pipeline"]: e for e in entries}
     assert set(by) == {"blendshapes", "full"}
     assert meta["pre_post"]["full"]["frame"] == [640, 480]          # crop + scale of a camera frame

@@ -1,27 +1,11 @@
-"""``blendbench nightly``: export -> validate -> bench -> roofline/budget -> report -> store -> compare.
-
-Every step runs even when an earlier one failed where it still can (a failed
-export leaves nothing to validate or bench); each step's outcome and error are
-recorded in the report, which is always written. Exit status 0 only when every
-step passed, validation passed and the comparison found no regression; else 1
-with a one-line summary.
-"""
+"""``blendbench nightly``: parse the options, run :func:`harness.nightly.run_nightly`, print its verdict."""
 from __future__ import annotations
 
 import argparse
-import contextlib
-import os
-import shutil
-import tempfile
-import time
-import traceback
-from pathlib import Path
 
-from harness.history import DEFAULT_DB, History, nightly_lock
-from harness.regression import DEFAULT_ALPHA, DEFAULT_K, NOISE_WINDOW, compare
-
-DEFAULT_MODELS = ["landmarks", "blendshapes"]
-SCRATCH = ".nightly-tmp"
+from harness.history import DEFAULT_DB
+from harness.nightly import DEFAULT_MODELS, NightlyOptions, run_nightly, verdict
+from harness.regression import DEFAULT_ALPHA, DEFAULT_K
 
 
 def register(subparsers) -> None:
@@ -42,7 +26,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="artifacts", help="artifact folder for export (default: artifacts/)")
     p.add_argument("--db", default=str(DEFAULT_DB), help=f"history database (default: {DEFAULT_DB})")
     p.add_argument("--reports", default="reports", help="reports folder (default: reports/)")
-    p.add_argument("--models", nargs="+", default=DEFAULT_MODELS, help="registered models to export and bench")
+    p.add_argument("--models", nargs="+", default=list(DEFAULT_MODELS), help="registered models to export and bench")
     p.add_argument("--backends", nargs="+", help="backends to bench (default: all registered)")
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2], help="thread counts (default: 1 2)")
     p.add_argument("--repeats", type=int, help="interleaved repeats per row (default: the bench's, fewer with --quick)")
@@ -58,201 +42,9 @@ def register(subparsers) -> None:
                    help="seconds to wait for another nightly's lock before refusing (default: 10)")
 
 
-class Steps:
-    """Runs named steps, recording status, time and the error of each."""
-
-    def __init__(self, console):
-        self.records: list[dict] = []
-        self.console = console
-
-    def run(self, name: str, fn, *, skip_reason: str | None = None):
-        if skip_reason:
-            self.records.append({"name": name, "status": "skipped", "seconds": 0.0, "error": skip_reason})
-            self.console.print(f"[yellow]- {name}: skipped ({skip_reason})[/]")
-            return None
-        self.console.print(f"[bold]> {name}[/]")
-        t0 = time.perf_counter()
-        try:
-            out = fn()
-        except Exception as e:  # a step's failure is data: record it, go on
-            secs = time.perf_counter() - t0
-            err = f"{type(e).__name__}: {e}".splitlines()[0][:500]
-            self.records.append({"name": name, "status": "failed", "seconds": round(secs, 2), "error": err,
-                                 "traceback": traceback.format_exc(limit=8)})
-            self.console.print(f"[red]  {name} failed after {secs:.1f} s: {err}[/]")
-            return None
-        secs = time.perf_counter() - t0
-        self.records.append({"name": name, "status": "ok", "seconds": round(secs, 2)})
-        self.console.print(f"  {name} ok ({secs:.1f} s)")
-        return out
-
-    def mark(self, name: str, status: str, detail: str) -> None:
-        rec = next(r for r in self.records if r["name"] == name)
-        rec["status"], rec["detail"] = status, detail
-        self.console.print(f"[red]  {name}: {status}: {detail}[/]")
-
-    def failed(self) -> list[str]:
-        return [r["name"] for r in self.records if r["status"] == "failed"]
-
-
-def _roofline(out_dir: Path, manifest: dict, rows: list[dict], threads) -> dict:
-    from harness.roofline import annotate, measure_peak, variant_costs
-
-    costs = variant_costs(out_dir, manifest)
-    peak = measure_peak(tuple(threads))
-    annotate(rows, costs, peak)
-    return {"peak": peak, "costs": costs}
-
-
-def _budget(rows: list[dict], device: str | None) -> tuple[list[dict], dict]:
-    from harness import pipeline as image_pipeline
-    from harness.budget import device_profile, evaluate, measure_pre_post_ms, pipelines
-
-    prof = device_profile(device)
-    # app-side work per frame: from landmarks for the blendshape model alone; from the camera frame
-    # (crop, scale to [0, 1]) for a pipeline that starts at the landmark model
-    measured = {"landmarks": measure_pre_post_ms(), "image": image_pipeline.measure_pre_post_ms()}
-    pre_post = {p: measured["image" if stages[0] == "landmarks" else "landmarks"]
-                for p, stages in pipelines().items()}
-    return evaluate(rows, prof, {p: m["p90_ms"] for p, m in pre_post.items()}), {"pre_post": pre_post,
-                                                                                  "device": prof.name}
-
-
-def nightly(args: argparse.Namespace, console) -> dict:
-    from harness.report import build_report, new_run_id, update_report, write_report
-
-    out_dir, mode = Path(args.out), "quick" if args.quick else "full"
-    run_id = new_run_id()
-    steps = Steps(console)
-    console.print(f"[bold]nightly {run_id}[/] ({mode}) models={' '.join(args.models)} -> {out_dir}")
-
-    def export():
-        from quantization.export import export_all
-
-        return export_all(out_dir, args.models, calib_n=64 if args.quick else 256, variants=args.variants,
-                          progress=True)
-
-    manifest = steps.run("export", export)
-    no_artifacts = None if manifest else "export failed"
-
-    def validate():
-        from harness.validate import validate_dir
-
-        return validate_dir(out_dir, n=64 if args.quick else 256, backends=args.backends, progress=True)
-
-    validation = steps.run("validate", validate, skip_reason=no_artifacts)
-    if validation is not None and not validation.get("passed"):
-        checks = validation.get("variants", [])
-        bad = [v for v in checks if v.get("passed") is False and v.get("gating", True)]
-        steps.mark("validate", "failed", f"validation failed for {len(bad)} of {len(checks)} variant checks")
-
-    def bench():
-        from harness.bench import run_bench
-
-        kw = {"backends": args.backends, "threads": tuple(args.threads), "quick": args.quick, "progress": True}
-        if args.repeats:
-            kw["repeats"] = args.repeats
-        return run_bench(out_dir, **kw)
-
-    bench_res = steps.run("bench", bench, skip_reason=no_artifacts)
-    rows = (bench_res or {}).get("rows", [])
-    roof = steps.run("roofline", lambda: _roofline(out_dir, manifest, rows, args.threads),
-                     skip_reason=None if manifest and rows else "no bench rows")
-    budget = steps.run("budget", lambda: _budget(rows, args.device), skip_reason=None if rows else "no bench rows")
-    budget_list, budget_info = budget if budget else ([], {})
-    report = build_report(bench_res, run_id=run_id, manifest=manifest, budget=budget_list, roofline=roof,
-                          validation=validation, steps=steps.records, mode=mode,
-                          device=budget_info.get("device", args.device or "this-machine"),
-                          extra={"budget_info": budget_info, "args": {k: v for k, v in vars(args).items()
-                                                                      if k != "func"}})
-    run_dir = steps.run("report", lambda: write_report(report, args.reports))
-    if run_dir is None:
-        raise SystemExit(f"nightly {run_id}: could not write the report: {steps.records[-1].get('error')}")
-
-    def store():
-        with History(args.db) as h:
-            h.store_run(report, run_dir / "report.json")
-        return True
-
-    stored = steps.run("store", store)
-
-    def compare_step():
-        from harness.validate import load_thresholds
-
-        with History(args.db) as h:
-            base = h.recent(args.baseline_runs, mode=mode, exclude=run_id)
-            noise = h.recent(max(NOISE_WINDOW, args.baseline_runs), mode=mode, exclude=run_id)
-            cmp_ = compare(rows, base, load_thresholds(), alpha=args.alpha, noise_runs=noise)
-            if stored:
-                h.set_comparison(run_id, cmp_)
-        return cmp_
-
-    comparison = steps.run("compare", compare_step)
-    report = update_report(run_dir, steps=steps.records, comparison=comparison)
-    return {"run_dir": run_dir, "report": report, "validation": validation, "comparison": comparison,
-            "failed_steps": steps.failed()}
-
-
-def clean_stale(out_dir: Path, reports_dir: Path) -> list[Path]:
-    """What a killed nightly left behind: temp files of atomic writes in the artifact and report
-    folders, and the previous nightly's scratch folder. Call with the nightly lock held."""
-    from quantization.manifest import remove_stale_temp_files
-
-    gone = remove_stale_temp_files(out_dir) if out_dir.is_dir() else []
-    if reports_dir.is_dir():
-        for p in [*reports_dir.glob(".*.tmp*"), *reports_dir.glob("*/.*.tmp*")]:
-            if p.is_file() or p.is_symlink():
-                p.unlink(missing_ok=True)
-                gone.append(p)
-    scratch = reports_dir / SCRATCH
-    if scratch.exists():
-        shutil.rmtree(scratch, ignore_errors=True)
-        gone.append(scratch)
-    return gone
-
-
-@contextlib.contextmanager
-def scratch_dir(reports_dir: Path):
-    """Temp files of this nightly (its own and its workers', via TMPDIR) in ``<reports>/.nightly-tmp``,
-    so a kill -9 leaves them where the next nightly finds and removes them."""
-    scratch = reports_dir / SCRATCH
-    scratch.mkdir(parents=True, exist_ok=True)
-    saved_env, saved_dir = os.environ.get("TMPDIR"), tempfile.tempdir
-    os.environ["TMPDIR"], tempfile.tempdir = str(scratch.resolve()), str(scratch.resolve())
-    try:
-        yield scratch
-    finally:
-        tempfile.tempdir = saved_dir
-        if saved_env is None:
-            os.environ.pop("TMPDIR", None)
-        else:
-            os.environ["TMPDIR"] = saved_env
-        shutil.rmtree(scratch, ignore_errors=True)
-
-
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    console = Console(stderr=True)
-    t0 = time.perf_counter()
-    with nightly_lock(args.db, wait_s=args.lock_wait):
-        gone = clean_stale(Path(args.out), Path(args.reports))
-        if gone:
-            console.print(f"[yellow]removed {len(gone)} leftover(s) of an interrupted run: "
-                          f"{', '.join(p.name for p in gone[:3])}{' ...' if len(gone) > 3 else ''}[/]")
-        with scratch_dir(Path(args.reports)):
-            res = nightly(args, console)
-    from harness.report import failure_summary
-
-    rep, cmp_ = res["report"], res["comparison"]
-    problems = []
-    if res["failed_steps"]:
-        problems.append("failed steps: " + ", ".join(res["failed_steps"]))
-    if cmp_ and cmp_["regressions"]:
-        problems.append(cmp_["summary"])
-    rows_note = failure_summary(rep)
-    verdict = "FAIL" if problems else "OK"
-    detail = "; ".join(problems) if problems else (cmp_["summary"] if cmp_ else "not compared")
-    print(f"nightly {rep['run_id']}: {verdict} - {detail}; {rows_note}; {time.perf_counter() - t0:.0f} s; "
-          f"report {res['run_dir'] / 'report.html'}")
-    return 1 if problems else 0
+    line, status = verdict(run_nightly(NightlyOptions.from_namespace(args), Console(stderr=True)))
+    print(line)
+    return status

@@ -1,0 +1,29 @@
+"""The nightly library (harness/nightly.py) behind the thin ``blendbench nightly`` command."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from harness.cli import build_parser
+from harness.nightly import NightlyOptions, verdict
+
+
+def test_cli_defaults_are_the_library_defaults():
+    args = build_parser("nightly").parse_args(["nightly"])
+    assert NightlyOptions.from_namespace(args) == NightlyOptions()
+    assert {f.name for f in dataclasses.fields(NightlyOptions)} <= set(vars(args))
+
+
+def _result(failed=(), regressions=()):
+    return {"report": {"run_id": "r1", "rows": []}, "run_dir": Path("/x/r1"), "failed_steps": list(failed),
+            "comparison": {"regressions": list(regressions), "summary": f"{len(regressions)} regression(s)"},
+            "seconds": 3.2}
+
+
+def test_verdict_is_ok_only_without_failed_steps_or_regressions():
+    line, status = verdict(_result())
+    assert status == 0 and line.startswith("nightly r1: OK - 0 regression(s);") and "report /x/r1/report.html" in line
+    line, status = verdict(_result(failed=["bench"]))
+    assert status == 1 and "FAIL - failed steps: bench" in line
+    line, status = verdict(_result(regressions=[{"row": 1}]))
+    assert status == 1 and "FAIL - 1 regression(s)" in line
