@@ -22,6 +22,7 @@ COMMANDS = {
     "export": "Convert registered models to ONNX/TFLite fp32/fp16/int8 with a manifest.",
     "validate": "Check every exported variant on every runtime against torch fp32.",
     "setup-runtimes": "Create the side environments some backends need (tflite-runtime).",
+    "fetch-baselines": "Fetch MediaPipe's released landmark and blendshape models (baseline rows).",
     "bench": "Measure latency and accuracy per model variant x backend x threads.",
     "report": "Render report.md / report.html from a stored run.",
     "nightly": "export -> validate -> bench -> report -> history -> regression check.",

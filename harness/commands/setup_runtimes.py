@@ -14,7 +14,8 @@ def register(subparsers) -> None:
         description="Create the venvs of backends that cannot share the main interpreter: "
                     "tflite-runtime 2.14.0 needs numpy<2, so it gets .cache/runtimes/tflite-runtime/ "
                     "(python -m venv; pip install 'numpy<2' tflite-runtime==2.14.0). Idempotent: "
-                    "an environment already in place is left alone unless --force.",
+                    "an environment already in place is left alone unless --force. "
+                    "Without --only it also fetches MediaPipe's released models (`blendbench fetch-baselines`).",
     )
     p.add_argument("--only", choices=sorted(SIDE_ENVS), action="append",
                    help="set up only this environment (repeatable; default: all)")
@@ -29,4 +30,9 @@ def run(args: argparse.Namespace) -> int:
         except (subprocess.CalledProcessError, RuntimeError, OSError) as e:
             print(f"{name}: setup failed: {e}")
             failed += 1
+    if not args.only:
+        from harness.baselines import fetch
+        found = fetch()   # MediaPipe's models: missing ones are skipped rows later, not a failed setup
+        if not found.ok:
+            print(f"mediapipe baselines: {found.reason}")
     return 1 if failed else 0
