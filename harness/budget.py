@@ -4,8 +4,9 @@ A device profile (``harness/devices.toml``) gives a frame budget in ms (33.3 ms
 = 30 FPS on the default profile "this-machine"). A pipeline is a list of models
 run once per frame plus the app-side pre/post-processing (pick the 146-landmark
 subset and lay it out as the model's input; name the 52 outputs and turn the
-6D rotation into a matrix). Its p90 is the sum of the stage p90s, a slightly
-conservative bound on the p90 of the sum.
+6D rotation into a matrix), timed by ``harness.pipeline.measure_pre_post_ms``.
+Its p90 is the sum of the stage p90s, a slightly conservative bound on the p90
+of the sum.
 
 Per backend x variant kind (``format.precision``) x threads, with every stage
 benchmarked ok, one entry:
@@ -16,12 +17,9 @@ from __future__ import annotations
 
 import itertools
 import math
-import time
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-
-import numpy as np
 
 from models.errors import BadInput
 
@@ -84,36 +82,6 @@ def pipelines(path: Path = DEVICES_TOML) -> dict[str, list[str]]:
 def variant_kind(row: dict) -> str:
     """``format.precision``: what pairs stages of one pipeline (fp32 ONNX with fp32 ONNX, ...)."""
     return f"{row['format']}.{row['precision']}"
-
-
-def measure_pre_post_ms(n: int = 500, seed: int = 0) -> dict:
-    """p90 of the blendshape pipeline's app-side work per frame, timed here.
-
-    Pre: 478 face-mesh landmarks -> the 146-subset's (x, y) as a contiguous
-    [1, 146, 2] float32 array. Post: the 52 scores -> {name: score}, the 6D
-    rotation -> a 3x3 matrix. Returns ``{"p90_ms", "p50_ms", "n"}``.
-    """
-    import torch
-
-    from models.blendshapes.mixer import rotation_from_6d
-    from models.face.topology import N_MESH, blendshape_names, subset146
-
-    idx, names = subset146(), blendshape_names()
-    rng = np.random.default_rng(seed)
-    mesh = rng.uniform(0, 256, size=(N_MESH, 3)).astype(np.float32)
-    scores = rng.uniform(0, 1, size=(1, len(names))).astype(np.float32)
-    r6 = rng.normal(size=(1, 6)).astype(np.float32)
-    times = np.empty(n)
-    for i in range(n + 20):
-        t0 = time.perf_counter()
-        x = np.ascontiguousarray(mesh[idx, :2][None], dtype=np.float32)
-        named = dict(zip(names, scores[0].tolist()))
-        rot = rotation_from_6d(torch.from_numpy(r6)).numpy()
-        dt = time.perf_counter() - t0
-        if i >= 20:
-            times[i - 20] = dt * 1e3
-    assert x.shape == (1, 146, 2) and len(named) == len(names) and rot.shape == (1, 3, 3)
-    return {"p90_ms": float(np.percentile(times, 90)), "p50_ms": float(np.median(times)), "n": n}
 
 
 def evaluate(rows: list[dict], profile: DeviceProfile, pre_post_ms: dict[str, float] | None = None,

@@ -100,13 +100,13 @@ def roofline_step(out_dir: Path, manifest: dict, rows: list[dict], threads) -> d
 
 
 def budget_step(rows: list[dict], device: str | None) -> tuple[list[dict], dict]:
-    from harness import pipeline as image_pipeline
-    from harness.budget import device_profile, evaluate, measure_pre_post_ms, pipelines
+    from harness.budget import device_profile, evaluate, pipelines
+    from harness.pipeline import measure_pre_post_ms
 
     prof = device_profile(device)
     # app-side work per frame: from landmarks for the blendshape model alone; from the camera frame
     # (crop, scale to [0, 1]) for a pipeline that starts at the landmark model
-    measured = {"landmarks": measure_pre_post_ms(), "image": image_pipeline.measure_pre_post_ms()}
+    measured = {"landmarks": measure_pre_post_ms("landmarks"), "image": measure_pre_post_ms("image")}
     pre_post = {p: measured["image" if stages[0] == "landmarks" else "landmarks"]
                 for p, stages in pipelines().items()}
     return evaluate(rows, prof, {p: m["p90_ms"] for p, m in pre_post.items()}), {"pre_post": pre_post,

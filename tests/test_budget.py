@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from harness.budget import DeviceProfile, device_profile, evaluate, measure_pre_post_ms, pipelines
+from harness.budget import DeviceProfile, device_profile, evaluate, pipelines
+from harness.pipeline import measure_pre_post_ms
 from models.errors import BadInput
 
 
@@ -66,7 +67,7 @@ def test_full_pipeline_needs_every_stage_of_the_same_kind():
 
 def test_pre_post_processing_is_measured():
     try:
-        m = measure_pre_post_ms(n=50)
+        m = measure_pre_post_ms("landmarks", n=50)
     except FileNotFoundError as e:
         pytest.skip(f"MediaPipe topology data missing: {e}")
     assert 0 < m["p50_ms"] <= m["p90_ms"] < 5.0 and m["n"] == 50

@@ -20,7 +20,8 @@ class TorchBackend:
     formats = ("torch",)
     python = None
 
-    def __init__(self):
+    def __init__(self, checkpoint: str | None = None):
+        self.checkpoint = checkpoint        # for a registered name: weights other than the shipped ones
         self._module = None
         self._inputs: list[tuple[str, tuple[int, ...], str]] = []
         self._outputs: list[str] = []
@@ -45,7 +46,7 @@ class TorchBackend:
         else:
             from models.registry import get_model, load_model
             spec = get_model(ref)
-            module = load_model(ref)
+            module = load_model(ref, self.checkpoint)
             inputs = [(t.name, tuple(t.shape), t.dtype) for t in spec.inputs]
             outputs = [t.name for t in spec.outputs]
         self._module = module.eval()

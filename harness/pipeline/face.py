@@ -1,0 +1,97 @@
+"""The pipeline itself: image -> crop -> landmark stage -> 146 subset -> blendshape stage -> 52 scores +
+head rotation (``harness.pipeline`` describes the whole)."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from harness.pipeline.crop import Crop, TrackedCrop, crop_for, crop_input, upright_points
+from harness.pipeline.image import check_image
+from harness.pipeline.stage import Stage
+from models.errors import BadInput
+
+
+def task_io(model: str) -> tuple[list[str], list[str]]:
+    """The registered model's input and output names: what a stage of its task is fed and returns."""
+    from models.registry import get_model
+    spec = get_model(model)
+    return [t.name for t in spec.inputs], [t.name for t in spec.outputs]
+
+
+@dataclass
+class Result:
+    landmarks: np.ndarray                 # (478, 3) image pixels
+    blendshapes: dict[str, float]         # 52 names -> score in [0, 1]
+    rotation: np.ndarray                  # (3, 3) camera-from-head
+    crop: "Crop | TrackedCrop"
+    crop_landmarks: np.ndarray            # (478, 3) crop pixels
+    ms: dict[str, float] = field(default_factory=dict)
+    passes: int = 1                       # landmark passes behind the result (2: on the tracked crop)
+
+    def to_json(self) -> dict:
+        return {"landmarks": np.round(self.landmarks, 3).tolist(),
+                "blendshapes": {k: round(float(v), 6) for k, v in self.blendshapes.items()},
+                "rotation": np.round(self.rotation, 6).tolist()}
+
+    def top(self, k: int = 8) -> list[tuple[str, float]]:
+        items = [(n, s) for n, s in self.blendshapes.items() if n != "_neutral"]
+        return sorted(items, key=lambda t: -t[1])[:k]
+
+
+class Pipeline:
+    """``passes=2`` (default, a still image): the box crop's landmarks define a tracked crop (eyes level,
+    face centred and scaled, ``models.landmarks.tracking``) and a second landmark pass on it gives the result, as
+    MediaPipe's tracker feeds its mesh model; in a video the previous frame's landmarks would make that
+    crop, so a frame costs one landmark pass. ``passes=1``: the box crop only. If the first pass gives
+    landmarks no crop can be made from, the first pass is the result (``Result.passes`` says which)."""
+
+    def __init__(self, landmarks: str = "landmarks", blendshapes: str = "blendshapes", backend: str | None = None,
+                 threads: int = 1, box=None, margin: float = 1.8, passes: int = 2):
+        from models.face.topology import blendshape_names, subset146
+        if passes not in (1, 2):
+            raise BadInput(f"--passes {passes}: must be 1 (box crop) or 2 (box crop, then tracked crop)")
+        (lm_in, lm_out), (bs_in, bs_out) = task_io("landmarks"), task_io("blendshapes")
+        self.landmark_stage = Stage(landmarks, backend, threads, inputs=lm_in, outputs=lm_out)
+        self.blendshape_stage = Stage(blendshapes, backend, threads, inputs=bs_in, outputs=bs_out)
+        self.box, self.margin, self.passes = box, margin, passes
+        self.sub, self.names = subset146(), blendshape_names()
+
+    def crop_for(self, img: np.ndarray) -> Crop:
+        return crop_for(img, self.box, self.margin)
+
+    def _landmarks(self, img: np.ndarray, crop) -> np.ndarray:
+        (lm,) = self.landmark_stage(crop_input(img, crop))
+        return np.asarray(lm, np.float32).reshape(478, 3)
+
+    def __call__(self, img: np.ndarray) -> Result:
+        import torch
+
+        from models.blendshapes.mixer import rotation_from_6d
+        t0 = time.perf_counter()
+        img = check_image(img)
+        crop = self.crop_for(img)
+        lm = self._landmarks(img, crop)
+        t1 = time.perf_counter()
+        ms = {"landmarks": (t1 - t0) * 1e3}
+        passes = 1
+        if self.passes == 2:
+            try:
+                tracked = TrackedCrop.from_landmarks(crop.to_image(lm))
+            except ValueError:
+                tracked = None
+            if tracked is not None:
+                crop, lm, passes = tracked, self._landmarks(img, tracked), 2
+                ms["landmarks_tracked"] = (time.perf_counter() - t1) * 1e3
+        t2 = time.perf_counter()
+        lm_image = crop.to_image(lm)
+        pts = upright_points(lm_image[self.sub], crop)
+        coef, r6 = self.blendshape_stage(pts)
+        t3 = time.perf_counter()
+        scores = np.clip(np.asarray(coef, np.float64).reshape(-1), 0.0, 1.0)
+        rot = rotation_from_6d(torch.from_numpy(np.asarray(r6, np.float32).reshape(1, 6))).numpy()[0]
+        named = dict(zip(self.names, scores.tolist()))
+        t4 = time.perf_counter()
+        ms.update(blendshapes=(t3 - t2) * 1e3, post=(t4 - t3) * 1e3, total=(t4 - t0) * 1e3)
+        return Result(lm_image, named, rot.astype(np.float64), crop, lm, ms, passes)

@@ -1,0 +1,59 @@
+"""Stages: one model of the pipeline, run in-process on a harness backend (the one the worker runs in its
+subprocess, with the worker's name mapping), so the two stages may use different variants."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from models.errors import BadInput
+
+FILE_BACKENDS = {".onnx": "onnxruntime", ".tflite": "litert"}
+
+
+class Stage:
+    """One model: a registered name (torch, shipped weights or ``checkpoint``) or an exported .onnx/.tflite
+    file on a harness backend. ``__call__(array)`` feeds the model's one input and returns its outputs in
+    ``outputs`` order (a file's own names are mapped to them by name, else by position, as the worker does;
+    default: the model's own order)."""
+
+    def __init__(self, ref: str, backend: str | None = None, threads: int = 1, checkpoint: str | None = None,
+                 inputs: list[str] | None = None, outputs: list[str] | None = None):
+        from harness.backends import BACKENDS, TorchBackend
+        from harness.worker import InputError, NameMap
+        self.ref = ref
+        suffix = Path(ref).suffix
+        if suffix in FILE_BACKENDS:
+            name = backend or FILE_BACKENDS[suffix]
+            if name not in BACKENDS:
+                raise BadInput(f"--backend {name!r}: unknown; known: {', '.join(BACKENDS)}")
+            b = BACKENDS[name]()
+            ok, why = b.available()
+            if not ok:
+                raise BadInput(f"{ref}: backend {name} unavailable ({why})")
+            if not Path(ref).is_file():
+                raise BadInput(f"{ref}: model file not found")
+            b.load(Path(ref), threads)
+            self.kind = f"{name}:{Path(ref).name}"
+        else:
+            b = TorchBackend(checkpoint)
+            try:
+                b.load(ref, threads)
+            except KeyError as e:                       # not a registered model
+                raise BadInput(str(e.args[0])) from None
+            except ValueError as e:                     # a checkpoint that does not fit it
+                raise BadInput(str(e)) from None
+            self.kind = f"torch:{ref}"
+        try:
+            self._names = NameMap(b, inputs, outputs)
+        except InputError as e:
+            raise BadInput(f"{ref}: {e}") from None
+        if len(self._names.inp) != 1:
+            raise BadInput(f"{ref}: a pipeline stage takes one input, the model has {list(self._names.inp)}")
+        (self._in,) = self._names.inp
+        self._outs = list(self._names.out)
+        self._backend = b
+
+    def __call__(self, x: np.ndarray) -> list[np.ndarray]:
+        out = self._names.back(self._backend.run(self._names.feed({self._in: np.ascontiguousarray(x, np.float32)})))
+        return [out[n] for n in self._outs]
