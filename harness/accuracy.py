@@ -33,9 +33,22 @@ class Variant:
     bytes: int | None = None
     inputs: list[str] | None = None
     outputs: list[str] | None = None
+    adapter: dict | None = None             # imported files: their I/O mapped onto the task's (harness.adapters)
+    reference: dict | None = None           # imported files: what they are compared with (None: the task's fp32)
+    compare_outputs: list[str] | None = None    # outputs that can be compared with the reference (None: all)
+    release: str = "ours"                   # "ours" for exported variants; an import's --release label
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @property
+    def reference_name(self) -> str:
+        return (self.reference or {}).get("name") or f"{self.model}.torch.fp32"
+
+    def row_fields(self) -> dict:
+        """What every row of this variant says besides its measurements."""
+        return {"release": self.release, "reference": self.reference_name, "compared_outputs": self.compare_outputs,
+                "adapter": (self.adapter or {}).get("name")}
 
 
 def manifest_variants(manifest, artifact_dir: Path) -> list[Variant]:
@@ -45,12 +58,26 @@ def manifest_variants(manifest, artifact_dir: Path) -> list[Variant]:
     for e in entries:
         d = e if isinstance(e, Mapping) else (dataclasses.asdict(e) if dataclasses.is_dataclass(e) else vars(e))
         path = Path(d["path"])
+        ref = d.get("reference")
+        if isinstance(ref, Mapping) and ref.get("path"):
+            ref = {**ref, "path": str(Path(artifact_dir) / ref["path"])}
         out.append(Variant(name=d["name"], model=d["model"], format=d["format"], precision=d["precision"],
                            path=str(path if path.is_absolute() else Path(artifact_dir) / path),
                            bytes=d.get("bytes"),
                            inputs=[_io_name(t) for t in d.get("inputs") or []] or None,
-                           outputs=[_io_name(t) for t in d.get("outputs") or []] or None))
+                           outputs=[_io_name(t) for t in d.get("outputs") or []] or None,
+                           adapter=d.get("adapter"), reference=ref, compare_outputs=d.get("compare_outputs"),
+                           release=d.get("release") or "ours"))
     return out
+
+
+def reference_key(v: Variant) -> tuple:
+    """Variants with the same key share one reference run."""
+    ref = v.reference or {"kind": "task"}
+    kind = ref.get("kind", "task")
+    if kind == "self":
+        return (v.model, "self", v.path)
+    return (v.model, kind, ref.get("path"))
 
 
 def _io_name(t) -> str:
@@ -74,14 +101,26 @@ class Models:
             self._cache[name] = get_model(name)
         return self._cache[name]
 
-    def reference(self, name: str, workdir: Path) -> Variant:
+    def reference(self, name: str, workdir: Path, of: Variant | None = None) -> Variant:
+        """The reference run of model ``name``: its torch fp32 (shipped weights), or what the imported
+        variant ``of`` names (a checkpoint in torch, another file or itself on the primary runtime)."""
         from harness.backends.torch_backend import write_reference
         spec = self.spec(name)
-        path = Path(workdir) / f"{name}.torch.pt"
-        if not path.is_file():
-            write_reference(spec, path)
-        return Variant(name=f"{name}.torch.fp32", model=name, format="torch", precision="fp32", path=str(path),
-                       inputs=[t.name for t in spec.inputs], outputs=[t.name for t in spec.outputs])
+        ref = (of.reference if of is not None else None) or {"kind": "task"}
+        io = {"inputs": [t.name for t in spec.inputs], "outputs": [t.name for t in spec.outputs]}
+        if ref["kind"] in ("task", "checkpoint"):
+            own = ref["kind"] == "checkpoint"
+            path = Path(workdir) / (f"{name}.ref-{ref['sha256'][:12]}.torch.pt" if own else f"{name}.torch.pt")
+            if not path.is_file():
+                write_reference(dataclasses.replace(spec, weights=Path(ref["path"])) if own else spec, path)
+            return Variant(name=ref.get("name") or f"{name}.torch.fp32", model=name, format="torch",
+                           precision="fp32", path=str(path), **io)
+        if ref["kind"] == "self":
+            return dataclasses.replace(of, name=f"{of.name} (reference)", reference=None)
+        adapter = ref.get("adapter")
+        outs = [o["task"] for o in adapter["outputs"]] if adapter else io["outputs"]
+        return Variant(name=ref.get("name") or Path(ref["path"]).name, model=name, format=ref["format"],
+                       precision="?", path=ref["path"], inputs=io["inputs"], outputs=outs, adapter=adapter)
 
 
 def eval_sets(spec, n: int, seed: int) -> dict:
@@ -105,7 +144,7 @@ def measure(variant: Variant, backend, eval_npz: dict[str, Path], workdir: Path,
     workdir = Path(workdir)
     dsts = {s: workdir / f"out-{variant.name}-{backend.name}-{s}.npz" for s in eval_npz}
     job = {"artifact": variant.path, "threads": threads, "inputs": variant.inputs, "outputs": variant.outputs,
-           "run": [[str(eval_npz[s]), str(dsts[s])] for s in eval_npz]}
+           "adapter": variant.adapter, "run": [[str(eval_npz[s]), str(dsts[s])] for s in eval_npz]}
     res = run_worker(backend, job, timeout=timeout, workdir=workdir)
     if res.get("status") != "ok":
         return res, None
@@ -140,12 +179,18 @@ def _finite(d: dict) -> bool:
     return all(np.isfinite(v).all() for v in d.values())
 
 
-def compare(spec, sets: dict, ref: dict[str, dict[str, np.ndarray]], out: dict[str, dict[str, np.ndarray]]) -> dict:
+def compare(spec, sets: dict, ref: dict[str, dict[str, np.ndarray]], out: dict[str, dict[str, np.ndarray]],
+            outputs: list[str] | None = None) -> dict:
     """Metrics of one variant's outputs vs the reference outputs on the same sets. Pure.
 
+    ``outputs``: the outputs that can be compared (an imported file may lack some, e.g. MediaPipe's
+    blendshape model has no rotation); default all of the reference's.
     Keys: max_abs, mean_abs, cosine, cosine_min (over clean+noisy), per_output,
     mne_lips/eyes/avg (clean), mne_*_noisy, ref_mne_avg(_noisy), dmne, dmne_noisy (pp)."""
     coef = spec.outputs[0].name
+    if outputs is not None:
+        ref = {s: {k: d[k] for k in outputs if k in d} for s, d in ref.items()}
+        out = {s: {k: d[k] for k in outputs} for s, d in out.items()}
     cat = lambda d: {k: np.concatenate([d[s][k] for s in EVAL_SETS]) for k in d["clean"]}  # noqa: E731
     m = tensor_diffs(cat(ref), cat(out), coef)
     for s in EVAL_SETS:
@@ -166,7 +211,8 @@ def evaluate(variants: list[Variant], backend_names, models: Models, n: int, see
              timeout: float, on_step: Callable[[str], None] | None = None,
              include_reference: bool = False, runtimes_for: Callable | None = None) -> list[dict]:
     """Measure then compare every variant on every backend (names or classes)
-    that loads its format; the torch reference of each model is run first.
+    that loads its format; each variant's reference is run first (the model's torch fp32, or
+    what an imported variant names: ``Models.reference``), once per distinct reference.
 
     Returns one dict per (variant, backend): the variant's fields, "backend",
     "backend_version", "status" (ok/skipped/failed), "reason" and the
@@ -174,24 +220,28 @@ def evaluate(variants: list[Variant], backend_names, models: Models, n: int, see
     the torch reference's own row (zero diffs, its MNE) comes first per model.
     ``runtimes_for(fmt, backend_names) -> [class]`` picks the backends per
     format (default ``harness.backends.backends_for``)."""
-    from harness.backends import backends_for
+    from harness.backends import PRIMARY, backends_for
     runtimes_for = runtimes_for or backends_for
     workdir = Path(workdir)
     rows: list[dict] = []
-    by_model: dict[str, list[Variant]] = {}
+    groups: dict[tuple, list[Variant]] = {}
     for v in variants:
-        by_model.setdefault(v.model, []).append(v)
+        groups.setdefault(reference_key(v), []).append(v)
     step = on_step or (lambda _msg: None)
-    for model, vs in by_model.items():
+    sets_of: dict[str, tuple] = {}
+    for key, vs in groups.items():
+        model = vs[0].model
         spec = models.spec(model)
-        sets = eval_sets(spec, n, seed)
-        npz = write_eval_npz(sets, workdir, model)
-        ref_v = models.reference(model, workdir)
-        step(f"{ref_v.name} on torch")
-        torch_b = BACKENDS["torch"]()
-        ref_res, ref_out = measure(ref_v, torch_b, npz, workdir, timeout)
-        if include_reference:
-            row = {**ref_v.to_dict(), "backend": "torch", "backend_version": ref_res.get("version"),
+        if model not in sets_of:
+            sets = eval_sets(spec, n, seed)
+            sets_of[model] = (sets, write_eval_npz(sets, workdir, model))
+        sets, npz = sets_of[model]
+        ref_v = models.reference(model, workdir, of=vs[0])
+        ref_backend = "torch" if ref_v.format == "torch" else PRIMARY[ref_v.format]
+        step(f"{ref_v.name} on {ref_backend}")
+        ref_res, ref_out = _measure_reference(ref_v, BACKENDS[ref_backend](), npz, workdir, timeout)
+        if include_reference and key[1] == "task":
+            row = {**ref_v.to_dict(), **ref_v.row_fields(), "backend": "torch", "backend_version": ref_res.get("version"),
                    "io_mapping": ref_res.get("io_mapping")}
             if ref_out is None:
                 rows.append({**row, "status": "failed", "reason": ref_res.get("reason", ""), "metrics": None})
@@ -200,7 +250,7 @@ def evaluate(variants: list[Variant], backend_names, models: Models, n: int, see
         for v in vs:
             for cls in runtimes_for(v.format, backend_names):
                 b = cls()
-                row = {**v.to_dict(), "backend": b.name, "metrics": None}
+                row = {**v.to_dict(), **v.row_fields(), "backend": b.name, "metrics": None}
                 ok, why = b.available()
                 if not ok:
                     rows.append({**row, "status": "skipped", "reason": f"skipped: {why}", "backend_version": None})
@@ -209,7 +259,7 @@ def evaluate(variants: list[Variant], backend_names, models: Models, n: int, see
                 row["backend_version"] = b.version()
                 if ref_out is None:
                     rows.append({**row, "status": "failed",
-                                 "reason": f"torch reference failed: {ref_res.get('reason')}"})
+                                 "reason": f"reference {ref_v.name} on {ref_backend} failed: {ref_res.get('reason')}"})
                     continue
                 step(f"{v.name} on {b.name}")
                 res, out = measure(v, b, npz, workdir, timeout)
@@ -217,13 +267,20 @@ def evaluate(variants: list[Variant], backend_names, models: Models, n: int, see
                     rows.append({**row, "status": "failed", "reason": res.get("reason", "")})
                     continue
                 try:
-                    metrics = compare(spec, sets, ref_out, out)
+                    metrics = compare(spec, sets, ref_out, out, v.compare_outputs)
                 except (KeyError, ValueError) as e:
                     rows.append({**row, "status": "failed", "reason": f"outputs do not match the model: {e}"})
                     continue
                 rows.append({**row, "status": "ok", "reason": "", "metrics": metrics,
                              "io_mapping": res.get("io_mapping")})
     return rows
+
+
+def _measure_reference(ref_v: Variant, backend, npz, workdir, timeout):
+    ok, why = backend.available()
+    if not ok:
+        return {"status": "failed", "reason": f"{backend.name} is not available: {why}"}, None
+    return measure(ref_v, backend, npz, workdir, timeout)
 
 
 def bounds_for(thresholds: dict, model: str, precision: str) -> dict | None:

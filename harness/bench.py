@@ -98,7 +98,7 @@ def bench_variants(artifact_dir: Path) -> tuple[list[Variant], dict[str, str]]:
 def _row(v: Variant, backend: str, threads: int, status: str = "ok", reason: str = "") -> dict:
     r = dict.fromkeys(ROW_KEYS)
     r.update(model=v.model, variant=v.name, format=v.format, precision=v.precision, backend=backend,
-             threads=threads, status=status, reason=reason, bytes=v.bytes)
+             threads=threads, status=status, reason=reason, bytes=v.bytes, **v.row_fields())
     return r
 
 
@@ -247,7 +247,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                         continue
                     step(f"{v.name} {b.name} t={row['threads']} [{rep + 1}/{repeats}]")
                     job = {"artifact": v.path, "threads": row["threads"], "inputs": v.inputs,
-                           "outputs": v.outputs, "latency": {**cfg, "feed": str(feeds[v.model]), "bare": True}}
+                           "outputs": v.outputs, "adapter": v.adapter, "latency": {**cfg, "feed": str(feeds[v.model]), "bare": True}}
                     res = run_worker(b, job, timeout=timeout, workdir=work)
                     if res.get("unsupported"):
                         row.update(status="skipped", reason=f"skipped: {res['unsupported']}",

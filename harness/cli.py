@@ -23,6 +23,7 @@ COMMANDS = {
     "validate": "Check every exported variant on every runtime against torch fp32.",
     "setup-runtimes": "Create the side environments some backends need (tflite-runtime).",
     "fetch-baselines": "Fetch MediaPipe's released landmark and blendshape models (baseline rows).",
+    "import": "Import an ONNX/TFLite file of a task (checked against its contract) into an artifact folder.",
     "bench": "Measure latency and accuracy per model variant x backend x threads.",
     "report": "Render report.md / report.html from a stored run.",
     "nightly": "export -> validate -> bench -> report -> history -> regression check.",
@@ -31,8 +32,12 @@ COMMANDS = {
 }
 
 
+# commands whose module name differs from the command (``import`` is a Python keyword)
+MODULES = {"import": "import_model"}
+
+
 def _module(name: str):
-    return importlib.import_module(f"harness.commands.{name.replace('-', '_')}")
+    return importlib.import_module(f"harness.commands.{MODULES.get(name, name.replace('-', '_'))}")
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:

@@ -124,7 +124,9 @@ def _entry(row: dict, thresholds: dict) -> dict:
          "mne_lips": m.get("mne_lips"), "mne_eyes": m.get("mne_eyes"),
          "ref_mne_clean": m.get("ref_mne_avg"), "ref_mne_noisy": m.get("ref_mne_avg_noisy"),
          "dmne_clean": m.get("dmne"), "dmne_noisy": m.get("dmne_noisy"),
-         "per_output": m.get("per_output"), "checks": []}
+         "per_output": m.get("per_output"), "checks": [],
+         "release": row.get("release", "ours"), "reference": row.get("reference"),
+         "compared_outputs": row.get("compared_outputs"), "adapter": row.get("adapter")}
     if row["status"] == "ok":
         bounds = bounds_for(thresholds, row["model"], row["precision"])
         if bounds is None:
@@ -213,7 +215,9 @@ def _check_io(v, registry: Models) -> None:
     want_in, want_out = [t.name for t in spec.inputs], [t.name for t in spec.outputs]
     if v.inputs is not None and v.inputs != want_in:
         raise BadInput(f"manifest.json: variant {v.name} has inputs {v.inputs}, model {v.model} expects {want_in}")
-    if v.outputs is not None and v.outputs != want_out:
+    # an imported file may lack outputs (its adapter lists them), never the scored one
+    partial = v.adapter is not None and v.outputs and set(v.outputs) <= set(want_out) and want_out[0] in v.outputs
+    if v.outputs is not None and v.outputs != want_out and not partial:
         raise BadInput(f"manifest.json: variant {v.name} has outputs {v.outputs}, "
                        f"model {v.model} expects {want_out}")
 
@@ -229,12 +233,15 @@ def _fmt(v, spec: str = ".3g") -> str:
 def format_table(result: dict) -> str:
     """Markdown: one row per variant × runtime, then every failed check
     (variant, runtime, metric, value, threshold). Pure."""
-    head = ("| variant | runtime | bytes | max abs | mean abs | cosine min | MNE clean | ΔMNE clean (pp) "
+    head = ("| variant | runtime | reference | bytes | max abs | mean abs | cosine min | MNE clean | ΔMNE clean (pp) "
             "| ΔMNE noisy (pp) | thresholds | result |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for e in result["variants"]:
         bounds = ", ".join(f"{c['metric']} {c['op']} {c['threshold']:g}" for c in e["checks"]) or "-"
-        lines.append(f"| {e['name']} | {e['runtime']} | {_fmt(e['bytes'], 'd')} | {_fmt(e['max_abs'])} "
+        ref = e.get("reference") or f"{e['model']}.torch.fp32"
+        if e.get("compared_outputs"):
+            ref += f" ({', '.join(e['compared_outputs'])})"
+        lines.append(f"| {e['name']} | {e['runtime']} | {ref} | {_fmt(e['bytes'], 'd')} | {_fmt(e['max_abs'])} "
                      f"| {_fmt(e['mean_abs'])} | {_fmt(e['cosine_min'], '.6f')} | {_fmt(e['mne_clean'], '.3f')} "
                      f"| {_fmt(e['dmne_clean'], '+.4f')} | {_fmt(e['dmne_noisy'], '+.4f')} | {bounds} | {verdict(e)} |")
     fails = [e for e in result["variants"] if e["passed"] is False and e.get("gating", True)]
@@ -273,7 +280,7 @@ def json_summary(result: dict) -> dict:
     """The ``--json`` document: {"passed", "variants": [...]} without per-output detail."""
     keep = ("name", "model", "format", "precision", "runtime", "runtime_version", "bytes", "status", "reason",
             "max_abs", "mean_abs", "cosine", "cosine_min", "mne_clean", "mne_noisy", "dmne_clean", "dmne_noisy",
-            "passed", "primary", "gating", "checks")
+            "passed", "primary", "gating", "checks", "release", "reference", "compared_outputs", "adapter")
     return {"passed": result["passed"], "n": result["n"], "seed": result["seed"],
             "variants": [{k: e.get(k) for k in keep} for e in result["variants"]]}
 

@@ -16,6 +16,8 @@ the worker writes to ``job["result"]`` (stdout when absent). Job keys:
               "min_s", "max_s", "max_runs", "block", "bare": bool}``
 ``run``       optional list of ``[inputs.npz, outputs.npz]``: every sample
               (axis 0) is run alone and the outputs stacked along axis 0
+``adapter``   optional I/O adapter of an imported file (``harness.adapters``): the
+              file's own tensors are mapped to the task's names and shapes
 ``mem_limit_mb``  optional cap on the worker's data segment (RLIMIT_DATA: heap and
               anonymous mappings); an allocation past it is a failed result
               "out of memory", not a machine brought down
@@ -233,6 +235,9 @@ def execute(job: dict) -> dict:
         return out
     res["load_ms"] = (time.perf_counter() - t0) * 1e3
     res["rss_after_load_mb"] = peak_rss_mb()
+    if job.get("adapter"):
+        from harness.adapters import AdaptedBackend
+        backend = AdaptedBackend(backend, job["adapter"])
     try:
         names = NameMap(backend, job.get("inputs"), job.get("outputs"))
         res["io_mapping"] = names.how

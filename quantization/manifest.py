@@ -120,10 +120,39 @@ def load_manifest(out_dir: str | Path) -> dict:
                         and all(isinstance(d, int) for d in t["shape"]) and isinstance(t.get("dtype"), str)):
                     raise BadInput(f"{where}: {io} entries need name (str), shape (list of int), dtype (str)")
         _check_artifact(root, e, where)
+        if "adapter" in e or "reference" in e:
+            _check_imported(root, e, where)
     return m
 
 
-def _check_artifact(root: Path, e: dict, where: str) -> None:
+REFERENCE_KINDS = ("task", "self", "checkpoint", "file")
+
+
+def _check_imported(root: Path, e: dict, where: str) -> None:
+    """The extra fields of an entry ``blendbench import`` wrote: adapter, reference, compare_outputs."""
+    a = e.get("adapter")
+    if a is not None and not (isinstance(a, dict) and all(isinstance(a.get(k), list) for k in
+                                                           ("inputs", "outputs", "file_inputs", "file_outputs"))):
+        raise BadInput(f"{where}: adapter needs inputs, outputs, file_inputs, file_outputs (lists)")
+    outs = {t["name"] for t in e["outputs"]}
+    co = e.get("compare_outputs")
+    if co is not None and not (isinstance(co, list) and set(co) <= outs and co):
+        raise BadInput(f"{where}: compare_outputs must be a non-empty list of the entry's outputs {sorted(outs)}")
+    ref = e.get("reference")
+    if ref is None:
+        return
+    if not isinstance(ref, dict) or ref.get("kind") not in REFERENCE_KINDS:
+        raise BadInput(f"{where}: reference.kind must be one of {', '.join(REFERENCE_KINDS)}")
+    if ref["kind"] in ("checkpoint", "file"):
+        if ref["kind"] == "file" and ref.get("format") not in ("onnx", "tflite"):
+            raise BadInput(f"{where}: a file reference needs format onnx or tflite")
+        if not (isinstance(ref.get("path"), str) and isinstance(ref.get("bytes"), int)
+                and isinstance(ref.get("sha256"), str) and _HEX64.match(ref["sha256"])):
+            raise BadInput(f"{where}: a {ref['kind']} reference needs path (str), bytes (int) and sha256 (hex)")
+        _check_artifact(root, ref, f"{where}: reference", parse=ref["kind"] == "file")
+
+
+def _check_artifact(root: Path, e: dict, where: str, parse: bool = True) -> None:
     rel = PurePosixPath(e["path"])
     if rel.is_absolute() or e["path"].startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", e["path"]):
         raise BadInput(f"{where}: path {e['path']!r} is absolute; it must be relative to {root}")
@@ -146,7 +175,8 @@ def _check_artifact(root: Path, e: dict, where: str) -> None:
         raise BadInput(f"{where}: path {e['path']!r}: cannot read ({err.strerror or type(err).__name__})") from None
     if digest != e["sha256"]:
         raise BadInput(f"{path}: sha256 {digest[:12]}… does not match the manifest's {e['sha256'][:12]}…")
-    check_artifact_bytes(path, e["format"], data, e)
+    if parse:
+        check_artifact_bytes(path, e["format"], data, e)
 
 
 def check_artifact_bytes(path: Path, fmt: str, data: bytes, entry: dict | None = None) -> None:
@@ -154,7 +184,12 @@ def check_artifact_bytes(path: Path, fmt: str, data: bytes, entry: dict | None =
     corrupt or truncated file whose manifest was regenerated); with the manifest ``entry``,
     its input/output counts (and ONNX names) must match the entry's."""
     want_io = None
-    if entry is not None and isinstance(entry.get("inputs"), list) and isinstance(entry.get("outputs"), list):
+    adapter = entry.get("adapter") if entry is not None else None
+    if isinstance(adapter, dict):   # an imported file keeps its own I/O; the adapter lists it
+        fi, fo = adapter.get("file_inputs"), adapter.get("file_outputs")
+        if isinstance(fi, list) and isinstance(fo, list):
+            want_io = (fi, fo)
+    elif entry is not None and isinstance(entry.get("inputs"), list) and isinstance(entry.get("outputs"), list):
         want_io = ([t.get("name") for t in entry["inputs"] if isinstance(t, dict)],
                    [t.get("name") for t in entry["outputs"] if isinstance(t, dict)])
     if fmt == "tflite":
