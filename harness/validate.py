@@ -233,17 +233,17 @@ def _fmt(v, spec: str = ".3g") -> str:
 def format_table(result: dict) -> str:
     """Markdown: one row per variant × runtime, then every failed check
     (variant, runtime, metric, value, threshold). Pure."""
-    head = ("| variant | runtime | reference | bytes | max abs | mean abs | cosine min | MNE clean | ΔMNE clean (pp) "
-            "| ΔMNE noisy (pp) | thresholds | result |")
+    head = ("| variant | runtime | bytes | max abs | mean abs | cosine min | MNE clean | ΔMNE clean (pp) "
+            "| ΔMNE noisy (pp) | thresholds | reference (compared outputs) | result |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for e in result["variants"]:
         bounds = ", ".join(f"{c['metric']} {c['op']} {c['threshold']:g}" for c in e["checks"]) or "-"
         ref = e.get("reference") or f"{e['model']}.torch.fp32"
         if e.get("compared_outputs"):
             ref += f" ({', '.join(e['compared_outputs'])})"
-        lines.append(f"| {e['name']} | {e['runtime']} | {ref} | {_fmt(e['bytes'], 'd')} | {_fmt(e['max_abs'])} "
+        lines.append(f"| {e['name']} | {e['runtime']} | {_fmt(e['bytes'], 'd')} | {_fmt(e['max_abs'])} "
                      f"| {_fmt(e['mean_abs'])} | {_fmt(e['cosine_min'], '.6f')} | {_fmt(e['mne_clean'], '.3f')} "
-                     f"| {_fmt(e['dmne_clean'], '+.4f')} | {_fmt(e['dmne_noisy'], '+.4f')} | {bounds} | {verdict(e)} |")
+                     f"| {_fmt(e['dmne_clean'], '+.4f')} | {_fmt(e['dmne_noisy'], '+.4f')} | {bounds} | {ref} | {verdict(e)} |")
     fails = [e for e in result["variants"] if e["passed"] is False and e.get("gating", True)]
     secondary = [e for e in result["variants"] if e["passed"] is False and not e.get("gating", True)]
     skips = [e for e in result["variants"] if e["passed"] is None]
