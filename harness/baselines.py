@@ -133,6 +133,8 @@ def fetch(root: Path | None = None, force: bool = False, log=print, timeout: flo
     have = locate(root)
     if have.ok and not force:
         log(f"mediapipe baselines: already in {root / 'mediapipe'} (sha256 checked)")
+        if not (root / "mediapipe" / "manifest.json").is_file():
+            import_into(root / "mediapipe", list(NAMES), have)
         return have
     wheel_dir = root / "wheels"
     wheel_dir.mkdir(parents=True, exist_ok=True)
@@ -161,4 +163,41 @@ def fetch(root: Path | None = None, force: bool = False, log=print, timeout: flo
         for k, p in found.paths.items():
             log(f"mediapipe baselines: {k}: {p} (sha256 ok)")
         log(f"mediapipe baselines: licence {LICENCE}")
+        import_into(root / "mediapipe", list(NAMES), found)
+        log(f"mediapipe baselines: imported into {root / 'mediapipe'} (manifest.json: validate / bench it)")
     return found
+
+
+NAMES = {"landmarks": "mediapipe.landmarks.tflite.fp16", "blendshapes": "mediapipe.blendshapes.tflite.fp16"}
+RELEASE = "mediapipe"
+
+
+def import_into(out_dir: str | Path, tasks, found: Baselines | None = None) -> dict:
+    """List MediaPipe's files of ``tasks`` in the artifact folder ``out_dir`` (``blendbench import`` with
+    reference "self": there is no float original of them to compare with, so validation checks each
+    runtime against LiteRT running the same file). Returns ``{"imported": [names], "reason": str}``;
+    ``reason`` ("skipped: ...") when the files are not there."""
+    from harness.importer import import_file
+    found = found or locate()
+    tasks = [t for t in tasks if t in NAMES]
+    if not found.ok:
+        return {"imported": [], "reason": found.reason, "licence": LICENCE}
+    names = []
+    for t in tasks:
+        import_file(found.path(t), t, NAMES[t], out_dir, reference="self", release=RELEASE, licence=LICENCE)
+        names.append(NAMES[t])
+    return {"imported": names, "reason": "", "licence": LICENCE}
+
+
+def skipped_rows(tasks, backends, threads, reason: str) -> list[dict]:
+    """The rows MediaPipe's files would have had, skipped with ``reason``."""
+    from harness.accuracy import Variant
+    from harness.backends import backends_for
+    from harness.bench import empty_row
+    rows = []
+    for t in (t for t in tasks if t in NAMES):
+        v = Variant(name=NAMES[t], model=t, format="tflite", precision="fp16", path="", release=RELEASE,
+                    reference={"kind": "self", "name": f"{NAMES[t]} on its format's primary runtime"})
+        for cls in backends_for("tflite", backends):
+            rows += [empty_row(v, cls.name, int(th), "skipped", reason) for th in threads]
+    return rows

@@ -95,7 +95,8 @@ def bench_variants(artifact_dir: Path) -> tuple[list[Variant], dict[str, str]]:
         return manifest_variants({"variants": entries}, artifact_dir), problems
 
 
-def _row(v: Variant, backend: str, threads: int, status: str = "ok", reason: str = "") -> dict:
+def empty_row(v: Variant, backend: str, threads: int, status: str = "ok", reason: str = "") -> dict:
+    """A row of ``v`` on ``backend`` x ``threads`` with every key of ``ROW_KEYS``, nothing measured yet."""
     r = dict.fromkeys(ROW_KEYS)
     r.update(model=v.model, variant=v.name, format=v.format, precision=v.precision, backend=backend,
              threads=threads, status=status, reason=reason, bytes=v.bytes, **v.row_fields())
@@ -224,11 +225,11 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                 ok, why = b.available()
                 for t in threads:
                     if v.name in problems:
-                        rows.append(_row(v, b.name, t, "failed", problems[v.name]))
+                        rows.append(empty_row(v, b.name, t, "failed", problems[v.name]))
                     elif not ok:
-                        rows.append(_row(v, b.name, t, "skipped", f"skipped: {why}"))
+                        rows.append(empty_row(v, b.name, t, "skipped", f"skipped: {why}"))
                     else:
-                        row = _row(v, b.name, t)
+                        row = empty_row(v, b.name, t)
                         rows.append(row)
                         configs.append((row, v, b))
         feeds = {}

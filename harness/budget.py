@@ -8,9 +8,10 @@ subset and lay it out as the model's input; name the 52 outputs and turn the
 Its p90 is the sum of the stage p90s, a slightly conservative bound on the p90
 of the sum.
 
-Per backend x variant kind (``format.precision``) x threads, with every stage
-benchmarked ok, one entry:
-``{"pipeline", "device", "backend", "variant", "threads", "stages", "p90_ms",
+Per release (``ours``, or an imported release such as ``mediapipe``: its stages
+pair only with each other) x backend x variant kind (``format.precision``) x
+threads, with every stage benchmarked ok, one entry:
+``{"pipeline", "release", "device", "backend", "variant", "threads", "stages", "p90_ms",
 "pre_post_ms", "budget_ms", "headroom_ms", "fps", "fps_target", "headroom_fps", "passed"}``.
 """
 from __future__ import annotations
@@ -92,18 +93,24 @@ def evaluate(rows: list[dict], profile: DeviceProfile, pre_post_ms: dict[str, fl
     ok: dict[tuple, dict] = {}
     for r in rows:
         if r.get("status") == "ok" and r.get("p90_ms") is not None:
-            ok[(r["model"], r["backend"], variant_kind(r), int(r["threads"]))] = r
-    models = sorted({m for (m, _, _, _) in ok})
+            ok[(r.get("release") or "ours", r["model"], r["backend"], variant_kind(r), int(r["threads"]))] = r
     out = []
-    for pipe, stages in pipeline_defs.items():
-        for chosen in itertools.product(*[[m for m in models if stage_matches(s, m)] for s in stages]):
-            combos = sorted({(b, k, t) for (m, b, k, t) in ok if m == chosen[0]})
-            for backend, kind, threads in combos:
-                stage_rows = [ok.get((m, backend, kind, threads)) for m in chosen]
-                if any(s is None for s in stage_rows):
-                    continue
-                out.append(_entry(pipe, profile, backend, kind, threads, chosen, stage_rows,
-                                  float(pre_post_ms.get(pipe, 0.0))))
+    # one set of pipelines per release: ours, and each imported release (e.g. MediaPipe's models) beside it
+    for release in sorted({k[0] for k in ok}, key=lambda x: (x != "ours", x)):
+        models = sorted({m for (rel, m, _, _, _) in ok if rel == release})
+        for pipe, stages in pipeline_defs.items():
+            for chosen in itertools.product(*[[m for m in models if stage_matches(s, m)] for s in stages]):
+                combos = sorted({(b, k, t) for (rel, m, b, k, t) in ok if rel == release and m == chosen[0]})
+                for backend, kind, threads in combos:
+                    stage_rows = [ok.get((release, m, backend, kind, threads)) for m in chosen]
+                    if any(s is None for s in stage_rows):
+                        continue
+                    e = _entry(pipe, profile, backend, kind, threads, chosen, stage_rows,
+                               float(pre_post_ms.get(pipe, 0.0)))
+                    e["release"] = release
+                    if release != "ours" and len(chosen) > 1:
+                        e["variant"] = f"{release}.{pipe}.{kind}"
+                    out.append(e)
     return out
 
 

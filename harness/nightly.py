@@ -1,4 +1,4 @@
-"""The nightly: export -> validate -> bench -> roofline/budget -> report -> store -> compare.
+"""The nightly: export -> baselines (MediaPipe's models imported beside ours) -> validate -> bench -> roofline/budget -> report -> store -> compare.
 
 Every step runs even when an earlier one failed where it still can (a failed
 export leaves nothing to validate or bench); each step's outcome and error are
@@ -20,7 +20,9 @@ import time
 import traceback
 from pathlib import Path
 
+from harness.baselines import NAMES as BASELINE_NAMES, RELEASE, import_into, skipped_rows
 from harness.history import DEFAULT_DB, History, nightly_lock
+from harness.ratios import baseline_ratios, pipeline_ratios
 from harness.regression import DEFAULT_ALPHA, DEFAULT_K, NOISE_WINDOW, compare
 
 DEFAULT_MODELS = ("landmarks", "blendshapes")
@@ -43,6 +45,7 @@ class NightlyOptions:
     alpha: float = DEFAULT_ALPHA
     variants: str = "*"
     lock_wait: float = 10.0
+    baselines: bool = True          # MediaPipe's released models as baseline rows (harness.baselines)
     command: str = "nightly"        # recorded in the report's "args", as the CLI's namespace had it
 
     @classmethod
@@ -129,6 +132,20 @@ def run_steps(args: NightlyOptions, console) -> dict:
 
     manifest = steps.run("export", export)
     no_artifacts = None if manifest else "export failed"
+    tasks = [m for m in args.models if m in BASELINE_NAMES]
+
+    def baselines():
+        from quantization.manifest import load_manifest
+        got = import_into(out_dir, tasks)
+        return got, (load_manifest(out_dir) if got["imported"] else manifest)
+
+    base = steps.run("baselines", baselines, skip_reason=no_artifacts or (
+        None if args.baselines and tasks else "--no-baselines" if tasks else "no model with a MediaPipe baseline"))
+    base_info = base[0] if base else {"imported": [], "reason": "", "licence": None}
+    if base:
+        manifest = base[1]
+        if base_info["reason"]:
+            steps.mark("baselines", "skipped", base_info["reason"])
 
     def validate():
         from harness.validate import validate_dir
@@ -151,6 +168,8 @@ def run_steps(args: NightlyOptions, console) -> dict:
 
     bench_res = steps.run("bench", bench, skip_reason=no_artifacts)
     rows = (bench_res or {}).get("rows", [])
+    if bench_res is not None and base_info["reason"]:
+        rows += skipped_rows(tasks, args.backends, args.threads, base_info["reason"])
     roof = steps.run("roofline", lambda: roofline_step(out_dir, manifest, rows, args.threads),
                      skip_reason=None if manifest and rows else "no bench rows")
     budget = steps.run("budget", lambda: budget_step(rows, args.device), skip_reason=None if rows else "no bench rows")
@@ -158,7 +177,9 @@ def run_steps(args: NightlyOptions, console) -> dict:
     report = build_report(bench_res, run_id=run_id, manifest=manifest, budget=budget_list, roofline=roof,
                           validation=validation, steps=steps.records, mode=mode,
                           device=budget_info.get("device", args.device or "this-machine"),
-                          extra={"budget_info": budget_info, "args": args.record()})
+                          extra={"budget_info": budget_info, "args": args.record(), "baselines": base_info,
+                                 "baseline_ratios": baseline_ratios(rows, RELEASE),
+                                 "pipeline_ratios": pipeline_ratios(budget_list, RELEASE)})
     run_dir = steps.run("report", lambda: write_report(report, args.reports))
     if run_dir is None:
         raise SystemExit(f"nightly {run_id}: could not write the report: {steps.records[-1].get('error')}")

@@ -24,6 +24,8 @@ from pathlib import Path
 
 from models.errors import BadInput
 
+from harness.baseline_report import baseline_tables
+
 SCHEMA = 1
 REPO_ROOT = Path(__file__).resolve().parent.parent
 ROW_COLUMNS = ["model", "variant", "backend", "threads", "p50_ms", "p90_ms", "p99_ms", "peak_rss_mb",
@@ -231,10 +233,13 @@ def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     out.append(("Skipped and failed rows", ["model", "variant", "backend", "threads", "status", "reason"],
                 [[r.get("model"), r.get("variant"), r.get("backend"), _fmt(r.get("threads")), r.get("status"),
                   (r.get("reason") or "")] for r in bad], failure_summary(rep)))
+    out += baseline_tables(rep)
     if rep.get("budget"):
-        cols = ["pipeline", "variant", "backend", "threads", "p90_ms", "budget_ms", "headroom_ms", "fps", "passed"]
+        cols = ["pipeline", "release", "variant", "backend", "threads", "p90_ms", "budget_ms", "headroom_ms", "fps",
+                "passed"]
         out.append((f"Frame budget ({rep['budget'][0].get('device', rep.get('device'))})", cols,
-                    [[("PASS" if e["passed"] else "FAIL") if c == "passed" else _fmt(e.get(c), 2) for c in cols]
+                    [[("PASS" if e["passed"] else "FAIL") if c == "passed" else
+                      _fmt(e.get(c, "ours" if c == "release" else None), 2) for c in cols]
                      for e in sorted(rep["budget"], key=lambda e: (e["pipeline"], e["p90_ms"]))],
                     "pipeline p90 = sum of stage p90s + measured pre/post-processing; headroom = budget − p90"))
     roof = rep.get("roofline") or {}

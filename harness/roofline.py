@@ -144,11 +144,12 @@ def variant_costs(artifact_dir: str | Path, manifest: dict) -> dict[str, dict]:
             except Exception as e:  # unreadable graph: the row keeps gflops None, the reason is kept
                 costs[v["name"]] = {"error": f"{type(e).__name__}: {e}"}
                 continue
-            if v.get("precision") == "fp32":
+            if v.get("precision") == "fp32" and not v.get("release"):
                 fp32_onnx[v["model"]] = c
     for v in manifest.get("variants", []):
         ref = fp32_onnx.get(v["model"])
-        if v.get("format") != "onnx" and ref is not None:
+        # an imported file (its own "release") is another network: our graph's FLOPs say nothing of it
+        if v.get("format") != "onnx" and ref is not None and not v.get("release"):
             act = ref["activation_bytes"] // (4 if v.get("precision") == "int8-static" else 1)
             wb = int(v.get("bytes") or ref["weight_bytes"])
             costs[v["name"]] = _derived(ref, wb, act)
@@ -246,7 +247,8 @@ def roof_at(peaks: dict[str, float], threads: int) -> float | None:
 def annotate(rows: list[dict], costs: dict[str, dict], peak: dict | None) -> list[dict]:
     """Per ok row: ``flops``, ``bytes``, ``intensity``, ``gflops`` (achieved at p50) and ``pct_peak``."""
     for r in rows:
-        key = r["variant"] if r["variant"] in costs else f"{r['model']}.{r.get('format')}.{r.get('precision')}"
+        ours = r.get("release", "ours") == "ours"
+        key = r["variant"] if r["variant"] in costs or not ours else f"{r['model']}.{r.get('format')}.{r.get('precision')}"
         c = costs.get(key)
         if c is None or "flops" not in c:
             continue

@@ -61,3 +61,50 @@ def test_fetched_files_match_the_pins():
         pytest.skip(found.reason)
     assert set(found.paths) == {"landmarks", "blendshapes"}
     assert "Apache-2.0" in found.licence
+
+
+def _row(model, variant, release, backend="litert", threads=1, reps=(1.0, 1.1, 0.9), fmt="tflite", prec="fp16"):
+    import statistics
+    return {"model": model, "variant": variant, "release": release, "backend": backend, "threads": threads,
+            "format": fmt, "precision": prec, "status": "ok", "p50_ms": statistics.median(reps),
+            "p90_ms": max(reps), "repeat_p50_ms": list(reps)}
+
+
+def test_ratios_pair_repeats_of_the_same_run():
+    from harness.ratios import baseline_ratios, ratio_ci
+    paired = ratio_ci([2.0, 2.2, 1.8], [4.0, 4.4, 3.6], paired=True)
+    assert abs(paired["ratio"] - 0.5) < 1e-9 and abs(paired["lo"] - 0.5) < 1e-9   # common drift cancels
+    unpaired = ratio_ci([2.0, 2.2, 1.8], [4.0, 4.4, 3.6], paired=False)
+    assert unpaired["lo"] < 0.5 < unpaired["hi"]
+    assert ratio_ci([1.0], [2.0], paired=True)["lo"] is None
+    rows = [_row("blendshapes", "blendshapes.tflite.fp32", "ours", reps=(0.4, 0.44, 0.36)),
+            _row("blendshapes", "mediapipe.blendshapes.tflite.fp16", "mediapipe", reps=(0.6, 0.66, 0.54)),
+            _row("blendshapes", "blendshapes.onnx.fp32", "ours", backend="onnxruntime", fmt="onnx")]
+    (r,) = baseline_ratios(rows)
+    assert r["variant"] == "blendshapes.tflite.fp32" and abs(r["ratio_p50"] - 2 / 3) < 1e-6
+
+
+def test_budget_keeps_each_release_to_its_own_pipeline():
+    from harness.budget import DeviceProfile, evaluate
+    from harness.ratios import pipeline_ratios
+    rows = [_row("landmarks", "landmarks.tflite.fp16", "ours", reps=(2.0,)),
+            _row("blendshapes", "blendshapes.tflite.fp16", "ours", reps=(0.4,)),
+            _row("landmarks", "mediapipe.landmarks.tflite.fp16", "mediapipe", reps=(5.0,)),
+            _row("blendshapes", "mediapipe.blendshapes.tflite.fp16", "mediapipe", reps=(0.6,))]
+    entries = evaluate(rows, DeviceProfile("x", 33.3, 30.0), {"full": 1.0},
+                       {"full": ["landmarks", "blendshapes"]})
+    by = {e["release"]: e for e in entries}
+    assert set(by) == {"ours", "mediapipe"} and by["mediapipe"]["variant"] == "mediapipe.full.tflite.fp16"
+    assert abs(by["ours"]["p90_ms"] - 3.4) < 1e-9 and abs(by["mediapipe"]["p90_ms"] - 6.6) < 1e-9
+    (pr,) = pipeline_ratios(entries)
+    assert abs(pr["ratio_p90"] - 3.4 / 6.6) < 1e-9
+
+
+def test_missing_baselines_become_skipped_rows_and_a_report_note(tmp_path):
+    from harness.baseline_report import baseline_tables
+    got = baselines.import_into(tmp_path, ["landmarks", "blendshapes"], baselines.locate(tmp_path / "none"))
+    assert got["imported"] == [] and got["reason"].startswith("skipped: ")
+    rows = baselines.skipped_rows(["landmarks", "blendshapes-tiny"], ["litert", "onnxruntime"], [1, 2], got["reason"])
+    assert len(rows) == 2 and all(r["status"] == "skipped" and r["release"] == "mediapipe" for r in rows)
+    titles = [t for t, *_ in baseline_tables({"baselines": got})]
+    assert titles == ["Baselines: MediaPipe's released models"]
