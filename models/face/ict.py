@@ -21,7 +21,8 @@ def load_ict() -> dict[str, np.ndarray]:
     path = data_dir() / "ict-facekit" / "ict_facekit.npz"
     try:
         with np.load(path) as z:
-            d = {k: z[k] for k in ("neutral", "identity_modes", "expression_modes", "expression_names", "faces")}
+            d = {k: z[k] for k in ("neutral", "identity_modes", "expression_modes", "expression_names", "faces",
+                                  "uv_faces", "uvs")}
     except (OSError, KeyError, ValueError) as e:
         raise BadInput(f"{path}: not a readable ICT-FaceKit archive ({e})") from None
     d["expression_names"] = np.asarray([str(s) for s in d["expression_names"]])

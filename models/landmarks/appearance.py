@@ -15,6 +15,16 @@ Per sample (each data-engine sample is its own identity):
   rare grayscale, JPEG re-encoding;
 - crop jitter: a similarity warp (shift, scale, as a face detector's box gives)
   applied to the image and, identically, to the landmarks (x, y and z scale).
+
+Realism factors for real photos (issue 19), each behind a ``LookConfig`` switch that is off by
+default (the default config draws exactly the random numbers it always did, so the held-out sets
+and the old shards are unchanged; ``LookConfig.preset("real")`` turns them all on):
+``texture_p`` (UV detail maps, ``models.landmarks.texture``), ``fill_light_p`` (a second, coloured
+light), ``side_light_p`` (hard side light: the key light from the side, little ambient),
+``extra_backgrounds`` (matplotlib's and more of scikit-image's non-face pictures) and ``clutter_p``
+(shapes and text over the background), ``glasses_p`` / ``occluder_p`` (``models.landmarks.occluders``,
+drawn on the fly in training), ``lowres_p`` (down to an IOD of 30-60 px and back), ``motion_blur_p``,
+``gray_p``, ``crop_out_p`` (box crops shifted so part of the face leaves the crop).
 """
 from __future__ import annotations
 
@@ -38,6 +48,13 @@ HAIR_PALETTE = np.array([[0.05, 0.04, 0.03], [0.14, 0.09, 0.05], [0.30, 0.19, 0.
 HAIR_P = 0.75
 BACKGROUND_IMAGES = ("coffee", "chelsea", "rocket", "coins", "moon", "page", "text", "hubble_deep_field",
                      "immunohistochemistry", "brick", "grass", "gravel", "retina", "colorwheel", "cell", "clock")
+# more pictures without faces shipped inside installed packages: (package, file under its data folder)
+EXTRA_BACKGROUND_FILES = (("skimage", "data/motorcycle_left.png"), ("skimage", "data/chessboard_RGB.png"),
+                          ("skimage", "data/color.png"), ("skimage", "data/clock_motion.png"),
+                          ("skimage", "data/logo.png"), ("skimage", "data/microaneurysms.png"),
+                          ("skimage", "data/horse.png"),
+                          ("matplotlib", "mpl-data/sample_data/Minduka_Present_Blue_Pack.png"),
+                          ("matplotlib", "mpl-data/sample_data/logo2.png"))
 
 
 @dataclass
@@ -55,21 +72,99 @@ class LookConfig:
     gray_p: float = 0.05
     jitter_shift_px: float = 10.0
     jitter_scale: tuple[float, float] = (0.9, 1.1)
+    # realism factors (issue 19): all off by default
+    texture_p: float = 0.0
+    fill_light_p: float = 0.0
+    side_light_p: float = 0.0
+    extra_backgrounds: bool = False
+    clutter_p: float = 0.0
+    glasses_p: float = 0.0
+    occluder_p: float = 0.0
+    lowres_p: float = 0.0
+    lowres_iod: tuple[float, float] = (30.0, 60.0)
+    motion_blur_p: float = 0.0
+    crop_out_p: float = 0.0
+
+    FACTORS = ("texture", "light", "background", "occluders", "camera", "crop_out")
+
+    @classmethod
+    def preset(cls, name: str, factors: str = "all") -> "LookConfig":
+        """``plain`` (the defaults) or ``real`` (the realism factors on; ``factors`` a comma list of
+        ``FACTORS`` to switch on only some of them)."""
+        from models.errors import BadInput
+        if name == "plain":
+            return cls()
+        if name != "real":
+            raise BadInput(f"look preset {name!r}: expected plain or real")
+        on = set(cls.FACTORS) if factors == "all" else {f.strip() for f in factors.split(",") if f.strip()}
+        bad = on - set(cls.FACTORS)
+        if bad:
+            raise BadInput(f"look factors {sorted(bad)}: known {', '.join(cls.FACTORS)}")
+        c = cls()
+        if "texture" in on:
+            c.texture_p = 0.85
+        if "light" in on:
+            c.fill_light_p, c.side_light_p = 0.5, 0.25
+        if "background" in on:
+            c.extra_backgrounds, c.clutter_p, c.p_image_background = True, 0.35, 0.6
+        if "occluders" in on:
+            c.glasses_p, c.occluder_p = 0.2, 0.2
+        if "camera" in on:
+            c.lowres_p, c.motion_blur_p, c.gray_p, c.blur_p = 0.3, 0.15, 0.15, 0.5
+        if "crop_out" in on:
+            c.crop_out_p = 0.1
+        return c
 
 
-@lru_cache(maxsize=1)
-def background_bank() -> tuple[np.ndarray, ...]:
-    """scikit-image's bundled pictures as RGB uint8 (loaded once)."""
+def _rgb8(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a)
+    if a.dtype == bool:
+        a = a.astype(np.uint8) * 255
+    elif a.dtype != np.uint8:
+        a = (255 * a.astype(np.float32) / max(float(a.max()), 1e-6)).astype(np.uint8)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, -1)
+    return np.ascontiguousarray(a[..., :3].astype(np.uint8))
+
+
+@lru_cache(maxsize=2)
+def background_bank(extra: bool = False) -> tuple[np.ndarray, ...]:
+    """scikit-image's bundled pictures as RGB uint8 (loaded once); ``extra`` adds ``EXTRA_BACKGROUND_FILES``."""
+    import importlib
+    from pathlib import Path
     import skimage.data
-    out = []
-    for name in BACKGROUND_IMAGES:
-        a = np.asarray(getattr(skimage.data, name)())
-        if a.dtype == bool:
-            a = a.astype(np.uint8) * 255
-        if a.ndim == 2:
-            a = np.repeat(a[..., None], 3, -1)
-        out.append(np.ascontiguousarray(a[..., :3].astype(np.uint8)))
+    out = [_rgb8(getattr(skimage.data, name)()) for name in BACKGROUND_IMAGES]
+    if extra:
+        for pkg, rel in EXTRA_BACKGROUND_FILES:
+            path = Path(importlib.import_module(pkg).__file__).parent / rel
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if img is not None:          # a package version without the file: one picture fewer
+                out.append(np.ascontiguousarray(img[..., ::-1]))
     return tuple(out)
+
+
+def clutter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Random filled shapes, lines and text over a background (things behind a person)."""
+    out = img.copy()
+    s = img.shape[0]
+    for _ in range(int(rng.integers(2, 9))):
+        col = tuple(int(c) for c in rng.uniform(0, 255, 3))
+        k = rng.integers(4)
+        p = rng.uniform(0, s, 2).astype(int)
+        if k == 0:
+            q = p + rng.uniform(-s / 2, s / 2, 2).astype(int)
+            cv2.rectangle(out, tuple(int(v) for v in p), tuple(int(v) for v in q), col, -1)
+        elif k == 1:
+            cv2.ellipse(out, tuple(int(v) for v in p), tuple(int(v) for v in rng.uniform(5, s / 4, 2)),
+                        float(rng.uniform(0, 180)), 0, 360, col, -1, cv2.LINE_AA)
+        elif k == 2:
+            q = rng.uniform(0, s, 2).astype(int)
+            cv2.line(out, tuple(int(v) for v in p), tuple(int(v) for v in q), col, int(rng.integers(1, 12)), cv2.LINE_AA)
+        else:
+            txt = "".join(rng.choice(list("ABCDEFGHKMNPRSTUVWXYZ0123456789 "), int(rng.integers(3, 10))))
+            cv2.putText(out, txt, tuple(int(v) for v in p), int(rng.integers(0, 7)), float(rng.uniform(0.5, 2.5)),
+                        col, int(rng.integers(1, 4)), cv2.LINE_AA)
+    return out
 
 
 @lru_cache(maxsize=1)
@@ -126,9 +221,16 @@ def skin_albedo(mesh: HeadMesh, rng: np.random.Generator) -> np.ndarray:
 
 
 def sample_background(rng: np.random.Generator, size: int, cfg: LookConfig) -> np.ndarray:
+    bg = _background(rng, size, cfg)
+    if cfg.clutter_p > 0 and rng.uniform() < cfg.clutter_p:
+        bg = clutter(bg, rng)
+    return bg
+
+
+def _background(rng: np.random.Generator, size: int, cfg: LookConfig) -> np.ndarray:
     u = rng.uniform()
     if u < cfg.p_image_background:
-        bank = background_bank()
+        bank = background_bank(cfg.extra_backgrounds)
         img = bank[rng.integers(len(bank))]
         h, w = img.shape[:2]
         side = int(rng.uniform(0.3, 1.0) * min(h, w))
@@ -165,15 +267,44 @@ def sample_appearance(mesh: HeadMesh, rng: np.random.Generator, size: int = 256,
     ambient = rng.uniform(0.18, 0.55) * rng.uniform(0.9, 1.1, 3)
     exposure = rng.uniform(0.85, 1.35) / (ambient.mean() + 0.7 * color.mean())   # keep faces mostly well exposed
     color, ambient = color * exposure, ambient * exposure
-    return Appearance(base_albedo(mesh, skin_albedo(mesh, rng), np.clip(iris, 0, 1)), spec,
+    look = Appearance(base_albedo(mesh, skin_albedo(mesh, rng), np.clip(iris, 0, 1)), spec,
                       light_dir=d / np.linalg.norm(d), light_color=color, ambient=ambient,
                       shininess=float(rng.uniform(8, 48)), background=sample_background(rng, size, cfg))
+    if cfg.side_light_p > 0 and rng.uniform() < cfg.side_light_p:     # hard side light: key from the side
+        side = np.array([rng.choice([-1.0, 1.0]), rng.uniform(-0.4, 0.6), rng.uniform(0.0, 0.35)])
+        look.light_dir = side / np.linalg.norm(side)
+        look.ambient = look.ambient * rng.uniform(0.15, 0.45)
+        look.light_color = look.light_color * rng.uniform(1.1, 1.6)
+    if cfg.fill_light_p > 0 and rng.uniform() < cfg.fill_light_p:     # a coloured second light
+        f = rng.normal(size=3)
+        f[2] = abs(f[2]) + 0.3
+        look.fill_dir = f / np.linalg.norm(f)
+        look.fill_color = rng.uniform(0.1, 0.45) * exposure * 3 * rng.dirichlet([5.0, 5.0, 5.0])   # mean 1 per channel x level
+    if cfg.texture_p > 0 and rng.uniform() < cfg.texture_p:
+        from models.landmarks.texture import sample_texture
+        hair = HAIR_PALETTE[rng.integers(len(HAIR_PALETTE))] * rng.uniform(0.8, 1.2)
+        look.texture = sample_texture(rng, hair)
+    return look
 
 
-def degrade(img: np.ndarray, rng: np.random.Generator, cfg: LookConfig | None = None) -> np.ndarray:
-    """Camera artefacts on an (H, W, 3) uint8 image."""
+def degrade(img: np.ndarray, rng: np.random.Generator, cfg: LookConfig | None = None,
+            iod: float | None = None) -> np.ndarray:
+    """Camera artefacts on an (H, W, 3) uint8 image; ``iod`` (the face's inter-ocular distance in px) lets
+    ``lowres_p`` bring the face down to ``lowres_iod`` and back up."""
     cfg = cfg or LookConfig()
     x = img.astype(np.float32)
+    if cfg.lowres_p > 0 and iod and rng.uniform() < cfg.lowres_p:
+        h, w = x.shape[:2]
+        f = min(1.0, rng.uniform(*cfg.lowres_iod) / iod)
+        small = cv2.resize(x, (max(8, int(w * f)), max(8, int(h * f))), interpolation=cv2.INTER_AREA)
+        x = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    if cfg.motion_blur_p > 0 and rng.uniform() < cfg.motion_blur_p:
+        n = int(rng.integers(3, 12))
+        k = np.zeros((n, n), np.float32)
+        k[n // 2] = 1.0 / n
+        rot = cv2.getRotationMatrix2D(((n - 1) / 2, (n - 1) / 2), float(rng.uniform(0, 180)), 1.0)
+        k = cv2.warpAffine(k, rot, (n, n))
+        x = cv2.filter2D(x, -1, k / max(float(k.sum()), 1e-6))
     if rng.uniform() < cfg.blur_p:
         x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.3, cfg.blur_sigma))
     if rng.uniform() < cfg.color_p:
@@ -196,6 +327,9 @@ def jitter_matrix(rng: np.random.Generator, size: int, cfg: LookConfig | None = 
     cfg = cfg or LookConfig()
     s = rng.uniform(*cfg.jitter_scale)
     dx, dy = rng.uniform(-cfg.jitter_shift_px, cfg.jitter_shift_px, 2)
+    if cfg.crop_out_p > 0 and rng.uniform() < cfg.crop_out_p:   # part of the face leaves the crop
+        a = rng.uniform(0, 2 * np.pi)
+        dx, dy = rng.uniform(0.2, 0.35) * size * np.array([np.cos(a), np.sin(a)])
     c = size / 2
     return np.array([[s, 0, c - s * c + dx], [0, s, c - s * c + dy]], np.float64)
 
@@ -211,17 +345,21 @@ def warp(img: np.ndarray, landmarks: np.ndarray, m: np.ndarray) -> tuple[np.ndar
 
 
 def render_samples(renderer, batch, rng: np.random.Generator, cfg: LookConfig | None = None,
-                   augment: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                   augment: bool = True, alpha: bool = False):
     """Render a data-engine ``Batch`` (``full=True``) with random looks.
 
     Returns (N, H, W, 3) uint8 images and (N, 478, 3) float32 landmarks in the
-    images' pixels. ``augment`` adds the artefacts and the crop jitter."""
+    images' pixels. ``augment`` adds the artefacts and the crop jitter. ``alpha``
+    (no augmentation) also returns the (N, H, W) uint8 coverage of the head."""
+    from models.landmarks.renderer import composite
     cfg = cfg or LookConfig()
     size = renderer.camera.size
-    imgs, lms = [], []
+    imgs, lms, alphas = [], [], []
     for i in range(len(batch)):
         look = sample_appearance(renderer.mesh, rng, size, cfg)
-        img = renderer.render(batch.identity[i], batch.coeffs[i], batch.rotation[i], batch.translation[i], look)
+        rgba = renderer.render_rgba(batch.identity[i], batch.coeffs[i], batch.rotation[i], batch.translation[i], look)
+        img = composite(rgba, look.background)
+        alphas.append(rgba[..., 3])
         lm = batch.landmarks478[i].numpy().astype(np.float32)
         if augment:
             img, lm = warp(img, lm, jitter_matrix(rng, size, cfg))
@@ -229,5 +367,7 @@ def render_samples(renderer, batch, rng: np.random.Generator, cfg: LookConfig | 
         imgs.append(img)
         lms.append(lm)
     if not imgs:
-        return np.zeros((0, size, size, 3), np.uint8), np.zeros((0, 478, 3), np.float32)
-    return np.stack(imgs), np.stack(lms)
+        out = np.zeros((0, size, size, 3), np.uint8), np.zeros((0, 478, 3), np.float32), np.zeros((0, size, size), np.uint8)
+    else:
+        out = np.stack(imgs), np.stack(lms), np.stack(alphas)
+    return out if alpha else out[:2]

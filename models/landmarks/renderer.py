@@ -16,9 +16,12 @@ and an inner one whose front cap is the iris, with a hole at the pupil; the
 cornea triangles (< ``CORNEA_DEG`` from the eye axis) are dropped so the iris
 shows, and the inner sphere is coloured pupil / iris / dark by angle from the axis.
 
-Shading: per-vertex smooth normals, one directional light (Lambert diffuse +
-Blinn-Phong specular) plus ambient, two-sided; 4x MSAA; the renderer returns
-the face composited over the appearance's background.
+Shading: per-vertex smooth normals, a key directional light (Lambert diffuse +
+Blinn-Phong specular), an optional coloured fill light (diffuse only) and ambient,
+two-sided; optionally a detail texture in ICT's UV space (``Appearance.texture``,
+``models.landmarks.texture``) multiplying the skin albedo; 4x MSAA; the renderer returns
+the face composited over the appearance's background. With no fill light and no
+texture the arithmetic is exactly that of the one-light shader (same bytes).
 """
 from __future__ import annotations
 
@@ -71,6 +74,10 @@ class Appearance:
     ambient: np.ndarray = field(default_factory=lambda: np.array([0.35, 0.35, 0.35]))
     shininess: float = 24.0
     background: np.ndarray | None = None
+    fill_dir: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    fill_color: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # (H, W, 3) uint8 detail map in UV space (u in [0, 2] across W, v up), value 128 = x1; None = no texture
+    texture: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -82,6 +89,7 @@ class HeadMesh:
     normal_matrix: sp.csr_matrix   # (V, T): vertex normal = sum of adjacent face normals
     basis: torch.Tensor            # (154, V * 3): [neutral; identity; ICT expression] rows
     neutral: np.ndarray            # (V, 3) neutral vertices (cm), for appearance fields
+    uv: np.ndarray                 # (V, 2) ICT texture coordinates (one corner's where a seam splits a vertex)
 
 
 def _eye_angles(neutral: np.ndarray) -> np.ndarray:
@@ -121,7 +129,18 @@ def head_mesh(mouth: bool = True) -> HeadMesh:
     nm = sp.csr_matrix((np.ones(3 * t, np.float32), (tri.T.reshape(-1), np.tile(np.arange(t), 3))), shape=(v, t))
     basis = np.concatenate([neutral[None], d["identity_modes"][:, :v], d["expression_modes"][:, :v]])
     return HeadMesh(tri, labels, ang, nm, torch.from_numpy(basis.reshape(len(basis), -1).astype(np.float32)),
-                    neutral.astype(np.float32))
+                    neutral.astype(np.float32), vertex_uv()[:v])
+
+
+@lru_cache(maxsize=1)
+def vertex_uv() -> np.ndarray:
+    """(V, 2) float32 texture coordinates per ICT vertex (``uvs`` are per polygon corner)."""
+    d = ict.load_ict()
+    f, uf = d["faces"], d["uv_faces"]
+    out = np.zeros((len(d["neutral"]), 2), np.float32)
+    m = f >= 0
+    out[f[m]] = d["uvs"][uf[m]]
+    return out
 
 
 def head_vertices(identity: torch.Tensor, coeffs: torch.Tensor, mesh: HeadMesh | None = None) -> torch.Tensor:
@@ -181,12 +200,14 @@ in vec3 in_pos;
 in vec3 in_nrm;
 in vec3 in_col;
 in float in_spec;
+in vec3 in_tex;
 out vec3 v_pos;
 out vec3 v_nrm;
 out vec3 v_col;
 out float v_spec;
+out vec3 v_tex;
 void main() {
-    v_pos = in_pos; v_nrm = in_nrm; v_col = in_col; v_spec = in_spec;
+    v_pos = in_pos; v_nrm = in_nrm; v_col = in_col; v_spec = in_spec; v_tex = in_tex;
     float w = -in_pos.z;
     float zc = (far + near) / (far - near) * w - 2.0 * far * near / (far - near);
     gl_Position = vec4(fx * in_pos.x, fy * in_pos.y, zc, w);
@@ -200,10 +221,14 @@ uniform vec3 light_col;
 uniform vec3 ambient;
 uniform float shininess;
 uniform vec3 inside_col;
+uniform vec3 fill_dir;
+uniform vec3 fill_col;
+uniform sampler2D detail;
 in vec3 v_pos;
 in vec3 v_nrm;
 in vec3 v_col;
 in float v_spec;
+in vec3 v_tex;
 out vec4 f_color;
 void main() {
     vec3 n = normalize(v_nrm);
@@ -213,7 +238,8 @@ void main() {
     float diff = max(dot(n, light_dir), 0.0);
     vec3 h = normalize(light_dir + view);
     float spec = pow(max(dot(n, h), 0.0), shininess) * v_spec;
-    f_color = vec4(v_col * (ambient + light_col * diff) + light_col * spec, 1.0);
+    vec3 col = v_col * mix(vec3(1.0), 2.0 * texture(detail, v_tex.xy).rgb, v_tex.z);
+    f_color = vec4(col * (ambient + light_col * diff + fill_col * max(dot(n, fill_dir), 0.0)) + light_col * spec, 1.0);
 }
 """
 
@@ -253,11 +279,15 @@ class Renderer:
         self.prog["fy"].value = self.camera.focal / self.camera.centre
         self.prog["near"].value, self.prog["far"].value = near, far
         self.prog["inside_col"].value = PART_COLORS[MOUTH]
-        self._buf = np.zeros((N_RENDER_VERTS, 10), np.float32)   # pos 3, normal 3, colour 3, specular 1
+        # pos 3, normal 3, colour 3, specular 1, uv 2 + texture weight 1 (skin only)
+        self._buf = np.zeros((N_RENDER_VERTS, 13), np.float32)
+        self._buf[:, 10:12] = self.mesh.uv / np.array([2.0, 1.0], np.float32)   # the map spans u in [0, 2]
+        self._skin = (self.mesh.labels == SKIN).astype(np.float32)
         self.vbo = ctx.buffer(reserve=self._buf.nbytes, dynamic=True)
         self.ibo = ctx.buffer(self.mesh.triangles.astype(np.int32).tobytes())
-        self.vao = ctx.vertex_array(self.prog, [(self.vbo, "3f 3f 3f 1f", "in_pos", "in_nrm", "in_col", "in_spec")],
-                                    index_buffer=self.ibo, index_element_size=4)
+        self.vao = ctx.vertex_array(self.prog, [(self.vbo, "3f 3f 3f 1f 3f", "in_pos", "in_nrm", "in_col", "in_spec",
+                                                 "in_tex")], index_buffer=self.ibo, index_element_size=4)
+        self._tex = None
         self.msaa = ctx.framebuffer(color_attachments=[ctx.renderbuffer((s, s), 4, samples=samples)],
                                     depth_attachment=ctx.depth_renderbuffer((s, s), samples=samples))
         self.resolve = ctx.framebuffer(color_attachments=[ctx.renderbuffer((s, s), 4)])
@@ -295,12 +325,18 @@ class Renderer:
         buf[:, 3:6] = self.normals(pc)
         buf[:, 6:9] = appearance.albedo
         buf[:, 9] = appearance.specular
+        buf[:, 12] = 0.0 if appearance.texture is None else self._skin
         self.vbo.write(buf)
+        if appearance.texture is not None:
+            self._bind_texture(appearance.texture)
         ld = np.asarray(appearance.light_dir, np.float64)
         self.prog["light_dir"].value = tuple(float(v) for v in ld / np.linalg.norm(ld))
         self.prog["light_col"].value = tuple(float(v) for v in appearance.light_color)
         self.prog["ambient"].value = tuple(float(v) for v in appearance.ambient)
         self.prog["shininess"].value = float(appearance.shininess)
+        fd = np.asarray(appearance.fill_dir, np.float64)
+        self.prog["fill_dir"].value = tuple(float(v) for v in fd / np.linalg.norm(fd))
+        self.prog["fill_col"].value = tuple(float(v) for v in appearance.fill_color)
         import moderngl
         self.msaa.use()
         self.msaa.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
@@ -310,6 +346,20 @@ class Renderer:
         s = self.camera.size
         img = np.frombuffer(self.resolve.read(components=4, alignment=1), np.uint8).reshape(s, s, 4)
         return img[::-1].copy()
+
+    def _bind_texture(self, tex: np.ndarray) -> None:
+        import moderngl
+        tex = np.ascontiguousarray(np.asarray(tex, np.uint8)[::-1])   # GL rows run bottom-up (v up)
+        h, w = tex.shape[:2]
+        if self._tex is None or self._tex.size != (w, h):
+            if self._tex is not None:
+                self._tex.release()
+            self._tex = self.ctx.texture((w, h), 3)
+            self._tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        self._tex.write(tex.tobytes())
+        self._tex.build_mipmaps()
+        self._tex.use(0)
+        self.prog["detail"].value = 0
 
     def render(self, identity, coeffs, rotation, translation, appearance: Appearance | None = None) -> np.ndarray:
         """(H, W, 3) uint8 RGB: the head over the appearance's background."""

@@ -27,6 +27,7 @@ INPUTS = (TensorSpec("image", (1, 256, 256, 3)),)
 OUTPUTS = (TensorSpec("landmarks", (1, 478, 3)),)
 EVAL_SEED_OFFSET = 3 * HELDOUT_SEED_OFFSET
 CALIB_SEED_OFFSET = 4 * HELDOUT_SEED_OFFSET
+VAL_SEED_OFFSET = 5 * HELDOUT_SEED_OFFSET   # the validation split (training curves, choices): apart from the test split
 TRACK_STREAM = 7                      # rng stream of the tracked-crop perturbation
 EVAL_TRACK_JITTER = TrackJitter(shift_px=0.8, scale_sd=0.016, roll_deg=1.8)   # a first pass's measured error
 
@@ -61,11 +62,16 @@ def render_set(n: int, seed: int, augment: bool, tracked: bool = False) -> tuple
     return imgs.astype(np.float32) / 255.0, lms
 
 
-def make_eval_set(n: int, seed: int, noisy: bool, tracked: bool = True) -> EvalSet:
+def make_eval_set(n: int, seed: int, noisy: bool, tracked: bool = True, split: str = "test") -> EvalSet:
     """The held-out set the harness scores: tracked crops (the model's input in the pipeline);
-    ``tracked=False`` gives the box crops (the first pass of a still image)."""
-    imgs, lms = render_set(n, seed + EVAL_SEED_OFFSET, augment=noisy, tracked=tracked)
-    return EvalSet(inputs={"image": imgs}, extra={"landmarks": lms, "noisy": noisy, "seed": seed, "tracked": tracked})
+    ``tracked=False`` gives the box crops (the first pass of a still image). ``split``: ``test`` (cards,
+    tables, the harness) or ``val`` (training curves and choices; other seeds)."""
+    if split not in ("test", "val"):
+        raise ValueError(f"split {split!r}: expected test or val")
+    offset = EVAL_SEED_OFFSET if split == "test" else VAL_SEED_OFFSET
+    imgs, lms = render_set(n, seed + offset, augment=noisy, tracked=tracked)
+    return EvalSet(inputs={"image": imgs},
+                   extra={"landmarks": lms, "noisy": noisy, "seed": seed, "tracked": tracked, "split": split})
 
 
 def calibration(n: int, seed: int) -> dict[str, np.ndarray]:

@@ -5,8 +5,12 @@ JPEG q95 images, 478 true landmarks), each shard drawn from its own seed
 ``(seed, index)`` so a cache is reproducible and can grow. Every step draws a
 batch from the cache and applies the random artefacts and crop jitter of
 :mod:`models.landmarks.appearance` on the fly, so one render is seen under many
-cameras. Held-out renders (``landmark_task.make_eval_set``) are scored every
-``eval_every`` steps.
+cameras. ``look=real`` renders the shards with the realism factors of
+``LookConfig.preset("real", factors)`` and draws glasses / occluders on the fly;
+``wide_poses`` renders every other shard at yaw +-75, pitch and roll +-45 deg.
+The training curve is scored every ``eval_every`` steps on the VALIDATION split
+(``models.landmarks.task.make_eval_set(..., split="val")``: its own seeds, apart
+from the test split the model card reports).
 
 Loss: the mean Euclidean 2D distance per landmark divided by the true
 inter-ocular distance (the MNE itself, differentiable), with the 146 points the
@@ -35,6 +39,7 @@ import torch
 
 from models import stages
 from models.landmarks.appearance import LookConfig, degrade, jitter_matrix, render_samples, warp
+from models.landmarks.occluders import occlude
 from models.errors import BadInput
 from models.landmarks.network import LandmarkConfig, LandmarkNet, count_params, flops
 from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
@@ -42,6 +47,7 @@ from models.landmarks.tracking import jittered_align_matrix
 from models.training import TrainProgress, apply_overrides, lr_at
 
 SHARD_SEED_STRIDE = 7919      # training shard k of seed s: generator seed s * stride + k (< 1e6, clear of eval seeds)
+WIDE_POSE = dict(yaw_deg=75.0, pitch_deg=45.0, roll_deg=45.0)
 
 
 @dataclass
@@ -64,6 +70,15 @@ class LandmarkTrainConfig:
     ckpt_every: int = 100
     max_minutes: float = 0.0       # stop (and checkpoint) after this wall time; 0 = no limit
     p_tracked: float = 0.0         # share of batch samples on tracked crops (models.landmarks.tracking), the rest box crops
+    look: str = "plain"            # LookConfig preset of the shards and the on-the-fly artefacts: plain | real
+    factors: str = "all"           # with look=real: which realism factors (LookConfig.FACTORS, comma-separated)
+    wide_poses: bool = False       # odd shards rendered at WIDE_POSE (the others at the data engine's poses)
+    init: str = ""                 # weights to start from at step 0 (e.g. the shipped models/landmarks/weights/landmarks.pt)
+    live_shards: bool = False      # train on the shards already in data_dir (another process renders the rest) and
+                                   # take in new ones at every checkpoint, up to ``shards``
+
+    def look_config(self) -> LookConfig:
+        return LookConfig.preset(self.look, self.factors)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -81,60 +96,98 @@ def shard_path(data_dir: Path, index: int) -> Path:
     return Path(data_dir) / f"shard_{index:04d}.npz"
 
 
-def render_shard(path: Path, index: int, size: int, seed: int, renderer=None) -> Path:
-    """Render ``size`` clean samples of seed ``(seed, index)`` into one shard file (atomic)."""
-    from models.face.data_engine import shared_engine
+def render_shard(path: Path, index: int, size: int, seed: int, renderer=None, look: LookConfig | None = None,
+                 wide: bool = False) -> Path:
+    """Render ``size`` clean samples of seed ``(seed, index)`` into one shard file (atomic); ``wide``: at WIDE_POSE."""
+    from models.face.data_engine import DataEngine, EngineConfig, PoseConfig, shared_engine
     from models.landmarks.renderer import Renderer
     g = torch.Generator().manual_seed(seed * SHARD_SEED_STRIDE + index)
     rng = np.random.default_rng([seed, index])
-    batch = shared_engine().sample(size, g, full=True)
+    engine = DataEngine(EngineConfig(pose=PoseConfig(**WIDE_POSE)), shared_engine().face) if wide else shared_engine()
+    batch = engine.sample(size, g, full=True)
     own = renderer is None
     renderer = renderer or Renderer()
     try:
-        imgs, lms = render_samples(renderer, batch, rng, augment=False)
+        imgs, lms, alphas = render_samples(renderer, batch, rng, look, augment=False, alpha=True)
     finally:
         if own:
             renderer.release()
     enc = [cv2.imencode(".jpg", im[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])[1].reshape(-1) for im in imgs]
     offsets = np.cumsum([0] + [len(e) for e in enc]).astype(np.int64)
+    # the head's coverage (PNG): lets the face detector's training paste the face onto other pictures
+    enc_a = [cv2.imencode(".png", a)[1].reshape(-1) for a in alphas]
+    alpha_offsets = np.cumsum([0] + [len(e) for e in enc_a]).astype(np.int64)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez(tmp, jpeg=np.concatenate(enc), offsets=offsets, landmarks=lms.astype(np.float32),
-             seed=np.array([seed, index]))
+             alpha_png=np.concatenate(enc_a), alpha_offsets=alpha_offsets,
+             seed=np.array([seed, index]), look=np.array(repr(look or LookConfig())), wide=np.array(wide))
     os.replace(tmp, path)
     return path
+
+
+def ensure_look(paths: list[Path], cfg: LandmarkTrainConfig) -> None:
+    """Refuse shards rendered with another look than ``cfg``'s."""
+    want = repr(cfg.look_config())
+    for p in paths:
+        with np.load(p) as z:
+            got = str(z["look"]) if "look" in z else repr(LookConfig())
+        if got != want:
+            raise BadInput(f"{p}: rendered with another look ({got}); use another data_dir for look={cfg.look}")
 
 
 def ensure_shards(cfg: LandmarkTrainConfig, log=print) -> list[Path]:
     """Render the missing shards 0..cfg.shards-1 (a shard is one file: an interrupted run loses at most one)."""
     paths = [shard_path(Path(cfg.data_dir), k) for k in range(cfg.shards)]
     missing = [k for k, p in enumerate(paths) if not p.is_file()]
+    ensure_look([p for p in paths if p.is_file()], cfg)
+    look = cfg.look_config()
     if missing:
         from models.landmarks.renderer import Renderer
         log(f"rendering {len(missing)} shard(s) x {cfg.shard_size} into {cfg.data_dir}")
         with Renderer() as r:
             for k in missing:
                 t0 = time.time()
-                render_shard(paths[k], k, cfg.shard_size, cfg.seed, r)
+                render_shard(paths[k], k, cfg.shard_size, cfg.seed, r, look, cfg.wide_poses and k % 2 == 1)
                 log(f"  shard {k}: {cfg.shard_size} renders in {time.time() - t0:.0f} s")
     return paths
+
+
+def existing_shards(cfg: LandmarkTrainConfig) -> list[Path]:
+    """The complete shard files among 0..cfg.shards-1 (a shard is written atomically)."""
+    return [p for p in (shard_path(Path(cfg.data_dir), k) for k in range(cfg.shards)) if p.is_file()]
 
 
 class ShardCache:
     """All shards in memory as JPEG bytes; batches are decoded and augmented on demand."""
 
     def __init__(self, paths: list[Path]):
-        self.jpeg, self.offsets, self.landmarks = [], [], []
+        self.jpeg, self.offsets, self.landmarks, self.alpha, self.paths = [], [], [], [], []
+        self.index = []
+        self.add(paths)
+
+    def add(self, paths: list[Path]) -> None:
         for p in paths:
             try:
                 with np.load(p) as z:
                     self.jpeg.append(z["jpeg"])
                     self.offsets.append(z["offsets"])
                     self.landmarks.append(z["landmarks"])
+                    self.alpha.append((z["alpha_png"], z["alpha_offsets"]) if "alpha_png" in z else None)
             except (OSError, KeyError, ValueError) as e:
                 raise BadInput(f"{p}: not a readable landmark shard ({e}); delete it to re-render") from None
-        self.index = [(s, i) for s, lm in enumerate(self.landmarks) for i in range(len(lm))]
+            s = len(self.landmarks) - 1
+            self.index += [(s, i) for i in range(len(self.landmarks[s]))]
+            self.paths.append(Path(p))
+
+    def coverage(self, k: int) -> np.ndarray | None:
+        """(H, W) uint8 head coverage of sample ``k`` (None for shards rendered before it was stored)."""
+        s, i = self.index[k]
+        if self.alpha[s] is None:
+            return None
+        png, o = self.alpha[s]
+        return cv2.imdecode(png[o[i]:o[i + 1]], cv2.IMREAD_GRAYSCALE)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -151,9 +204,11 @@ class ShardCache:
         for k in rng.integers(0, len(self), n):
             img, lm = self.image(int(k))
             tracked = p_tracked > 0 and rng.random() < p_tracked    # no draw at 0: older stages' streams hold
+            img = occlude(img, lm, rng, look)
             m = jittered_align_matrix(lm, rng) if tracked else jitter_matrix(rng, img.shape[0], look)
             img, lm = warp(img, lm, m)
-            xs.append(degrade(img, rng, look))
+            iod = float(np.linalg.norm(lm[LEFT_EYE_OUTER, :2] - lm[RIGHT_EYE_OUTER, :2]))
+            xs.append(degrade(img, rng, look, iod))
             ys.append(lm)
         x = torch.from_numpy(np.stack(xs)).float().div_(255.0)
         return x, torch.from_numpy(np.stack(ys))
@@ -202,16 +257,30 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
         history_stages = ck.get("stages", [])
         log(f"resumed {out} at step {step}")
     history_stages = stages.begin(history_stages, "landmarks", cfg, step, out)
-    cache = ShardCache(ensure_shards(cfg, log))
-    if step == 0:   # start from the mean shape of the cache: the head only has to learn the offsets
+    if cfg.live_shards:
+        ensure_look(existing_shards(cfg), cfg)
+        cache = ShardCache(existing_shards(cfg))
+        if not len(cache):
+            raise BadInput(f"live_shards: no shard in {cfg.data_dir} yet")
+        log(f"live shards: {len(cache.paths)} of {cfg.shards} in {cfg.data_dir}")
+    else:
+        cache = ShardCache(ensure_shards(cfg, log))
+    if step == 0 and cfg.init:
+        from models.registry import load_checkpoint_module
+        try:
+            model.load_state_dict(load_checkpoint_module(Path(cfg.init), lambda: LandmarkNet(cfg.model)).state_dict())
+        except (FileNotFoundError, ValueError) as e:
+            raise BadInput(f"init={cfg.init}: {e}") from None
+        log(f"started from the weights of {cfg.init}")
+    elif step == 0:   # start from the mean shape of the cache: the head only has to learn the offsets
         with torch.no_grad():
             mean = torch.from_numpy(np.concatenate(cache.landmarks).mean(0))
             model.fc.bias.copy_(((mean - model.offset) / model.scale).reshape(-1))
     from models.landmarks.task import make_eval_set
-    es = make_eval_set(cfg.eval_n, 0, False)
+    es = make_eval_set(cfg.eval_n, 0, False, split="val")
     log(f"model: {count_params(model):,} params, {flops(model) / 1e6:.0f} MFLOPs; cache {len(cache)} renders "
         f"(data seed {cfg.seed}); {cfg.steps} steps x batch {cfg.batch}")
-    look = LookConfig()
+    look = cfg.look_config()
     model.train()
     t0 = time.time() - wall
     history = []
@@ -240,11 +309,17 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
                 m = evaluate(model, es)
                 model.train()
                 evals.append({"step": step, "minutes": elapsed / 60, **m})
-                log(f"step {step}: held-out MNE lips {m['lips']:.2f} eyes {m['eyes']:.2f} avg {m['avg']:.2f} %")
+                log(f"step {step}: validation MNE lips {m['lips']:.2f} eyes {m['eyes']:.2f} avg {m['avg']:.2f} %")
             if step % cfg.ckpt_every == 0 or step == cfg.steps or timeout:
                 history_stages = stages.update(history_stages, step, elapsed - wall)
                 save_checkpoint(out, model, opt, step, rng_state, cfg,
                                 {"wall_seconds": elapsed, "evals": evals, "stages": history_stages})
+                new = [p for p in existing_shards(cfg) if p not in cache.paths] if cfg.live_shards else []
+                if new:
+                    ensure_look(new, cfg)
+                    nxt.result()                       # the batch in flight reads the cache: let it finish first
+                    cache.add(new)
+                    log(f"step {step}: +{len(new)} shard(s), {len(cache.paths)} in all")
             if timeout:
                 log(f"time limit reached at step {step}")
                 break

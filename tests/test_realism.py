@@ -1,0 +1,149 @@
+"""Realism factors of the renders (issue 19): each switch does its one thing, and off means the old renders."""
+import numpy as np
+import pytest
+
+from models.landmarks.renderer import egl_available
+
+ok, why = egl_available()
+needs_egl = pytest.mark.skipif(not ok, reason=f"EGL unavailable: {why}")
+
+
+def test_presets_and_factor_switches():
+    from models.errors import BadInput
+    from models.landmarks.appearance import LookConfig
+    assert LookConfig.preset("plain") == LookConfig()
+    real = LookConfig.preset("real")
+    assert real.texture_p > 0 and real.glasses_p > 0 and real.lowres_p > 0 and real.extra_backgrounds
+    only = LookConfig.preset("real", "texture")
+    assert only.texture_p > 0 and only.glasses_p == 0 and only.lowres_p == 0 and not only.extra_backgrounds
+    with pytest.raises(BadInput):
+        LookConfig.preset("real", "texture,hats")
+    with pytest.raises(BadInput):
+        LookConfig.preset("photoreal")
+
+
+def test_default_look_draws_no_new_random_numbers():
+    """The held-out sets and old shards depend on the default look's random stream staying as it was."""
+    from models.landmarks.appearance import sample_appearance
+    from models.landmarks.renderer import head_mesh
+    mesh = head_mesh()
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    look = sample_appearance(mesh, a)
+    assert look.texture is None and not look.fill_color.any()
+    from models.landmarks.appearance import LookConfig
+    sample_appearance(mesh, b, cfg=LookConfig.preset("real", "crop_out"))   # a box-crop-only factor
+    assert a.uniform() == b.uniform()
+
+
+def test_texture_map_darkens_brows_and_tints_lips():
+    from models.landmarks.texture import BROWS, LIPS_OUTER, MAP_H, _px, sample_texture
+    t = sample_texture(np.random.default_rng(0), np.array([0.1, 0.07, 0.05])).astype(np.float32)
+    assert t.shape == (MAP_H, 2 * MAP_H, 3)
+    assert abs(np.median(t[:, MAP_H:]) - 128) < 6                 # the back of the head stays near x1
+    brow = np.round(_px(BROWS[0])).astype(int)
+    assert t[brow[:, 1], brow[:, 0]].mean() < 110
+    lip = np.round(_px(LIPS_OUTER).mean(0)).astype(int)
+    mouth = t[lip[1] - 12:lip[1] + 12, lip[0] - 40:lip[0] + 40]
+    assert (mouth[..., 0] - mouth[..., 1]).max() > 10              # redder than skin somewhere on the lips
+
+
+def test_glasses_and_occluders_stay_on_the_face():
+    from models.face.data_engine import shared_engine
+    import torch
+    from models.landmarks.occluders import draw_glasses, draw_occluder
+    lm = shared_engine().sample(1, torch.Generator().manual_seed(3), full=True).landmarks478[0].numpy()
+    img = np.full((256, 256, 3), 128, np.uint8)
+    g = draw_glasses(img, lm, np.random.default_rng(1))
+    changed = np.argwhere((g != img).any(-1))
+    eyes = lm[[33, 263], :2]
+    assert len(changed) > 200
+    d = np.linalg.norm(changed[:, ::-1][:, None] - eyes[None], axis=-1).min(1)
+    iod = np.linalg.norm(eyes[0] - eyes[1])
+    assert np.median(d) < 0.6 * iod                                 # mostly around the eyes
+    o = draw_occluder(img, lm, np.random.default_rng(2))
+    assert (o != img).any()
+
+
+def test_camera_factors():
+    from models.landmarks.appearance import LookConfig, degrade, jitter_matrix
+    rng = np.random.default_rng(0)
+    img = (rng.uniform(0, 255, (256, 256, 3))).astype(np.uint8)
+    quiet = LookConfig(blur_p=0, noise_p=0, jpeg_p=0, color_p=0, gray_p=0)
+    low = degrade(img, np.random.default_rng(1), LookConfig(**{**quiet.__dict__, "lowres_p": 1.0}), iod=80.0)
+    hf = lambda x: np.abs(np.diff(x.astype(np.float32), axis=1)).mean()  # noqa: E731
+    assert hf(low) < 0.5 * hf(img)
+    same = degrade(img, np.random.default_rng(1), LookConfig(**{**quiet.__dict__, "lowres_p": 1.0}))   # no IOD: no-op
+    assert (same == img).all()
+    mb = degrade(img, np.random.default_rng(1), LookConfig(**{**quiet.__dict__, "motion_blur_p": 1.0}))
+    assert hf(mb) < hf(img)
+    m = jitter_matrix(np.random.default_rng(2), 256, LookConfig(crop_out_p=1.0))
+    assert np.hypot(*(m[:, 2] - 128 * (1 - m[0, 0]))) > 0.19 * 256   # the face centre moves > 19 % of the crop
+
+
+def test_backgrounds_from_packages_and_clutter():
+    from models.landmarks.appearance import LookConfig, background_bank, sample_background
+    assert len(background_bank(True)) > len(background_bank(False))
+    bg = sample_background(np.random.default_rng(0), 256, LookConfig.preset("real", "background"))
+    assert bg.shape == (256, 256, 3) and bg.dtype == np.uint8
+
+
+def test_validation_split_is_not_the_test_split():
+    from models.landmarks.task import EVAL_SEED_OFFSET, VAL_SEED_OFFSET
+    from models.landmarks.train import SHARD_SEED_STRIDE
+    assert VAL_SEED_OFFSET != EVAL_SEED_OFFSET and min(VAL_SEED_OFFSET, EVAL_SEED_OFFSET) > 120 * SHARD_SEED_STRIDE
+
+
+@needs_egl
+def test_texture_and_fill_light_change_only_the_skin():
+    import torch
+    from models.face.data_engine import shared_engine
+    from models.landmarks.renderer import Renderer, plain_appearance
+    from models.landmarks.texture import sample_texture
+    b = shared_engine().sample(1, torch.Generator().manual_seed(0), full=True)
+    with Renderer() as r:
+        look = plain_appearance(r.mesh)
+        base = r.render_rgba(b.identity[0], b.coeffs[0], b.rotation[0], b.translation[0], look)
+        look.texture = sample_texture(np.random.default_rng(0), np.array([0.1, 0.07, 0.05]))
+        tex = r.render_rgba(b.identity[0], b.coeffs[0], b.rotation[0], b.translation[0], look)
+        look.texture, look.fill_color, look.fill_dir = None, np.array([0.0, 0.0, 0.6]), np.array([1.0, 0.0, 0.3])
+        fill = r.render_rgba(b.identity[0], b.coeffs[0], b.rotation[0], b.translation[0], look)
+    assert (tex[..., 3] == base[..., 3]).all()                            # same coverage
+    diff = np.abs(tex[..., :3].astype(int) - base[..., :3]).sum(-1)
+    assert (diff > 30).mean() > 0.002 and (diff[base[..., 3] == 0] == 0).all()
+    assert fill[..., 2].astype(int).sum() > base[..., 2].astype(int).sum()   # a blue fill adds blue
+
+
+@needs_egl
+def test_real_look_shards_refuse_a_plain_cache(tmp_path):
+    from models.errors import BadInput
+    from models.landmarks.train import LandmarkTrainConfig, ShardCache, ensure_shards
+    cfg = LandmarkTrainConfig(shards=2, shard_size=2, data_dir=str(tmp_path), look="real", wide_poses=True)
+    paths = ensure_shards(cfg, log=lambda *_: None)
+    x, y = ShardCache(paths).batch(4, np.random.default_rng(0), cfg.look_config(), p_tracked=0.5)
+    assert x.shape == (4, 256, 256, 3) and np.isfinite(y.numpy()).all()
+    with pytest.raises(BadInput, match="another look"):
+        ensure_shards(LandmarkTrainConfig(shards=2, shard_size=2, data_dir=str(tmp_path)), log=lambda *_: None)
+
+
+@needs_egl
+def test_live_shards_and_init_from_weights(tmp_path):
+    """Training on the shards present, taking in new ones at checkpoints, from given weights."""
+    import torch
+    from tiny_models import TINY_LANDMARKS as TINY
+    from models.landmarks.network import LandmarkNet
+    from models.landmarks.train import LandmarkTrainConfig, render_shard, shard_path, train
+    cfg = LandmarkTrainConfig(model=TINY, steps=4, batch=2, warmup=1, shards=2, shard_size=2, eval_every=1, eval_n=2,
+                              ckpt_every=2, data_dir=str(tmp_path / "s"), live_shards=True,
+                              init=str(tmp_path / "w.pt"))
+    torch.manual_seed(0)
+    torch.save({"model": LandmarkNet(TINY).state_dict()}, tmp_path / "w.pt")
+    render_shard(shard_path(tmp_path / "s", 0), 0, 2, 0)
+    logs = []
+
+    def log(m):          # another process would render the next shard while training runs
+        logs.append(m)
+        if m.startswith("step 1:"):
+            render_shard(shard_path(tmp_path / "s", 1), 1, 2, 0)
+    res = train(cfg, tmp_path / "c.ckpt", progress=False, log=log)
+    assert res["step"] == 4 and any("started from the weights" in m for m in logs)
+    assert any("step 2: +1 shard(s), 2 in all" in m for m in logs), logs
