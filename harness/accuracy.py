@@ -200,8 +200,8 @@ def compare(spec, sets: dict, ref: dict[str, dict[str, np.ndarray]], out: dict[s
         else:
             mne = spec.score(out[s], sets[s])
         r = spec.score(ref[s], sets[s])
-        for part in ("lips", "eyes", "avg"):
-            m[f"mne_{part}{suffix}"] = float(mne[part])
+        for part in ("lips", "eyes", "avg"):        # a task without lips/eyes parts (the detector) reports avg only
+            m[f"mne_{part}{suffix}"] = float(mne.get(part, float("nan")))
         m[f"ref_mne_avg{suffix}"] = float(r["avg"])
         m[f"dmne{suffix}"] = float(mne["avg"]) - float(r["avg"])
     return m

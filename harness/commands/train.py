@@ -10,8 +10,9 @@ def register(sub):
                                    "augmentation; AdamW with cosine lr; checkpoints every --ckpt-every steps and "
                                    "resumes from --out if it exists. Overrides: --set key=value (e.g. steps=3000, "
                                    "batch=512, lr=1e-3, noise_max=1.25, max_minutes=80, model.blocks=4).")
-    p.add_argument("--model", default="blendshapes", choices=["blendshapes", "landmarks"],
-                   help="which model (default blendshapes; landmarks trains on cached renders, models/landmarks/train.py)")
+    p.add_argument("--model", default="blendshapes", choices=["blendshapes", "landmarks", "detector"],
+                   help="which model (default blendshapes; landmarks trains on cached renders, models/landmarks/train.py; "
+                        "detector on heads from those renders pasted onto pictures, models/detector/train.py)")
     p.add_argument("--out", type=Path, default=None, help="checkpoint path (default runs/<model>.ckpt)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     p.add_argument("--no-resume", action="store_true", help="start fresh even if --out exists")
@@ -24,6 +25,9 @@ def run(args) -> int:
     if args.model == "landmarks":
         from models.landmarks.train import LandmarkTrainConfig as TrainConfig
         from models.landmarks.train import export_weights, train
+    elif args.model == "detector":
+        from models.detector.train import DetectorTrainConfig as TrainConfig
+        from models.detector.train import export_weights, train
     else:
         from models.blendshapes.train import TrainConfig, export_weights, train
 
