@@ -12,7 +12,8 @@ instead of ``args_0`` / ``output_0``.
   activations quantized at run time).
 - int8-static: static int8 weights and activations (``static_wi8_ai8``'s
   settings) on every CONV_2D and DEPTHWISE_CONV_2D but the output head
-  (``head_tensors``: int8 weights, float activations), the rest in fp32, so the
+  (``head_tensors``: int8 weights, float activations) and the stem conv on the
+  padded float input (``stem_convs``: float), the rest in fp32, so the
   file keeps fp32 I/O; residual ADDs and PADs fed only by int8 convs are int8 too
   (``int8_chain``: no DEQUANTIZE/QUANTIZE pair between int8 convs); calibration:
   min/max. Quantizing every op put the pixel input and its normalization in int8
@@ -89,17 +90,26 @@ def int8_static(job: ExportJob) -> bytes:
     # and its centroid/scale normalization ran in int8 (1 px steps, ~1.5 % of the inter-ocular
     # distance) and SQRT in int8 (which tflite-runtime 2.14 cannot run): the trained model's
     # ΔMNE was 0.52 pp on LiteRT, over the 0.3 pp threshold.
-    for op in (ops.CONV_2D, ops.DEPTHWISE_CONV_2D):
-        rm.add_static_config(regex=".*", operation_name=op, activation_num_bits=8, weight_num_bits=8)
+    # The stem conv (fed by a PAD of the float input) stays float: in int8 a QUANTIZE sits between that
+    # PAD and the conv, so XNNPACK cannot fold the PAD into it (it folds PADs into convs of the same
+    # type only) and runs it as a separate op over every pixel of the 258x258 input: 0.5 ms of a 3.3 ms
+    # int8 landmark file (docs/quantization.md, scripts/int8_profile.py).
+    base = job.base("tflite")
+    stems = stem_convs(base)
+    int8_convs = [n for n in conv_outputs(base) if n not in stems]
+    for name in int8_convs:
+        for op in (ops.CONV_2D, ops.DEPTHWISE_CONV_2D):
+            rm.add_static_config(regex=re.escape(name) + ";$", operation_name=op, activation_num_bits=8,
+                                 weight_num_bits=8)
     # The output head stays float in its activations (int8 weights, dynamic range): the landmark
     # model's last conv has the pixel scale folded in, so an int8 output there is a 1-pixel grid
     # over the 256-pixel crop (ΔMNE +0.50 pp on the trained model). A scope is its output names + ";".
-    heads = head_tensors(job.base("tflite"))
+    heads = head_tensors(base)
     for name in heads:
         rm.add_dynamic_config(regex=re.escape(name) + ";$", operation_name=ops.CONV_2D, num_bits=8)
     # Residual ADDs and PADs whose inputs are all int8 convolutions (or such ADD/PADs) run in int8 too:
     # left in float, each costs a DEQUANTIZE/QUANTIZE pair between int8 convs.
-    for op_name, name in int8_chain(job.base("tflite"), heads):
+    for op_name, name in int8_chain(base, heads + stems):
         rm.add_static_config(regex=re.escape(name) + ";$", operation_name=getattr(ops, op_name),
                              activation_num_bits=8, weight_num_bits=8)
     for io in (ops.INPUT, ops.OUTPUT):
@@ -129,12 +139,52 @@ def head_tensors(data: bytes) -> list[str]:
 
 
 _INT8_SOURCES = {"CONV_2D", "DEPTHWISE_CONV_2D"}
+
+
+def _graph(data: bytes):
+    """(model, subgraph 0, {tensor: (op name, activation inputs)} of its producers, op names in order)."""
+    s = _schema()
+    names = _builtin_names(s)
+    m = s.Model.GetRootAs(data, 0)
+    sg = m.Subgraphs(0)
+    producer, order = {}, []
+    for j in range(sg.OperatorsLength()):
+        op = sg.Operators(j)
+        name = _op_name(m, op, names)
+        acts = [int(i) for i in op.InputsAsNumpy() if i >= 0 and not _is_constant(m, sg, int(i))]
+        outs = [int(t) for t in op.OutputsAsNumpy()]
+        for t in outs:
+            producer[t] = (name, acts)
+        order.append((name, acts, outs))
+    return m, sg, producer, order
+
+
+def conv_outputs(data: bytes) -> list[str]:
+    """Output tensor names of every CONV_2D / DEPTHWISE_CONV_2D, in execution order."""
+    _m, sg, _producer, order = _graph(data)
+    return [sg.Tensors(outs[0]).Name().decode() for name, _acts, outs in order if name in _INT8_SOURCES]
+
+
+def stem_convs(data: bytes) -> list[str]:
+    """Output tensor names of the convolutions fed by a PAD whose own input is not a convolution's
+    (or an ADD/PAD of convolutions): the stem conv on the model input."""
+    _m, sg, producer, order = _graph(data)
+
+    def from_conv(t: int) -> bool:
+        kind, acts = producer.get(t, (None, []))
+        return kind in _INT8_SOURCES or (kind in _INT8_FOLLOWERS and bool(acts) and all(map(from_conv, acts)))
+    out = []
+    for name, acts, outs in order:
+        if name in _INT8_SOURCES and acts and producer.get(acts[0], ("",))[0] == "PAD" \
+                and not from_conv(acts[0]):
+            out.append(sg.Tensors(outs[0]).Name().decode())
+    return out
 _INT8_FOLLOWERS = {"ADD", "PAD"}
 
 
-def int8_chain(data: bytes, heads: list[str]) -> list[tuple[str, str]]:
+def int8_chain(data: bytes, floats: list[str]) -> list[tuple[str, str]]:
     """``(op, output tensor name)`` of the ADD/PAD ops whose every activation input comes from a
-    static-int8 convolution (not an output head) or from another such ADD/PAD; constant inputs
+    static-int8 convolution (not one of ``floats``: the output head, the stem) or from another such ADD/PAD; constant inputs
     (paddings) do not count. A layer norm's ``var + eps`` or an ADD on the raw input stays float."""
     s = _schema()
     names = _builtin_names(s)
@@ -146,7 +196,7 @@ def int8_chain(data: bytes, heads: list[str]) -> list[tuple[str, str]]:
         name = _op_name(m, op, names)
         outs = [int(t) for t in op.OutputsAsNumpy()]
         if name in _INT8_SOURCES:
-            if not any(sg.Tensors(t).Name().decode() in heads for t in outs):
+            if not any(sg.Tensors(t).Name().decode() in floats for t in outs):
                 int8.update(outs)
         elif name in _INT8_FOLLOWERS:
             acts = [int(i) for i in op.InputsAsNumpy() if i >= 0 and not _is_constant(m, sg, int(i))]
