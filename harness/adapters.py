@@ -121,6 +121,9 @@ class AdaptedBackend:
     def bare(self, inputs: dict[str, np.ndarray]) -> Callable[[], object] | None:
         return self._b.bare(self._feed(inputs)) if hasattr(self._b, "bare") else None
 
+    def op_profile(self, inputs: dict[str, np.ndarray]) -> dict | None:
+        return self._b.op_profile(self._feed(inputs)) if hasattr(self._b, "op_profile") else None
+
     def profile(self) -> dict | None:
         prof = self._b.profile()
         return {**(prof or {}), "adapter": self._a.get("name")}

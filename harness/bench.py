@@ -16,6 +16,7 @@ import os
 import platform
 import statistics
 import tempfile
+import time
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -156,7 +157,8 @@ def _wrong_numbers(row: dict, thresholds: Mapping) -> str | None:
 def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, threads: Sequence[int] = (1, 2),
               quick: bool = False, repeats: int | None = None, progress: bool = True, *,
               models: Mapping | None = None, timeout: float | None = None, n_eval: int | None = None,
-              seed: int = 7, accuracy: bool = True, protocol: Mapping | None = None) -> dict:
+              seed: int = 7, accuracy: bool = True, protocol: Mapping | None = None,
+              op_profiles: bool | None = None) -> dict:
     """Benchmark every variant of ``artifact_dir/manifest.json`` (plus the torch
     fp32 reference of each model) on every selected backend that loads it.
 
@@ -166,7 +168,9 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     ``repeats``: interleaved repeats per configuration; ``models``: {name:
     ModelSpec} instead of the registry; ``timeout``: seconds per worker;
     ``n_eval``/``seed``: accuracy set; ``accuracy=False`` skips MNE;
-    ``protocol``: overrides of the latency settings (keys of ``FULL``).
+    ``protocol``: overrides of the latency settings (keys of ``FULL``);
+    ``op_profiles``: per-op times (``harness.op_profile``) of each variant x backend at the first
+    thread count, in the last repeat's worker (default: not with ``quick``).
 
     Returns ``{"rows": [row], "machine": machine_info() + loadavg_end,
     "versions": {backend: version|None}, "overhead": {"median_pct", "rows":
@@ -174,7 +178,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     "protocol": {...}}``. A row has every key of the CONTRACTS.md row schema
     (``ROW_KEYS``; ``gflops`` and ``device`` are None here) plus "bytes",
     "repeats", "repeat_p50_ms", "repeat_mean_ms", "bare_p50_ms",
-    "overhead_pct", "backend_version", "max_abs", "mean_abs", "cosine", "cosine_min".
+    "overhead_pct", "backend_version", "max_abs", "mean_abs", "cosine", "cosine_min", "bench_s"
+    (wall seconds of its latency workers) and "op_profile" (where the runtime gives one).
     Failed configurations (crash, hang, load error) and unavailable backends
     are rows with status "failed" / "skipped" and the reason; an engine whose
     load says "unsupported: ..." (an OpenCL engine that cannot run this graph)
@@ -189,6 +194,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     n_eval = n_eval if n_eval is not None else (32 if quick else 256)
     timeout = timeout if timeout is not None else (60.0 if quick else 180.0)
     threads = [int(t) for t in threads]
+    op_profiles = (not quick) if op_profiles is None else op_profiles
     if not threads or any(t < 1 for t in threads):
         raise BadInput(f"--threads {threads}: thread counts must be positive integers")
     registry = Models(models)
@@ -248,8 +254,14 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                         continue
                     step(f"{v.name} {b.name} t={row['threads']} [{rep + 1}/{repeats}]")
                     job = {"artifact": v.path, "threads": row["threads"], "inputs": v.inputs,
-                           "outputs": v.outputs, "adapter": v.adapter, "latency": {**cfg, "feed": str(feeds[v.model]), "bare": True}}
+                           "outputs": v.outputs, "adapter": v.adapter,
+                           "latency": {**cfg, "feed": str(feeds[v.model]), "bare": True},
+                           # per-op times once per variant x backend: last repeat, fewest threads
+                           "op_profile": op_profiles and rep == repeats - 1 and row["threads"] == threads[0]}
                     res = run_worker(b, job, timeout=timeout, workdir=work)
+                    row["bench_s"] = round((row.get("bench_s") or 0.0) + res.get("wall_s", 0.0), 2)
+                    if res.get("op_profile"):
+                        row["op_profile"] = res["op_profile"]
                     if res.get("unsupported"):
                         row.update(status="skipped", reason=f"skipped: {res['unsupported']}",
                                    loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
@@ -259,11 +271,13 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                                    loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
                         continue
                     results[id(row)].append(res)
+            t_acc = time.perf_counter()
             if accuracy and ok_variants:
                 names = [c for c in selected if c is not BACKENDS["torch"]]
                 for a in evaluate(ok_variants, names, registry, n_eval, seed, work, timeout, on_step=step,
                                   include_reference=want_torch):
                     acc_rows[(a["name"], a["backend"])] = a
+            accuracy_s = time.perf_counter() - t_acc
     from harness.validate import load_thresholds
     limits = load_thresholds() if accuracy else {}
     for row in rows:
@@ -283,7 +297,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
             "overhead": {"median_pct": statistics.median(o["overhead_pct"] for o in ovh) if ovh else None,
                          "rows": ovh},
             "protocol": {**cfg, "repeats": repeats, "threads": threads, "n_eval": n_eval, "seed": seed,
-                         "timeout_s": timeout}}
+                         "timeout_s": timeout},
+            "timing": {"accuracy_s": round(accuracy_s, 2)}}
 
 
 def format_rows(result: dict) -> str:

@@ -23,6 +23,7 @@ from pathlib import Path
 from harness.baselines import NAMES as BASELINE_NAMES, RELEASE, import_into, skipped_rows
 from harness.history import DEFAULT_DB, History, nightly_lock
 from harness.ratios import baseline_ratios, pipeline_ratios
+from harness.progress import stamp
 from harness.regression import DEFAULT_ALPHA, DEFAULT_K, NOISE_WINDOW, compare
 
 DEFAULT_MODELS = ("landmarks", "blendshapes")
@@ -66,9 +67,9 @@ class StepLog:
     def run(self, name: str, fn, *, skip_reason: str | None = None):
         if skip_reason:
             self.records.append({"name": name, "status": "skipped", "seconds": 0.0, "error": skip_reason})
-            self.console.print(f"[yellow]- {name}: skipped ({skip_reason})[/]")
+            self.console.print(f"[yellow][{stamp()}] - {name}: skipped ({skip_reason})[/]")
             return None
-        self.console.print(f"[bold]> {name}[/]")
+        self.console.print(f"[bold][{stamp()}] > {name}[/]")
         t0 = time.perf_counter()
         try:
             out = fn()
@@ -77,11 +78,11 @@ class StepLog:
             err = f"{type(e).__name__}: {e}".splitlines()[0][:500]
             self.records.append({"name": name, "status": "failed", "seconds": round(secs, 2), "error": err,
                                  "traceback": traceback.format_exc(limit=8)})
-            self.console.print(f"[red]  {name} failed after {secs:.1f} s: {err}[/]")
+            self.console.print(f"[red][{stamp()}]   {name} failed after {secs:.1f} s: {err}[/]")
             return None
         secs = time.perf_counter() - t0
         self.records.append({"name": name, "status": "ok", "seconds": round(secs, 2)})
-        self.console.print(f"  {name} ok ({secs:.1f} s)")
+        self.console.print(f"[{stamp()}]   {name} ok ({secs:.1f} s)")
         return out
 
     def mark(self, name: str, status: str, detail: str) -> None:

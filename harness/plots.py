@@ -187,9 +187,49 @@ def history_png(trends: list[dict]) -> bytes:
     return _png(fig)
 
 
+def op_profile_png(report: dict) -> bytes | None:
+    """Each variant x backend profile as 100 % stacked by op type (its total ms in the label)."""
+    bars = sorted(((r["model"], r["backend"], r["variant"], r["op_profile"]) for r in report.get("rows", [])
+                   if (r.get("op_profile") or {}).get("by_type")), key=lambda b: b[:3])
+    if not bars:
+        return None
+    keys: list[str] = []
+    for *_, prof in bars:          # each bar's four biggest op types get a colour, the rest is "other"
+        base: dict = {}
+        for t, ms in prof["by_type"].items():
+            base[t.split("[")[0]] = base.get(t.split("[")[0], 0.0) + max(ms, 0.0)
+        keys += [t for t, _ in sorted(base.items(), key=lambda kv: -kv[1])[:4] if t not in keys]
+    cmap = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf",
+            "#aec7e8", "#ffbb78", "#98df8a", "#ff9896", "#c5b0d5", "#c49c94", "#f7b6d2", "#dbdb8d", "#9edae5"]
+    colors = {k: cmap[i % len(cmap)] for i, k in enumerate(keys)}
+    colors["other"] = "#d9d9d9"
+    fig = Figure(figsize=(9, 0.3 * len(bars) + 1.8))
+    ax = fig.add_subplot()
+    seen: set = set()
+    for i, (model, backend, variant, prof) in enumerate(bars):
+        parts: dict = {}
+        for t, ms in prof["by_type"].items():
+            k = t.split("[")[0] if t.split("[")[0] in keys else "other"
+            parts[k] = parts.get(k, 0.0) + max(ms, 0.0)
+        whole, left = max(sum(parts.values()), 1e-9), 0.0
+        for k in keys + ["other"]:
+            if parts.get(k):
+                ax.barh(i, 100 * parts[k] / whole, left=left, color=colors[k], label=None if k in seen else k)
+                seen.add(k)
+                left += 100 * parts[k] / whole
+    ax.set_yticks(range(len(bars)), [f"{v} · {b} ({p['total_ms']:.2f} ms)" for _m, b, v, p in bars], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("% of the variant's profiled time by op type (int8 and float kinds of an op together)")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
+    ax.set_title("Where each variant's time goes")
+    return _png(fig)
+
+
 PLOTS = {
     "latency": ("Latency p50–p99", latency_png),
     "pareto": ("MNE vs latency (Pareto front per model)", pareto_png),
     "size_dmne": ("Size vs ΔMNE", size_dmne_png),
     "budget": ("Frame budget", budget_png),
+    "op_profile": ("Per-op profile by op type", op_profile_png),
 }

@@ -82,7 +82,7 @@ def build_report(bench: dict | None, *, run_id: str | None = None, manifest: dic
         "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
         "git_sha": git_sha(), "mode": mode, "device": device,
         "machine": bench.get("machine") or machine_info(), "versions": bench.get("versions", {}),
-        "overhead": bench.get("overhead"), "protocol": bench.get("protocol"),
+        "overhead": bench.get("overhead"), "protocol": bench.get("protocol"), "timing": bench.get("timing"),
         "artifacts": [{k: v.get(k) for k in ("name", "model", "format", "precision", "bytes", "sha256")}
                       for v in (manifest or {}).get("variants", [])],
         "rows": rows, "budget": budget or [], "roofline": roofline, "validation": validation,
@@ -223,6 +223,8 @@ def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
         out.append(("Steps", ["step", "status", "seconds", "detail"],
                     [[s["name"], s["status"], _fmt(s.get("seconds"), 1), (s.get("error") or s.get("detail") or "")]
                      for s in rep["steps"]], ""))
+    from harness.report_sections import op_profile_tables, time_tables
+    out += time_tables(rep)
     ok = sorted((r for r in rep["rows"] if r.get("status") == "ok"),
                 key=lambda r: (r["model"], r["variant"], r["backend"], r["threads"]))
     out.append(("Latency and accuracy (ok rows)", ROW_COLUMNS,
@@ -256,6 +258,7 @@ def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
                     [[name, _fmt(c["flops"] / 1e6, 2), _fmt(c["weight_bytes"] / 1e3, 1),
                       _fmt(c["activation_bytes"] / 1e3, 1), _fmt(c.get("intensity"), 2)]
                      for name, c in sorted(roof["costs"].items()) if "flops" in c], ""))
+    out += op_profile_tables(rep)
     if cmp_ and cmp_.get("findings"):
         cols = ["kind", "model", "variant", "backend", "threads", "baseline", "current", "change", "bound", "verdict"]
         out.append(("Comparison with the baseline", cols,

@@ -18,6 +18,8 @@ the worker writes to ``job["result"]`` (stdout when absent). Job keys:
               (axis 0) is run alone and the outputs stacked along axis 0
 ``adapter``   optional I/O adapter of an imported file (``harness.adapters``): the
               file's own tensors are mapped to the task's names and shapes
+``op_profile``  optional bool: after the latency, ``backend.op_profile(feed)`` (per-op times,
+              ``harness.op_profile``) into the result's ``"op_profile"`` where the backend has one
 ``mem_limit_mb``  optional cap on the worker's data segment (RLIMIT_DATA: heap and
               anonymous mappings); an allocation past it is a failed result
               "out of memory", not a machine brought down
@@ -247,6 +249,8 @@ def execute(job: dict) -> dict:
                 sample = {k: z[k][:1] for k in z.files}
             check_arrays(sample, names, lat["feed"])
             res["latency"] = measure_latency(backend, names.feed(sample), lat)
+            if job.get("op_profile") and hasattr(backend, "op_profile"):
+                res["op_profile"] = backend.op_profile(names.feed(sample))
         for src, dst in job.get("run") or []:
             with np.load(src) as z:
                 arrays = {k: z[k] for k in z.files}

@@ -86,7 +86,7 @@ class TFLiteInterpreterBackend:
         else:
             self._in = [_Tensor(d["name"], d) for d in in_details.values()]
             self._out = [_Tensor(d["name"], d) for d in out_details.values()]
-        self._it = it
+        self._it, self._path, self._threads = it, path, threads
 
     def input_meta(self) -> list[tuple[str, tuple[int, ...], str]]:
         return [(t.name, t.shape, "float32" if t.scale is not None else t.dtype.name) for t in self._in]
@@ -106,6 +106,16 @@ class TFLiteInterpreterBackend:
         for t in self._in:
             self._it.set_tensor(t.index, t.quantize(inputs[t.name]))
         return self._it.invoke
+
+    def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 6.0) -> dict | None:
+        """Per-op times by prefix differences (``harness.op_profile``); None where the flatbuffer
+        tools of ai_edge_litert are missing (the tflite-runtime venv)."""
+        from harness.op_profile import tflite_prefix_profile
+
+        def set_inputs(it):
+            for t in self._in:
+                it.set_tensor(t.index, t.quantize(inputs[t.name]))
+        return tflite_prefix_profile(self._path, self._interpreter_class(), self._threads, set_inputs, budget_s)
 
     def profile(self) -> dict | None:
         if self._it is None:

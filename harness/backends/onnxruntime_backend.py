@@ -45,6 +45,7 @@ class OnnxRuntimeBackend:
         self._sess = ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
         self._inputs = self._sess.get_inputs()
         self._outputs = [o.name for o in self._sess.get_outputs()]
+        self._path, self._threads = path, threads
 
     def input_meta(self) -> list[tuple[str, tuple[int, ...], str]]:
         return [(i.name, tuple(d if isinstance(d, int) else -1 for d in i.shape), _ORT_DTYPES.get(i.type, i.type))
@@ -62,6 +63,11 @@ class OnnxRuntimeBackend:
         sess, outs = self._sess, self._outputs
         feed = {i.name: inputs[i.name] for i in self._inputs}
         return lambda: sess.run(outs, feed)
+
+    def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 3.0) -> dict:
+        """Node kernel times from ONNX Runtime's own profiler, in a second session of the same file."""
+        from harness.op_profile import ort_profile
+        return ort_profile(self._path, self._threads, {i.name: inputs[i.name] for i in self._inputs}, budget_s)
 
     def profile(self) -> dict | None:
         if self._sess is None:

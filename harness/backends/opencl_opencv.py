@@ -279,6 +279,20 @@ class OpenCLOpenCVBackend:
         tick_ms = 1e3 / cv2.getTickFrequency()
         return {n: round(float(t) * tick_ms, 4) for n, t in zip(self.net.getLayerNames(), np.ravel(per_layer))}
 
+    def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 3.0) -> dict:
+        """Per-layer times (``net.getPerfProfile``), the median of a few forwards within ``budget_s``."""
+        import cv2
+
+        from harness.op_profile import layer_profile
+        runs, t_end = [], time.perf_counter() + budget_s
+        while len(runs) < 3 or (time.perf_counter() < t_end and len(runs) < 20):
+            self.run(inputs)
+            runs.append(self._per_layer_ms(cv2))
+        names = list(runs[0])
+        med = {n: float(np.median([r[n] for r in runs])) for n in names}
+        types = {n: self.net.getLayer(n).type for n in names}
+        return layer_profile(med, types, "OpenCV DNN getPerfProfile (per-layer time, median of forwards)")
+
     def profile(self) -> dict | None:
         """Device, evidence and compile time; per-layer times of the first and of the latest forward."""
         if self._profile is None:

@@ -80,6 +80,10 @@ class TorchBackend:
                 return module(*tensors)
         return call
 
+    def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 2.0) -> dict:
+        from harness.op_profile import torch_profile
+        return torch_profile(self.bare(inputs), budget_s)
+
     def profile(self) -> dict | None:
         return None
 
