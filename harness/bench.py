@@ -24,12 +24,13 @@ from models.errors import BadInput
 
 from harness.accuracy import Models, Variant, evaluate, eval_sets, manifest_variants, write_eval_npz
 from harness.backends import BACKENDS, backends_for, resolve_backend
+from harness.bench_plan import accuracy_groups, from_validation, latency_config
 from harness.runner import run_worker
 from harness.progress import Steps
 from harness.worker import latency_stats
 
 QUICK = {"warmup_runs": 3, "warmup_s": 0.05, "min_runs": 20, "min_s": 0.1, "max_s": 10.0, "block": 10}
-FULL = {"warmup_runs": 10, "warmup_s": 0.3, "min_runs": 50, "min_s": 0.5, "max_s": 30.0, "block": 20}
+FULL = {"warmup_runs": 10, "warmup_s": 0.3, "min_runs": 50, "min_s": 0.5, "max_s": 5.0, "block": 20}
 ROW_KEYS = ("model", "variant", "format", "precision", "backend", "threads", "status", "reason",
             "p50_ms", "p90_ms", "p99_ms", "mean_ms", "std_ms", "min_ms", "n_runs", "load_ms", "peak_rss_mb",
             "loadavg_before", "loadavg_after", "mne_lips", "mne_eyes", "mne_avg", "mne_avg_noisy",
@@ -132,6 +133,7 @@ def _merge_accuracy(row: dict, acc: dict | None) -> None:
         row["accuracy_reason"] = acc["reason"]
         return
     m = acc["metrics"]
+    row["accuracy_from"], row["accuracy_n"] = acc.get("from", "bench"), acc.get("n")
     row.update(mne_lips=m["mne_lips"], mne_eyes=m["mne_eyes"], mne_avg=m["mne_avg"],
                mne_avg_noisy=m["mne_avg_noisy"], dmne=m["dmne"], dmne_noisy=m["dmne_noisy"],
                max_abs=m["max_abs"], mean_abs=m["mean_abs"], cosine=m["cosine"], cosine_min=m["cosine_min"])
@@ -158,7 +160,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
               quick: bool = False, repeats: int | None = None, progress: bool = True, *,
               models: Mapping | None = None, timeout: float | None = None, n_eval: int | None = None,
               seed: int = 7, accuracy: bool = True, protocol: Mapping | None = None,
-              op_profiles: bool | None = None) -> dict:
+              op_profiles: bool | None = None, validated: Mapping | None = None) -> dict:
     """Benchmark every variant of ``artifact_dir/manifest.json`` (plus the torch
     fp32 reference of each model) on every selected backend that loads it.
 
@@ -170,7 +172,9 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     ``n_eval``/``seed``: accuracy set; ``accuracy=False`` skips MNE;
     ``protocol``: overrides of the latency settings (keys of ``FULL``);
     ``op_profiles``: per-op times (``harness.op_profile``) of each variant x backend at the first
-    thread count, in the last repeat's worker (default: not with ``quick``).
+    thread count, in the last repeat's worker (default: not with ``quick``);
+    ``validated``: a ``validate_dir`` result on the same artifacts, whose (variant, runtime) metrics
+    are taken instead of running those again (``harness.bench_plan``).
 
     Returns ``{"rows": [row], "machine": machine_info() + loadavg_end,
     "versions": {backend: version|None}, "overhead": {"median_pct", "rows":
@@ -243,8 +247,10 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
             sets = eval_sets(registry.spec(model), 1, seed)
             feeds[model] = write_eval_npz({"clean": sets["clean"]}, work, f"{model}-latency")["clean"]
         ok_variants = [v for v in variants if v.name not in problems]
+        covered = from_validation(validated)[1]
         n_acc = (len(dict.fromkeys(v.model for v in ok_variants)) +
-                 sum(len(backends_for(v.format, selected)) for v in ok_variants)) if accuracy else 0
+                 sum(len([c for c in backends_for(v.format, selected) if c.name not in covered])
+                     for v in ok_variants)) if accuracy else 0
         results: dict[int, list[dict]] = {id(r): [] for r, _, _ in configs}
         acc_rows: dict[tuple[str, str], dict] = {}
         with Steps(progress, n_acc + repeats * len(configs), "bench") as step:
@@ -255,7 +261,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                     step(f"{v.name} {b.name} t={row['threads']} [{rep + 1}/{repeats}]")
                     job = {"artifact": v.path, "threads": row["threads"], "inputs": v.inputs,
                            "outputs": v.outputs, "adapter": v.adapter,
-                           "latency": {**cfg, "feed": str(feeds[v.model]), "bare": True},
+                           "latency": {**latency_config(cfg, b, protocol, rep), "feed": str(feeds[v.model])},
                            # per-op times once per variant x backend: last repeat, fewest threads
                            "op_profile": op_profiles and rep == repeats - 1 and row["threads"] == threads[0]}
                     res = run_worker(b, job, timeout=timeout, workdir=work)
@@ -273,10 +279,14 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                     results[id(row)].append(res)
             t_acc = time.perf_counter()
             if accuracy and ok_variants:
+                known, covered = from_validation(validated)
+                acc_rows.update(known)
                 names = [c for c in selected if c is not BACKENDS["torch"]]
-                for a in evaluate(ok_variants, names, registry, n_eval, seed, work, timeout, on_step=step,
-                                  include_reference=want_torch):
-                    acc_rows[(a["name"], a["backend"])] = a
+                groups = accuracy_groups(names, n_eval, covered) or ({n_eval: []} if want_torch else {})
+                for i, (n, group) in enumerate(sorted(groups.items(), reverse=True)):
+                    for a in evaluate(ok_variants, group, registry, n, seed, work, timeout, on_step=step,
+                                      include_reference=want_torch and i == 0):
+                        acc_rows[(a["name"], a["backend"])] = {**a, "n": n}
             accuracy_s = time.perf_counter() - t_acc
     from harness.validate import load_thresholds
     limits = load_thresholds() if accuracy else {}

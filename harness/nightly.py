@@ -162,7 +162,8 @@ def run_steps(args: NightlyOptions, console) -> dict:
     def bench():
         from harness.bench import run_bench
 
-        kw = {"backends": args.backends, "threads": tuple(args.threads), "quick": args.quick, "progress": True}
+        kw = {"backends": args.backends, "threads": tuple(args.threads), "quick": args.quick, "progress": True,
+              "validated": validation}      # the validated (variant, runtime) pairs are not run again
         if args.repeats:
             kw["repeats"] = args.repeats
         return run_bench(out_dir, **kw)

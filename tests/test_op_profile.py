@@ -1,0 +1,108 @@
+"""Per-op profiles (harness/op_profile.py), the bench's work plan (harness/bench_plan.py) and the report
+sections on where the time goes."""
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+
+from harness.bench_plan import accuracy_groups, from_validation, latency_config
+from harness.op_profile import summarize
+from harness.progress import Steps
+from harness.report_sections import op_profile_tables, time_tables
+
+
+def test_summarize_sums_by_type():
+    p = summarize("m", [{"name": "a", "type": "CONV_2D", "ms": 1.0}, {"name": "b", "type": "PAD", "ms": 0.25},
+                        {"name": "c", "type": "CONV_2D", "ms": 0.5}], "wall")
+    assert p["total_ms"] == 1.75 and p["by_type"] == {"CONV_2D": 1.5, "PAD": 0.25}
+    assert list(p["by_type"]) == ["CONV_2D", "PAD"]            # slowest type first
+
+
+def test_tflite_prefix_profile_sums_to_the_model(tmp_path):
+    pytest.importorskip("ai_edge_litert")
+    import torch
+    from ai_edge_litert.interpreter import Interpreter
+
+    from harness.op_profile import tflite_prefix_profile
+    from quantization.export_tflite import _Named
+    import litert_torch
+
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 8, 3, stride=2, padding=1), torch.nn.ReLU(),
+                              torch.nn.Conv2d(8, 4, 1)).eval()
+    edge = litert_torch.convert(_Named(net, ["x"], ["y"]).eval(), sample_kwargs={"x": torch.rand(1, 3, 32, 32)})
+    path = tmp_path / "m.tflite"
+    path.write_bytes(bytes(edge.model_content()))
+    x = np.random.default_rng(0).random((1, 3, 32, 32), dtype=np.float32)
+
+    def set_inputs(it):
+        it.set_tensor(it.get_input_details()[0]["index"], x)
+    prof = tflite_prefix_profile(path, Interpreter, 1, set_inputs, budget_s=0.2)
+    assert prof["unit_ms"] == "thread CPU" and len(prof["ops"]) >= 2
+    assert "CONV_2D" in prof["by_type"] and prof["total_ms"] > 0
+    assert abs(sum(o["ms"] for o in prof["ops"]) - prof["total_ms"]) < 1e-3
+
+
+def test_latency_config_bounds_slow_engines_and_bare_once():
+    class Slow:
+        latency_protocol = {"min_runs": 10, "max_s": 1.5}
+    cfg = {"min_runs": 50, "max_s": 5.0, "min_s": 0.5}
+    assert latency_config(cfg, Slow(), None, 0) == {"min_runs": 10, "max_s": 1.5, "min_s": 0.5, "bare": True}
+    assert latency_config(cfg, Slow(), None, 2)["bare"] is False
+    assert latency_config(cfg, Slow(), {"min_runs": 5}, 1)["min_runs"] == 50     # a caller's protocol wins
+    assert latency_config(cfg, object(), None, 1)["min_runs"] == 50
+
+
+def test_accuracy_groups_and_validation_reuse():
+    class Fast:
+        name = "onnxruntime"
+
+    class Cl:
+        name, eval_n = "opencl-opencv", 64
+
+    class Lite:
+        name = "litert"
+    val = {"n": 256, "variants": [
+        {"name": "m.onnx.fp32", "runtime": "onnxruntime", "status": "ok", "reason": "", "mne_clean": 2.4,
+         "mne_noisy": 2.5, "mne_lips": 2.3, "mne_eyes": 2.0, "dmne_clean": 0.0, "dmne_noisy": 0.0, "max_abs": 1e-5,
+         "mean_abs": 1e-6, "cosine": 1.0, "cosine_min": 1.0},
+        {"name": "m.tflite.fp32", "runtime": "tflite-runtime", "status": "skipped", "reason": "skipped: no venv"},
+        {"name": "m.onnx.int8", "runtime": "onnxruntime", "status": "failed", "reason": "cannot load"}]}
+    rows, covered = from_validation(val)
+    assert covered == {"onnxruntime"}
+    assert rows[("m.onnx.fp32", "onnxruntime")]["metrics"]["mne_avg"] == 2.4
+    assert rows[("m.onnx.fp32", "onnxruntime")]["n"] == 256
+    assert rows[("m.onnx.int8", "onnxruntime")]["status"] == "failed"
+    assert accuracy_groups([Fast, Cl, Lite], 256, covered) == {256: [Lite], 64: [Cl]}
+    assert from_validation(None) == ({}, set())
+
+
+def test_progress_lines_in_a_log():
+    buf = io.StringIO()
+    with Steps(True, 2, "bench", stream=buf) as step:
+        step("a x t=1")
+        step("b y t=2")
+    lines = buf.getvalue().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("[") and "bench 1/2" in lines[0] and lines[1].endswith("b y t=2")
+
+
+def test_report_sections():
+    prof = summarize("m", [{"name": "0:CONV_2D", "type": "CONV_2D", "ms": 1.0}], "thread CPU")
+    prof8 = summarize("m", [{"name": "0:CONV_2D", "type": "CONV_2D[int8]", "ms": 0.5},
+                            {"name": "1:PAD", "type": "PAD", "ms": 0.0},
+                            {"name": "2:CONV_2D", "type": "CONV_2D[int8]", "ms": 0.25, "fused": "1:PAD [1, 4]"}],
+                       "thread CPU")
+    rows = [{"model": "m", "variant": "m.tflite.fp32", "format": "tflite", "precision": "fp32", "backend": "litert",
+             "threads": 1, "status": "ok", "bench_s": 3.0, "op_profile": prof, "n_runs": 50, "p50_ms": 1.0},
+            {"model": "m", "variant": "m.tflite.int8-static", "format": "tflite", "precision": "int8-static",
+             "backend": "litert", "threads": 1, "status": "ok", "bench_s": 1.0, "op_profile": prof8}]
+    rep = {"rows": rows, "timing": {"accuracy_s": 2.0}}
+    times = {t: body for t, _h, body, _n in time_tables(rep)}
+    assert times["Bench time per backend"][0][:2] == ["litert", "4.0"]
+    tables = {t: (h, body) for t, h, body, _n in op_profile_tables(rep)}
+    head, body = tables["Per-op profile: m tflite on litert"]
+    assert head == ["op type", "fp32", "int8-static"]
+    assert body[-1] == ["total", "1.000", "0.750"]
+    top = tables["Top ops: m tflite on litert"][1]
+    assert any("fused PAD" in r[1] for r in top)
