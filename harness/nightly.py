@@ -47,6 +47,7 @@ class NightlyOptions:
     variants: str = "*"
     lock_wait: float = 10.0
     baselines: bool = True          # MediaPipe's released models as baseline rows (harness.baselines)
+    op_profiles: bool | None = None  # per-op profiles in the bench (None: the bench's default, not with quick)
     command: str = "nightly"        # recorded in the report's "args", as the CLI's namespace had it
 
     @classmethod
@@ -163,7 +164,8 @@ def run_steps(args: NightlyOptions, console) -> dict:
         from harness.bench import run_bench
 
         kw = {"backends": args.backends, "threads": tuple(args.threads), "quick": args.quick, "progress": True,
-              "validated": validation}      # the validated (variant, runtime) pairs are not run again
+              "validated": validation,      # the validated (variant, runtime) pairs are not run again
+              "op_profiles": args.op_profiles}
         if args.repeats:
             kw["repeats"] = args.repeats
         return run_bench(out_dir, **kw)

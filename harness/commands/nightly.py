@@ -40,6 +40,8 @@ def register(subparsers) -> None:
                    help="export only these format.precision globs, e.g. 'onnx.fp32,tflite.*' (default: all)")
     p.add_argument("--no-baselines", dest="baselines", action="store_false",
                    help="leave out MediaPipe's released models (baseline rows; `blendbench fetch-baselines`)")
+    p.add_argument("--op-profiles", dest="op_profiles", action="store_true", default=None,
+                   help="per-op profiles of each variant x backend (default: on, off with --quick)")
     p.add_argument("--lock-wait", type=float, default=10.0,
                    help="seconds to wait for another nightly's lock before refusing (default: 10)")
 
