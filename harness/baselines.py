@@ -178,8 +178,11 @@ def import_into(out_dir: str | Path, tasks, found: Baselines | None = None) -> d
     runtime against LiteRT running the same file). Returns ``{"imported": [names], "reason": str}``;
     ``reason`` ("skipped: ...") when the files are not there."""
     from harness.importer import import_file
-    found = found or locate()
     tasks = [t for t in tasks if t in NAMES]
+    if found is None:   # fetch them if this machine has not yet (setup-runtimes does; a fresh clone may not)
+        found = locate()
+        if not found.ok and tasks:
+            found = fetch(log=lambda *_: None, timeout=120.0)
     if not found.ok:
         return {"imported": [], "reason": found.reason, "licence": LICENCE}
     names = []

@@ -97,6 +97,16 @@ def bench_variants(artifact_dir: Path) -> tuple[list[Variant], dict[str, str]]:
         return manifest_variants({"variants": entries}, artifact_dir), problems
 
 
+def select_models(variants: list[Variant], patterns: Sequence[str], where) -> list[Variant]:
+    """The variants whose model matches one of ``patterns`` (globs); BadInput when none does."""
+    import fnmatch
+    keep = [v for v in variants if any(fnmatch.fnmatch(v.model, p) for p in patterns)]
+    if not keep:
+        have = sorted({v.model for v in variants})
+        raise BadInput(f"--models {','.join(patterns)}: no variant of {where} is of these models (has: {', '.join(have)})")
+    return keep
+
+
 def empty_row(v: Variant, backend: str, threads: int, status: str = "ok", reason: str = "") -> dict:
     """A row of ``v`` on ``backend`` x ``threads`` with every key of ``ROW_KEYS``, nothing measured yet."""
     r = dict.fromkeys(ROW_KEYS)
@@ -136,7 +146,8 @@ def _merge_accuracy(row: dict, acc: dict | None) -> None:
     row["accuracy_from"], row["accuracy_n"] = acc.get("from", "bench"), acc.get("n")
     row.update(mne_lips=m["mne_lips"], mne_eyes=m["mne_eyes"], mne_avg=m["mne_avg"],
                mne_avg_noisy=m["mne_avg_noisy"], dmne=m["dmne"], dmne_noisy=m["dmne_noisy"],
-               max_abs=m["max_abs"], mean_abs=m["mean_abs"], cosine=m["cosine"], cosine_min=m["cosine_min"])
+               max_abs=m["max_abs"], mean_abs=m["mean_abs"], cosine=m["cosine"], cosine_min=m["cosine_min"],
+               per_output=m.get("per_output"))
 
 
 def _wrong_numbers(row: dict, thresholds: Mapping) -> str | None:
@@ -160,7 +171,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
               quick: bool = False, repeats: int | None = None, progress: bool = True, *,
               models: Mapping | None = None, timeout: float | None = None, n_eval: int | None = None,
               seed: int = 7, accuracy: bool = True, protocol: Mapping | None = None,
-              op_profiles: bool | None = None, validated: Mapping | None = None) -> dict:
+              op_profiles: bool | None = None, validated: Mapping | None = None,
+              config: str | Path | None = None, only_models: Sequence[str] | None = None) -> dict:
     """Benchmark every variant of ``artifact_dir/manifest.json`` (plus the torch
     fp32 reference of each model) on every selected backend that loads it.
 
@@ -174,7 +186,9 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     ``op_profiles``: per-op times (``harness.op_profile``) of each variant x backend at the first
     thread count, in the last repeat's worker (default: not with ``quick``);
     ``validated``: a ``validate_dir`` result on the same artifacts, whose (variant, runtime) metrics
-    are taken instead of running those again (``harness.bench_plan``).
+    are taken instead of running those again (``harness.bench_plan``); ``config``: a thresholds TOML
+    (``harness.validate.load_thresholds``) for the "wrong numbers" check; ``only_models``: bench only the
+    manifest's variants of these models (globs).
 
     Returns ``{"rows": [row], "machine": machine_info() + loadavg_end,
     "versions": {backend: version|None}, "overhead": {"median_pct", "rows":
@@ -203,6 +217,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
         raise BadInput(f"--threads {threads}: thread counts must be positive integers")
     registry = Models(models)
     variants, problems = bench_variants(artifact_dir)
+    if only_models:
+        variants = select_models(variants, only_models, artifact_dir)
     try:
         selected = [resolve_backend(b) for b in backends] if backends is not None else list(BACKENDS.values())
     except (KeyError, ImportError, AttributeError) as e:
@@ -289,7 +305,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                         acc_rows[(a["name"], a["backend"])] = {**a, "n": n}
             accuracy_s = time.perf_counter() - t_acc
     from harness.validate import load_thresholds
-    limits = load_thresholds() if accuracy else {}
+    limits = load_thresholds(config) if accuracy else {}
     for row in rows:
         reps = results.get(id(row))
         if row["status"] == "ok" and reps:

@@ -28,6 +28,7 @@ COMMANDS = {
     "report": "Render report.md / report.html from a stored run.",
     "nightly": "export -> validate -> bench -> report -> history -> regression check.",
     "history": "Show (and plot) stored nightly runs and trends.",
+    "compare": "Compare two releases: runs, report folders or artifact folders (benched together).",
     "run": "Image -> landmarks -> blendshapes: top scores and an overlay picture.",
 }
 
@@ -63,11 +64,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     cmd = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(cmd if cmd in COMMANDS else None)
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 0
     try:
+        args = parser.parse_args(argv)   # list options raise BadInput for a bad value
+        if args.command is None:
+            parser.print_help()
+            return 0
         return int(_module(args.command).run(args) or 0)
     except (BadInput, FileNotFoundError) as e:
         print(f"error: {one_line(str(e))}", file=sys.stderr)

@@ -12,6 +12,7 @@ wrapper around the two.
 from __future__ import annotations
 
 import contextlib
+from collections import Counter
 import dataclasses
 import os
 import shutil
@@ -48,6 +49,7 @@ class NightlyOptions:
     lock_wait: float = 10.0
     baselines: bool = True          # MediaPipe's released models as baseline rows (harness.baselines)
     op_profiles: bool | None = None  # per-op profiles in the bench (None: the bench's default, not with quick)
+    config: str | None = None       # thresholds TOML for validate, bench and the regression check
     command: str = "nightly"        # recorded in the report's "args", as the CLI's namespace had it
 
     @classmethod
@@ -152,7 +154,8 @@ def run_steps(args: NightlyOptions, console) -> dict:
     def validate():
         from harness.validate import validate_dir
 
-        return validate_dir(out_dir, n=64 if args.quick else 256, backends=args.backends, progress=True)
+        return validate_dir(out_dir, n=64 if args.quick else 256, backends=args.backends, progress=True,
+                            config=args.config)
 
     validation = steps.run("validate", validate, skip_reason=no_artifacts)
     if validation is not None and not validation.get("passed"):
@@ -165,7 +168,7 @@ def run_steps(args: NightlyOptions, console) -> dict:
 
         kw = {"backends": args.backends, "threads": tuple(args.threads), "quick": args.quick, "progress": True,
               "validated": validation,      # the validated (variant, runtime) pairs are not run again
-              "op_profiles": args.op_profiles}
+              "op_profiles": args.op_profiles, "config": args.config}
         if args.repeats:
             kw["repeats"] = args.repeats
         return run_bench(out_dir, **kw)
@@ -201,7 +204,7 @@ def run_steps(args: NightlyOptions, console) -> dict:
         with History(args.db) as h:
             base = h.recent(args.baseline_runs, mode=mode, exclude=run_id)
             noise = h.recent(max(NOISE_WINDOW, args.baseline_runs), mode=mode, exclude=run_id)
-            cmp_ = compare(rows, base, load_thresholds(), alpha=args.alpha, noise_runs=noise)
+            cmp_ = compare(rows, base, load_thresholds(args.config), alpha=args.alpha, noise_runs=noise)
             if stored:
                 h.set_comparison(run_id, cmp_)
         return cmp_
@@ -280,3 +283,14 @@ def verdict(res: dict) -> tuple[str, int]:
     line = (f"nightly {rep['run_id']}: {word} - {detail}; {rows_note}; {res['seconds']:.0f} s; "
             f"report {res['run_dir'] / 'report.html'}")
     return line, 1 if problems else 0
+
+
+def json_verdict(res: dict, line: str, status: int) -> dict:
+    """The ``nightly --json`` document."""
+    rep, cmp_ = res["report"], res["comparison"] or {}
+    return {"run_id": rep["run_id"], "status": "FAIL" if status else "OK", "exit_code": status, "summary": line,
+            "failed_steps": res["failed_steps"], "regressions": cmp_.get("regressions"),
+            "comparison": cmp_.get("summary"), "rows": dict(Counter(r.get("status") for r in rep["rows"])),
+            "baselines": rep.get("baselines"), "baseline_ratios": rep.get("baseline_ratios"),
+            "pipeline_ratios": rep.get("pipeline_ratios"), "seconds": round(res["seconds"], 1),
+            "report": str(res["run_dir"] / "report.json")}

@@ -163,7 +163,8 @@ def verdict(e: dict) -> str:
 
 def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, config: str | Path | None = None,
                  backends: Sequence | None = None, models: Mapping | None = None, timeout: float = 300.0,
-                 progress: bool = False, report_dir: str | Path | None = None) -> dict:
+                 progress: bool = False, report_dir: str | Path | None = None,
+                 only_models: Sequence[str] | None = None) -> dict:
     """Validate every variant of ``artifact_dir/manifest.json`` on its format's validation runtimes.
 
     ``n`` held-out samples per set (clean and noisy, ``spec.eval_set(n, seed, noisy)``);
@@ -171,7 +172,8 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
     ``backends`` names/classes to restrict to (default: ``VALIDATION_RUNTIMES``; registered
     runtimes outside it, the OpenCL engines, are dropped; test-only classes are kept);
     ``models`` {model name: ModelSpec} to use instead of the registry (tests);
-    ``timeout`` seconds per worker; ``report_dir``: also write validation.md / .json there.
+    ``timeout`` seconds per worker; ``report_dir``: also write validation.md / .json there;
+    ``only_models``: validate only the variants of these models (globs).
 
     Returns ``{"passed": bool, "n": n, "seed": seed, "thresholds": {...},
     "variants": [{"name", "model", "format", "precision", "runtime", "runtime_version", "bytes",
@@ -188,6 +190,9 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
     manifest = load_manifest(artifact_dir)
     registry = Models(models)
     variants = manifest_variants(manifest, artifact_dir)
+    if only_models:
+        from harness.bench import select_models
+        variants = select_models(variants, only_models, artifact_dir)
     for v in variants:
         _check_io(v, registry)
     with tempfile.TemporaryDirectory(prefix="bb-validate-") as tmp:

@@ -185,7 +185,7 @@ def test_nightly_records_failures_and_still_writes_the_report(tmp_path, monkeypa
     fake = {name: types.ModuleType(name) for name in ("quantization.export", "harness.validate", "harness.bench")}
     fake["quantization.export"].export_all = lambda out, models, **kw: {"schema": 1, "variants": []}
     fake["harness.validate"].validate_dir = lambda d, **kw: (_ for _ in ()).throw(RuntimeError("validator exploded"))
-    fake["harness.validate"].load_thresholds = lambda: {"fp32": {"dmne_clean": 0.01, "dmne_noisy": 0.01}}
+    fake["harness.validate"].load_thresholds = lambda path=None: {"fp32": {"dmne_clean": 0.01, "dmne_noisy": 0.01}}
     def one_row_slower(seed):       # row 0 at level["x"], the other rows unchanged
         rows = make_run("x", seed=seed)["rows"]
         rows[0]["repeat_p50_ms"] = [x * level["x"] for x in rows[0]["repeat_p50_ms"]]
@@ -195,7 +195,7 @@ def test_nightly_records_failures_and_still_writes_the_report(tmp_path, monkeypa
     for name, mod in fake.items():
         monkeypatch.setitem(sys.modules, name, mod)
     args = ["nightly", "--db", str(tmp_path / "h.sqlite"), "--reports", str(tmp_path / "reports"),
-            "--out", str(tmp_path / "art"), "--threads", "1"]
+            "--out", str(tmp_path / "art"), "--threads", "1", "--no-baselines"]
     assert main(args) == 1                                  # validate failed
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert "FAIL" in line and "failed steps: validate" in line

@@ -6,6 +6,8 @@ import json
 from pathlib import Path
 
 from harness.bench import format_rows, run_bench
+from harness.commands.options import add_list_options
+from harness.history import DEFAULT_DB
 from harness.validate import json_clean
 
 
@@ -19,8 +21,7 @@ def register(subparsers) -> None:
                     "(harness overhead); MNE and ΔMNE vs torch fp32 come from the same held-out set. "
                     "Backends that are missing give rows 'skipped: <reason>'. Exits 1 if any row failed.")
     p.add_argument("dir", help="artifact directory written by `blendbench export --out DIR`")
-    p.add_argument("--backend", metavar="A,B", help="comma-separated backends (default: all)")
-    p.add_argument("--threads", default="1,2", metavar="1,2", help="comma-separated thread counts (default 1,2)")
+    add_list_options(p, threads_default=[1, 2])
     p.add_argument("--quick", action="store_true", help="short smoke run: 1 repeat, ~0.1 s per config, 32 samples")
     p.add_argument("--repeats", type=int, metavar="R", help="interleaved repeats per config (default 3; quick 1)")
     p.add_argument("--n", type=int, metavar="N", help="held-out samples for MNE (default 256; quick 32)")
@@ -28,21 +29,41 @@ def register(subparsers) -> None:
     p.add_argument("--timeout", type=float, metavar="S", help="seconds per subprocess (default 180; quick 60)")
     p.add_argument("--json", action="store_true", help="print the whole result (rows, machine, versions) as JSON")
     p.add_argument("--out", metavar="FILE", help="also write the JSON result to FILE")
+    p.add_argument("--store", action="store_true",
+                   help="also write reports/<run-id>/report.{json,md,html} and store the run in the history "
+                        "(mode 'adhoc'), so `blendbench report` / `history` / `compare` see it")
+    p.add_argument("--reports", default="reports", help="reports folder for --store (default: reports)")
+    p.add_argument("--db", default=str(DEFAULT_DB), help=f"history database for --store (default: {DEFAULT_DB})")
 
 
 def run(args: argparse.Namespace) -> int:
     from models.errors import BadInput
-    try:
-        threads = [int(t) for t in args.threads.split(",") if t.strip()]
-    except ValueError:
-        raise BadInput(f"--threads {args.threads!r}: expected comma-separated integers like 1,2") from None
     if args.repeats is not None and args.repeats < 1:
         raise BadInput(f"--repeats {args.repeats}: must be at least 1")
-    backends = [b.strip() for b in args.backend.split(",") if b.strip()] if args.backend else None
-    result = run_bench(args.dir, backends=backends, threads=threads, quick=args.quick, repeats=args.repeats,
-                       progress=not args.json, n_eval=args.n, accuracy=not args.no_accuracy, timeout=args.timeout)
+    result = run_bench(args.dir, backends=args.backends, threads=args.threads or [1, 2], quick=args.quick,
+                       repeats=args.repeats, progress=not args.json, n_eval=args.n, accuracy=not args.no_accuracy,
+                       timeout=args.timeout, config=args.config, only_models=args.models)
     text = json.dumps(json_clean(result), indent=2)
     if args.out:
         Path(args.out).write_text(text + "\n")
     print(text if args.json else format_rows(result))
+    if args.store:
+        run_dir = store_bench(result, args.dir, args.reports, args.db)
+        print(f"stored as run {run_dir.name}: {run_dir / 'report.html'}")
     return 1 if any(r["status"] == "failed" for r in result["rows"]) else 0
+
+
+def store_bench(result: dict, artifact_dir: str, reports: str, db: str) -> Path:
+    """A bench result as a run: report folder + history row set (mode "adhoc")."""
+    from harness.history import History
+    from harness.report import build_report, write_report
+    from quantization.manifest import load_manifest
+    try:
+        manifest = load_manifest(artifact_dir)
+    except Exception:   # a partly broken folder was benched row by row; its report lists no artifacts
+        manifest = None
+    report = build_report(result, manifest=manifest, mode="adhoc", extra={"command": "bench"})
+    run_dir = write_report(report, reports)
+    with History(db) as h:
+        h.store_run(report, run_dir / "report.json")
+    return run_dir

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 
+from harness.commands.options import ListArg, add_list_options
 from harness.history import DEFAULT_DB
 from harness.nightly import DEFAULT_MODELS, NightlyOptions, run_nightly, verdict
 from harness.regression import DEFAULT_ALPHA, DEFAULT_K
@@ -26,9 +27,13 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="artifacts", help="artifact folder for export (default: artifacts/)")
     p.add_argument("--db", default=str(DEFAULT_DB), help=f"history database (default: {DEFAULT_DB})")
     p.add_argument("--reports", default="reports", help="reports folder (default: reports/)")
-    p.add_argument("--models", nargs="+", default=list(DEFAULT_MODELS), help="registered models to export and bench")
-    p.add_argument("--backends", nargs="+", help="backends to bench (default: all registered)")
-    p.add_argument("--threads", nargs="+", type=int, default=[1, 2], help="thread counts (default: 1 2)")
+    p.add_argument("--models", action=ListArg, nargs="+", default=list(DEFAULT_MODELS), metavar="A,B",
+                   help=f"registered models to export and bench (default: {','.join(DEFAULT_MODELS)})")
+    add_list_options(p, models=False, threads_default=[1, 2], spaces=True, backends_help="backends to bench (default: all registered)",
+                     config_help="thresholds TOML for validate, bench and the regression check (default: "
+                                 "harness/thresholds.toml)")
+    p.add_argument("--json", action="store_true",
+                   help="print the verdict as JSON (run id, status, failed steps, regressions, ratios, report)")
     p.add_argument("--repeats", type=int, help="interleaved repeats per row (default: the bench's, fewer with --quick)")
     p.add_argument("--device", help="device profile in harness/devices.toml for the budget (default: its default)")
     p.add_argument("-k", "--baseline-runs", type=int, default=DEFAULT_K,
@@ -49,6 +54,14 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    line, status = verdict(run_nightly(NightlyOptions.from_namespace(args), Console(stderr=True)))
-    print(line)
+    res = run_nightly(NightlyOptions.from_namespace(args), Console(stderr=True))
+    line, status = verdict(res)
+    if args.json:
+        import json
+
+        from harness.nightly import json_verdict
+        from harness.validate import json_clean
+        print(json.dumps(json_clean(json_verdict(res, line, status)), indent=1, default=str))
+    else:
+        print(line)
     return status

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from harness.commands.options import add_list_options
 from harness.validate import format_table, json_clean, json_summary, validate_dir
 
 
@@ -22,10 +23,10 @@ def register(subparsers) -> None:
                     "skipped. Exit code 2 on bad input.")
     p.add_argument("dir", help="artifact directory written by `blendbench export --out DIR`")
     p.add_argument("--json", action="store_true", help='print {"variants": [...]} as JSON instead of the table')
-    p.add_argument("--config", metavar="TOML", help="thresholds file overriding the defaults key by key")
     p.add_argument("--n", type=int, default=256, metavar="M", help="held-out samples per set (default 256)")
     p.add_argument("--seed", type=int, default=7, help="seed of the held-out sets (default 7)")
-    p.add_argument("--backend", metavar="A,B", help="only these runtimes (default: onnxruntime, litert, tflite-runtime)")
+    add_list_options(p, threads=False,
+                     backends_help="only these runtimes, comma-separated (default: onnxruntime, litert, tflite-runtime)")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds per runtime subprocess (default 300)")
     p.add_argument("--report-dir", metavar="DIR", help="also write validation.md and validation.json there")
 
@@ -34,15 +35,16 @@ def run(args: argparse.Namespace) -> int:
     from models.errors import BadInput
     if args.n < 1:
         raise BadInput(f"--n {args.n}: must be at least 1")
-    backends = [b.strip() for b in args.backend.split(",") if b.strip()] if args.backend else None
+    backends = args.backends
     if backends is not None:
         from harness.backends import VALIDATION_RUNTIMES
         known = list(dict.fromkeys(r for rs in VALIDATION_RUNTIMES.values() for r in rs))
         unknown = [b for b in backends if b not in known]
         if unknown:
-            raise BadInput(f"--backend: {', '.join(unknown)} is not a validation runtime (known: {', '.join(known)})")
+            raise BadInput(f"--backends: {', '.join(unknown)} is not a validation runtime (known: {', '.join(known)})")
     result = validate_dir(args.dir, n=args.n, seed=args.seed, config=args.config, backends=backends,
-                          timeout=args.timeout, progress=not args.json, report_dir=args.report_dir)
+                          timeout=args.timeout, progress=not args.json, report_dir=args.report_dir,
+                          only_models=args.models)
     if args.json:
         print(json.dumps(json_clean(json_summary(result)), indent=2))
     else:

@@ -1,0 +1,72 @@
+"""``blendbench compare A B``: two runs, report folders or artifact folders; verdict per configuration."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from harness.commands.options import add_list_options
+from harness.history import DEFAULT_DB
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "compare",
+        help="Compare two releases: runs, report folders or artifact folders (benched together).",
+        description="A and B are run ids (reports/<id> or the history database), report folders, or artifact "
+                    "folders (manifest.json). Two artifact folders are benchmarked together in one interleaved "
+                    "run, so the latency ratio B/A is paired per repeat; two runs are compared from their stored "
+                    "repeats. Per (model, variant kind, backend, threads): latency ratio B/A with a 95 %% "
+                    "interval, accuracy deltas B - A (MNE per output, per-output max/mean abs vs the reference), "
+                    "bytes, and a verdict: worse / better / same within noise. Exit 1 when B is worse beyond the "
+                    "bounds anywhere (latency interval above 1 + --tolerance, or an MNE delta above the "
+                    "precision's ΔMNE bound), 0 otherwise, 2 on bad input.")
+    p.add_argument("a", metavar="A", help="the release to compare against (run id, report folder, artifact folder)")
+    p.add_argument("b", metavar="B", help="the candidate")
+    p.add_argument("--json", action="store_true", help="print the comparison as JSON")
+    p.add_argument("--html", metavar="FILE", help="also write an HTML page of the comparison")
+    p.add_argument("--tolerance", type=float, default=5.0, metavar="PCT",
+                   help="latency change inside ±PCT %% counts as the same (default 5)")
+    p.add_argument("--reports", default="reports", help="reports folder for run ids (default: reports)")
+    p.add_argument("--db", default=str(DEFAULT_DB), help=f"history database for run ids (default: {DEFAULT_DB})")
+    add_list_options(p, config_help="thresholds TOML: the ΔMNE bounds per precision (default harness/thresholds.toml)")
+    p.add_argument("--quick", action="store_true", help="artifact folders: short protocol (3 repeats)")
+    p.add_argument("--repeats", type=int, default=None, metavar="R",
+                   help="artifact folders: interleaved repeats per configuration (default 5; quick 3)")
+    p.add_argument("--n", type=int, metavar="N", help="artifact folders: held-out samples for MNE (default 256; quick 32)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from harness.compare import bench_artifacts, compare_sides, format_table, is_artifact_dir, load_run, render_html
+    from harness.validate import json_clean, load_thresholds
+    from models.errors import BadInput
+
+    thresholds = load_thresholds(args.config)
+    if args.tolerance < 0:
+        raise BadInput(f"--tolerance {args.tolerance}: must be >= 0")
+    arts = [is_artifact_dir(x) for x in (args.a, args.b)]
+    if all(arts):
+        repeats = args.repeats or (3 if args.quick else 5)
+        if repeats < 2:
+            raise BadInput(f"--repeats {repeats}: a paired interval needs at least 2")
+        a, b, _ = bench_artifacts(args.a, args.b, backends=args.backends, threads=args.threads or (1, 2),
+                                  quick=args.quick, repeats=repeats, progress=not args.json, n_eval=args.n,
+                                  config=args.config, only_models=args.models)
+    elif any(arts):
+        raise BadInput("compare two artifact folders (benched together) or two runs, not one of each")
+    else:
+        a, b = load_run(args.a, args.reports, args.db), load_run(args.b, args.reports, args.db)
+        for side in (a, b):
+            side["rows"] = [r for r in side["rows"] if _selected(r, args)]
+    doc = compare_sides(a, b, thresholds, tol=args.tolerance / 100)
+    if args.html:
+        Path(args.html).write_text(render_html(json_clean(doc)))
+    print(json.dumps(json_clean(doc), indent=1) if args.json else format_table(doc))
+    return 1 if doc["verdict"] == "worse" else 0
+
+
+def _selected(row: dict, args) -> bool:
+    import fnmatch
+    return ((not args.backends or row["backend"] in args.backends)
+            and (not args.threads or int(row["threads"]) in args.threads)
+            and (not args.models or any(fnmatch.fnmatch(row["model"], m) for m in args.models)))
