@@ -172,7 +172,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
               models: Mapping | None = None, timeout: float | None = None, n_eval: int | None = None,
               seed: int = 7, accuracy: bool = True, protocol: Mapping | None = None,
               op_profiles: bool | None = None, validated: Mapping | None = None,
-              config: str | Path | None = None, only_models: Sequence[str] | None = None) -> dict:
+              config: str | Path | None = None, only_models: Sequence[str] | None = None,
+              eval_images: str | Path | None = None, eval_data: str | Path | None = None) -> dict:
     """Benchmark every variant of ``artifact_dir/manifest.json`` (plus the torch
     fp32 reference of each model) on every selected backend that loads it.
 
@@ -188,7 +189,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     ``validated``: a ``validate_dir`` result on the same artifacts, whose (variant, runtime) metrics
     are taken instead of running those again (``harness.bench_plan``); ``config``: a thresholds TOML
     (``harness.validate.load_thresholds``) for the "wrong numbers" check; ``only_models``: bench only the
-    manifest's variants of these models (globs).
+    manifest's variants of these models (globs); ``eval_images`` / ``eval_data``: labelled data of the
+    landmark / blendshape task, scored per row beside the synthetic MNE (``harness.labelled``).
 
     Returns ``{"rows": [row], "machine": machine_info() + loadavg_end,
     "versions": {backend: version|None}, "overhead": {"median_pct", "rows":
@@ -216,6 +218,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     if not threads or any(t < 1 for t in threads):
         raise BadInput(f"--threads {threads}: thread counts must be positive integers")
     registry = Models(models)
+    from harness import labelled
+    real_sets = labelled.load_sets(eval_images, eval_data) if accuracy else []
     variants, problems = bench_variants(artifact_dir)
     if only_models:
         variants = select_models(variants, only_models, artifact_dir)
@@ -304,6 +308,9 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                                       include_reference=want_torch and i == 0):
                         acc_rows[(a["name"], a["backend"])] = {**a, "n": n}
             accuracy_s = time.perf_counter() - t_acc
+            real = labelled.evaluate(ok_variants, [c for c in selected if c is not BACKENDS["torch"]], real_sets,
+                                     registry, work, timeout, on_step=step, include_reference=want_torch) \
+                if real_sets and ok_variants else {}
     from harness.validate import load_thresholds
     limits = load_thresholds(config) if accuracy else {}
     for row in rows:
@@ -312,6 +319,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
             _merge_latency(row, reps)
         if row["status"] != "skipped":
             _merge_accuracy(row, acc_rows.get((row["variant"], row["backend"])))
+            row.update(real.get((row["variant"], row["backend"]), {}))
         wrong = _wrong_numbers(row, limits) if row["status"] == "ok" else None
         if wrong:   # a fast row of wrong numbers is a failure, never reported as right
             row.update(status="failed", reason=wrong)

@@ -29,7 +29,7 @@ from harness.ratios import ratio_ci
 from harness.regression import repeat_medians
 
 DEFAULT_LATENCY_TOL = 0.05       # a ratio interval inside 1 ± 5 % is "same within noise"
-ACCURACY_FIELDS = ("mne_avg", "mne_avg_noisy", "mne_lips", "mne_eyes")
+ACCURACY_FIELDS = ("mne_avg", "mne_avg_noisy", "mne_lips", "mne_eyes", "real_value")   # the first two decide
 
 
 def is_artifact_dir(arg: str) -> bool:

@@ -50,6 +50,8 @@ class NightlyOptions:
     baselines: bool = True          # MediaPipe's released models as baseline rows (harness.baselines)
     op_profiles: bool | None = None  # per-op profiles in the bench (None: the bench's default, not with quick)
     config: str | None = None       # thresholds TOML for validate, bench and the regression check
+    eval_images: str | None = None  # labelled landmark images (harness.labelled)
+    eval_data: str | None = None    # labelled blendshape data (.npz)
     command: str = "nightly"        # recorded in the report's "args", as the CLI's namespace had it
 
     @classmethod
@@ -168,7 +170,8 @@ def run_steps(args: NightlyOptions, console) -> dict:
 
         kw = {"backends": args.backends, "threads": tuple(args.threads), "quick": args.quick, "progress": True,
               "validated": validation,      # the validated (variant, runtime) pairs are not run again
-              "op_profiles": args.op_profiles, "config": args.config}
+              "op_profiles": args.op_profiles, "config": args.config, "eval_images": args.eval_images,
+              "eval_data": args.eval_data}
         if args.repeats:
             kw["repeats"] = args.repeats
         return run_bench(out_dir, **kw)

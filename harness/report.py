@@ -25,6 +25,7 @@ from pathlib import Path
 from models.errors import BadInput
 
 from harness.baseline_report import baseline_tables
+from harness.labelled import report_table as labelled_table
 
 SCHEMA = 1
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -235,7 +236,7 @@ def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     out.append(("Skipped and failed rows", ["model", "variant", "backend", "threads", "status", "reason"],
                 [[r.get("model"), r.get("variant"), r.get("backend"), _fmt(r.get("threads")), r.get("status"),
                   (r.get("reason") or "")] for r in bad], failure_summary(rep)))
-    out += baseline_tables(rep)
+    out += baseline_tables(rep) + labelled_table(rep)
     if rep.get("budget"):
         cols = ["pipeline", "release", "variant", "backend", "threads", "p90_ms", "budget_ms", "headroom_ms", "fps",
                 "passed"]

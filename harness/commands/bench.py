@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from harness.bench import format_rows, run_bench
-from harness.commands.options import add_list_options
+from harness.commands.options import add_labelled_options, add_list_options
 from harness.history import DEFAULT_DB
 from harness.validate import json_clean
 
@@ -26,6 +26,7 @@ def register(subparsers) -> None:
     p.add_argument("--repeats", type=int, metavar="R", help="interleaved repeats per config (default 3; quick 1)")
     p.add_argument("--n", type=int, metavar="N", help="held-out samples for MNE (default 256; quick 32)")
     p.add_argument("--no-accuracy", action="store_true", help="latency only")
+    add_labelled_options(p)
     p.add_argument("--timeout", type=float, metavar="S", help="seconds per subprocess (default 180; quick 60)")
     p.add_argument("--json", action="store_true", help="print the whole result (rows, machine, versions) as JSON")
     p.add_argument("--out", metavar="FILE", help="also write the JSON result to FILE")
@@ -42,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput(f"--repeats {args.repeats}: must be at least 1")
     result = run_bench(args.dir, backends=args.backends, threads=args.threads or [1, 2], quick=args.quick,
                        repeats=args.repeats, progress=not args.json, n_eval=args.n, accuracy=not args.no_accuracy,
-                       timeout=args.timeout, config=args.config, only_models=args.models)
+                       timeout=args.timeout, config=args.config, only_models=args.models,
+                       eval_images=args.eval_images, eval_data=args.eval_data)
     text = json.dumps(json_clean(result), indent=2)
     if args.out:
         Path(args.out).write_text(text + "\n")

@@ -5,7 +5,7 @@ import argparse
 import json
 from pathlib import Path
 
-from harness.commands.options import add_list_options
+from harness.commands.options import add_labelled_options, add_list_options
 from harness.history import DEFAULT_DB
 
 
@@ -34,6 +34,7 @@ def register(subparsers) -> None:
     p.add_argument("--repeats", type=int, default=None, metavar="R",
                    help="artifact folders: interleaved repeats per configuration (default 5; quick 3)")
     p.add_argument("--n", type=int, metavar="N", help="artifact folders: held-out samples for MNE (default 256; quick 32)")
+    add_labelled_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
             raise BadInput(f"--repeats {repeats}: a paired interval needs at least 2")
         a, b, _ = bench_artifacts(args.a, args.b, backends=args.backends, threads=args.threads or (1, 2),
                                   quick=args.quick, repeats=repeats, progress=not args.json, n_eval=args.n,
-                                  config=args.config, only_models=args.models)
+                                  config=args.config, only_models=args.models,
+                                  eval_images=args.eval_images, eval_data=args.eval_data)
     elif any(arts):
         raise BadInput("compare two artifact folders (benched together) or two runs, not one of each")
     else:

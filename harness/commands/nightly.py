@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from harness.commands.options import ListArg, add_list_options
+from harness.commands.options import ListArg, add_labelled_options, add_list_options
 from harness.history import DEFAULT_DB
 from harness.nightly import DEFAULT_MODELS, NightlyOptions, run_nightly, verdict
 from harness.regression import DEFAULT_ALPHA, DEFAULT_K
@@ -43,6 +43,7 @@ def register(subparsers) -> None:
                         f"(Bonferroni; default: {DEFAULT_ALPHA})")
     p.add_argument("--variants", default="*",
                    help="export only these format.precision globs, e.g. 'onnx.fp32,tflite.*' (default: all)")
+    add_labelled_options(p)
     p.add_argument("--no-baselines", dest="baselines", action="store_false",
                    help="leave out MediaPipe's released models (baseline rows; `blendbench fetch-baselines`)")
     p.add_argument("--op-profiles", dest="op_profiles", action="store_true", default=None,

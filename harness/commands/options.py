@@ -44,3 +44,12 @@ def add_list_options(p: argparse.ArgumentParser, *, backends: bool = True, threa
                        help="only the variants of these models (names or globs, comma-separated)")
     if config:
         p.add_argument("--config", metavar="TOML", help=config_help)
+
+
+def add_labelled_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--eval-images", metavar="DIR",
+                   help="labelled face images for the landmark task (each with <stem>.pts, iBUG 68 points, or "
+                        "<stem>.json, 478 points): NME per variant beside the synthetic MNE")
+    p.add_argument("--eval-data", metavar="F.npz",
+                   help="labelled data for the blendshape task (landmarks146 (N,146,2) + coeffs (N,52)): score "
+                        "MAE per variant")
