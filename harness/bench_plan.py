@@ -49,7 +49,8 @@ def from_validation(validation: Mapping | None) -> tuple[dict[tuple[str, str], d
             metrics = {"mne_lips": e.get("mne_lips"), "mne_eyes": e.get("mne_eyes"), "mne_avg": e.get("mne_clean"),
                        "mne_avg_noisy": e.get("mne_noisy"), "dmne": e.get("dmne_clean"),
                        "dmne_noisy": e.get("dmne_noisy"), "max_abs": e.get("max_abs"),
-                       "mean_abs": e.get("mean_abs"), "cosine": e.get("cosine"), "cosine_min": e.get("cosine_min")}
+                       "mean_abs": e.get("mean_abs"), "cosine": e.get("cosine"), "cosine_min": e.get("cosine_min"),
+                       "per_output": e.get("per_output")}
         rows[(e["name"], e["runtime"])] = {"status": e["status"] if metrics else "failed",
                                            "reason": e.get("reason", ""), "metrics": metrics, "from": "validate",
                                            "n": n}
