@@ -133,11 +133,16 @@ def run_steps(args: NightlyOptions, console) -> dict:
     def export():
         from quantization.export import export_all
 
+        # an artifact built from the same weights, code, calibration and converters is kept (exports are
+        # deterministic): the step's detail says how many
         return export_all(out_dir, args.models, calib_n=64 if args.quick else 256, variants=args.variants,
-                          progress=True)
+                          progress=True, reuse=True)
 
     manifest = steps.run("export", export)
     no_artifacts = None if manifest else "export failed"
+    if manifest and manifest.get("reused"):
+        steps.records[-1]["detail"] = (f"{len(manifest['reused'])} of {len(manifest['variants'])} artifacts "
+                                       f"reused (same weights, code, calibration and converters)")
     tasks = [m for m in args.models if m in BASELINE_NAMES]
 
     def baselines():

@@ -37,7 +37,7 @@ ProgressFn = Callable[[str, str, dict | None], None]
 
 def export_all(out_dir: str | Path, models: list[str | ModelSpec], checkpoint: str | Path | None = None,
                calib_n: int = 256, calib_seed: int = 0, method: str = "minmax", variants: str = "*",
-               progress: bool | ProgressFn = True) -> dict:
+               progress: bool | ProgressFn = True, reuse: bool = False) -> dict:
     """Write each model's selected variants into ``out_dir`` and return the manifest.
 
     ``models`` holds registered names or ModelSpec objects; ``checkpoint``
@@ -46,6 +46,11 @@ def export_all(out_dir: str | Path, models: list[str | ModelSpec], checkpoint: s
     rewritten (atomically) before the first artifact and after each one, so
     an export killed midway leaves only complete, listed artifacts (and
     stale temp files, removed by the next export).
+
+    ``reuse``: an artifact already in ``out_dir`` whose manifest entry has the same ``build_key``
+    (the checkpoint's sha256, the calibration, the converter versions and the source of
+    ``quantization/`` and ``models/``: everything the bytes depend on, see the module docstring)
+    and whose file still has its sha256 is kept instead of rebuilt (the nightly's default).
     """
     out = Path(out_dir)
     calib = CalibrationConfig(calib_n, calib_seed, method)
@@ -73,25 +78,33 @@ def export_all(out_dir: str | Path, models: list[str | ModelSpec], checkpoint: s
     total = len(specs) * len(chosen)
     report = _rich_progress(total) if progress is True else contextlib.nullcontext(progress or None)
     entries: list[dict] = []
+    old, reused = ({e["name"]: e for e in previous} if reuse else {}), []
+    code = _code_sha() if reuse else None
     with report as tick, open(out / LOG, "a") as log:
         for spec in specs:
             module, ckpt_sha = _module(spec, checkpoint)
-            job = ExportJob(spec, module, calib, calibration_samples(spec, calib))
+            job = None
             for v in chosen:
                 name = v.name(spec.name)
                 if tick:
                     tick("start", name, None)
-                with _quiet(log):
-                    log.write(f"== {name}\n")
-                    log.flush()
-                    data = v.build(job)
-                entry = _entry(spec, v, data, ckpt_sha, calib)
-                atomic_write(out / entry["path"], data)
+                key = build_key(v, ckpt_sha, calib, code) if reuse and ckpt_sha else None
+                entry = _reusable(out, old.get(name), key)
+                if entry is not None:
+                    reused.append(name)
+                else:
+                    job = job or ExportJob(spec, module, calib, calibration_samples(spec, calib))
+                    with _quiet(log):
+                        log.write(f"== {name}\n")
+                        log.flush()
+                        data = v.build(job)
+                    entry = {**_entry(spec, v, data, ckpt_sha, calib), **({"build_key": key} if key else {})}
+                    atomic_write(out / entry["path"], data)
                 entries.append(entry)
                 save(entries)
                 if tick:
                     tick("done", name, entry)
-    return save(entries)
+    return {**save(entries), "reused": reused}      # "reused": not written to manifest.json
 
 
 
@@ -123,6 +136,32 @@ def _entry(spec: ModelSpec, v: Variant, data: bytes, ckpt_sha: str | None, calib
             "source_checkpoint_sha256": ckpt_sha,
             "calibration": calib.record(v.calib_method) if v.calibrated else None,
             "inputs": io(spec.inputs), "outputs": io(spec.outputs)}
+
+
+def _code_sha() -> str:
+    """sha256 over the source of quantization/ and models/ (what the exported bytes are built by)."""
+    import hashlib
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for f in sorted([*root.joinpath("quantization").rglob("*.py"), *root.joinpath("models").rglob("*.py")]):
+        h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def build_key(v: Variant, ckpt_sha: str | None, calib: CalibrationConfig, code_sha: str | None) -> str:
+    """What an artifact's bytes depend on, hashed (exports are deterministic: the module docstring)."""
+    import json
+    return sha256_bytes(json.dumps({"variant": v.key, "checkpoint": ckpt_sha, "code": code_sha,
+                                    "calibration": calib.record(v.calib_method) if v.calibrated else None,
+                                    "converter": v.converter_versions()}, sort_keys=True).encode())
+
+
+def _reusable(out: Path, entry: dict | None, key: str | None) -> dict | None:
+    """The previous entry when it was built from the same inputs and its file is intact."""
+    if not key or not entry or entry.get("build_key") != key:
+        return None
+    path = out / entry["path"]
+    return entry if path.is_file() and sha256_file(path) == entry.get("sha256") else None
 
 
 def _previous_entries(out: Path) -> list[dict]:

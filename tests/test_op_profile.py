@@ -106,3 +106,15 @@ def test_report_sections():
     assert body[-1] == ["total", "1.000", "0.750"]
     top = tables["Top ops: m tflite on litert"][1]
     assert any("fused PAD" in r[1] for r in top)
+
+
+def test_export_reuses_an_artifact_built_from_the_same_inputs(tmp_path):
+    from quantization.export import export_all
+    from quantization.manifest import load_manifest
+    first = export_all(tmp_path, ["blendshapes"], variants="onnx.fp32", progress=False, reuse=True)
+    assert first["reused"] == [] and first["variants"][0]["build_key"]
+    again = export_all(tmp_path, ["blendshapes"], variants="onnx.fp32", progress=False, reuse=True)
+    assert again["reused"] == ["blendshapes.onnx.fp32"] and again["variants"] == first["variants"]
+    (tmp_path / first["variants"][0]["path"]).write_bytes(b"changed")       # a file that no longer matches
+    third = export_all(tmp_path, ["blendshapes"], variants="onnx.fp32", progress=False, reuse=True)
+    assert third["reused"] == [] and load_manifest(tmp_path)["variants"][0]["sha256"] == first["variants"][0]["sha256"]
