@@ -104,7 +104,8 @@ def export_all(out_dir: str | Path, models: list[str | ModelSpec], checkpoint: s
                 save(entries)
                 if tick:
                     tick("done", name, entry)
-    return {**save(entries), "reused": reused}      # "reused": not written to manifest.json
+    final = save(entries)
+    return {**final, "reused": reused} if reuse else final     # "reused": not written to manifest.json
 
 
 
