@@ -1,0 +1,281 @@
+"""Video mode: frames in, one face tracked across them, filtered landmarks and blendshapes out.
+
+Per frame (``VideoTracker``), as MediaPipe's face landmarker runs a stream:
+- no face tracked: the detector (``detect``) looks for one; a found box gives a
+  box crop, its landmarks a tracked crop and a second landmark pass (a
+  detection frame costs two passes, as a still image does);
+- a face tracked: the previous frame's raw landmarks make the tracked crop
+  (``harness.pipeline.TrackedCrop``: eyes level, centred, scaled) and one
+  landmark pass gives this frame's: one landmark pass a frame;
+- tracking is lost when under ``MIN_INSIDE`` of the new landmarks lie inside the
+  frame (the face left it), when the face's size jumps by more than
+  ``MAX_SCALE_JUMP`` in one frame, or the landmarks are not finite; the
+  detector then runs on the same frame (and on every frame until it finds a
+  face), and the filters restart;
+- the blendshape model reads the raw 146 landmarks; landmarks (478 x 3, the
+  speed in IODs) and the 52 scores are then filtered (``harness.filters``); the
+  optional neutral calibration maps the user's rest scores to 0. The crop of
+  the next frame is made from the raw landmarks, so the filter never delays
+  tracking.
+
+Frames come from a video file (OpenCV's FFmpeg reader) or a folder of pictures
+(sorted by name). A file that is missing, not a video, empty or truncated (fewer
+frames decode than its header declares) is a ``BadInput``; the frames decoded
+before a truncation are still processed and emitted.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from models.errors import BadInput
+
+MIN_INSIDE = 0.5
+MAX_SCALE_JUMP = 1.5
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
+FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff", ".ppm")
+DEFAULT_FPS = 30.0
+
+
+# ---- frames -------------------------------------------------------------------------------------
+@dataclass
+class FrameSource:
+    """An iterator of (H, W, 3) uint8 RGB frames with the stream's frame rate and declared length."""
+    path: Path
+    fps: float
+    declared: int | None
+    frames: Iterator[np.ndarray]
+
+
+def is_video_input(path: Path) -> bool:
+    return path.is_dir() or path.suffix.lower() in VIDEO_SUFFIXES
+
+
+def open_frames(path: str | Path, fps: float | None = None) -> FrameSource:
+    p = Path(path)
+    if not p.exists():
+        raise BadInput(f"{p}: video file or frames folder not found")
+    if p.is_dir():
+        files = sorted(f for f in p.iterdir() if f.suffix.lower() in FRAME_SUFFIXES and f.is_file())
+        if not files:
+            raise BadInput(f"{p}: no frames ({'/'.join(FRAME_SUFFIXES)} files) in the folder")
+        from harness.pipeline import load_image
+        return FrameSource(p, fps or DEFAULT_FPS, len(files), (load_image(f) for f in files))
+    return _video_frames(p, fps)
+
+
+def _video_frames(p: Path, fps: float | None) -> FrameSource:
+    import cv2
+    if not p.is_file():
+        raise BadInput(f"{p}: not a regular file")
+    if p.stat().st_size == 0:
+        raise BadInput(f"{p}: empty file")
+    cap = cv2.VideoCapture(str(p), cv2.CAP_FFMPEG)
+    if not cap.isOpened():
+        raise BadInput(f"{p}: not a video OpenCV/FFmpeg can decode (unknown format, or truncated before its "
+                       "index)")
+    declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0) or None
+    rate = fps or float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+    rate = rate if 0 < rate < 1000 else DEFAULT_FPS
+    ok, first = cap.read()
+    if not ok or first is None:
+        cap.release()
+        raise BadInput(f"{p}: no decodable frame (corrupt or truncated video)")
+
+    def gen():
+        n, frame = 0, first
+        try:
+            while frame is not None:
+                n += 1
+                yield np.ascontiguousarray(frame[..., ::-1])
+                ok, frame = cap.read()
+                frame = frame if ok else None
+        finally:
+            cap.release()
+        if declared and n < declared - 1:       # containers may round the count by one
+            raise BadInput(f"{p}: truncated or corrupt video: {n} of {declared} frames decoded")
+    return FrameSource(p, rate, declared, gen())
+
+
+# ---- detection ----------------------------------------------------------------------------------
+Detector = Callable[[np.ndarray], list]     # frame -> [((x0, y0, x1, y1), score), ...], best first
+
+HAAR_MARGIN = 1.8        # crop side / box side for OpenCV's frontal-face cascade boxes (about 2 IODs wide)
+
+
+def haar_detector(min_side: int = 40) -> Detector:
+    """OpenCV's packaged frontal-face Haar cascade (``cv2.data``), the stand-in face detector until the
+    project's own (task ``detector``) ships. Score = the cascade's level weight."""
+    import cv2
+    path = Path(cv2.data.haarcascades) / "haarcascade_frontalface_default.xml"
+    cascade = cv2.CascadeClassifier(str(path))
+    if cascade.empty():
+        raise BadInput(f"{path}: cannot load OpenCV's face cascade")
+
+    def detect(frame: np.ndarray) -> list:
+        gray = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+        boxes, _, weights = cascade.detectMultiScale3(gray, 1.1, 5, minSize=(min_side, min_side),
+                                                      outputRejectLevels=True)
+        found = [((float(x), float(y), float(x + w), float(y + h)), float(s))
+                 for (x, y, w, h), s in zip(np.asarray(boxes).reshape(-1, 4), np.asarray(weights).reshape(-1))]
+        return sorted(found, key=lambda b: -b[1])
+    return detect
+
+
+def default_detector() -> tuple[Detector, float, str]:
+    """(detector, crop margin, name)."""
+    return haar_detector(), HAAR_MARGIN, "opencv-haar-frontalface"
+
+
+# ---- tracking -----------------------------------------------------------------------------------
+@dataclass
+class FrameResult:
+    index: int
+    face: bool
+    source: str                               # "detected" / "tracked" / "none"
+    lost: bool = False                        # tracking was lost on this frame (then re-detected or not)
+    track: int = -1                           # id of the face track (a new one after each detection)
+    landmarks: np.ndarray | None = None       # (478, 3) filtered, image pixels
+    raw_landmarks: np.ndarray | None = None   # (478, 3) unfiltered
+    scores: np.ndarray | None = None          # (52,) filtered (and calibrated)
+    raw_scores: np.ndarray | None = None      # (52,) unfiltered
+    rotation: np.ndarray | None = None        # (3, 3)
+    box: tuple | None = None
+    ms: dict = field(default_factory=dict)
+
+    def to_json(self, names, fps: float) -> dict:
+        doc = {"frame": self.index, "time_s": round(self.index / fps, 4), "face": self.face, "source": self.source}
+        if self.lost:
+            doc["lost"] = True
+        if self.face:
+            doc["track"] = self.track
+            if self.box is not None:
+                doc["box"] = [round(float(v), 1) for v in self.box]
+            doc["landmarks"] = np.round(self.landmarks, 3).tolist()
+            doc["blendshapes"] = {n: round(float(v), 6) for n, v in zip(names, self.scores)}
+            doc["rotation"] = np.round(self.rotation, 6).tolist()
+        doc["ms"] = {k: round(v, 3) for k, v in self.ms.items()}
+        return doc
+
+
+def iod_px(lm: np.ndarray) -> float:
+    from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER
+    return float(np.linalg.norm(lm[LEFT_EYE_OUTER, :2] - lm[RIGHT_EYE_OUTER, :2]))
+
+
+class VideoTracker:
+    """One face across the frames of a stream (see the module docstring). ``landmark_stage`` and
+    ``blendshape_stage`` are ``harness.pipeline.Stage``s; ``detector`` a :data:`Detector` with its crop margin."""
+
+    def __init__(self, landmark_stage, blendshape_stage, detector: Detector, margin: float = HAAR_MARGIN,
+                 filter_cfg=None, fps: float = DEFAULT_FPS, calibration=None):
+        from harness.filters import DEFAULTS, make_filters
+        from models.face.topology import blendshape_names, subset146
+        self.lm_stage, self.bs_stage = landmark_stage, blendshape_stage
+        self.detector, self.margin = detector, margin
+        self.filter_cfg = filter_cfg or DEFAULTS
+        self.fl, self.fc = make_filters(self.filter_cfg, fps)
+        self.calibration = calibration
+        self.sub, self.names = subset146(), blendshape_names()
+        self.prev: np.ndarray | None = None
+        self.tracks, self.index = 0, 0
+
+    def _landmarks(self, img, crop) -> np.ndarray:
+        from harness.pipeline import crop_input
+        (lm,) = self.lm_stage(crop_input(img, crop))
+        return crop.to_image(np.asarray(lm, np.float32).reshape(478, 3))
+
+    def _detect(self, img, ms) -> tuple[np.ndarray, tuple] | None:
+        from harness.pipeline import Crop, TrackedCrop
+        t0 = time.perf_counter()
+        found = self.detector(img)
+        ms["detect"] = (time.perf_counter() - t0) * 1e3
+        if not found:
+            return None
+        box = found[0][0]
+        lm = self._landmarks(img, Crop.from_box(box, self.margin))
+        try:
+            lm = self._landmarks(img, TrackedCrop.from_landmarks(lm))
+        except ValueError:
+            return None
+        return lm, box
+
+    def _plausible(self, lm: np.ndarray, img: np.ndarray) -> bool:
+        if not np.isfinite(lm).all():
+            return False
+        h, w = img.shape[:2]
+        inside = ((lm[:, 0] >= 0) & (lm[:, 0] < w) & (lm[:, 1] >= 0) & (lm[:, 1] < h)).mean()
+        if inside < MIN_INSIDE:
+            return False
+        if self.prev is not None:
+            a, b = iod_px(lm), iod_px(self.prev)
+            if not (b / MAX_SCALE_JUMP < a < b * MAX_SCALE_JUMP):
+                return False
+        return True
+
+    def __call__(self, img: np.ndarray) -> FrameResult:
+        import torch
+
+        from harness.pipeline import TrackedCrop, check_image, upright_points
+        from models.blendshapes.mixer import rotation_from_6d
+        img = check_image(img)
+        i, self.index = self.index, self.index + 1
+        ms: dict[str, float] = {}
+        t0 = time.perf_counter()
+        source, lost, box, lm = "tracked", False, None, None
+        if self.prev is not None:
+            try:
+                crop = TrackedCrop.from_landmarks(self.prev)
+                lm = self._landmarks(img, crop)
+            except ValueError:
+                lm = None
+            ms["landmarks"] = (time.perf_counter() - t0) * 1e3
+            if lm is None or not self._plausible(lm, img):
+                lost, lm, self.prev = True, None, None
+        if lm is None:
+            got = self._detect(img, ms)
+            ms["landmarks_detect"] = (time.perf_counter() - t0) * 1e3 - ms.get("landmarks", 0.0) - ms["detect"]
+            if got is None or not self._plausible(got[0], img):
+                ms["total"] = (time.perf_counter() - t0) * 1e3
+                return FrameResult(i, False, "none", lost, ms=ms)
+            lm, box = got
+            source = "detected"
+            self.tracks += 1
+            self.fl.reset()
+            self.fc.reset()
+        self.prev = lm
+        t1 = time.perf_counter()
+        crop = TrackedCrop.from_landmarks(lm)
+        coef, r6 = self.bs_stage(upright_points(lm[self.sub], crop))
+        raw = np.clip(np.asarray(coef, np.float64).reshape(-1), 0.0, 1.0)
+        rot = rotation_from_6d(torch.from_numpy(np.asarray(r6, np.float32).reshape(1, 6))).numpy()[0]
+        t2 = time.perf_counter()
+        ms["blendshapes"] = (t2 - t1) * 1e3
+        lm_f = self.fl(lm, max(iod_px(lm), 1e-3))
+        scores = self.fc(raw)
+        if self.calibration is not None:
+            self.calibration.observe(scores)
+            scores = self.calibration(scores)
+        t3 = time.perf_counter()
+        ms.update(filter=(t3 - t2) * 1e3, total=(t3 - t0) * 1e3)
+        return FrameResult(i, True, source, lost, self.tracks, lm_f, lm, np.clip(scores, 0, 1), raw, rot, box, ms)
+
+
+def measure_filter_ms(n: int = 300, seed: int = 0) -> dict:
+    """p90 / p50 of the default filter on one frame's 478 landmarks and 52 scores (the video budget's extra)."""
+    from harness.filters import DEFAULTS, make_filters
+    rng = np.random.default_rng(seed)
+    fl, fc = make_filters(DEFAULTS, DEFAULT_FPS)
+    lm, sc = rng.uniform(0, 256, (478, 3)), rng.uniform(0, 1, 52)
+    times = np.empty(n)
+    for i in range(n + 20):
+        t0 = time.perf_counter()
+        fl(lm + rng.normal(0, 0.3, lm.shape), 70.0)
+        fc(sc)
+        if i >= 20:
+            times[i - 20] = (time.perf_counter() - t0) * 1e3
+    return {"p90_ms": float(np.percentile(times, 90)), "p50_ms": float(np.median(times)), "n": n}
