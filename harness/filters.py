@@ -38,7 +38,7 @@ class OneEuroParams:
 @dataclass(frozen=True)
 class FilterConfig:
     kind: str = "one-euro"
-    landmarks: OneEuroParams = field(default_factory=lambda: OneEuroParams(1.0, 10.0))
+    landmarks: OneEuroParams = field(default_factory=lambda: OneEuroParams(0.1, 20.0))
     coeffs: OneEuroParams = field(default_factory=lambda: OneEuroParams(1.0, 10.0))
 
     def to_dict(self) -> dict:
@@ -126,12 +126,13 @@ def filter_streams(cfg: FilterConfig, landmarks: np.ndarray, coeffs: np.ndarray,
 
 class NeutralCalibration:
     """Rest scores of one user -> 0, 1 stays 1. Feed ``observe`` the scores of neutral frames until ``ready``
-    (``n`` of them; the rest is their median), or give ``rest`` directly (from a neutral picture)."""
+    (``n`` of them; the rest is their median), or give ``rest`` directly (from a neutral picture). Indices in
+    ``untouched`` pass through (``_neutral``, output 0, is high at rest by design)."""
 
-    def __init__(self, n: int = 30, rest: np.ndarray | None = None):
+    def __init__(self, n: int = 30, rest: np.ndarray | None = None, untouched: tuple[int, ...] = (0,)):
         if rest is None and n < 1:
             raise BadInput(f"--calibrate-neutral {n}: need at least one frame")
-        self.n = n
+        self.n, self.untouched = n, list(untouched)
         self.seen: list[np.ndarray] = []
         self.rest = None if rest is None else np.clip(np.asarray(rest, np.float64), 0.0, 0.95)
 
@@ -150,12 +151,14 @@ class NeutralCalibration:
         s = np.asarray(scores, np.float64)
         if not self.ready:
             return s
-        return np.clip((s - self.rest) / (1.0 - self.rest), 0.0, 1.0)
+        out = np.clip((s - self.rest) / (1.0 - self.rest), 0.0, 1.0)
+        out[self.untouched] = s[self.untouched]
+        return out
 
 
-def calibrate_streams(coeffs: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+def calibrate_streams(coeffs: np.ndarray, n: int, untouched: tuple[int, ...] = (0,)) -> tuple[np.ndarray, np.ndarray]:
     """(T, C) scores calibrated on their own first ``n`` frames, as the live loop does; returns (out, rest)."""
-    cal = NeutralCalibration(n)
+    cal = NeutralCalibration(n, untouched=untouched)
     out = np.empty_like(coeffs, np.float64)
     for i, s in enumerate(coeffs):
         cal.observe(s)

@@ -118,6 +118,9 @@ def budget_step(rows: list[dict], device: str | None) -> tuple[list[dict], dict]
     measured = {"landmarks": measure_pre_post_ms("landmarks"), "image": measure_pre_post_ms("image")}
     pre_post = {p: measured["image" if stages[0] == "landmarks" else "landmarks"]
                 for p, stages in pipelines().items()}
+    if "video" in pre_post:
+        from harness.video_bench import video_pre_post
+        pre_post["video"] = video_pre_post(pre_post["video"])
     return evaluate(rows, prof, {p: m["p90_ms"] for p, m in pre_post.items()}), {"pre_post": pre_post,
                                                                                   "device": prof.name}
 
@@ -189,12 +192,15 @@ def run_steps(args: NightlyOptions, console) -> dict:
                      skip_reason=None if manifest and rows else "no bench rows")
     budget = steps.run("budget", lambda: budget_step(rows, args.device), skip_reason=None if rows else "no bench rows")
     budget_list, budget_info = budget if budget else ([], {})
+    from harness.video_bench import nightly_step as video_step, skip_reason as video_skip
+    video = steps.run("video", lambda: video_step(out_dir, args.quick),
+                      skip_reason=no_artifacts or video_skip(args.models))
     report = build_report(bench_res, run_id=run_id, manifest=manifest, budget=budget_list, roofline=roof,
                           validation=validation, steps=steps.records, mode=mode,
                           device=budget_info.get("device", args.device or "this-machine"),
                           extra={"budget_info": budget_info, "args": args.record(), "baselines": base_info,
                                  "baseline_ratios": baseline_ratios(rows, RELEASE),
-                                 "pipeline_ratios": pipeline_ratios(budget_list, RELEASE)})
+                                 "pipeline_ratios": pipeline_ratios(budget_list, RELEASE), "video": video})
     run_dir = steps.run("report", lambda: write_report(report, args.reports))
     if run_dir is None:
         raise SystemExit(f"nightly {run_id}: could not write the report: {steps.records[-1].get('error')}")

@@ -12,6 +12,8 @@ import math
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from harness.video_report import trace_png
+
 PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
            "#bcbd22", "#17becf"]
 
@@ -232,4 +234,5 @@ PLOTS = {
     "size_dmne": ("Size vs ΔMNE", size_dmne_png),
     "budget": ("Frame budget", budget_png),
     "op_profile": ("Per-op profile by op type", op_profile_png),
+    "video_trace": ("Video: one coefficient over a still and a step sequence (truth, raw, filtered)", trace_png),
 }

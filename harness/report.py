@@ -22,6 +22,7 @@ import subprocess
 from collections import Counter
 from pathlib import Path
 
+from harness.video_report import tables as video_tables
 from models.errors import BadInput
 
 from harness.baseline_report import baseline_tables
@@ -245,6 +246,7 @@ def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
                       _fmt(e.get(c, "ours" if c == "release" else None), 2) for c in cols]
                      for e in sorted(rep["budget"], key=lambda e: (e["pipeline"], e["p90_ms"]))],
                     "pipeline p90 = sum of stage p90s + measured pre/post-processing; headroom = budget − p90"))
+    out += video_tables(rep)
     roof = rep.get("roofline") or {}
     if roof.get("peak"):
         pk = roof["peak"]

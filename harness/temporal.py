@@ -54,7 +54,7 @@ class Streams:
 def sequence_frames(seq: Sequence, cache: Path | None = CACHE) -> np.ndarray:
     """The rendered frames of ``seq``, cached under .cache/video (renders take ~0.1 s a frame)."""
     from models.landmarks.video import render_sequence
-    if seq.rest_offset or cache is None:
+    if cache is None:
         return render_sequence(seq)
     path = Path(cache) / f"{seq.name}-r{RENDER_VERSION}.npy"
     if path.is_file():

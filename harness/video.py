@@ -11,7 +11,13 @@ Per frame (``VideoTracker``), as MediaPipe's face landmarker runs a stream:
   frame (the face left it), when the face's size jumps by more than
   ``MAX_SCALE_JUMP`` in one frame, or the landmarks are not finite; the
   detector then runs on the same frame (and on every frame until it finds a
-  face), and the filters restart;
+  face), and the filters restart. The landmark model has no face-presence
+  score, so a face that vanishes inside the frame (a cut, an occluder) is
+  caught by the crop's appearance: when the tracked crop's 32 x 32 grey
+  thumbnail correlates with the previous frame's by less than ``MIN_NCC``
+  (at 30 FPS a tracked face changes little between frames), the detector
+  checks the frame, and tracking goes on only if a face box holds the
+  landmarks' centre;
 - the blendshape model reads the raw 146 landmarks; landmarks (478 x 3, the
   speed in IODs) and the 52 scores are then filtered (``harness.filters``); the
   optional neutral calibration maps the user's rest scores to 0. The crop of
@@ -36,6 +42,7 @@ from models.errors import BadInput
 
 MIN_INSIDE = 0.5
 MAX_SCALE_JUMP = 1.5
+MIN_NCC = 0.6
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff", ".ppm")
 DEFAULT_FPS = 30.0
@@ -69,7 +76,11 @@ def open_frames(path: str | Path, fps: float | None = None) -> FrameSource:
 
 
 def _video_frames(p: Path, fps: float | None) -> FrameSource:
+    import os
+
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")   # FFmpeg's own messages: our error line says it all
     import cv2
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
     if not p.is_file():
         raise BadInput(f"{p}: not a regular file")
     if p.stat().st_size == 0:
@@ -182,12 +193,28 @@ class VideoTracker:
         self.calibration = calibration
         self.sub, self.names = subset146(), blendshape_names()
         self.prev: np.ndarray | None = None
+        self.thumb: np.ndarray | None = None
+        self.last_ncc = 1.0
         self.tracks, self.index = 0, 0
 
-    def _landmarks(self, img, crop) -> np.ndarray:
+    def _landmarks(self, img, crop, x=None) -> np.ndarray:
         from harness.pipeline import crop_input
-        (lm,) = self.lm_stage(crop_input(img, crop))
+        (lm,) = self.lm_stage(crop_input(img, crop) if x is None else x)
         return crop.to_image(np.asarray(lm, np.float32).reshape(478, 3))
+
+    def _still_there(self, img, lm, x, ms) -> bool:
+        """The appearance check (module docstring): False when the crop changed and no face box holds ``lm``."""
+        thumb = _thumbnail(x)
+        ncc = float(np.mean(thumb * self.thumb)) if self.thumb is not None else 1.0
+        self.thumb = thumb
+        self.last_ncc = ncc
+        if ncc >= MIN_NCC:
+            return True
+        t0 = time.perf_counter()
+        found = self.detector(img)
+        ms["verify"] = (time.perf_counter() - t0) * 1e3
+        cx, cy = lm[:, :2].mean(0)
+        return any(b[0] <= cx <= b[2] and b[1] <= cy <= b[3] for b, _ in found)
 
     def _detect(self, img, ms) -> tuple[np.ndarray, tuple] | None:
         from harness.pipeline import Crop, TrackedCrop
@@ -220,7 +247,7 @@ class VideoTracker:
     def __call__(self, img: np.ndarray) -> FrameResult:
         import torch
 
-        from harness.pipeline import TrackedCrop, check_image, upright_points
+        from harness.pipeline import TrackedCrop, check_image, crop_input, upright_points
         from models.blendshapes.mixer import rotation_from_6d
         img = check_image(img)
         i, self.index = self.index, self.index + 1
@@ -230,12 +257,13 @@ class VideoTracker:
         if self.prev is not None:
             try:
                 crop = TrackedCrop.from_landmarks(self.prev)
-                lm = self._landmarks(img, crop)
+                x = crop_input(img, crop)
+                lm = self._landmarks(img, crop, x)
             except ValueError:
                 lm = None
             ms["landmarks"] = (time.perf_counter() - t0) * 1e3
-            if lm is None or not self._plausible(lm, img):
-                lost, lm, self.prev = True, None, None
+            if lm is None or not self._plausible(lm, img) or not self._still_there(img, lm, x, ms):
+                lost, lm, self.prev, self.thumb = True, None, None, None
         if lm is None:
             got = self._detect(img, ms)
             ms["landmarks_detect"] = (time.perf_counter() - t0) * 1e3 - ms.get("landmarks", 0.0) - ms["detect"]
@@ -244,6 +272,7 @@ class VideoTracker:
                 return FrameResult(i, False, "none", lost, ms=ms)
             lm, box = got
             source = "detected"
+            self.thumb = _thumbnail(crop_input(img, TrackedCrop.from_landmarks(lm)))
             self.tracks += 1
             self.fl.reset()
             self.fc.reset()
@@ -263,6 +292,13 @@ class VideoTracker:
         t3 = time.perf_counter()
         ms.update(filter=(t3 - t2) * 1e3, total=(t3 - t0) * 1e3)
         return FrameResult(i, True, source, lost, self.tracks, lm_f, lm, np.clip(scores, 0, 1), raw, rot, box, ms)
+
+
+def _thumbnail(x: np.ndarray) -> np.ndarray:
+    """32 x 32 grey thumbnail of a [1, 256, 256, 3] crop input, zero mean and unit variance."""
+    import cv2
+    g = cv2.resize(np.ascontiguousarray(x[0].mean(-1)), (32, 32), interpolation=cv2.INTER_AREA).ravel()
+    return (g - g.mean()) / max(float(g.std()), 1e-6)
 
 
 def measure_filter_ms(n: int = 300, seed: int = 0) -> dict:

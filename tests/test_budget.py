@@ -81,10 +81,13 @@ def test_nightly_budget_adds_image_pre_processing_to_the_full_pipeline():
         r["format"], r["precision"] = "tflite", "fp32"
     entries, meta = budget_step(rows, None)
     by = {e["pipeline"]: e for e in entries}
-    assert set(by) == {"blendshapes", "full"}
+    assert set(by) == {"blendshapes", "full", "video"}
     assert meta["pre_post"]["full"]["frame"] == [640, 480]          # crop + scale of a camera frame
     assert by["full"]["pre_post_ms"] == pytest.approx(meta["pre_post"]["full"]["p90_ms"], abs=1e-3)
     assert by["full"]["p90_ms"] == pytest.approx(5.5 + by["full"]["pre_post_ms"], abs=1e-3)
+    video = meta["pre_post"]["video"]                                # + the temporal filter per frame
+    assert 0 < video["filter_p90_ms"] < 5.0 and by["video"]["variant"] == "video.tflite.fp32"
+    assert by["video"]["pre_post_ms"] == pytest.approx(video["p90_ms"], abs=1e-3)
 
 
 def test_a_stage_names_a_model_family():

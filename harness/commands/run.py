@@ -1,4 +1,5 @@
-"""blendbench run IMAGE: landmarks and blendshapes of one picture, with an overlay."""
+"""blendbench run IMAGE: landmarks and blendshapes of one picture, with an overlay; VIDEO.mp4 or FRAMES_DIR:
+the video loop (``harness.video_run``), one JSON line per frame."""
 from __future__ import annotations
 
 import json
@@ -12,7 +13,8 @@ def register(sub):
                                    "files on a harness backend), prints the top blendshapes and saves the "
                                    "landmarks drawn on the image. --json prints landmarks (image pixels, 478x3), "
                                    "the 52 scores and the 3x3 head rotation instead.")
-    p.add_argument("image", type=Path, help="picture file (PNG, JPEG, ...)")
+    p.add_argument("image", type=Path, help="picture file (PNG, JPEG, ...), or a video file (.mp4, ...) or folder of "
+                                            "frames: then the face is detected, tracked and filtered frame by frame")
     p.add_argument("--box", help="face box x0,y0,x1,y1 in image pixels (default: centred square crop)")
     p.add_argument("--margin", type=float, default=1.8, help="crop side = margin x the box's longer side")
     p.add_argument("--passes", type=int, default=2, choices=(1, 2),
@@ -26,13 +28,19 @@ def register(sub):
     p.add_argument("--json", action="store_true", help="print JSON (overlay only if --overlay is given)")
     p.add_argument("--top", type=int, default=8, help="how many blendshapes to print")
     p.add_argument("--time", type=int, default=0, metavar="N", help="also time N runs (p50/p90 per stage)")
+    from harness.video_run import add_video_arguments
+    add_video_arguments(p)
 
 
 def run(args) -> int:
     import numpy as np
 
     from harness.pipeline import Pipeline, crop_for, load_image, overlay, parse_box, save_png
+    from harness.video import is_video_input
 
+    if is_video_input(args.image):
+        from harness.video_run import run_video
+        return run_video(args)
     img = load_image(args.image)
     box = parse_box(args.box) if args.box is not None else None
     crop_for(img, box, args.margin, str(args.image))        # a bad --box/--margin fails before the models load

@@ -1,0 +1,81 @@
+"""blendbench video-bench [ARTIFACTS]: jitter / lag / accuracy of the video loop per variant, unfiltered vs
+filtered, the neutral-calibration figures, and (--sweep) the filter grid that chose the defaults."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from models.paths import REPO_ROOT
+
+
+def register(sub):
+    p = sub.add_parser("video-bench", help="Video loop on synthetic 30 FPS sequences: jitter, lag, accuracy, "
+                                           "calibration; per variant, unfiltered vs filtered.",
+                       description="Renders seeded held-out sequences (cached under .cache/video), runs the video "
+                                   "loop (detection, tracking, one landmark pass a frame) with torch fp32 and every "
+                                   "variant kind both models were exported in under ARTIFACTS, and writes "
+                                   "<out>/video.{json,md} and <out>/trace.png. --sweep runs the filter grid on the "
+                                   "validation sequences instead (<out>/sweep.{json,md}).")
+    p.add_argument("artifacts", nargs="?", type=Path, help="blendbench export folder (default: torch fp32 only)")
+    p.add_argument("--variants", help="comma-separated pipelines, e.g. torch.fp32,onnx.int8-static (default: all)")
+    p.add_argument("--quick", action="store_true", help="5 test sequences instead of 11")
+    p.add_argument("--no-calibration", action="store_true", help="leave out the calibration figures")
+    p.add_argument("--sweep", action="store_true", help="filter grid on the validation sequences (torch fp32)")
+    p.add_argument("--out", type=Path, default=REPO_ROOT / "reports" / "video", help="output folder")
+
+
+def run(args) -> int:
+    from harness.progress import Steps
+    from harness.video_bench import calibration, measure, pipelines_for, sweep
+    from harness.video_report import tables, trace_png
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.sweep:
+        with Steps(True, 8, "sweep") as step:
+            res = sweep(step)
+        (args.out / "sweep.json").write_text(json.dumps(res, indent=1) + "\n")
+        (args.out / "sweep.md").write_text(sweep_markdown(res))
+        print(sweep_markdown(res))
+        return 0
+    pipes = pipelines_for(args.artifacts, args.variants.split(",") if args.variants else None)
+    n = (5 if args.quick else 11) + len(pipes) + (0 if args.no_calibration else 4)
+    with Steps(True, n, "video") as step:
+        video = measure(pipes, quick=args.quick, progress=step)
+        if not args.no_calibration:
+            video["calibration"] = calibration(progress=step)
+    rep = {"video": video}
+    (args.out / "video.json").write_text(json.dumps(video, indent=1) + "\n")
+    png = trace_png(rep)
+    if png:
+        (args.out / "trace.png").write_bytes(png)
+    md = markdown(rep)
+    (args.out / "video.md").write_text(md)
+    print(md)
+    print(f"wrote {args.out}/video.json, video.md" + (", trace.png" if png else ""))
+    return 0
+
+
+def _md_table(header, rows) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + \
+           ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+
+
+def markdown(rep: dict) -> str:
+    from harness.video_report import tables
+    lines = []
+    for title, header, rows, note in tables(rep):
+        lines += [f"## {title}", ""] + _md_table(header, rows) + ["", f"_{note}_", ""]
+    return "\n".join(lines)
+
+
+def sweep_markdown(res: dict) -> str:
+    cols = ["filter", "jitter_lm", "ratio_lm", "added_lag_lm_max", "dmne", "jitter_coef", "ratio_coef",
+            "added_lag_coef_max", "dmae", "blink_peak"]
+    fmt = lambda v: f"{v:.4f}" if isinstance(v, float) else str(v)  # noqa: E731
+    lines = ["## One-Euro sweep on the validation sequences (torch fp32; same min_cutoff/beta for both streams)", ""]
+    lines += _md_table(cols, [[fmt(r.get(c)) for c in cols] for r in res["table"]])
+    lines += ["", f"_rules: landmarks {res['rules']['landmarks']}, coefficients {res['rules']['coefficients']} "
+                  "(largest jitter cut within them)_", "",
+              f"chosen: landmarks {res['chosen_landmarks']}, coefficients {res['chosen_coefficients']} "
+              "(min_cutoff Hz / beta)", ""]
+    return "\n".join(lines)

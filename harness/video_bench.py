@@ -1,0 +1,225 @@
+"""The video measurements: jitter / lag / accuracy per pipeline variant x filter, the filter sweep that chose
+the defaults, and the neutral-calibration figures (``blendbench video-bench``; the nightly's video step).
+
+A pipeline is a landmark + blendshape pair of one variant kind: torch fp32 from the registry, and each
+``format.precision`` both models were exported in (ONNX on ONNX Runtime, TFLite on LiteRT). Rows:
+``{"pipeline", "filter", "jitter_lm", "jitter_lm_truth", "jitter_coef", "jitter_coef_truth", "lag_lm",
+"lag_lm_max", "lag_coef", "lag_coef_max", "added_lag_lm", "added_lag_lm_max", "added_lag_coef",
+"added_lag_coef_max", "mne", "coef_mae", "blink_peak", "tracked", "status", "reason"}`` (see
+``harness.temporal`` for the definitions).
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from harness.filters import DEFAULTS, FilterConfig, OneEuroParams
+from harness.temporal import QUICK_SET, TEST_SET, evaluate_filters, run_streams, sequence_frames
+from models.face.sequences import make_sequence
+
+VAL_SET = (("still", 0), ("still", 1), ("smooth", 0), ("blink", 0), ("mouth_step", 0), ("turn_step", 0))
+CALIB_IDS = 4
+CALIB_FRAMES = 30
+SWEEP_MIN_CUTOFF = (0.1, 0.25, 0.5, 1.0, 2.0)
+SWEEP_BETA = (5.0, 10.0, 20.0, 40.0, 80.0)
+# the rules that picked the defaults on the validation sequences (README, "Video")
+LANDMARK_RULE = {"added_lag_lm_max": 1.0, "dmne": 0.05}
+# blink_keep: a blink is a 5-frame pulse and every low-pass flattens it; 0.9 left the scores' jitter cut at
+# 3.1x on the validation set, 0.85 gives 4.5x
+COEF_RULE = {"added_lag_coef_max": 1.0, "dmae": 0.002, "blink_keep": 0.85}
+
+
+def pipelines_for(artifacts: Path | None, variants: list[str] | None = None) -> list[dict]:
+    """[{"pipeline", "landmarks", "blendshapes"}]: torch.fp32, then each kind both models were exported in."""
+    out = [{"pipeline": "torch.fp32", "landmarks": "landmarks", "blendshapes": "blendshapes"}]
+    if artifacts is not None:
+        from quantization.manifest import load_manifest
+        m = load_manifest(Path(artifacts))
+        by = {(v["model"], f"{v['format']}.{v['precision']}"): v for v in m["variants"]}
+        kinds = sorted({k for (model, k) in by if model == "landmarks" and ("blendshapes", k) in by})
+        for k in kinds:
+            out.append({"pipeline": k, "landmarks": str(Path(artifacts) / by[("landmarks", k)]["path"]),
+                        "blendshapes": str(Path(artifacts) / by[("blendshapes", k)]["path"])})
+    if variants:
+        out = [p for p in out if p["pipeline"] in variants]
+    return out
+
+
+def tracker_factory(pipe: dict, threads: int = 1):
+    from harness.pipeline import Stage
+    from harness.video import VideoTracker, default_detector
+    lm, bs = Stage(pipe["landmarks"], threads=threads), Stage(pipe["blendshapes"], threads=threads)
+    det, margin, _ = default_detector()
+    return lambda fps: VideoTracker(lm, bs, det, margin, FilterConfig("none"), fps)
+
+
+def record(pipe: dict, seqs: list, frames: dict, threads: int = 1) -> list:
+    make = tracker_factory(pipe, threads)
+    return [run_streams(make, s, frames[s.name]) for s in seqs]
+
+
+def load_set(spec, split: str, progress=None) -> tuple[list, dict]:
+    seqs = [make_sequence(k, seed, split) for k, seed in spec]
+    frames = {}
+    for s in seqs:
+        frames[s.name] = sequence_frames(s)
+        if progress:
+            progress(f"frames {s.name}")
+    return seqs, frames
+
+
+def measure(pipes: list[dict], quick: bool = False, filters: dict | None = None, progress=None) -> dict:
+    """Rows per pipeline x filter on the test sequences, and the raw/filtered traces for the plot."""
+    filters = filters or {"none": FilterConfig("none"), "one-euro": DEFAULTS}
+    seqs, frames = load_set(QUICK_SET if quick else TEST_SET, "test", progress)
+    rows, traces = [], None
+    for pipe in pipes:
+        try:
+            streams = record(pipe, seqs, frames)
+        except Exception as e:   # a variant that will not load or run is a row, not a crash
+            rows += [{"pipeline": pipe["pipeline"], "filter": f, "status": "failed",
+                      "reason": f"{type(e).__name__}: {e}".splitlines()[0][:300]} for f in filters]
+            continue
+        res = evaluate_filters(streams, filters)
+        for f, summary in res.items():
+            rows.append({"pipeline": pipe["pipeline"], "filter": f, "status": "ok", "reason": ""}
+                        | {k: v for k, v in summary.items() if k != "per_sequence"})
+        if traces is None:
+            traces = trace_doc(streams, filters)
+        if progress:
+            progress(f"video {pipe['pipeline']}")
+    return {"rows": rows, "traces": traces, "filters": {k: v.to_dict() for k, v in filters.items()},
+            "sequences": [s.name for s in seqs], "quick": quick}
+
+
+def trace_doc(streams: list, filters: dict, coef: str = "jawOpen") -> dict:
+    """One coefficient over the first still and the first step sequence: truth, raw and each filter."""
+    from harness.temporal import filtered
+    from models.face.topology import blendshape_names
+    j = blendshape_names().index(coef)
+    out = {"coefficient": coef, "sequences": {}}
+    for kind in ("still", "mouth_step"):
+        s = next((x for x in streams if x.seq.kind == kind), None)
+        if s is None:
+            continue
+        doc = {"truth": s.seq.geometry_coeffs[:, j].tolist(), "raw": np.nan_to_num(s.scores[:, j], nan=-1).tolist()}
+        for f, cfg in filters.items():
+            if cfg.kind != "none":
+                doc[f] = np.nan_to_num(filtered(s, cfg)[1][:, j], nan=-1).tolist()
+        out["sequences"][s.seq.name] = doc
+    return out
+
+
+def sweep(progress=None) -> dict:
+    """The filter grid on the validation sequences (torch fp32), and the defaults the rules pick."""
+    seqs, frames = load_set(VAL_SET, "val", progress)
+    streams = record(pipelines_for(None)[0], seqs, frames)
+    grid = {"none": FilterConfig("none")}
+    for mc, b in itertools.product(SWEEP_MIN_CUTOFF, SWEEP_BETA):
+        p = OneEuroParams(mc, b)
+        grid[f"{mc:g}/{b:g}"] = FilterConfig("one-euro", p, p)
+    res = evaluate_filters(streams, grid)
+    base = res["none"]
+    table = []
+    for name, v in res.items():
+        table.append({"filter": name, **{k: v[k] for k in v if k != "per_sequence"},
+                      "ratio_lm": base["jitter_lm"] / v["jitter_lm"], "ratio_coef": base["jitter_coef"] / v["jitter_coef"],
+                      "dmne": v["mne"] - base["mne"], "dmae": v["coef_mae"] - base["coef_mae"]})
+    grid_rows = [r for r in table if r["filter"] != "none"]
+    lm_ok = [r for r in grid_rows if r["added_lag_lm_max"] <= LANDMARK_RULE["added_lag_lm_max"]
+             and r["dmne"] <= LANDMARK_RULE["dmne"]]
+    co_ok = [r for r in grid_rows if r["added_lag_coef_max"] <= COEF_RULE["added_lag_coef_max"]
+             and r["dmae"] <= COEF_RULE["dmae"] and r["blink_peak"] >= COEF_RULE["blink_keep"] * base["blink_peak"]]
+    pick_lm = max(lm_ok, key=lambda r: r["ratio_lm"]) if lm_ok else None
+    pick_co = max(co_ok, key=lambda r: r["ratio_coef"]) if co_ok else None
+    parse = lambda r: OneEuroParams(*(float(x) for x in r["filter"].split("/")))  # noqa: E731
+    chosen = replace(DEFAULTS, landmarks=parse(pick_lm) if pick_lm else DEFAULTS.landmarks,
+                     coeffs=parse(pick_co) if pick_co else DEFAULTS.coeffs)
+    return {"table": table, "rules": {"landmarks": LANDMARK_RULE, "coefficients": COEF_RULE},
+            "chosen": chosen.to_dict(), "chosen_landmarks": pick_lm and pick_lm["filter"],
+            "chosen_coefficients": pick_co and pick_co["filter"], "sequences": [s.name for s in seqs]}
+
+
+def calibration(pipe: dict | None = None, n_ids: int = CALIB_IDS, progress=None) -> dict:
+    """Neutral calibration on held-out identities with a rest offset (``calib`` sequences, test split): the
+    full pipeline from the renders, and the blendshape model alone on the true landmarks (the calibration
+    itself, without the landmark model's error). Default filter on, calibrated on the first 30 frames."""
+    from harness.filters import calibrate_streams
+    from harness.temporal import filtered
+    pipe = pipe or pipelines_for(None)[0]
+    make = tracker_factory(pipe)
+    bs = _truth_scores_fn(pipe)
+    per = {"full_pipeline": [], "true_landmarks": []}
+    for seed in range(n_ids):
+        seq = make_sequence("calib", seed, "test", rest_offset=True)
+        frames = sequence_frames(seq)
+        s = run_streams(make, seq, frames)
+        unc = filtered(s, DEFAULTS)[1]
+        per["full_pipeline"].append(calib_metrics(seq, unc, calibrate_streams(np.nan_to_num(unc), CALIB_FRAMES)[0]))
+        truth_raw = bs(seq)
+        from harness.filters import filter_streams
+        unc_t = filter_streams(DEFAULTS, seq.landmarks478, truth_raw, np.ones(len(seq)), seq.fps)[1]
+        per["true_landmarks"].append(calib_metrics(seq, unc_t, calibrate_streams(unc_t, CALIB_FRAMES)[0]))
+        if progress:
+            progress(f"calibration {seq.name}")
+    out = {"frames": CALIB_FRAMES, "ids": n_ids, "pipeline": pipe["pipeline"]}
+    for k, rows in per.items():
+        out[k] = {m: float(np.mean([r[m] for r in rows])) for m in rows[0] if m != "seq"} | {"per_id": rows}
+    return out
+
+
+def _truth_scores_fn(pipe: dict):
+    from harness.pipeline import Stage, TrackedCrop, upright_points
+    from models.face.topology import subset146
+    stage, sub = Stage(pipe["blendshapes"]), subset146()
+
+    def run(seq) -> np.ndarray:
+        out = []
+        for lm in seq.landmarks478:
+            crop = TrackedCrop.from_landmarks(lm)
+            coef, _ = stage(upright_points(lm[sub], crop))
+            out.append(np.clip(np.asarray(coef, np.float64).reshape(-1), 0, 1))
+        return np.stack(out)
+    return run
+
+
+def calib_metrics(seq, unc: np.ndarray, cal: np.ndarray) -> dict:
+    from models.face.topology import blendshape_names
+    n = blendshape_names()
+    rest = np.r_[30:40, 120:150]
+    shapes = np.arange(1, len(n))                   # the 51 shapes: "_neutral" is high at rest by design
+    ix = lambda *names: [n.index(x) for x in names]  # noqa: E731
+    peak = lambda x, a, b, cols: float(np.mean([np.nanmax(x[a:b, c]) for c in cols]))  # noqa: E731
+    offs = ix(*seq.rest_offset)
+    eyes, smile, jaw = ix("eyeBlinkLeft", "eyeBlinkRight"), ix("mouthSmileLeft", "mouthSmileRight"), ix("jawOpen")
+    return {"seq": seq.name,
+            "rest_max_uncal": float(np.nanmean(unc[rest][:, shapes], 0).max()),
+            "rest_max_cal": float(np.nanmean(cal[rest][:, shapes], 0).max()),
+            "rest_offset_uncal": float(np.nanmean(unc[rest][:, offs])), "rest_offset_cal": float(np.nanmean(cal[rest][:, offs])),
+            "blink_uncal": peak(unc, 40, 48, eyes), "blink_cal": peak(cal, 40, 48, eyes),
+            "smile_uncal": peak(unc, 60, 86, smile), "smile_cal": peak(cal, 60, 86, smile),
+            "jaw_uncal": peak(unc, 95, 121, jaw), "jaw_cal": peak(cal, 95, 121, jaw)}
+
+
+def video_pre_post(image: dict) -> dict:
+    """The video pipeline's app-side work per frame: the full pipeline's (tracked crop, warp, 146 subset, names,
+    rotation) plus the default filter on 478 landmarks and 52 scores."""
+    from harness.video import measure_filter_ms
+    f = measure_filter_ms()
+    return {**image, "p90_ms": image["p90_ms"] + f["p90_ms"], "p50_ms": image["p50_ms"] + f["p50_ms"],
+            "filter_p90_ms": f["p90_ms"], "filter_p50_ms": f["p50_ms"]}
+
+
+def skip_reason(models) -> str | None:
+    missing = [m for m in ("landmarks", "blendshapes") if m not in models]
+    return f"video needs the landmark and blendshape models (not exported: {', '.join(missing)})" if missing else None
+
+
+def nightly_step(artifacts: Path, quick: bool = False) -> dict:
+    """The nightly's video section: every pipeline on the test sequences (5 with --quick), the calibration."""
+    video = measure(pipelines_for(artifacts), quick=quick)
+    video["calibration"] = calibration(n_ids=2 if quick else CALIB_IDS)
+    return video

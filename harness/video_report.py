@@ -1,0 +1,136 @@
+"""The video measurements as report tables and figures (the nightly report's "video" section and
+``blendbench video-bench``'s reports/video/ files), rendered from the stored data only."""
+from __future__ import annotations
+
+import io
+
+COLUMNS = [("pipeline", "pipeline"), ("filter", "filter"), ("jitter_lm", "jitter lm % IOD"),
+           ("jitter_coef", "jitter coef"), ("added_lag_lm", "lag lm (max)"),
+           ("added_lag_coef", "lag coef (max)"), ("lag_lm", "lag lm vs truth"), ("lag_coef", "lag coef vs truth"),
+           ("mne", "MNE %"), ("coef_mae", "coef MAE"), ("blink_peak", "blink peak"), ("tracked", "tracked")]
+NOTE = ("still sequences: jitter = frame-to-frame RMS of the 146 landmarks (% IOD; the truth's own sway: "
+        "{tl}) and of the 52 scores (truth {tc}); steps and ramps: lag (frames at 30 FPS) the filter adds (cross-"
+        "correlation of filtered with raw; mean, worst in brackets) and of the output against the truth; moving "
+        "sequences: MNE of the 146 landmarks, MAE of the 52 scores; blink peak: mean eyeBlink maximum (truth 1)")
+
+
+def _f(v, nd=3) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def table_rows(video: dict) -> list[list[str]]:
+    out = []
+    for r in video.get("rows", []):
+        if r.get("status") != "ok":
+            out.append([r["pipeline"], r["filter"], f"{r.get('status')}: {r.get('reason', '')}"] + [""] * 9)
+            continue
+        cells = []
+        for k, _ in COLUMNS:
+            if k in ("added_lag_lm", "added_lag_coef"):
+                cells.append(f"{_f(r.get(k), 2)} ({_f(r.get(k + '_max'), 2)})")
+            elif k in ("lag_lm", "lag_coef"):
+                cells.append(_f(r.get(k), 2))
+            elif k == "jitter_coef":
+                cells.append(_f(r.get(k), 4))
+            else:
+                cells.append(_f(r.get(k)))
+        out.append(cells)
+    return out
+
+
+def goal_rows(video: dict) -> list[list[str]]:
+    """Per pipeline: the default filter against the issue's goal (>= 3x jitter cut, <= 1 frame, <= +0.1 pp)."""
+    by = {(r["pipeline"], r["filter"]): r for r in video.get("rows", []) if r.get("status") == "ok"}
+    out = []
+    for (pipe, f), r in by.items():
+        raw = by.get((pipe, "none"))
+        if f == "none" or raw is None:
+            continue
+        cut_lm = raw["jitter_lm"] / r["jitter_lm"] if r.get("jitter_lm") else None
+        cut_co = raw["jitter_coef"] / r["jitter_coef"] if r.get("jitter_coef") else None
+        lag = max(r.get("added_lag_lm_max") or 0, r.get("added_lag_coef_max") or 0)
+        dmne = r["mne"] - raw["mne"] if r.get("mne") is not None else None
+        ok = (cut_lm or 0) >= 3 and (cut_co or 0) >= 3 and lag <= 1 and dmne is not None and dmne <= 0.1
+        out.append([pipe, f, _f(cut_lm, 2), _f(cut_co, 2), _f(lag, 2), f"{dmne:+.3f}" if dmne is not None else "–",
+                    "PASS" if ok else "FAIL"])
+    return out
+
+
+def calibration_rows(cal: dict) -> list[list[str]]:
+    out = []
+    for k, title in (("full_pipeline", f"full pipeline ({cal.get('pipeline')}) on renders"),
+                     ("true_landmarks", "blendshape model on the true landmarks")):
+        m = cal.get(k)
+        if not m:
+            continue
+        ok = (m["rest_max_cal"] <= 0.05 and m["blink_cal"] >= 0.8 and abs(m["smile_cal"] - m["smile_uncal"]) <= 0.1
+              and abs(m["jaw_cal"] - m["jaw_uncal"]) <= 0.1)
+        out.append([title, f"{m['rest_max_uncal']:.3f} → {m['rest_max_cal']:.3f}",
+                    f"{m['rest_offset_uncal']:.3f} → {m['rest_offset_cal']:.3f}",
+                    f"{m['blink_uncal']:.3f} → {m['blink_cal']:.3f}", f"{m['smile_uncal']:.3f} → {m['smile_cal']:.3f}",
+                    f"{m['jaw_uncal']:.3f} → {m['jaw_cal']:.3f}", "PASS" if ok else "FAIL"])
+    return out
+
+
+CAL_HEADER = ["input", "rest max (uncal → cal)", "rest, offset shapes", "blink peak", "smile peak", "jawOpen peak",
+              "bars"]
+CAL_NOTE = ("held-out identities with a rest offset (jawOpen, mouthFunnel, mouthPucker, eyeBlink L/R); calibrated "
+            "on the first {n} frames; rest = mean over the later rest frames (max over the 51 shapes, _neutral left out); bars: rest ≤ 0.05, "
+            "blink ≥ 0.8, smile and jawOpen peaks within 0.1 of uncalibrated")
+
+
+def tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
+    """(title, header, rows, note) of the video section of a report (none when the run has no video data)."""
+    video = rep.get("video")
+    if not video:
+        return []
+    ok = [r for r in video.get("rows", []) if r.get("status") == "ok"]
+    tl = _f(ok[0].get("jitter_lm_truth"), 3) if ok else "–"
+    tc = _f(ok[0].get("jitter_coef_truth"), 4) if ok else "–"
+    out = [("Video: jitter, lag, accuracy (unfiltered vs filtered)", [h for _, h in COLUMNS], table_rows(video),
+            NOTE.format(tl=tl, tc=tc) + f"; {len(video.get('sequences', []))} test sequences")]
+    goals = goal_rows(video)
+    if goals:
+        out.append(("Video: default filter vs the goal", ["pipeline", "filter", "jitter cut lm", "jitter cut coef",
+                                                          "worst lag (frames)", "ΔMNE pp", "goal"], goals,
+                    "goal: ≥ 3× jitter cut (landmarks and scores), ≤ 1 frame of added lag, ≤ +0.1 pp MNE"))
+    if video.get("calibration"):
+        cal = video["calibration"]
+        out.append(("Video: neutral calibration", CAL_HEADER, calibration_rows(cal), CAL_NOTE.format(n=cal["frames"])))
+    return out
+
+
+def trace_png(rep: dict) -> bytes | None:
+    """One coefficient over a still and a step sequence: truth, raw, filtered."""
+    tr = (rep.get("video") or {}).get("traces")
+    if not tr or not tr.get("sequences"):
+        return None
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    seqs = tr["sequences"]
+    fig = Figure(figsize=(6 * len(seqs), 3.4))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(seqs), squeeze=False)
+    for ax, (name, doc) in zip(axes[0], seqs.items()):
+        t = [i / 30.0 for i in range(len(doc["truth"]))]
+        ax.plot(t, doc["truth"], color="k", lw=2, label="truth")
+        ax.plot(t, doc["raw"], color="tab:red", lw=1, alpha=0.8, label="raw")
+        for k, v in doc.items():
+            if k not in ("truth", "raw"):
+                ax.plot(t, v, color="tab:blue", lw=1.4, label=f"filtered ({k})")
+        ax.set_title(f"{tr['coefficient']}: {name}")
+        ax.set_xlabel("time (s, 30 FPS)")
+        if name.startswith("still"):
+            vals = doc["raw"] + doc["truth"]
+            lo, hi = min(vals), max(vals)
+            ax.set_ylim(lo - 0.01, hi + 0.01)
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return buf.getvalue()

@@ -1,0 +1,88 @@
+"""``blendbench run VIDEO.mp4|FRAMES_DIR``: the video loop over a stream, one JSON line per frame (--json)
+or one line per tracking event and a summary."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+
+from models.errors import BadInput
+
+
+def add_video_arguments(p) -> None:
+    from harness.filters import DEFAULTS, FILTERS
+    lm, co = DEFAULTS.landmarks, DEFAULTS.coeffs
+    g = p.add_argument_group("video (a video file or a folder of frames as input)")
+    g.add_argument("--filter", choices=FILTERS, default="one-euro",
+                   help=f"temporal filter of landmarks and scores (default one-euro: landmarks min_cutoff "
+                        f"{lm.min_cutoff:g} Hz, beta {lm.beta:g} per IOD/s; scores min_cutoff {co.min_cutoff:g} Hz, "
+                        f"beta {co.beta:g}; d_cutoff 1 Hz; chosen by `blendbench video-bench --sweep`)")
+    g.add_argument("--calibrate-neutral", metavar="N|IMAGE",
+                   help="map the user's rest scores to 0 (1 stays 1): the median of the first N frames, or of a "
+                        "neutral picture")
+    g.add_argument("--fps", type=float, help="frame rate (default: the video's, 30 for a frames folder)")
+    g.add_argument("--max-frames", type=int, help="stop after this many frames")
+
+
+def _calibration(arg, pipe_args):
+    from harness.filters import NeutralCalibration
+    if arg is None:
+        return None
+    try:
+        n = int(arg)
+    except ValueError:
+        n = None
+    if n is not None:
+        if n < 1:
+            raise BadInput(f"--calibrate-neutral {arg}: need at least one frame")
+        return NeutralCalibration(n)
+    from harness.pipeline import Pipeline, load_image
+    img = load_image(arg)
+    res = Pipeline(*pipe_args)(img)
+    return NeutralCalibration(rest=np.array(list(res.blendshapes.values())))
+
+
+def run_video(args) -> int:
+    from harness.filters import filter_config
+    from harness.pipeline import Stage
+    from harness.video import VideoTracker, default_detector, open_frames
+    if args.box is not None:
+        raise BadInput("--box: not used for a video (the detector finds the face on the first frame)")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise BadInput(f"--max-frames {args.max_frames}: must be at least 1")
+    if args.fps is not None and not (0 < args.fps < 1000):
+        raise BadInput(f"--fps {args.fps:g}: must be in (0, 1000)")
+    cfg = filter_config(args.filter)
+    src = open_frames(args.image, args.fps)                 # a bad file fails before the models load
+    lm = Stage(args.landmarks, args.backend, args.threads)
+    bs = Stage(args.blendshapes, args.backend, args.threads)
+    cal = _calibration(args.calibrate_neutral, (args.landmarks, args.blendshapes, args.backend, args.threads))
+    det, margin, det_name = default_detector()
+    tracker = VideoTracker(lm, bs, det, margin, cfg, src.fps, cal)
+    names = tracker.names
+    if not args.json:
+        print(f"{src.path}: {src.declared or '?'} frames at {src.fps:g} FPS; detector {det_name}; {cfg.describe()}; "
+              f"models {lm.kind} + {bs.kind}")
+    counts = {"frames": 0, "detected": 0, "tracked": 0, "none": 0, "lost": 0}
+    t0 = time.perf_counter()
+    for img in src.frames:
+        r = tracker(img)
+        counts["frames"] += 1
+        counts[r.source] += 1
+        counts["lost"] += int(r.lost)
+        if args.json:
+            print(json.dumps(r.to_json(names, src.fps)))
+        elif r.source == "detected" or r.lost:
+            what = ("tracking lost, " if r.lost else "") + (f"face detected (track {r.track})" if r.face else "no face")
+            print(f"  frame {r.index}: {what}")
+        if args.max_frames and counts["frames"] >= args.max_frames:
+            break
+    secs = time.perf_counter() - t0
+    if not args.json:
+        print(f"{counts['frames']} frames in {secs:.1f} s ({counts['frames'] / max(secs, 1e-9):.1f} frames/s): "
+              f"{counts['detected']} detected, {counts['tracked']} tracked, {counts['none']} without a face, "
+              f"tracking lost {counts['lost']} times")
+    sys.stdout.flush()
+    return 0

@@ -1,0 +1,197 @@
+"""Video: synthetic sequences, filters, calibration, lag metric, frame sources, the tracking loop, run on a video."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from harness.cli import main
+from harness.filters import (DEFAULTS, FilterConfig, NeutralCalibration, OneEuro, OneEuroParams, calibrate_streams,
+                             filter_streams)
+from harness.temporal import lag_frames, landmark_jitter
+from harness.video import VideoTracker, open_frames
+from models.errors import BadInput
+from models.face.sequences import FRAMES, KINDS, make_sequence
+from models.face.topology import blendshape_names
+
+TINY = ("landmarks-tiny", "blendshapes-tiny")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_sequences_are_seeded_and_consistent(kind):
+    a, b = make_sequence(kind, 3), make_sequence(kind, 3)
+    assert len(a) == FRAMES[kind] and a.landmarks478.shape == (len(a), 478, 3) and a.coeffs.shape == (len(a), 52)
+    assert np.array_equal(a.landmarks478, b.landmarks478)
+    assert not np.array_equal(a.identity, make_sequence(kind, 3, split="val").identity)
+    assert np.isfinite(a.landmarks478).all() and a.coeffs.min() >= 0 and a.coeffs.max() <= 1
+    if kind == "leave":
+        assert a.inside.min() == 0 and a.inside[0] == 1 and a.inside[-1] == 1
+    else:
+        assert a.inside.min() == 1
+
+
+def test_still_sequence_barely_moves_and_steps_jump():
+    still = make_sequence("still", 0)
+    ok = np.ones(len(still), bool)
+    iod = np.linalg.norm(still.landmarks478[:, 263, :2] - still.landmarks478[:, 33, :2], axis=-1)
+    assert landmark_jitter(still.landmarks146, iod, ok) < 0.1            # the sway: < 0.1 % IOD a frame
+    step = make_sequence("mouth_step", 0)
+    j = blendshape_names().index("jawOpen")
+    assert step.coeffs[29, j] == 0 and step.coeffs[30, j] == pytest.approx(0.7)
+
+
+def test_rest_offset_shapes_the_face_but_not_the_truth():
+    seq = make_sequence("calib", 1, rest_offset=True)
+    j = blendshape_names().index("eyeBlinkLeft")
+    r = seq.rest_offset["eyeBlinkLeft"]
+    assert seq.coeffs[0, j] == 0 and seq.geometry_coeffs[0, j] == pytest.approx(r)
+    assert seq.geometry_coeffs[:, j].max() == pytest.approx(1.0)             # a blink still closes the eye
+
+
+def test_one_euro_smooths_rest_and_follows_a_step():
+    rng = np.random.default_rng(0)
+    f = OneEuro(OneEuroParams(0.5, 2.0), 30.0)
+    noisy = 0.2 + rng.normal(0, 0.01, 300)
+    out = np.array([f(np.array([x]))[0] for x in noisy])
+    assert np.std(np.diff(out[50:])) < np.std(np.diff(noisy[50:])) / 5
+    f.reset()
+    step = np.r_[np.zeros(30), np.ones(30)]
+    out = np.array([f(np.array([x]))[0] for x in step])
+    assert out[32] > 0.8 and out[-1] > 0.99
+
+
+def test_filter_streams_restart_on_a_new_track():
+    lm = np.r_[np.zeros((5, 2, 2)), np.ones((5, 2, 2)) * 100]
+    co = np.r_[np.zeros((5, 3)), np.ones((5, 3))]
+    cfg = FilterConfig("one-euro", OneEuroParams(0.1, 0.0), OneEuroParams(0.1, 0.0))
+    _, smooth = filter_streams(cfg, lm, co, np.ones(10), 30.0)
+    assert smooth[5, 0] < 0.1                                               # one track: heavily smoothed
+    fl, fc = filter_streams(cfg, lm, co, np.ones(10), 30.0, track=np.r_[np.zeros(5), np.ones(5)])
+    assert fc[5, 0] == 1.0 and fl[5, 0, 0] == 100.0                         # new track: starts fresh
+    raw_l, raw_c = filter_streams(FilterConfig("none"), lm, co, np.ones(10), 30.0)
+    assert np.array_equal(raw_c, co)
+
+
+def test_neutral_calibration_maps_rest_to_zero_and_keeps_one():
+    cal = NeutralCalibration(3, untouched=())
+    rest = np.array([0.2, 0.0, 0.1])
+    for _ in range(3):
+        cal.observe(rest)
+    assert cal.ready
+    assert np.allclose(cal(rest), 0) and np.allclose(cal(np.ones(3)), 1)
+    assert cal(np.array([0.6, 0.5, 0.1]))[0] == pytest.approx(0.5)
+    out, r = calibrate_streams(np.tile(rest, (10, 1)), 4)
+    assert np.allclose(out[4:, 1:], 0) and np.allclose(r, rest) and np.allclose(out[:, 0], 0.2)   # _neutral kept
+    with pytest.raises(BadInput):
+        NeutralCalibration(0)
+
+
+def test_lag_from_cross_correlation():
+    t = np.r_[np.zeros(20), np.linspace(0, 1, 10), np.ones(20)]
+    assert lag_frames(t, t) == pytest.approx(0, abs=0.05)
+    late = np.r_[np.zeros(2), t[:-2]]
+    assert lag_frames(late, t) == pytest.approx(2, abs=0.2)
+
+
+def test_defaults_are_the_committed_sweep_choice():
+    from models.paths import REPO_ROOT
+    chosen = json.loads((REPO_ROOT / "reports" / "video" / "sweep.json").read_text())["chosen"]
+    assert chosen == DEFAULTS.to_dict()
+
+
+def _frames(n=4):
+    import skimage.data
+    img = skimage.data.astronaut()[:384, 48:432]
+    return [np.ascontiguousarray(np.roll(img, i, axis=1)) for i in range(n)]
+
+
+def test_video_files_and_frame_folders(tmp_path):
+    from models.landmarks.video import write_frames_dir, write_mp4
+    frames = np.stack(_frames(6))
+    write_mp4(frames, tmp_path / "a.mp4", 30)
+    src = open_frames(tmp_path / "a.mp4")
+    assert src.fps == pytest.approx(30) and len(list(src.frames)) == 6
+    write_frames_dir(frames[:3], tmp_path / "f")
+    assert len(list(open_frames(tmp_path / "f").frames)) == 3
+    data = (tmp_path / "a.mp4").read_bytes()
+    (tmp_path / "cut.mp4").write_bytes(data[: len(data) // 2])
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    (tmp_path / "text.mp4").write_bytes(b"not a video at all" * 100)
+    for name in ("cut.mp4", "empty.mp4", "text.mp4", "missing.mp4"):
+        with pytest.raises(BadInput, match=name):
+            list(open_frames(tmp_path / name).frames)
+    (tmp_path / "nothing").mkdir()
+    with pytest.raises(BadInput, match="no frames"):
+        open_frames(tmp_path / "nothing")
+
+
+class _Boxes:
+    """A detector stub: a fixed box for frames whose index is in ``on``."""
+
+    def __init__(self, on):
+        self.on, self.calls = set(on), 0
+
+    def __call__(self, img):
+        self.calls += 1
+        return [((130.0, 60.0, 260.0, 190.0), 1.0)] if (self.calls - 1) in self.on or not self.on else []
+
+
+def test_tracker_detects_then_tracks_one_pass_a_frame():
+    from harness.pipeline import Stage
+    stage, calls = Stage("landmarks"), []            # the shipped models: random tiny ones lose any face
+    lm = lambda x: calls.append(1) or stage(x)  # noqa: E731
+    tr = VideoTracker(lm, Stage("blendshapes"), _Boxes([]), filter_cfg=DEFAULTS)
+    res = [tr(f) for f in _frames(4)]
+    assert res[0].source == "detected" and res[0].track == 1
+    tracked = [r for r in res[1:] if r.source == "tracked"]
+    for r in res:
+        if r.face:
+            assert r.landmarks.shape == (478, 3) and r.scores.shape == (52,) and 0 <= r.scores.min() <= r.scores.max() <= 1
+    assert len(calls) == 2 + len(tracked) + 2 * sum(r.source == "detected" for r in res[1:])
+    assert res[0].to_json(tr.names, 30.0)["source"] == "detected"
+
+
+def test_tracker_without_a_face_reports_none():
+    from harness.pipeline import Stage
+    det = _Boxes([99])
+    tr = VideoTracker(Stage(TINY[0]), Stage(TINY[1]), det)
+    res = [tr(f) for f in _frames(3)]
+    assert [r.source for r in res] == ["none"] * 3 and det.calls == 3
+    assert res[0].to_json(tr.names, 30.0) == {"frame": 0, "time_s": 0.0, "face": False, "source": "none",
+                                             "ms": {k: round(v, 3) for k, v in res[0].ms.items()}}
+
+
+def test_run_video_json_lines_and_bad_video(tmp_path, capsys):
+    from models.landmarks.video import write_frames_dir, write_mp4
+    frames = np.stack(_frames(3))
+    write_frames_dir(frames, tmp_path / "frames")
+    assert main(["run", str(tmp_path / "frames"), "--json", "--landmarks", TINY[0], "--blendshapes", TINY[1],
+                 "--filter", "none"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    docs = [json.loads(x) for x in lines]
+    assert [d["frame"] for d in docs] == [0, 1, 2] and all("source" in d for d in docs)
+    write_mp4(frames, tmp_path / "v.mp4", 30)
+    data = (tmp_path / "v.mp4").read_bytes()
+    (tmp_path / "bad.mp4").write_bytes(data[: len(data) // 3])
+    assert main(["run", str(tmp_path / "bad.mp4"), "--landmarks", TINY[0], "--blendshapes", TINY[1]]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "bad.mp4" in err[0]
+    with pytest.raises(SystemExit) as e:
+        main(["run", str(tmp_path / "frames"), "--filter", "kalman"])
+    assert e.value.code == 2
+
+
+def test_video_report_tables_render():
+    from harness.video_report import tables, trace_png
+    row = {"pipeline": "torch.fp32", "status": "ok", "jitter_lm": 0.3, "jitter_coef": 0.004, "added_lag_lm": 0.0,
+           "added_lag_lm_max": 0.0, "added_lag_coef": 0.0, "added_lag_coef_max": 0.0, "lag_lm": 0.1, "lag_coef": 0.0,
+           "mne": 1.6, "coef_mae": 0.05, "blink_peak": 0.3, "tracked": 1.0, "jitter_lm_truth": 0.02,
+           "jitter_coef_truth": 0.0}
+    video = {"rows": [row | {"filter": "none"}, row | {"filter": "one-euro", "jitter_lm": 0.05, "jitter_coef": 0.001,
+                                                         "added_lag_lm_max": 0.5, "mne": 1.65}],
+             "traces": {"coefficient": "jawOpen", "sequences": {"still-test0": {"truth": [0.0] * 5, "raw": [0.01] * 5,
+                                                                                "one-euro": [0.01] * 5}}}}
+    t = tables({"video": video})
+    assert len(t) == 2 and t[1][2][0][-1] == "PASS"
+    assert trace_png({"video": video})[:4] == b"\x89PNG"
+    assert tables({}) == []
