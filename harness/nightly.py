@@ -194,7 +194,7 @@ def run_steps(args: NightlyOptions, console) -> dict:
     budget_list, budget_info = budget if budget else ([], {})
     from harness.video_bench import nightly_step as video_step, skip_reason as video_skip
     video = steps.run("video", lambda: video_step(out_dir, args.quick),
-                      skip_reason=no_artifacts or video_skip(args.models))
+                      skip_reason=no_artifacts or video_skip(manifest))
     report = build_report(bench_res, run_id=run_id, manifest=manifest, budget=budget_list, roofline=roof,
                           validation=validation, steps=steps.records, mode=mode,
                           device=budget_info.get("device", args.device or "this-machine"),

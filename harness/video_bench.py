@@ -213,9 +213,12 @@ def video_pre_post(image: dict) -> dict:
             "filter_p90_ms": f["p90_ms"], "filter_p50_ms": f["p50_ms"]}
 
 
-def skip_reason(models) -> str | None:
-    missing = [m for m in ("landmarks", "blendshapes") if m not in models]
-    return f"video needs the landmark and blendshape models (not exported: {', '.join(missing)})" if missing else None
+def skip_reason(manifest: dict | None) -> str | None:
+    """Why the nightly has no video section: it needs both models exported (a pipeline is a pair)."""
+    exported = {v.get("model") for v in (manifest or {}).get("variants", [])}
+    missing = [m for m in ("landmarks", "blendshapes") if m not in exported]
+    return f"video needs the landmark and blendshape models exported (missing: {', '.join(missing)})" if missing \
+        else None
 
 
 def nightly_step(artifacts: Path, quick: bool = False) -> dict:

@@ -56,6 +56,7 @@ def run_video(args) -> int:
         raise BadInput(f"--fps {args.fps:g}: must be in (0, 1000)")
     cfg = filter_config(args.filter)
     src = open_frames(args.image, args.fps)                 # a bad file fails before the models load
+    writer = _OverlayWriter(args.overlay, src.fps) if args.overlay is not None else None
     lm = Stage(args.landmarks, args.backend, args.threads)
     bs = Stage(args.blendshapes, args.backend, args.threads)
     cal = _calibration(args.calibrate_neutral, (args.landmarks, args.blendshapes, args.backend, args.threads))
@@ -69,6 +70,8 @@ def run_video(args) -> int:
     t0 = time.perf_counter()
     for img in src.frames:
         r = tracker(img)
+        if writer:
+            writer.add(img, r)
         counts["frames"] += 1
         counts[r.source] += 1
         counts["lost"] += int(r.lost)
@@ -80,9 +83,39 @@ def run_video(args) -> int:
         if args.max_frames and counts["frames"] >= args.max_frames:
             break
     secs = time.perf_counter() - t0
+    if writer:
+        writer.close()
     if not args.json:
         print(f"{counts['frames']} frames in {secs:.1f} s ({counts['frames'] / max(secs, 1e-9):.1f} frames/s): "
               f"{counts['detected']} detected, {counts['tracked']} tracked, {counts['none']} without a face, "
-              f"tracking lost {counts['lost']} times")
+              f"tracking lost {counts['lost']} times" + (f"; overlay video: {args.overlay}" if writer else ""))
     sys.stdout.flush()
     return 0
+
+
+class _OverlayWriter:
+    """The frames with the filtered landmarks drawn (``harness.pipeline.overlay``) and the source, as an mp4."""
+
+    def __init__(self, path, fps: float):
+        import cv2
+        if not str(path).lower().endswith(".mp4"):
+            raise BadInput(f"--overlay {path}: a video's overlay is an .mp4 file")
+        self.path, self.fps, self.vw = path, fps, None
+        self.cv2 = cv2
+
+    def add(self, img, r) -> None:
+        from harness.pipeline import overlay
+        cv2 = self.cv2
+        pic = overlay(img, r.landmarks if r.face else np.zeros((0, 3)))
+        label = f"{r.index} {r.source}" + (" (lost)" if r.lost else "")
+        cv2.putText(pic, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2, cv2.LINE_AA)
+        if self.vw is None:
+            h, w = pic.shape[:2]
+            self.vw = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), float(self.fps), (w, h))
+            if not self.vw.isOpened():
+                raise BadInput(f"--overlay {self.path}: cannot write an mp4 here")
+        self.vw.write(np.ascontiguousarray(pic[..., ::-1]))
+
+    def close(self) -> None:
+        if self.vw is not None:
+            self.vw.release()

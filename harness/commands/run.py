@@ -23,7 +23,8 @@ def register(sub):
     p.add_argument("--blendshapes", default="blendshapes", help="registered model name or .onnx/.tflite file")
     p.add_argument("--backend", help="backend for model files (default: onnxruntime for .onnx, litert for .tflite)")
     p.add_argument("--threads", type=int, default=1, help="engine threads")
-    p.add_argument("--overlay", type=Path, help="overlay picture path (default: <image stem>.landmarks.png here)")
+    p.add_argument("--overlay", type=Path, help="overlay picture path (default: <image stem>.landmarks.png here); "
+                                                "for a video an .mp4 with the landmarks drawn, only when given")
     p.add_argument("--no-overlay", action="store_true", help="do not save the overlay picture")
     p.add_argument("--json", action="store_true", help="print JSON (overlay only if --overlay is given)")
     p.add_argument("--top", type=int, default=8, help="how many blendshapes to print")
