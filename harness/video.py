@@ -119,8 +119,8 @@ HAAR_MARGIN = 1.8        # crop side / box side for OpenCV's frontal-face cascad
 
 
 def haar_detector(min_side: int = 40) -> Detector:
-    """OpenCV's packaged frontal-face Haar cascade (``cv2.data``), the stand-in face detector until the
-    project's own (task ``detector``) ships. Score = the cascade's level weight."""
+    """OpenCV's packaged frontal-face Haar cascade (``cv2.data``): the stand-in face detector while the
+    project's own (task ``detector``) has no shipped weights. Score = the cascade's level weight."""
     import cv2
     path = Path(cv2.data.haarcascades) / "haarcascade_frontalface_default.xml"
     cascade = cv2.CascadeClassifier(str(path))
@@ -137,9 +137,27 @@ def haar_detector(min_side: int = 40) -> Detector:
     return detect
 
 
+def project_detector() -> Detector | None:
+    """The project's face detector (task ``detector``, ``models.detector.detect.detect_faces``) when its weights
+    are shipped, else None."""
+    try:
+        from models.registry import get_model
+        spec = get_model("detector")
+    except (ImportError, KeyError):
+        return None
+    if not spec.weights or not Path(spec.weights).is_file():
+        return None
+    from models.detector.detect import detect_faces
+    return lambda frame: [(d.box, d.score) for d in detect_faces(frame, 1)]
+
+
 def default_detector() -> tuple[Detector, float, str]:
-    """(detector, crop margin, name)."""
-    return haar_detector(), HAAR_MARGIN, "opencv-haar-frontalface"
+    """(detector, crop margin, name): the project's detector (boxes = the 478 landmarks' extent, crop side 1.8x,
+    as ``blendbench run --box``), or OpenCV's Haar cascade while it has no shipped weights."""
+    det = project_detector()
+    if det is not None:
+        return det, 1.8, "blendbench detector"
+    return haar_detector(), HAAR_MARGIN, "opencv-haar-frontalface (no shipped weights for task detector yet)"
 
 
 # ---- tracking -----------------------------------------------------------------------------------

@@ -91,8 +91,9 @@ def measure(pipes: list[dict], quick: bool = False, filters: dict | None = None,
             traces = trace_doc(streams, filters)
         if progress:
             progress(f"video {pipe['pipeline']}")
+    from harness.video import default_detector
     return {"rows": rows, "traces": traces, "filters": {k: v.to_dict() for k, v in filters.items()},
-            "sequences": [s.name for s in seqs], "quick": quick}
+            "sequences": [s.name for s in seqs], "quick": quick, "detector": default_detector()[2]}
 
 
 def trace_doc(streams: list, filters: dict, coef: str = "jawOpen") -> dict:

@@ -92,7 +92,8 @@ def tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     tl = _f(ok[0].get("jitter_lm_truth"), 3) if ok else "–"
     tc = _f(ok[0].get("jitter_coef_truth"), 4) if ok else "–"
     out = [("Video: jitter, lag, accuracy (unfiltered vs filtered)", [h for _, h in COLUMNS], table_rows(video),
-            NOTE.format(tl=tl, tc=tc) + f"; {len(video.get('sequences', []))} test sequences")]
+            NOTE.format(tl=tl, tc=tc) + f"; {len(video.get('sequences', []))} test sequences; detector: "
+            f"{video.get('detector', '?')}")]
     goals = goal_rows(video)
     if goals:
         out.append(("Video: default filter vs the goal", ["pipeline", "filter", "jitter cut lm", "jitter cut coef",
