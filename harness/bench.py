@@ -273,17 +273,19 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                      for v in ok_variants)) if accuracy else 0
         results: dict[int, list[dict]] = {id(r): [] for r, _, _ in configs}
         acc_rows: dict[tuple[str, str], dict] = {}
-        with Steps(progress, n_acc + repeats * len(configs), "bench") as step:
+        n_lat = sum(min(repeats, getattr(b, "max_repeats", None) or repeats) for _r, _v, b in configs)
+        with Steps(progress, n_acc + n_lat, "bench") as step:
             for rep in range(repeats):
                 for row, v, b in configs:
-                    if row["status"] != "ok":
+                    if row["status"] != "ok" or rep >= (getattr(b, "max_repeats", None) or repeats):
                         continue
                     step(f"{v.name} {b.name} t={row['threads']} [{rep + 1}/{repeats}]")
                     job = {"artifact": v.path, "threads": row["threads"], "inputs": v.inputs,
                            "outputs": v.outputs, "adapter": v.adapter,
                            "latency": {**latency_config(cfg, b, protocol, rep), "feed": str(feeds[v.model])},
                            # per-op times once per variant x backend: last repeat, fewest threads
-                           "op_profile": op_profiles and rep == repeats - 1 and row["threads"] == threads[0]}
+                           "op_profile": op_profiles and row["threads"] == threads[0]
+                           and rep == min(repeats, getattr(b, "max_repeats", None) or repeats) - 1}
                     res = run_worker(b, job, timeout=timeout, workdir=work)
                     row["bench_s"] = round((row.get("bench_s") or 0.0) + res.get("wall_s", 0.0), 2)
                     if res.get("op_profile"):

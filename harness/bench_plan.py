@@ -3,6 +3,8 @@
 * Slow engines (the OpenCL ones on PoCL: 25-230 ms per landmark inference) time a bounded number
   of runs (``latency_protocol`` on the backend class) instead of the fast engines' 50 runs and
   0.5 s: a worker of theirs stops after ``max_s`` of timed runs.
+* An engine that loads for seconds per worker (tinygrad: ONNX import, compile, JIT capture) runs
+  ``max_repeats`` interleaved repeats (class attribute) instead of the bench's three.
 * The bare-loop overhead measurement runs in the first repeat only (it doubles a worker's timed
   work and is a per-row figure, not a latency that the regression check compares).
 * Accuracy: a (variant, runtime) that ``validate`` already ran on the same held-out sets takes its

@@ -71,7 +71,7 @@ def interleaved_min_median(calls: list[Callable[[], object]], clock, budget_s: f
 
 
 def tflite_prefix_profile(path: str | Path, interpreter_cls, threads: int, set_inputs: Callable,
-                          budget_s: float = 6.0) -> dict | None:
+                          budget_s: float = 3.0) -> dict | None:
     """Per-op times of a TFLite file by prefix differences (see the module docstring).
     ``set_inputs(interpreter)`` feeds a prefix model (same input tensors as the file)."""
     try:
@@ -121,7 +121,7 @@ def tflite_prefix_profile(path: str | Path, interpreter_cls, threads: int, set_i
     return summarize("prefix differences of the model cut after each op (XNNPACK as delegated)", ops, unit)
 
 
-def ort_profile(path: str | Path, threads: int, feed: dict, budget_s: float = 3.0) -> dict:
+def ort_profile(path: str | Path, threads: int, feed: dict, budget_s: float = 1.5) -> dict:
     """Node kernel times from ONNX Runtime's profiler (mean per run)."""
     import onnxruntime as ort
     so = ort.SessionOptions()
@@ -164,7 +164,7 @@ def layer_profile(per_layer_ms: dict[str, float], layer_types: dict[str, str], m
     return summarize(method, ops, "wall")
 
 
-def torch_profile(call: Callable[[], object], budget_s: float = 2.0) -> dict:
+def torch_profile(call: Callable[[], object], budget_s: float = 1.0) -> dict:
     """Self CPU time per aten op over a few runs of ``call`` (torch.profiler)."""
     from torch.profiler import ProfilerActivity, profile
     for _ in range(3):

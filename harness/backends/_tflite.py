@@ -107,7 +107,7 @@ class TFLiteInterpreterBackend:
             self._it.set_tensor(t.index, t.quantize(inputs[t.name]))
         return self._it.invoke
 
-    def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 6.0) -> dict | None:
+    def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 3.0) -> dict | None:
         """Per-op times by prefix differences (``harness.op_profile``); None where the flatbuffer
         tools of ai_edge_litert are missing (the tflite-runtime venv)."""
         from harness.op_profile import tflite_prefix_profile

@@ -64,7 +64,7 @@ class OnnxRuntimeBackend:
         feed = {i.name: inputs[i.name] for i in self._inputs}
         return lambda: sess.run(outs, feed)
 
-    def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 3.0) -> dict:
+    def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 1.5) -> dict:
         """Node kernel times from ONNX Runtime's own profiler, in a second session of the same file."""
         from harness.op_profile import ort_profile
         return ort_profile(self._path, self._threads, {i.name: inputs[i.name] for i in self._inputs}, budget_s)

@@ -283,7 +283,7 @@ class OpenCLOpenCVBackend:
         tick_ms = 1e3 / cv2.getTickFrequency()
         return {n: round(float(t) * tick_ms, 4) for n, t in zip(self.net.getLayerNames(), np.ravel(per_layer))}
 
-    def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 3.0) -> dict:
+    def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 1.5) -> dict:
         """Per-layer times (``net.getPerfProfile``), the median of a few forwards within ``budget_s``."""
         import cv2
 

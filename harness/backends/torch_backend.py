@@ -80,7 +80,7 @@ class TorchBackend:
                 return module(*tensors)
         return call
 
-    def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 2.0) -> dict:
+    def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 1.0) -> dict:
         from harness.op_profile import torch_profile
         return torch_profile(self.bare(inputs), budget_s)
 
