@@ -48,7 +48,9 @@ def _profiles(rep: dict) -> dict[tuple[str, str, str], dict[str, dict]]:
     for r in rep.get("rows", []):
         prof = r.get("op_profile")
         if prof and prof.get("ops"):
-            out[(r["model"], r["backend"], r.get("format") or "")][r["precision"]] = prof
+            # an imported release (MediaPipe's files) gets its own table, not a column among ours
+            model = r["model"] if r.get("release", "ours") == "ours" else f"{r['release']} {r['model']}"
+            out[(model, r["backend"], r.get("format") or "")][r["precision"]] = prof
     return out
 
 

@@ -250,7 +250,10 @@ def execute(job: dict) -> dict:
             check_arrays(sample, names, lat["feed"])
             res["latency"] = measure_latency(backend, names.feed(sample), lat)
             if job.get("op_profile") and hasattr(backend, "op_profile"):
-                res["op_profile"] = backend.op_profile(names.feed(sample))
+                try:
+                    res["op_profile"] = backend.op_profile(names.feed(sample))
+                except Exception as e:  # a profile that cannot be taken (e.g. a prefix XNNPACK refuses) is no failed row
+                    res["op_profile"] = {"error": f"{type(e).__name__}: {str(e).strip()[:200]}"}
         for src, dst in job.get("run") or []:
             with np.load(src) as z:
                 arrays = {k: z[k] for k in z.files}
