@@ -5,7 +5,29 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import pytest
+
 from models.registry import PLUGINS_ENV
 
 _PLUGIN = str(Path(__file__).resolve().parent / "tiny_models.py")
 os.environ[PLUGINS_ENV] = ",".join(filter(None, [os.environ.get(PLUGINS_ENV), _PLUGIN]))
+
+
+@pytest.fixture(scope="session")
+def pg_server(tmp_path_factory):
+    """URL of a database on a real PostgreSQL server (tests/pg_server.py)."""
+    from pg_server import server_url, unavailable
+    try:
+        import psycopg  # noqa: F401
+    except ImportError:
+        unavailable("the psycopg package is not installed")
+    url, stop = server_url(tmp_path_factory)
+    yield url
+    stop()
+
+
+@pytest.fixture
+def pg_url(pg_server):
+    """A fresh, empty PostgreSQL database for one test."""
+    from pg_server import fresh_database
+    return fresh_database(pg_server)
