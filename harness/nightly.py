@@ -25,7 +25,8 @@ from harness.baselines import NAMES as BASELINE_NAMES, RELEASE, import_into, ski
 from harness.history import DEFAULT_DB, History, nightly_lock
 from harness.ratios import baseline_ratios, pipeline_ratios
 from harness.progress import stamp
-from harness.regression import DEFAULT_ALPHA, DEFAULT_K, NOISE_WINDOW, compare
+from harness.per_device import bench_step, compare_step
+from harness.regression import DEFAULT_ALPHA, DEFAULT_K
 
 DEFAULT_MODELS = ("landmarks", "blendshapes")
 SCRATCH = ".nightly-tmp"
@@ -52,6 +53,8 @@ class NightlyOptions:
     config: str | None = None       # thresholds TOML for validate, bench and the regression check
     eval_images: str | None = None  # labelled landmark images (harness.labelled)
     eval_data: str | None = None    # labelled blendshape data (.npz)
+    cluster: str | None = None      # Ray address: bench on the device hosts of this cluster
+    devices: list[str] | None = None  # with cluster: these devices (default: every device in it)
     command: str = "nightly"        # recorded in the report's "args", as the CLI's namespace had it
 
     @classmethod
@@ -108,24 +111,31 @@ def roofline_step(out_dir: Path, manifest: dict, rows: list[dict], threads) -> d
     return {"peak": peak, "costs": costs}
 
 
-def budget_step(rows: list[dict], device: str | None) -> tuple[list[dict], dict]:
+def budget_step(rows: list[dict], devices: list[str] | str | None) -> tuple[list[dict], dict]:
+    """The frame budget of each device's rows against that device's profile (``devices``: the run's devices,
+    or one profile name / None for the default profile; a row without a device name is the first's)."""
     from harness.budget import device_profile, evaluate, pipelines
     from harness.pipeline import measure_pre_post_ms
 
-    prof = device_profile(device)
+    if not isinstance(devices, list):
+        devices = [device_profile(devices).name]
     # app-side work per frame: from landmarks for the blendshape model alone; from the camera frame
-    # (crop, scale to [0, 1]) for a pipeline that starts at the landmark model
+    # (crop, scale to [0, 1]) for a pipeline that starts at the landmark model; measured here, where the
+    # nightly runs (a device host times the models only)
     measured = {"landmarks": measure_pre_post_ms("landmarks"), "image": measure_pre_post_ms("image")}
     pre_post = {p: measured["image" if stages[0] == "landmarks" else "landmarks"]
                 for p, stages in pipelines().items()}
     if "video" in pre_post:
         from harness.video_bench import video_pre_post
         pre_post["video"] = video_pre_post(pre_post["video"])
-    return evaluate(rows, prof, {p: m["p90_ms"] for p, m in pre_post.items()}), {"pre_post": pre_post,
-                                                                                  "device": prof.name}
+    entries = []
+    for d in devices:
+        mine = [r for r in rows if (r["device"] if isinstance(r.get("device"), str) else devices[0]) == d]
+        entries += evaluate(mine, device_profile(d), {p: m["p90_ms"] for p, m in pre_post.items()})
+    return entries, {"pre_post": pre_post, "device": ", ".join(devices)}
 
 
-def run_steps(args: NightlyOptions, console) -> dict:
+def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
     from harness.report import build_report, new_run_id, update_report, write_report
 
     out_dir, mode = Path(args.out), "quick" if args.quick else "full"
@@ -173,32 +183,26 @@ def run_steps(args: NightlyOptions, console) -> dict:
         bad = [v for v in checks if v.get("passed") is False and v.get("gating", True)]
         steps.mark("validate", "failed", f"validation failed for {len(bad)} of {len(checks)} variant checks")
 
-    def bench():
-        from harness.bench import run_bench
-
-        kw = {"backends": args.backends, "threads": tuple(args.threads), "quick": args.quick, "progress": True,
-              "validated": validation,      # the validated (variant, runtime) pairs are not run again
-              "op_profiles": args.op_profiles, "config": args.config, "eval_images": args.eval_images,
-              "eval_data": args.eval_data}
-        if args.repeats:
-            kw["repeats"] = args.repeats
-        return run_bench(out_dir, **kw)
-
-    bench_res = steps.run("bench", bench, skip_reason=no_artifacts)
+    bench_res = steps.run("bench", lambda: bench_step(args, out_dir, devices, validation), skip_reason=no_artifacts)
     rows = (bench_res or {}).get("rows", [])
     if bench_res is not None and base_info["reason"]:
-        rows += skipped_rows(tasks, args.backends, args.threads, base_info["reason"])
-    roof = steps.run("roofline", lambda: roofline_step(out_dir, manifest, rows, args.threads),
-                     skip_reason=None if manifest and rows else "no bench rows")
-    budget = steps.run("budget", lambda: budget_step(rows, args.device), skip_reason=None if rows else "no bench rows")
+        for d in devices:
+            rows += [{**r, "device": d} for r in skipped_rows(tasks, args.backends, args.threads, base_info["reason"])]
+    no_roof = ("cluster run: the peak belongs to each device host, not measured there" if args.cluster else
+               None if manifest and rows else "no bench rows")
+    roof = steps.run("roofline", lambda: roofline_step(out_dir, manifest, rows, args.threads), skip_reason=no_roof)
+    budget = steps.run("budget", lambda: budget_step(rows, devices), skip_reason=None if rows else "no bench rows")
     budget_list, budget_info = budget if budget else ([], {})
+    lost = [r for r in rows if r.get("status") == "lost"]
+    if lost:
+        steps.mark("bench", "failed", f"{len(lost)} row(s) lost: {lost[0]['reason']}")
     from harness.video_bench import nightly_step as video_step, skip_reason as video_skip
     video = steps.run("video", lambda: video_step(out_dir, args.quick),
                       skip_reason=no_artifacts or video_skip(manifest))
     report = build_report(bench_res, run_id=run_id, manifest=manifest, budget=budget_list, roofline=roof,
-                          validation=validation, steps=steps.records, mode=mode,
-                          device=budget_info.get("device", args.device or "this-machine"),
+                          validation=validation, steps=steps.records, mode=mode, device=", ".join(devices),
                           extra={"budget_info": budget_info, "args": args.record(), "baselines": base_info,
+                                 "devices": devices, "cluster": (bench_res or {}).get("cluster"),
                                  "baseline_ratios": baseline_ratios(rows, RELEASE),
                                  "pipeline_ratios": pipeline_ratios(budget_list, RELEASE), "video": video})
     run_dir = steps.run("report", lambda: write_report(report, args.reports))
@@ -212,18 +216,7 @@ def run_steps(args: NightlyOptions, console) -> dict:
 
     stored = steps.run("store", store)
 
-    def compare_step():
-        from harness.validate import load_thresholds
-
-        with History(args.db) as h:
-            base = h.recent(args.baseline_runs, mode=mode, exclude=run_id)
-            noise = h.recent(max(NOISE_WINDOW, args.baseline_runs), mode=mode, exclude=run_id)
-            cmp_ = compare(rows, base, load_thresholds(args.config), alpha=args.alpha, noise_runs=noise)
-            if stored:
-                h.set_comparison(run_id, cmp_)
-        return cmp_
-
-    comparison = steps.run("compare", compare_step)
+    comparison = steps.run("compare", lambda: compare_step(args, run_id, mode, rows, devices, bool(stored)))
     report = update_report(run_dir, steps=steps.records, comparison=comparison)
     return {"run_dir": run_dir, "report": report, "validation": validation, "comparison": comparison,
             "failed_steps": steps.failed()}
@@ -270,13 +263,26 @@ def run_nightly(opts: NightlyOptions, console) -> dict:
     """The whole nightly under its lock: ``{"run_dir", "report", "validation", "comparison",
     "failed_steps", "cleaned", "seconds"}``."""
     t0 = time.perf_counter()
-    with nightly_lock(opts.db, wait_s=opts.lock_wait):
+    with contextlib.ExitStack() as stack:
+        if opts.cluster:
+            from harness.cluster import connect, disconnect, pick_devices
+
+            connect(opts.cluster)
+            stack.callback(disconnect)
+            devices = pick_devices(opts.devices)
+            console.print(f"cluster {opts.cluster}: devices {', '.join(devices)}")
+        else:
+            from harness.budget import device_profile
+
+            devices = [device_profile(opts.device).name]
+        # SQLite: the history's file lock; PostgreSQL: the report folder's and one per device
+        stack.enter_context(nightly_lock(opts.db, wait_s=opts.lock_wait, devices=devices, reports=opts.reports))
         gone = clean_stale(Path(opts.out), Path(opts.reports))
         if gone:
             console.print(f"[yellow]removed {len(gone)} leftover(s) of an interrupted run: "
                           f"{', '.join(p.name for p in gone[:3])}{' ...' if len(gone) > 3 else ''}[/]")
         with scratch_dir(Path(opts.reports)):
-            res = run_steps(opts, console)
+            res = run_steps(opts, console, devices)
     res["cleaned"], res["seconds"] = gone, time.perf_counter() - t0
     return res
 

@@ -176,7 +176,8 @@ def history_png(trends: list[dict]) -> bytes:
     pos = {r: i for i, r in enumerate(runs)}
     for i, t in enumerate(trends):
         ax.plot([pos[r] for r in t["runs"]], t["p50_ms"], marker="o", ms=3, color=PALETTE[i % len(PALETTE)],
-                ls="-" if int(t["threads"]) == 1 else "--", label=f"{t['variant']} · {t['backend']} · {t['threads']}t")
+                ls="-" if int(t["threads"]) == 1 else "--", label=f"{t['variant']} · {t['backend']} · {t['threads']}t"
+                + (f" · {t['device']}" if t.get("device") else ""))
     ax.set_xticks(range(len(runs)), [r[:15] for r in runs], rotation=45, ha="right", fontsize=7)
     ax.set_ylabel("p50 latency (ms)")
     ax.set_title("p50 over stored runs" if trends else "no ok rows stored yet")

@@ -30,7 +30,7 @@ from harness.labelled import report_table as labelled_table
 
 SCHEMA = 1
 REPO_ROOT = Path(__file__).resolve().parent.parent
-ROW_COLUMNS = ["model", "variant", "backend", "threads", "p50_ms", "p90_ms", "p99_ms", "peak_rss_mb",
+ROW_COLUMNS = ["device", "model", "variant", "backend", "threads", "p50_ms", "p90_ms", "p99_ms", "peak_rss_mb",
                "mne_avg", "mne_avg_noisy", "dmne", "gflops", "pct_peak"]
 
 
@@ -67,7 +67,8 @@ def perf_index(rows: list[dict], device: str) -> dict:
     for r in rows:
         if r.get("status") != "ok":
             continue
-        slot = out.setdefault(r.get("precision") or "?", {}).setdefault(device, {}).setdefault(r["backend"], {})
+        dev = r["device"] if isinstance(r.get("device"), str) else device
+        slot = out.setdefault(r.get("precision") or "?", {}).setdefault(dev, {}).setdefault(r["backend"], {})
         slot[f"{r['variant']}@{r['threads']}t"] = {
             k: r.get(k) for k in ("p50_ms", "p90_ms", "p99_ms", "peak_rss_mb", "mne_avg", "dmne", "gflops")}
     return out
@@ -186,9 +187,9 @@ def status_counts(rep: dict) -> Counter:
 
 
 def failure_summary(rep: dict) -> str:
-    """One line: how many rows failed/skipped and the commonest reasons."""
+    """One line: how many rows failed/skipped/lost (a device host died) and the commonest reasons."""
     parts = []
-    for status in ("failed", "skipped"):
+    for status in ("failed", "skipped", "lost"):
         reasons = Counter((r.get("reason") or "no reason given").splitlines()[0][:120]
                           for r in rep["rows"] if r.get("status") == status)
         if reasons:
@@ -228,23 +229,24 @@ def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     from harness.report_sections import op_profile_tables, time_tables
     out += time_tables(rep)
     ok = sorted((r for r in rep["rows"] if r.get("status") == "ok"),
-                key=lambda r: (r["model"], r["variant"], r["backend"], r["threads"]))
+                key=lambda r: (str(r.get("device") or ""), r["model"], r["variant"], r["backend"], r["threads"]))
     out.append(("Latency and accuracy (ok rows)", ROW_COLUMNS,
                 [[_fmt(r.get(c), 2 if c.endswith("_mb") else 3) for c in ROW_COLUMNS] for r in ok],
                 "latency in ms per inference; MNE in %; ΔMNE vs torch fp32 in percentage points; "
                 "GFLOP/s achieved at p50 and % of the measured peak at the same thread count"))
     bad = [r for r in rep["rows"] if r.get("status") != "ok"]
-    out.append(("Skipped and failed rows", ["model", "variant", "backend", "threads", "status", "reason"],
-                [[r.get("model"), r.get("variant"), r.get("backend"), _fmt(r.get("threads")), r.get("status"),
+    out.append(("Skipped and failed rows", ["device", "model", "variant", "backend", "threads", "status", "reason"],
+                [[_fmt(r.get("device")), r.get("model"), r.get("variant"), r.get("backend"), _fmt(r.get("threads")),
+                  r.get("status"),
                   (r.get("reason") or "")] for r in bad], failure_summary(rep)))
     out += baseline_tables(rep) + labelled_table(rep)
     if rep.get("budget"):
-        cols = ["pipeline", "release", "variant", "backend", "threads", "p90_ms", "budget_ms", "headroom_ms", "fps",
-                "passed"]
-        out.append((f"Frame budget ({rep['budget'][0].get('device', rep.get('device'))})", cols,
+        cols = ["device", "pipeline", "release", "variant", "backend", "threads", "p90_ms", "budget_ms", "headroom_ms",
+                "fps", "passed"]
+        out.append((f"Frame budget ({rep.get('device')})", cols,
                     [[("PASS" if e["passed"] else "FAIL") if c == "passed" else
                       _fmt(e.get(c, "ours" if c == "release" else None), 2) for c in cols]
-                     for e in sorted(rep["budget"], key=lambda e: (e["pipeline"], e["p90_ms"]))],
+                     for e in sorted(rep["budget"], key=lambda e: (e.get("device") or "", e["pipeline"], e["p90_ms"]))],
                     "pipeline p90 = sum of stage p90s + measured pre/post-processing; headroom = budget − p90"))
     out += video_tables(rep)
     roof = rep.get("roofline") or {}
@@ -263,7 +265,8 @@ def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
                      for name, c in sorted(roof["costs"].items()) if "flops" in c], ""))
     out += op_profile_tables(rep)
     if cmp_ and cmp_.get("findings"):
-        cols = ["kind", "model", "variant", "backend", "threads", "baseline", "current", "change", "bound", "verdict"]
+        cols = ["device", "kind", "model", "variant", "backend", "threads", "baseline", "current", "change", "bound",
+                "verdict"]
         out.append(("Comparison with the baseline", cols,
                     [[_fmt(f.get(c)) for c in cols] for f in cmp_["findings"]], cmp_.get("method", "")))
     ov = rep.get("overhead") or {}

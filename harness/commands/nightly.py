@@ -17,15 +17,18 @@ def register(subparsers) -> None:
                     "validate them on every runtime against torch fp32, benchmark each variant x backend x "
                     "threads in subprocesses, count FLOPs/bytes and measure the machine's peak (roofline), "
                     "check the frame budget, write reports/<run-id>/report.{json,md,html}, store the run in the "
-                    "SQLite history (one transaction) and compare it with the median of the last k stored runs "
-                    "of the same mode. Exits 1 on a regression, a validation failure or a failed step, with a "
-                    "one-line summary; the report is written in every case. With the two shipped models the "
+                    "history (SQLite or PostgreSQL, one transaction) and compare each device with the median "
+                    "of its last k stored runs of the same mode. With --cluster each bench job runs on the host "
+                    "that owns its device. Exits 1 on a regression, a validation failure, a failed step or a "
+                    "lost row, with a one-line summary; the report is written in every case. With the two shipped models the "
                     "default settings take about 30 minutes on 2 cores (the benchmark is 26 of them); "
                     "--quick a few.",
     )
     p.add_argument("--quick", action="store_true", help="short smoke run (fewer timed runs and repeats)")
     p.add_argument("--out", default="artifacts", help="artifact folder for export (default: artifacts/)")
-    p.add_argument("--db", default=str(DEFAULT_DB), help=f"history database (default: {DEFAULT_DB})")
+    p.add_argument("--db", default=str(DEFAULT_DB),
+                   help=f"history database: a SQLite path or sqlite:///path, or postgresql://user@host/db "
+                        f"for a history shared by many hosts (default: {DEFAULT_DB})")
     p.add_argument("--reports", default="reports", help="reports folder (default: reports/)")
     p.add_argument("--models", action=ListArg, nargs="+", default=list(DEFAULT_MODELS), metavar="A,B",
                    help=f"registered models to export and bench (default: {','.join(DEFAULT_MODELS)})")
@@ -35,7 +38,12 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true",
                    help="print the verdict as JSON (run id, status, failed steps, regressions, ratios, report)")
     p.add_argument("--repeats", type=int, help="interleaved repeats per row (default: the bench's, fewer with --quick)")
-    p.add_argument("--device", help="device profile in harness/devices.toml for the budget (default: its default)")
+    p.add_argument("--device", help="device profile in harness/devices.toml this machine is (its rows, history and "
+                                    "budget; default: the file's default)")
+    p.add_argument("--cluster", metavar="ADDRESS",
+                   help="bench on the device hosts of a Ray cluster instead of here: ray://HEAD:CLIENT_PORT, "
+                        "HEAD:PORT or auto (docs/team.md); export and validate still run here")
+    p.add_argument("--devices", nargs="+", help="with --cluster: only these devices (default: every device host)")
     p.add_argument("-k", "--baseline-runs", type=int, default=DEFAULT_K,
                    help=f"baseline = median of the last K stored runs (default: {DEFAULT_K})")
     p.add_argument("--alpha", type=float, default=DEFAULT_ALPHA,

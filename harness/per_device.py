@@ -1,0 +1,59 @@
+"""The nightly's per-device steps: bench here or on the device hosts of a cluster, and the regression
+check of each device against that device's own history (``harness.history.History(..., device=)``)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from harness.history import History
+from harness.regression import NOISE_WINDOW, compare
+
+
+def bench_step(args, out_dir: Path, devices: list[str], validation: dict | None) -> dict:
+    """``run_bench`` here (rows named with this machine's device) or, with ``args.cluster``, one job per
+    (device, variant, backend, threads) on the device hosts (``harness.cluster``)."""
+    kw = {"backends": args.backends, "threads": tuple(args.threads), "quick": args.quick}
+    if args.repeats:
+        kw["repeats"] = args.repeats
+    extra = {"op_profiles": args.op_profiles, "config": args.config, "eval_images": args.eval_images,
+             "eval_data": args.eval_data}
+    if args.cluster:
+        from harness.cluster import bench_on_cluster
+
+        return bench_on_cluster(out_dir, devices, progress=lambda m: print(m, file=sys.stderr, flush=True),
+                                bench_kw={k: v for k, v in extra.items() if v is not None}, **kw)
+    from harness.bench import run_bench
+
+    # the validated (variant, runtime) pairs are not run again (validation ran on this machine)
+    res = run_bench(out_dir, progress=True, validated=validation, **extra, **kw)
+    for r in res["rows"]:
+        r["device"] = devices[0]
+    return res
+
+
+def compare_step(args, run_id: str, mode: str, rows: list[dict], devices: list[str], stored: bool) -> dict:
+    """The regression check of each device against its own last runs, merged: findings carry their device,
+    the counts add up, the summary names each device (one device: that device's comparison as it is)."""
+    from harness.validate import load_thresholds
+
+    per = {}
+    with History(args.db) as h:
+        for d in devices:
+            base = h.recent(args.baseline_runs, mode=mode, exclude=run_id, device=d)
+            noise = h.recent(max(NOISE_WINDOW, args.baseline_runs), mode=mode, exclude=run_id, device=d)
+            per[d] = compare([r for r in rows if r.get("device") == d], base, load_thresholds(args.config),
+                             alpha=args.alpha, noise_runs=noise)
+            for f in per[d]["findings"]:
+                f["device"] = d
+        if len(per) == 1:
+            cmp_ = {**per[devices[0]], "device": devices[0]}
+        else:
+            cmp_ = {**per[devices[0]], "findings": [f for c in per.values() for f in c["findings"]],
+                    "regressions": sum(c["regressions"] for c in per.values()),
+                    "baseline_runs": {d: c["baseline_runs"] for d, c in per.items()},
+                    "summary": "; ".join(f"{d}: {c['summary']}" for d, c in per.items()),
+                    "per_device": {d: {k: c[k] for k in ("summary", "regressions", "baseline_runs", "common_mode")}
+                                   for d, c in per.items()}}
+        if stored:
+            h.set_comparison(run_id, cmp_)
+    return cmp_
