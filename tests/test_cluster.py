@@ -44,6 +44,14 @@ class LocalCluster:
         self.port, client = _free_port(), _free_port()
         self.address = f"ray://127.0.0.1:{client}"
         self._start("head", head_argv("127.0.0.1", self.port, client, 80, str(root / "ray")))
+        self._started("head")
+
+    def _started(self, name: str, timeout: float = 120.0) -> None:
+        """Wait until the node's `ray start` says it runs (a node joining a head still starting times out)."""
+        deadline, log = time.monotonic() + timeout, self.root / f"{name}.log"
+        while "Ray runtime started" not in log.read_text(errors="replace"):
+            assert self.procs[name].poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
+            time.sleep(0.3)
 
     def _start(self, name: str, argv: list[str], **env) -> None:
         log = open(self.root / f"{name}.log", "wb")
@@ -53,6 +61,7 @@ class LocalCluster:
     def join(self, device: str) -> None:
         self._start(device, join_argv(f"127.0.0.1:{self.port}", device, host="127.0.0.1", object_store_mb=80),
                     BLENDBENCH_ARTIFACT_CACHE=str(self.root / f"cache-{device}"))
+        self._started(device)
 
     def kill(self, name: str) -> None:
         """SIGKILL the node's whole process group: raylet, its workers, their bench subprocesses."""
