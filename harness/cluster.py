@@ -184,7 +184,9 @@ def plan_jobs(artifact_dir: Path, devices: Sequence[str], backends: Sequence[str
     for e in manifest["variants"]:
         files[e["sha256"]] = artifact_dir / e["path"]
         ref = e.get("reference") or {}
-        if isinstance(ref, dict) and ref.get("path") and ref.get("sha256"):
+        if isinstance(ref, dict) and ref.get("path"):      # an imported file's reference travels with it
+            ref = {**ref, "sha256": ref.get("sha256") or _sha256(artifact_dir / ref["path"])}
+            e = {**e, "reference": ref}
             files[ref["sha256"]] = artifact_dir / ref["path"]
         for cls in backends_for(e["format"], selected):
             configs.append((e, cls, e["name"]))
