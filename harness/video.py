@@ -315,21 +315,25 @@ class VideoTracker:
 def _thumbnail(x: np.ndarray) -> np.ndarray:
     """32 x 32 grey thumbnail of a [1, 256, 256, 3] crop input, zero mean and unit variance."""
     import cv2
-    g = cv2.resize(np.ascontiguousarray(x[0].mean(-1)), (32, 32), interpolation=cv2.INTER_AREA).ravel()
+    g = cv2.resize(x[0], (32, 32), interpolation=cv2.INTER_AREA).mean(-1).ravel()
     return (g - g.mean()) / max(float(g.std()), 1e-6)
 
 
 def measure_filter_ms(n: int = 300, seed: int = 0) -> dict:
-    """p90 / p50 of the default filter on one frame's 478 landmarks and 52 scores (the video budget's extra)."""
+    """p90 / p50 of what the video loop adds per tracked frame to the full pipeline's work: the default filter on
+    478 landmarks and 52 scores, and the appearance check's thumbnail correlation (the video budget's extra)."""
     from harness.filters import DEFAULTS, make_filters
     rng = np.random.default_rng(seed)
     fl, fc = make_filters(DEFAULTS, DEFAULT_FPS)
     lm, sc = rng.uniform(0, 256, (478, 3)), rng.uniform(0, 1, 52)
+    x = rng.uniform(0, 1, (1, 256, 256, 3)).astype(np.float32)
+    prev = _thumbnail(x)
     times = np.empty(n)
     for i in range(n + 20):
         t0 = time.perf_counter()
         fl(lm + rng.normal(0, 0.3, lm.shape), 70.0)
         fc(sc)
+        float(np.mean(_thumbnail(x) * prev))
         if i >= 20:
             times[i - 20] = (time.perf_counter() - t0) * 1e3
     return {"p90_ms": float(np.percentile(times, 90)), "p50_ms": float(np.median(times)), "n": n}
