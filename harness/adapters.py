@@ -122,7 +122,7 @@ class AdaptedBackend:
         return self._b.bare(self._feed(inputs)) if hasattr(self._b, "bare") else None
 
     def op_profile(self, inputs: dict[str, np.ndarray]) -> dict | None:
-        return self._b.op_profile(self._feed(inputs)) if hasattr(self._b, "op_profile") else None
+        return self._b.op_profile(self._feed(inputs)) if callable(getattr(self._b, "op_profile", None)) else None
 
     def profile(self) -> dict | None:
         prof = self._b.profile()

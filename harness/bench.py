@@ -24,7 +24,7 @@ from models.errors import BadInput
 
 from harness.accuracy import Models, Variant, evaluate, eval_sets, manifest_variants, write_eval_npz
 from harness.backends import BACKENDS, backends_for, resolve_backend
-from harness.bench_plan import accuracy_groups, from_validation, latency_config
+from harness.bench_plan import accuracy_groups, from_validation, latency_config, op_profile_job
 from harness.runner import run_worker
 from harness.progress import Steps
 from harness.worker import latency_stats
@@ -185,7 +185,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     ``n_eval``/``seed``: accuracy set; ``accuracy=False`` skips MNE;
     ``protocol``: overrides of the latency settings (keys of ``FULL``);
     ``op_profiles``: per-op times (``harness.op_profile``) of each variant x backend at the first
-    thread count, in the last repeat's worker (default: not with ``quick``);
+    thread count, each in a worker of its own after the repeats (default: not with ``quick``);
     ``validated``: a ``validate_dir`` result on the same artifacts, whose (variant, runtime) metrics
     are taken instead of running those again (``harness.bench_plan``); ``config``: a thresholds TOML
     (``harness.validate.load_thresholds``) for the "wrong numbers" check; ``only_models``: bench only the
@@ -274,7 +274,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
         results: dict[int, list[dict]] = {id(r): [] for r, _, _ in configs}
         acc_rows: dict[tuple[str, str], dict] = {}
         n_lat = sum(min(repeats, getattr(b, "max_repeats", None) or repeats) for _r, _v, b in configs)
-        with Steps(progress, n_acc + n_lat, "bench") as step:
+        profiled = [(r, v, b) for r, v, b in configs if r["threads"] == threads[0] and callable(getattr(b, "op_profile", None))]
+        with Steps(progress, n_acc + n_lat + (len(profiled) if op_profiles else 0), "bench") as step:
             for rep in range(repeats):
                 for row, v, b in configs:
                     if row["status"] != "ok" or rep >= (getattr(b, "max_repeats", None) or repeats):
@@ -282,14 +283,9 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                     step(f"{v.name} {b.name} t={row['threads']} [{rep + 1}/{repeats}]")
                     job = {"artifact": v.path, "threads": row["threads"], "inputs": v.inputs,
                            "outputs": v.outputs, "adapter": v.adapter,
-                           "latency": {**latency_config(cfg, b, protocol, rep), "feed": str(feeds[v.model])},
-                           # per-op times once per variant x backend: last repeat, fewest threads
-                           "op_profile": op_profiles and row["threads"] == threads[0]
-                           and rep == min(repeats, getattr(b, "max_repeats", None) or repeats) - 1}
+                           "latency": {**latency_config(cfg, b, protocol, rep), "feed": str(feeds[v.model])}}
                     res = run_worker(b, job, timeout=timeout, workdir=work)
                     row["bench_s"] = round((row.get("bench_s") or 0.0) + res.get("wall_s", 0.0), 2)
-                    if res.get("op_profile"):
-                        row["op_profile"] = res["op_profile"]
                     if res.get("unsupported"):
                         row.update(status="skipped", reason=f"skipped: {res['unsupported']}",
                                    loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
@@ -299,6 +295,11 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                                    loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
                         continue
                     results[id(row)].append(res)
+            if op_profiles:     # per-op times once per variant x backend, fewest threads, in a worker of its own
+                for row, v, b in profiled:
+                    if row["status"] == "ok":
+                        step(f"{v.name} {b.name} t={row['threads']} per-op profile")
+                        row["op_profile"] = op_profile_job(b, v, row["threads"], feeds[v.model], timeout, work)
             t_acc = time.perf_counter()
             if accuracy and ok_variants:
                 known, covered = from_validation(validated)

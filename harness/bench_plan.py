@@ -5,6 +5,8 @@
   0.5 s: a worker of theirs stops after ``max_s`` of timed runs.
 * An engine that loads for seconds per worker (tinygrad: ONNX import, compile, JIT capture) runs
   ``max_repeats`` interleaved repeats (class attribute) instead of the bench's three.
+* Per-op profiles (``op_profile_job``) run once per variant x backend at the first thread count, each in
+  a worker of its own after the latency repeats.
 * The bare-loop overhead measurement runs in the first repeat only (it doubles a worker's timed
   work and is a per-row figure, not a latency that the regression check compares).
 * Accuracy: a (variant, runtime) that ``validate`` already ran on the same held-out sets takes its
@@ -57,3 +59,17 @@ def from_validation(validation: Mapping | None) -> tuple[dict[tuple[str, str], d
                                            "reason": e.get("reason", ""), "metrics": metrics, "from": "validate",
                                            "n": n}
     return rows, {runtime for _name, runtime in rows}
+
+
+def op_profile_job(backend, v, threads: int, feed, timeout: float, workdir) -> dict:
+    """Per-op profile of one variant x backend in a worker of its own (``harness.op_profile``): a runtime
+    that crashes on a cut model costs the profile, never a latency row. ``{"error": reason}`` when none."""
+    from harness.runner import run_worker
+    job = {"artifact": v.path, "threads": threads, "inputs": v.inputs, "outputs": v.outputs,
+           "adapter": getattr(v, "adapter", None), "op_profile": True,
+           "latency": {"feed": str(feed), "warmup_runs": 3, "warmup_s": 0.0, "min_runs": 1, "min_s": 0.0, "max_s": 0.1,
+                       "bare": False}}
+    res = run_worker(backend, job, timeout=timeout, workdir=workdir)
+    if res.get("op_profile"):
+        return res["op_profile"]
+    return {"error": res.get("reason") or "the runtime gave no per-op profile"}

@@ -90,16 +90,24 @@ def tflite_prefix_profile(path: str | Path, interpreter_cls, threads: int, set_i
             b.data = np.frombuffer(b.data, np.uint8)
     sg = base.subgraphs[0]
     all_ops, outputs, base.signatureDefs = list(sg.operators), list(sg.outputs), []
+    def constant(t: int) -> bool:
+        buf = base.buffers[sg.tensors[t].buffer]
+        return (buf.data is not None and len(buf.data) > 0) or bool(getattr(buf, "size", 0))
     labels, invokes = [], []
     for k, op in enumerate(all_ops):
-        sg.operators, sg.outputs = all_ops[:k + 1], list(op.outputs)
-        builder = flatbuffers.Builder(1024)
-        builder.Finish(base.Pack(builder), file_identifier=b"TFL3")
-        it = interpreter_cls(model_content=bytes(builder.Output()), num_threads=threads)
-        it.allocate_tensors()
-        set_inputs(it)
-        it.invoke()
-        invokes.append(it.invoke)
+        if all(constant(i) for i in op.inputs if i >= 0):
+            # an op on weights only (fp16 weights' DEQUANTIZE): XNNPACK folds it at load and refuses a model
+            # that ends on it; it costs nothing per inference
+            invokes.append(None)
+        else:
+            sg.operators, sg.outputs = all_ops[:k + 1], list(op.outputs)
+            builder = flatbuffers.Builder(1024)
+            builder.Finish(base.Pack(builder), file_identifier=b"TFL3")
+            it = interpreter_cls(model_content=bytes(builder.Output()), num_threads=threads)
+            it.allocate_tensors()
+            set_inputs(it)
+            it.invoke()
+            invokes.append(it.invoke)
         oc = base.operatorCodes[op.opcodeIndex]
         kind = names.get(max(oc.builtinCode, oc.deprecatedBuiltinCode), "CUSTOM")
         dtypes = {types.get(sg.tensors[i].type, "?") for i in op.inputs if i >= 0} - {"int32"}
@@ -108,16 +116,23 @@ def tflite_prefix_profile(path: str | Path, interpreter_cls, threads: int, set_i
                        f"{kind}[{','.join(sorted(dtypes))}]"))
     sg.operators, sg.outputs = all_ops, outputs
     clock, unit = _clock(threads)
-    cum = interleaved_min_median(invokes, clock, budget_s)
+    timed = interleaved_min_median([f for f in invokes if f is not None], clock, budget_s)
+    cum, it_t, last = [], iter(timed), 0.0
+    for f in invokes:
+        last = next(it_t) if f is not None else last
+        cum.append(last)
     diffs = np.diff(np.concatenate([[0.0], cum]))
     ops = [{"name": n, "type": t, "ms": float(d)} for (n, t), d in zip(labels, diffs)]
     for k in range(1, len(ops)):
-        # a prefix ending on op k-1 paid for it unfused (a PAD that XNNPACK folds into the next conv):
-        # the pair's time goes to op k, op k-1 is marked as fused into it
-        if ops[k]["ms"] < 0 and ops[k - 1]["ms"] > 0:
-            ops[k]["ms"] += ops[k - 1]["ms"]
-            ops[k]["fused"] = ops[k - 1]["name"]
-            ops[k - 1]["ms"] = 0.0
+        # a prefix ending on an earlier op paid for it unfused (a PAD that XNNPACK folds into the next conv;
+        # ops on weights only in between cost 0): the pair's time goes to op k, the other is marked fused
+        j = k - 1
+        while j > 0 and ops[j]["ms"] == 0.0:
+            j -= 1
+        if ops[k]["ms"] < 0 and ops[j]["ms"] > 0:
+            ops[k]["ms"] += ops[j]["ms"]
+            ops[k]["fused"] = ops[j]["name"]
+            ops[j]["ms"] = 0.0
     return summarize("prefix differences of the model cut after each op (XNNPACK as delegated)", ops, unit)
 
 

@@ -76,9 +76,11 @@ def op_profile_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], 
                 name = o["name"] + (f" (+ fused {o['fused'].split(':')[1].split()[0]})" if o.get("fused") else "")
                 top.append([p, name[:80], o["type"], _f(o["ms"], 3), _f(100 * o["ms"] / max(totals[p], 1e-9), 1)])
         out.append((f"Top ops: {model} {fmt} on {backend}", ["precision", "op", "type", "ms", "%"], top, ""))
-    if out:
+    errors = [[f"no profile: {r['variant']} on {r['backend']}", str(r["op_profile"]["error"])[:160]]
+              for r in rep.get("rows", []) if (r.get("op_profile") or {}).get("error")]
+    if out or errors:
         out.insert(0, ("Per-op profiles: which runtimes give one", ["", ""],
-                       [["profiled", PROFILED], ["not profiled", NOT_PROFILED]],
+                       [["profiled", PROFILED], ["not profiled", NOT_PROFILED]] + errors,
                        "one profile per variant x backend, at the first thread count, in the last repeat's worker"))
     return out
 

@@ -249,7 +249,7 @@ def execute(job: dict) -> dict:
                 sample = {k: z[k][:1] for k in z.files}
             check_arrays(sample, names, lat["feed"])
             res["latency"] = measure_latency(backend, names.feed(sample), lat)
-            if job.get("op_profile") and hasattr(backend, "op_profile"):
+            if job.get("op_profile") and callable(getattr(backend, "op_profile", None)):
                 try:
                     res["op_profile"] = backend.op_profile(names.feed(sample))
                 except Exception as e:  # a profile that cannot be taken (e.g. a prefix XNNPACK refuses) is no failed row

@@ -21,6 +21,8 @@ class TFLiteRuntimeBackend(TFLiteInterpreterBackend):
         super().__init__()
         self.python = str(TFLITE_RUNTIME.python) if TFLITE_RUNTIME.python.is_file() else None
 
+    op_profile = None   # the prefix models need ai_edge_litert's flatbuffer tools, which its venv lacks
+
     def version(self) -> str:
         return TFLITE_RUNTIME.installed_version() or "not installed"
 
