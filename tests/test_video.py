@@ -195,3 +195,25 @@ def test_video_report_tables_render():
     assert len(t) == 2 and t[1][2][0][-1] == "PASS"
     assert trace_png({"video": video})[:4] == b"\x89PNG"
     assert tables({}) == []
+
+
+def test_a_face_that_vanishes_inside_the_frame_is_lost_and_found_again():
+    from harness.pipeline import Stage
+    frames = _frames(3)
+    grey = np.full_like(frames[0], 128)
+    det = _Boxes([0])                        # only the first call finds the face
+    tr = VideoTracker(Stage("landmarks"), Stage("blendshapes"), det)
+    res = [tr(f) for f in (frames[0], frames[1], grey, grey, frames[2])]
+    assert [r.source for r in res[:2]] == ["detected", "tracked"]
+    assert res[2].lost and not res[2].face and res[3].source == "none"
+    det.on, det.calls = set(), 0             # the face is back: the detector finds it
+    assert tr(frames[2]).source == "detected" and tr.tracks == 2
+
+
+def test_appearance_check_thumbnails():
+    from harness.video import MIN_NCC, _thumbnail
+    a = np.asarray(_frames(1)[0][:256, :256], np.float32)[None] / 255
+    b = np.roll(a, 2, axis=2)
+    other = np.random.default_rng(0).uniform(0, 1, a.shape).astype(np.float32)
+    assert np.mean(_thumbnail(a) * _thumbnail(a)) == pytest.approx(1, abs=1e-5)
+    assert np.mean(_thumbnail(a) * _thumbnail(b)) > 0.9 > MIN_NCC > np.mean(_thumbnail(a) * _thumbnail(other))
