@@ -4,7 +4,9 @@
 
 validation: every variant x runtime check of the model (bytes as % of its fp32 file, max abs, ΔMNE, result);
 rows: the model's 1-thread bench rows (p50/p90 ms, MNE avg % on clean input, ΔMNE vs torch fp32 in pp);
-budget: the full-pipeline budget rows (image -> landmarks -> blendshapes), 1 and 2 threads.
+budget: the full-pipeline budget rows (image -> landmarks -> blendshapes), 1 and 2 threads;
+ratios: latency ours / MediaPipe's released models from the same run (report.json "baseline_ratios" and
+"pipeline_ratios"), every backend they share (``--backend litert`` for LiteRT XNNPACK alone).
 """
 from __future__ import annotations
 
@@ -59,17 +61,44 @@ def budget(report: dict) -> str:
     return "\n".join(out)
 
 
+def _ci(r: dict) -> str:
+    return "–" if r.get("ratio_lo") is None else f"{r['ratio_lo']:.2f}–{r['ratio_hi']:.2f}"
+
+
+def ratios(report: dict, backend: str | None = None) -> str:
+    out = ["| model | our variant | backend | threads | ours p50 | MediaPipe p50 | ratio ours / MediaPipe | 95 % interval |",
+           "|---|---|---|---:|---:|---:|---:|---|"]
+    for r in report.get("baseline_ratios") or []:
+        if backend and r["backend"] != backend:
+            continue
+        out.append(f"| {r['model']} | {r['variant']} | {r['backend']} | {r['threads']} | {r['ours_p50_ms']:.3f} | "
+                   f"{r['baseline_p50_ms']:.3f} | {r['ratio_p50']:.2f} | {_ci(r)} |")
+    out += ["", "| pipeline | our variant | backend | threads | ours p90 | MediaPipe p90 | ratio |", "|---|---|---|---:|---:|---:|---:|"]
+    for r in report.get("pipeline_ratios") or []:
+        if backend and r["backend"] != backend:
+            continue
+        out.append(f"| {r['pipeline']} | {r['variant']} | {r['backend']} | {r['threads']} | {r['ours_p90_ms']:.2f} | "
+                   f"{r['baseline_p90_ms']:.2f} | {r['ratio_p90']:.2f} |")
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path, help="a nightly run directory (with report.json), e.g. reports/latest")
     ap.add_argument("--model", default="landmarks")
-    ap.add_argument("--tables", default="validation,rows,budget")
+    ap.add_argument("--tables", default="validation,rows,budget", help="comma-separated: validation, rows, budget, ratios")
+    ap.add_argument("--backend", help="ratios: only this backend (e.g. litert)")
     a = ap.parse_args()
     report = json.loads((a.run / "report.json").read_text())
     print(f"<!-- scripts/readme_tables.py {a.run} --model {a.model}: run {report['run_id']} -->")
     for t in a.tables.split(","):
         print()
-        print(budget(report) if t == "budget" else {"validation": validation, "rows": rows}[t](report, a.model))
+        if t == "budget":
+            print(budget(report))
+        elif t == "ratios":
+            print(ratios(report, a.backend))
+        else:
+            print({"validation": validation, "rows": rows}[t](report, a.model))
 
 
 if __name__ == "__main__":

@@ -27,3 +27,15 @@ def test_verdict_is_ok_only_without_failed_steps_or_regressions():
     assert status == 1 and "FAIL - failed steps: bench" in line
     line, status = verdict(_result(regressions=[{"row": 1}]))
     assert status == 1 and "FAIL - 1 regression(s)" in line
+
+
+def test_json_verdict_and_list_options():
+    from harness.nightly import json_verdict
+    doc = json_verdict(_result(regressions=[{"row": 1}]), "line", 1)
+    assert doc["status"] == "FAIL" and doc["exit_code"] == 1 and doc["report"] == "/x/r1/report.json"
+    args = build_parser("nightly").parse_args(["nightly", "--backends", "litert,torch", "onnxruntime",
+                                               "--threads", "1,2", "--models", "blendshapes", "--json",
+                                               "--config", "t.toml", "--no-baselines"])
+    opts = NightlyOptions.from_namespace(args)
+    assert opts.backends == ["litert", "torch", "onnxruntime"] and opts.threads == [1, 2]
+    assert opts.models == ["blendshapes"] and opts.config == "t.toml" and opts.baselines is False
