@@ -31,7 +31,7 @@ from harness.labelled import report_table as labelled_table
 SCHEMA = 1
 REPO_ROOT = Path(__file__).resolve().parent.parent
 ROW_COLUMNS = ["device", "model", "variant", "backend", "threads", "p50_ms", "p90_ms", "p99_ms", "peak_rss_mb",
-               "mne_avg", "mne_avg_noisy", "dmne", "gflops", "pct_peak"]
+               "mne_avg", "mne_avg_noisy", "dmne", "reference", "gflops", "pct_peak"]
 
 
 def new_run_id(now: dt.datetime | None = None) -> str:
@@ -231,8 +231,10 @@ def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     ok = sorted((r for r in rep["rows"] if r.get("status") == "ok"),
                 key=lambda r: (str(r.get("device") or ""), r["model"], r["variant"], r["backend"], r["threads"]))
     out.append(("Latency and accuracy (ok rows)", ROW_COLUMNS,
-                [[_fmt(r.get(c), 2 if c.endswith("_mb") else 3) for c in ROW_COLUMNS] for r in ok],
-                "latency in ms per inference; MNE in %; ΔMNE vs torch fp32 in percentage points; "
+                [[_fmt(r.get(c, f"{r['model']}.torch.fp32" if c == "reference" else None), 2 if c.endswith("_mb") else 3)
+                  for c in ROW_COLUMNS] for r in ok],
+                "latency in ms per inference; MNE in %; ΔMNE vs the row's reference (torch fp32 unless it names "
+                "another) in percentage points; "
                 "GFLOP/s achieved at p50 and % of the measured peak at the same thread count"))
     bad = [r for r in rep["rows"] if r.get("status") != "ok"]
     out.append(("Skipped and failed rows", ["device", "model", "variant", "backend", "threads", "status", "reason"],
