@@ -151,13 +151,22 @@ def project_detector() -> Detector | None:
     return lambda frame: [(d.box, d.score) for d in detect_faces(frame, 1)]
 
 
-def default_detector() -> tuple[Detector, float, str]:
-    """(detector, crop margin, name): the project's detector (boxes = the 478 landmarks' extent, crop side 1.8x,
-    as ``blendbench run --box``), or OpenCV's Haar cascade while it has no shipped weights."""
-    det = project_detector()
+DETECTORS = ("auto", "project", "haar")
+
+
+def default_detector(which: str = "auto") -> tuple[Detector, float, str]:
+    """(detector, crop margin, name). "project": the project's detector (task ``detector``; boxes = the 478
+    landmarks' extent, crop side 1.8x as ``blendbench run --box``); "haar": OpenCV's cascade; "auto": the
+    project's when its weights ship, else the cascade."""
+    if which not in DETECTORS:
+        raise BadInput(f"--detector {which!r}: unknown; known: {', '.join(DETECTORS)}")
+    det = project_detector() if which != "haar" else None
     if det is not None:
         return det, 1.8, "blendbench detector"
-    return haar_detector(), HAAR_MARGIN, "opencv-haar-frontalface (no shipped weights for task detector yet)"
+    if which == "project":
+        raise BadInput("--detector project: task detector is not registered with shipped weights here")
+    return haar_detector(), HAAR_MARGIN, "opencv-haar-frontalface" + (
+        "" if which == "haar" else " (no shipped weights for task detector yet)")
 
 
 # ---- tracking -----------------------------------------------------------------------------------

@@ -48,16 +48,16 @@ def pipelines_for(artifacts: Path | None, variants: list[str] | None = None) -> 
     return out
 
 
-def tracker_factory(pipe: dict, threads: int = 1):
+def tracker_factory(pipe: dict, threads: int = 1, detector: str = "auto"):
     from harness.pipeline import Stage
     from harness.video import VideoTracker, default_detector
     lm, bs = Stage(pipe["landmarks"], threads=threads), Stage(pipe["blendshapes"], threads=threads)
-    det, margin, _ = default_detector()
+    det, margin, _ = default_detector(detector)
     return lambda fps: VideoTracker(lm, bs, det, margin, FilterConfig("none"), fps)
 
 
-def record(pipe: dict, seqs: list, frames: dict, threads: int = 1) -> list:
-    make = tracker_factory(pipe, threads)
+def record(pipe: dict, seqs: list, frames: dict, threads: int = 1, detector: str = "auto") -> list:
+    make = tracker_factory(pipe, threads, detector)
     return [run_streams(make, s, frames[s.name]) for s in seqs]
 
 
@@ -71,14 +71,15 @@ def load_set(spec, split: str, progress=None) -> tuple[list, dict]:
     return seqs, frames
 
 
-def measure(pipes: list[dict], quick: bool = False, filters: dict | None = None, progress=None) -> dict:
+def measure(pipes: list[dict], quick: bool = False, filters: dict | None = None, progress=None,
+            detector: str = "auto") -> dict:
     """Rows per pipeline x filter on the test sequences, and the raw/filtered traces for the plot."""
     filters = filters or {"none": FilterConfig("none"), "one-euro": DEFAULTS}
     seqs, frames = load_set(QUICK_SET if quick else TEST_SET, "test", progress)
     rows, traces = [], None
     for pipe in pipes:
         try:
-            streams = record(pipe, seqs, frames)
+            streams = record(pipe, seqs, frames, detector=detector)
         except Exception as e:   # a variant that will not load or run is a row, not a crash
             rows += [{"pipeline": pipe["pipeline"], "filter": f, "status": "failed",
                       "reason": f"{type(e).__name__}: {e}".splitlines()[0][:300]} for f in filters]
@@ -93,7 +94,7 @@ def measure(pipes: list[dict], quick: bool = False, filters: dict | None = None,
             progress(f"video {pipe['pipeline']}")
     from harness.video import default_detector
     return {"rows": rows, "traces": traces, "filters": {k: v.to_dict() for k, v in filters.items()},
-            "sequences": [s.name for s in seqs], "quick": quick, "detector": default_detector()[2]}
+            "sequences": [s.name for s in seqs], "quick": quick, "detector": default_detector(detector)[2]}
 
 
 def trace_doc(streams: list, filters: dict, coef: str = "jawOpen") -> dict:
@@ -144,14 +145,14 @@ def sweep(progress=None) -> dict:
             "chosen_coefficients": pick_co and pick_co["filter"], "sequences": [s.name for s in seqs]}
 
 
-def calibration(pipe: dict | None = None, n_ids: int = CALIB_IDS, progress=None) -> dict:
+def calibration(pipe: dict | None = None, n_ids: int = CALIB_IDS, progress=None, detector: str = "auto") -> dict:
     """Neutral calibration on held-out identities with a rest offset (``calib`` sequences, test split): the
     full pipeline from the renders, and the blendshape model alone on the true landmarks (the calibration
     itself, without the landmark model's error). Default filter on, calibrated on the first 30 frames."""
     from harness.filters import calibrate_streams
     from harness.temporal import filtered
     pipe = pipe or pipelines_for(None)[0]
-    make = tracker_factory(pipe)
+    make = tracker_factory(pipe, detector=detector)
     bs = _truth_scores_fn(pipe)
     per = {"full_pipeline": [], "true_landmarks": []}
     for seed in range(n_ids):

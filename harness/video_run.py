@@ -22,6 +22,10 @@ def add_video_arguments(p) -> None:
     g.add_argument("--calibrate-neutral", metavar="N|IMAGE",
                    help="map the user's rest scores to 0 (1 stays 1): the median of the first N frames, or of a "
                         "neutral picture")
+    from harness.video import DETECTORS
+    g.add_argument("--detector", choices=DETECTORS, default="auto",
+                   help="face detector for the first frame and re-detection: auto = the project's (task detector) "
+                        "when its weights ship, else OpenCV's Haar cascade (default auto)")
     g.add_argument("--fps", type=float, help="frame rate (default: the video's, 30 for a frames folder)")
     g.add_argument("--max-frames", type=int, help="stop after this many frames")
 
@@ -57,10 +61,10 @@ def run_video(args) -> int:
     cfg = filter_config(args.filter)
     src = open_frames(args.image, args.fps)                 # a bad file fails before the models load
     writer = _OverlayWriter(args.overlay, src.fps) if args.overlay is not None else None
+    det, margin, det_name = default_detector(args.detector)
     lm = Stage(args.landmarks, args.backend, args.threads)
     bs = Stage(args.blendshapes, args.backend, args.threads)
     cal = _calibration(args.calibrate_neutral, (args.landmarks, args.blendshapes, args.backend, args.threads))
-    det, margin, det_name = default_detector()
     tracker = VideoTracker(lm, bs, det, margin, cfg, src.fps, cal)
     names = tracker.names
     if not args.json:

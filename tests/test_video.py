@@ -217,3 +217,16 @@ def test_appearance_check_thumbnails():
     other = np.random.default_rng(0).uniform(0, 1, a.shape).astype(np.float32)
     assert np.mean(_thumbnail(a) * _thumbnail(a)) == pytest.approx(1, abs=1e-5)
     assert np.mean(_thumbnail(a) * _thumbnail(b)) > 0.9 > MIN_NCC > np.mean(_thumbnail(a) * _thumbnail(other))
+
+
+def test_detector_choice():
+    from harness.video import default_detector
+    _, margin, name = default_detector("haar")
+    assert name == "opencv-haar-frontalface" and margin > 1
+    with pytest.raises(BadInput, match="--detector"):
+        default_detector("bogus")
+    from harness.video import project_detector
+    if project_detector() is None:                     # task detector without shipped weights
+        assert "no shipped weights" in default_detector()[2]
+        with pytest.raises(BadInput, match="--detector project"):
+            default_detector("project")

@@ -21,6 +21,9 @@ def register(sub):
     p.add_argument("--quick", action="store_true", help="5 test sequences instead of 11")
     p.add_argument("--no-calibration", action="store_true", help="leave out the calibration figures")
     p.add_argument("--sweep", action="store_true", help="filter grid on the validation sequences (torch fp32)")
+    from harness.video import DETECTORS
+    p.add_argument("--detector", choices=DETECTORS, default="auto",
+                   help="face detector (default auto: the project's when its weights ship, else OpenCV's Haar cascade)")
     p.add_argument("--out", type=Path, default=REPO_ROOT / "reports" / "video", help="output folder")
 
 
@@ -40,9 +43,9 @@ def run(args) -> int:
     pipes = pipelines_for(args.artifacts, args.variants.split(",") if args.variants else None)
     n = (5 if args.quick else 11) + len(pipes) + (0 if args.no_calibration else 4)
     with Steps(True, n, "video") as step:
-        video = measure(pipes, quick=args.quick, progress=step)
+        video = measure(pipes, quick=args.quick, progress=step, detector=args.detector)
         if not args.no_calibration:
-            video["calibration"] = calibration(progress=step)
+            video["calibration"] = calibration(progress=step, detector=args.detector)
     rep = {"video": video}
     (args.out / "video.json").write_text(json.dumps(video, indent=1) + "\n")
     png = trace_png(rep)
