@@ -195,14 +195,14 @@ def _f(v, spec=".3f") -> str:
 
 
 COLUMNS = ["model", "kind", "backend", "thr", "A", "B", "p50 A", "p50 B", "ratio B/A", "interval", "ΔMNE avg",
-           "ΔMNE noisy", "bytes B/A", "verdict"]
+           "ΔMNE noisy", "bytes B/A", "verdict", "why"]
 
 
 def table_rows(doc: dict) -> list[list[str]]:
     return [[p["model"], p["kind"], p["backend"], str(p["threads"]), p["a"], p["b"], _f(p["p50_a"]), _f(p["p50_b"]),
              _f(p.get("ratio")), "–" if p.get("ratio_lo") is None else f"{p['ratio_lo']:.3f}–{p['ratio_hi']:.3f}",
              _f(p.get("d_mne_avg"), "+.4f"), _f(p.get("d_mne_avg_noisy"), "+.4f"), _f(p.get("bytes_ratio")),
-             p["verdict"] + (f" ({'; '.join(p['reasons'])})" if p["reasons"] else "")] for p in doc["pairs"]]
+             p["verdict"], "; ".join(p["reasons"])] for p in doc["pairs"]]
 
 
 def summary_line(doc: dict) -> str:
@@ -224,11 +224,13 @@ def render_html(doc: dict) -> str:
     from harness.report import CSS
     e = html.escape
     cls = {"worse": "fail", "better": "pass"}
-    rows = "".join("<tr>" + "".join(f"<td class='{cls.get(c.split(' ')[0], '')}'>{e(c)}</td>" for c in row) + "</tr>"
+    rows = "".join("<tr>" + "".join(f"<td class='{cls.get(c, '')}'>{e(c)}</td>" for c in row) + "</tr>"
                    for row in table_rows(doc))
     return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>blendbench compare</title><style>{CSS}"
             f"</style></head><body><h1>blendbench compare</h1><p>A: {e(str(doc['a']['source']))}<br>"
             f"B: {e(str(doc['b']['source']))}</p><p><b>{e(summary_line(doc))}</b></p><table><tr>"
             + "".join(f"<th>{e(c)}</th>" for c in COLUMNS) + f"</tr>{rows}</table>"
-            f"<p class='note'>ratio B/A of p50 latency; interval {e(doc['method'])}; ΔMNE = B − A in percentage "
+            f"<p class='note'>ratio B/A: geometric mean of the per-repeat p50 ratios (paired) or ratio of the "
+            f"median repeat p50s (unpaired), so it can differ from p50 B / p50 A of the pooled runs; interval "
+            f"{e(doc['method'])}; ΔMNE = B − A in percentage "
             f"points (bound per precision from harness/thresholds.toml)</p></body></html>")
