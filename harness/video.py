@@ -59,7 +59,11 @@ class FrameSource:
 
 
 def is_video_input(path: Path) -> bool:
-    return path.is_dir() or path.suffix.lower() in VIDEO_SUFFIXES
+    try:
+        is_dir = path.is_dir()
+    except OSError:        # a name the file system refuses (too long): not a folder; the image reader says why
+        is_dir = False
+    return is_dir or path.suffix.lower() in VIDEO_SUFFIXES
 
 
 def open_frames(path: str | Path, fps: float | None = None) -> FrameSource:
