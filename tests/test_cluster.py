@@ -171,18 +171,24 @@ def test_a_device_host_killed_mid_run_leaves_its_rows_lost(cluster, pg_url, tmp_
 
 
 def test_two_nightlies_at_once_against_one_postgres_history(cluster, pg_url, tmp_path):
-    """Two shells, two device profiles, one database, no cluster: both complete, nothing lost or mixed."""
-    procs = {d: cluster.nightly(pg_url, tmp_path / d, "--device", d, cluster=False) for d in DEVICES}
-    results = {d: _finish(p) for d, p in procs.items()}
-    for d, (rc, out, err) in results.items():
-        assert rc == 0, f"{d}: {out}{err[-3000:]}"
+    """Shells started at once against one database, no cluster: two devices run side by side, a second
+    nightly of the same device waits for the first (its advisory lock); all complete, nothing lost or mixed."""
+    runs = {"a1": "lab-x86-a", "b": "lab-x86-b", "a2": "lab-x86-a"}
+    procs = {k: cluster.nightly(pg_url, tmp_path / k, "--device", d, "--lock-wait", "600", cluster=False)
+             for k, d in runs.items()}
+    for k, p in procs.items():
+        rc, out, err = _finish(p)
+        assert rc == 0, f"{k}: {out}{err[-3000:]}"
     with History(pg_url) as h:
         assert h.integrity() == "ok"
-        runs = h.runs()
-        assert len(runs) == 2 and sorted(r["device"] for r in runs) == list(DEVICES)
-        for r in runs:
+        stored = h.runs()
+        assert len(stored) == 3 and sorted(r["device"] for r in stored) == ["lab-x86-a", "lab-x86-a", "lab-x86-b"]
+        for r in stored:
             rows = h.run_rows(r["run_id"])
             assert len(rows) == r["n_rows"] == 1            # blendshapes-tiny.onnx.fp32 on onnxruntime, 1 thread
             assert {x["device"] for x in rows} == {r["device"]}
             rep = json.loads(Path(r["report_path"]).read_text())
             assert [x["variant"] for x in rep["rows"]] == [x["variant"] for x in rows]
+            assert rows[0]["repeat_p50_ms"] == pytest.approx(rep["rows"][0]["repeat_p50_ms"])
+        first, second = sorted((r for r in stored if r["device"] == "lab-x86-a"), key=lambda r: r["created"])
+        assert second["created"] > first["stored"]          # the same device: one after the other

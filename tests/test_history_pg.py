@@ -168,3 +168,13 @@ def test_bad_postgres_url_is_one_line(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("error: --db postgresql://nobody@127.0.0.1:1/none: cannot connect")
     assert main(["history", "--db", "mysql://x/y"]) == 2
     assert "unknown database URL scheme" in capsys.readouterr().err
+
+
+def test_without_a_server_a_test_skips_outside_ci_and_fails_under_ci(monkeypatch):
+    from pg_server import unavailable
+    monkeypatch.setenv("CI", "")
+    with pytest.raises(pytest.skip.Exception, match="no PostgreSQL server: gone"):
+        unavailable("gone")
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception, match="PostgreSQL tests cannot run under CI: gone"):
+        unavailable("gone")
