@@ -2,7 +2,7 @@
 
 Measuring (:func:`measure`) runs every (variant × backend) in a worker on the
 same held-out samples (``spec.eval_set(n, seed, noisy)``, clean and noisy) and
-returns stored outputs. Comparing (:func:`compare`) is a pure function of
+returns stored outputs. Comparing (:func:`output_metrics`) is a pure function of
 those outputs: tensor diffs (max / mean abs over all outputs, cosine of the
 coefficient vectors) and the task metric (MNE lips / eyes / avg via
 ``spec.score``, ΔMNE = variant − torch in percentage points).
@@ -12,9 +12,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
+
+from models.errors import BadInput
 
 from harness.backends import BACKENDS
 from harness.runner import run_worker
@@ -23,7 +25,7 @@ EVAL_SETS = ("clean", "noisy")
 
 
 @dataclass
-class Variant:
+class Artifact:
     """One runnable artifact (a manifest entry, or the torch reference)."""
     name: str
     model: str
@@ -51,7 +53,7 @@ class Variant:
                 "adapter": (self.adapter or {}).get("name")}
 
 
-def manifest_variants(manifest, artifact_dir: Path) -> list[Variant]:
+def manifest_variants(manifest, artifact_dir: Path) -> list[Artifact]:
     """Variants of a loaded manifest (dict or object with ``variants``), paths made absolute."""
     entries = manifest["variants"] if isinstance(manifest, Mapping) else manifest.variants
     out = []
@@ -61,7 +63,7 @@ def manifest_variants(manifest, artifact_dir: Path) -> list[Variant]:
         ref = d.get("reference")
         if isinstance(ref, Mapping) and ref.get("path"):
             ref = {**ref, "path": str(Path(artifact_dir) / ref["path"])}
-        out.append(Variant(name=d["name"], model=d["model"], format=d["format"], precision=d["precision"],
+        out.append(Artifact(name=d["name"], model=d["model"], format=d["format"], precision=d["precision"],
                            path=str(path if path.is_absolute() else Path(artifact_dir) / path),
                            bytes=d.get("bytes"),
                            inputs=[_io_name(t) for t in d.get("inputs") or []] or None,
@@ -71,7 +73,17 @@ def manifest_variants(manifest, artifact_dir: Path) -> list[Variant]:
     return out
 
 
-def reference_key(v: Variant) -> tuple:
+def select_models(variants: list[Artifact], patterns: Sequence[str], where) -> list[Artifact]:
+    """The variants whose model matches one of ``patterns`` (globs); BadInput when none does."""
+    import fnmatch
+    keep = [v for v in variants if any(fnmatch.fnmatch(v.model, p) for p in patterns)]
+    if not keep:
+        have = sorted({v.model for v in variants})
+        raise BadInput(f"--models {','.join(patterns)}: no variant of {where} is of these models (has: {', '.join(have)})")
+    return keep
+
+
+def reference_key(v: Artifact) -> tuple:
     """Variants with the same key share one reference run."""
     ref = v.reference or {"kind": "task"}
     kind = ref.get("kind", "task")
@@ -101,7 +113,7 @@ class Models:
             self._cache[name] = get_model(name)
         return self._cache[name]
 
-    def reference(self, name: str, workdir: Path, of: Variant | None = None) -> Variant:
+    def reference(self, name: str, workdir: Path, of: Artifact | None = None) -> Artifact:
         """The reference run of model ``name``: its torch fp32 (shipped weights), or what the imported
         variant ``of`` names (a checkpoint in torch, another file or itself on the primary runtime)."""
         from harness.backends.torch_backend import write_reference
@@ -113,13 +125,13 @@ class Models:
             path = Path(workdir) / (f"{name}.ref-{ref['sha256'][:12]}.torch.pt" if own else f"{name}.torch.pt")
             if not path.is_file():
                 write_reference(dataclasses.replace(spec, weights=Path(ref["path"])) if own else spec, path)
-            return Variant(name=ref.get("name") or f"{name}.torch.fp32", model=name, format="torch",
+            return Artifact(name=ref.get("name") or f"{name}.torch.fp32", model=name, format="torch",
                            precision="fp32", path=str(path), **io)
         if ref["kind"] == "self":
             return dataclasses.replace(of, name=f"{of.name} (reference)", reference=None)
         adapter = ref.get("adapter")
         outs = [o["task"] for o in adapter["outputs"]] if adapter else io["outputs"]
-        return Variant(name=ref.get("name") or Path(ref["path"]).name, model=name, format=ref["format"],
+        return Artifact(name=ref.get("name") or Path(ref["path"]).name, model=name, format=ref["format"],
                        precision="?", path=ref["path"], inputs=io["inputs"], outputs=outs, adapter=adapter)
 
 
@@ -137,7 +149,7 @@ def write_eval_npz(sets: dict, workdir: Path, model: str) -> dict[str, Path]:
     return paths
 
 
-def measure(variant: Variant, backend, eval_npz: dict[str, Path], workdir: Path, timeout: float,
+def measure(variant: Artifact, backend, eval_npz: dict[str, Path], workdir: Path, timeout: float,
             threads: int = 1) -> tuple[dict, dict[str, dict[str, np.ndarray]] | None]:
     """Run ``variant`` on ``backend`` (instance) over the stored eval inputs.
     Returns (worker result, {set: {output: (N, ...)}}) — outputs None on failure."""
@@ -179,7 +191,8 @@ def _finite(d: dict) -> bool:
     return all(np.isfinite(v).all() for v in d.values())
 
 
-def compare(spec, sets: dict, ref: dict[str, dict[str, np.ndarray]], out: dict[str, dict[str, np.ndarray]],
+def output_metrics(spec, sets: dict, ref: dict[str, dict[str, np.ndarray]],
+                   out: dict[str, dict[str, np.ndarray]],
             outputs: list[str] | None = None) -> dict:
     """Metrics of one variant's outputs vs the reference outputs on the same sets. Pure.
 
@@ -207,7 +220,7 @@ def compare(spec, sets: dict, ref: dict[str, dict[str, np.ndarray]], out: dict[s
     return m
 
 
-def evaluate(variants: list[Variant], backend_names, models: Models, n: int, seed: int, workdir: Path,
+def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n: int, seed: int, workdir: Path,
              timeout: float, on_step: Callable[[str], None] | None = None,
              include_reference: bool = False, runtimes_for: Callable | None = None) -> list[dict]:
     """Measure then compare every variant on every backend (names or classes)
@@ -216,7 +229,7 @@ def evaluate(variants: list[Variant], backend_names, models: Models, n: int, see
 
     Returns one dict per (variant, backend): the variant's fields, "backend",
     "backend_version", "status" (ok/skipped/failed), "reason" and the
-    :func:`compare` metrics (None when not ok). With ``include_reference``
+    :func:`output_metrics` metrics (None when not ok). With ``include_reference``
     the torch reference's own row (zero diffs, its MNE) comes first per model.
     ``runtimes_for(fmt, backend_names) -> [class]`` picks the backends per
     format (default ``harness.backends.backends_for``)."""
@@ -224,7 +237,7 @@ def evaluate(variants: list[Variant], backend_names, models: Models, n: int, see
     runtimes_for = runtimes_for or backends_for
     workdir = Path(workdir)
     rows: list[dict] = []
-    groups: dict[tuple, list[Variant]] = {}
+    groups: dict[tuple, list[Artifact]] = {}
     for v in variants:
         groups.setdefault(reference_key(v), []).append(v)
     step = on_step or (lambda _msg: None)
@@ -246,7 +259,8 @@ def evaluate(variants: list[Variant], backend_names, models: Models, n: int, see
             if ref_out is None:
                 rows.append({**row, "status": "failed", "reason": ref_res.get("reason", ""), "metrics": None})
             else:
-                rows.append({**row, "status": "ok", "reason": "", "metrics": compare(spec, sets, ref_out, ref_out)})
+                rows.append({**row, "status": "ok", "reason": "",
+                             "metrics": output_metrics(spec, sets, ref_out, ref_out)})
         for v in vs:
             for cls in runtimes_for(v.format, backend_names):
                 b = cls()
@@ -267,7 +281,7 @@ def evaluate(variants: list[Variant], backend_names, models: Models, n: int, see
                     rows.append({**row, "status": "failed", "reason": res.get("reason", "")})
                     continue
                 try:
-                    metrics = compare(spec, sets, ref_out, out, v.compare_outputs)
+                    metrics = output_metrics(spec, sets, ref_out, out, v.compare_outputs)
                 except (KeyError, ValueError) as e:
                     rows.append({**row, "status": "failed", "reason": f"outputs do not match the model: {e}"})
                     continue
@@ -276,7 +290,7 @@ def evaluate(variants: list[Variant], backend_names, models: Models, n: int, see
     return rows
 
 
-def _measure_reference(ref_v: Variant, backend, npz, workdir, timeout):
+def _measure_reference(ref_v: Artifact, backend, npz, workdir, timeout):
     ok, why = backend.available()
     if not ok:
         return {"status": "failed", "reason": f"{backend.name} is not available: {why}"}, None

@@ -5,6 +5,8 @@ Rendered from report.json alone (``baseline_ratios``, ``pipeline_ratios``,
 """
 from __future__ import annotations
 
+from harness.cells import cell
+
 MNE_NOTES = {
     "blendshapes": (
         "MediaPipe's blendshape model gives GHUM blendshape coefficients; the harness rebuilds the 146 points "
@@ -18,12 +20,6 @@ MNE_NOTES = {
         "registration's residual and the gap between renders and the real photos it was trained on. Its face "
         "flag outputs are not part of the task and are ignored."),
 }
-
-
-def _f(v, nd=3) -> str:
-    if v is None:
-        return "–"
-    return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
 
 
 def _ci(r: dict) -> str:
@@ -55,14 +51,14 @@ def baseline_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], st
                 "95% CI", "ratio p90"]
         out.append(("Latency ratio ours / MediaPipe (same run)", cols,
                     [[r["model"], r["variant"], r["baseline"], r["backend"], str(r["threads"]),
-                      _f(r["ours_p50_ms"]), _f(r["baseline_p50_ms"]), _f(r["ratio_p50"]), _ci(r),
-                      _f(r.get("ratio_p90"))] for r in ratios],
+                      cell(r["ours_p50_ms"]), cell(r["baseline_p50_ms"]), cell(r["ratio_p50"]), _ci(r),
+                      cell(r.get("ratio_p90"))] for r in ratios],
                     "ratio < 1: ours is faster; p50 ratio = geometric mean of the per-repeat ratios (repeat i of "
                     "both rows ran in the same interleaved pass), Student-t interval over repeats"))
     if pipes:
         cols = ["pipeline", "variant", "baseline", "backend", "threads", "ours p90", "baseline p90", "ratio p90"]
         out.append(("Full pipeline ours / MediaPipe (frame budget p90)", cols,
                     [[r["pipeline"], r["variant"], r["baseline"], r["backend"], str(r["threads"]),
-                      _f(r["ours_p90_ms"], 2), _f(r["baseline_p90_ms"], 2), _f(r["ratio_p90"])] for r in pipes],
+                      cell(r["ours_p90_ms"], 2), cell(r["baseline_p90_ms"], 2), cell(r["ratio_p90"])] for r in pipes],
                     "p90 of the frame = stage p90s + the same measured pre/post-processing for both"))
     return out

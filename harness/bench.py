@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import statistics
 import tempfile
 import time
@@ -22,9 +21,11 @@ from typing import Mapping, Sequence
 
 from models.errors import BadInput
 
-from harness.accuracy import Models, Variant, evaluate, eval_sets, manifest_variants, write_eval_npz
+from harness.accuracy import (Artifact, Models, eval_sets, evaluate_variants, manifest_variants, select_models,
+                              write_eval_npz)
 from harness.backends import BACKENDS, backends_for, resolve_backend
 from harness.bench_plan import accuracy_groups, from_validation, latency_config, op_profile_job
+from harness.machine import machine_info
 from harness.runner import run_worker
 from harness.progress import Steps
 from harness.worker import latency_stats
@@ -35,27 +36,6 @@ ROW_KEYS = ("model", "variant", "format", "precision", "backend", "threads", "st
             "p50_ms", "p90_ms", "p99_ms", "mean_ms", "std_ms", "min_ms", "n_runs", "load_ms", "peak_rss_mb",
             "loadavg_before", "loadavg_after", "mne_lips", "mne_eyes", "mne_avg", "mne_avg_noisy",
             "dmne", "dmne_noisy", "gflops", "device")
-
-
-def machine_info() -> dict:
-    """CPU model, cores, memory, load average, OS and Python of this machine."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    info = {"cpu": cpu, "cores_logical": os.cpu_count(), "cores_physical": None, "mem_gb": None,
-            "loadavg": list(os.getloadavg()), "platform": platform.platform(), "python": platform.python_version()}
-    try:
-        import psutil
-        info["cores_physical"] = psutil.cpu_count(logical=False)
-        info["mem_gb"] = round(psutil.virtual_memory().total / 2**30, 1)
-    except ImportError:
-        pass
-    return info
 
 
 def _entry_problem(root: Path, e: dict) -> str | None:
@@ -75,7 +55,7 @@ def _entry_problem(root: Path, e: dict) -> str | None:
     return None
 
 
-def bench_variants(artifact_dir: Path) -> tuple[list[Variant], dict[str, str]]:
+def bench_variants(artifact_dir: Path) -> tuple[list[Artifact], dict[str, str]]:
     """Variants of the manifest and {variant name: problem} for the broken ones.
 
     A manifest that passes ``load_manifest`` has no problems; otherwise each
@@ -97,17 +77,7 @@ def bench_variants(artifact_dir: Path) -> tuple[list[Variant], dict[str, str]]:
         return manifest_variants({"variants": entries}, artifact_dir), problems
 
 
-def select_models(variants: list[Variant], patterns: Sequence[str], where) -> list[Variant]:
-    """The variants whose model matches one of ``patterns`` (globs); BadInput when none does."""
-    import fnmatch
-    keep = [v for v in variants if any(fnmatch.fnmatch(v.model, p) for p in patterns)]
-    if not keep:
-        have = sorted({v.model for v in variants})
-        raise BadInput(f"--models {','.join(patterns)}: no variant of {where} is of these models (has: {', '.join(have)})")
-    return keep
-
-
-def empty_row(v: Variant, backend: str, threads: int, status: str = "ok", reason: str = "") -> dict:
+def empty_row(v: Artifact, backend: str, threads: int, status: str = "ok", reason: str = "") -> dict:
     """A row of ``v`` on ``backend`` x ``threads`` with every key of ``ROW_KEYS``, nothing measured yet."""
     r = dict.fromkeys(ROW_KEYS)
     r.update(model=v.model, variant=v.name, format=v.format, precision=v.precision, backend=backend,
@@ -153,13 +123,13 @@ def _merge_accuracy(row: dict, acc: dict | None) -> None:
 def _wrong_numbers(row: dict, thresholds: Mapping) -> str | None:
     """Why the row's outputs are wrong (validation thresholds of its precision), None if they are not. Pure."""
     from harness.accuracy import bounds_for
-    from harness.validate import check
+    from harness.validate import check_bounds
     bounds = bounds_for(thresholds, row.get("model") or "", row["precision"])
     if row.get("max_abs") is None or not bounds:
         return None
     m = {"max_abs": row["max_abs"], "mean_abs": row.get("mean_abs"), "cosine_min": row.get("cosine_min"),
          "dmne_clean": row.get("dmne"), "dmne_noisy": row.get("dmne_noisy")}
-    bad = [c for c in check(m, bounds) if not c["passed"]]
+    bad = [c for c in check_bounds(m, bounds) if not c["passed"]]
     if not bad:
         return None
     return "wrong numbers: " + "; ".join(
@@ -242,13 +212,13 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
             for m in model_names:
                 registry.spec(m)
             # the torch reference (which needs the weights) only when torch rows are asked for;
-            # accuracy builds its own reference in evaluate()
+            # accuracy builds its own reference in evaluate_variants()
             refs = [registry.reference(m, work) for m in model_names] if want_torch else []
         except KeyError as e:
             raise BadInput(f"{artifact_dir / 'manifest.json'}: {e.args[0]}") from None
         all_variants = refs + variants
         rows: list[dict] = []
-        configs: list[tuple[dict, Variant, object]] = []
+        configs: list[tuple[dict, Artifact, object]] = []
         for v in all_variants:
             for cls in backends_for(v.format, selected):
                 b = instances[cls]
@@ -307,7 +277,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                 names = [c for c in selected if c is not BACKENDS["torch"]]
                 groups = accuracy_groups(names, n_eval, covered) or ({n_eval: []} if want_torch else {})
                 for i, (n, group) in enumerate(sorted(groups.items(), reverse=True)):
-                    for a in evaluate(ok_variants, group, registry, n, seed, work, timeout, on_step=step,
+                    for a in evaluate_variants(ok_variants, group, registry, n, seed, work, timeout, on_step=step,
                                       include_reference=want_torch and i == 0):
                         acc_rows[(a["name"], a["backend"])] = {**a, "n": n}
             accuracy_s = time.perf_counter() - t_acc

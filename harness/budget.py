@@ -25,6 +25,7 @@ from pathlib import Path
 from models.errors import BadInput
 
 DEVICES_TOML = Path(__file__).resolve().parent / "devices.toml"
+TASK_PREFIX = "task:"                # a pipeline stage "task:<task>": every registered model of that task
 
 
 @dataclass(frozen=True)
@@ -85,7 +86,7 @@ def variant_kind(row: dict) -> str:
     return f"{row['format']}.{row['precision']}"
 
 
-def evaluate(rows: list[dict], profile: DeviceProfile, pre_post_ms: dict[str, float] | None = None,
+def budget_entries(rows: list[dict], profile: DeviceProfile, pre_post_ms: dict[str, float] | None = None,
              pipeline_defs: dict[str, list[str]] | None = None) -> list[dict]:
     """Budget entries for every pipeline whose stages all have ok rows with a p90."""
     pipeline_defs = pipeline_defs if pipeline_defs is not None else pipelines()
@@ -105,7 +106,7 @@ def evaluate(rows: list[dict], profile: DeviceProfile, pre_post_ms: dict[str, fl
                     stage_rows = [ok.get((release, m, backend, kind, threads)) for m in chosen]
                     if any(s is None for s in stage_rows):
                         continue
-                    e = _entry(pipe, profile, backend, kind, threads, chosen, stage_rows,
+                    e = _budget_entry(pipe, profile, backend, kind, threads, chosen, stage_rows,
                                float(pre_post_ms.get(pipe, 0.0)))
                     e["release"] = release
                     if release != "ours" and len(chosen) > 1:
@@ -115,11 +116,24 @@ def evaluate(rows: list[dict], profile: DeviceProfile, pre_post_ms: dict[str, fl
 
 
 def stage_matches(stage: str, model: str) -> bool:
-    """A stage names a model family: "blendshapes" is ``blendshapes`` and ``blendshapes-tiny``."""
-    return model == stage or model.startswith(stage + "-")
+    """A stage names one registered model exactly ("blendshapes" is the shipped model, never
+    ``blendshapes-tiny``), or every registered model of a task as ``task:<task>`` ("task:blendshapes" is
+    ``blendshapes`` and ``blendshapes-tiny``: models whose ModelSpec.task is "blendshapes")."""
+    if stage.startswith(TASK_PREFIX):
+        return model_task(model) == stage[len(TASK_PREFIX):]
+    return model == stage
 
 
-def _entry(pipe, profile, backend, kind, threads, models, stage_rows, extra) -> dict:
+def model_task(model: str) -> str | None:
+    """The task of a registered model (None for a name the registry does not know)."""
+    from models.registry import get_model
+    try:
+        return get_model(model).task or None
+    except KeyError:
+        return None
+
+
+def _budget_entry(pipe, profile, backend, kind, threads, models, stage_rows, extra) -> dict:
     """One budget entry: the stage p90s plus pre/post-processing against the profile."""
     p90 = sum(float(s["p90_ms"]) for s in stage_rows) + extra
     fps = 1000.0 / p90 if p90 > 0 else float("inf")

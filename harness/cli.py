@@ -17,6 +17,7 @@ COMMANDS = {
     "data": "Generate a synthetic landmark/blendshape dataset or benchmark the data engine.",
     "table1": "The paper's Table 1 (MNE lips/eyes/avg) on our data, paper numbers beside ours.",
     "train": "Train the blendshape model on streamed synthetic samples.",
+    "ship": "Turn a training checkpoint into shipped weights + model card (json + md).",
     "eval": "Evaluate a blendshape checkpoint on held-out identities (MNE, MAE, rotation).",
     "fit": "Offline L-BFGS fit of blendshape coefficients (+ rigid pose) to landmarks.",
     "export": "Convert registered models to ONNX/TFLite fp32/fp16/int8 with a manifest.",
@@ -40,7 +41,7 @@ COMMANDS = {
 MODULES = {"import": "import_model"}
 
 
-def _module(name: str):
+def _command_module(name: str):
     return importlib.import_module(f"harness.commands.{MODULES.get(name, name.replace('-', '_'))}")
 
 
@@ -50,7 +51,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     for name, help_ in COMMANDS.items():
         if only is None or name == only:
             try:
-                _module(name).register(sub)
+                _command_module(name).register(sub)
             except ImportError as e:
                 sub.add_parser(name, help=f"{help_} [unavailable: {e}]")
         else:
@@ -72,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 0
-        return int(_module(args.command).run(args) or 0)
+        return int(_command_module(args.command).run(args) or 0)
     except (BadInput, FileNotFoundError) as e:
         print(f"error: {one_line(str(e))}", file=sys.stderr)
         return 2

@@ -25,6 +25,7 @@ from pathlib import Path
 
 from models.errors import BadInput
 
+from harness.cells import cell_spec
 from harness.ratios import ratio_ci
 from harness.regression import repeat_medians
 
@@ -190,18 +191,14 @@ def compare_sides(a: dict, b: dict, thresholds: dict, tol: float = DEFAULT_LATEN
                        "two stored runs, unpaired (their repeats; run-to-run load differences are not removed)")}
 
 
-def _f(v, spec=".3f") -> str:
-    return "–" if v is None else format(v, spec)
-
-
 COLUMNS = ["model", "kind", "backend", "thr", "A", "B", "p50 A", "p50 B", "ratio B/A", "interval", "ΔMNE avg",
            "ΔMNE noisy", "bytes B/A", "verdict", "why"]
 
 
-def table_rows(doc: dict) -> list[list[str]]:
-    return [[p["model"], p["kind"], p["backend"], str(p["threads"]), p["a"], p["b"], _f(p["p50_a"]), _f(p["p50_b"]),
-             _f(p.get("ratio")), "–" if p.get("ratio_lo") is None else f"{p['ratio_lo']:.3f}–{p['ratio_hi']:.3f}",
-             _f(p.get("d_mne_avg"), "+.4f"), _f(p.get("d_mne_avg_noisy"), "+.4f"), _f(p.get("bytes_ratio")),
+def comparison_rows(doc: dict) -> list[list[str]]:
+    return [[p["model"], p["kind"], p["backend"], str(p["threads"]), p["a"], p["b"], cell_spec(p["p50_a"], ".3f"), cell_spec(p["p50_b"], ".3f"),
+             cell_spec(p.get("ratio"), ".3f"), "–" if p.get("ratio_lo") is None else f"{p['ratio_lo']:.3f}–{p['ratio_hi']:.3f}",
+             cell_spec(p.get("d_mne_avg"), "+.4f"), cell_spec(p.get("d_mne_avg_noisy"), "+.4f"), cell_spec(p.get("bytes_ratio"), ".3f"),
              p["verdict"], "; ".join(p["reasons"])] for p in doc["pairs"]]
 
 
@@ -212,20 +209,20 @@ def summary_line(doc: dict) -> str:
             f"{c['not compared']} not compared; {doc['method']}; latency tolerance ±{100 * doc['latency_tol']:g} %)")
 
 
-def format_table(doc: dict) -> str:
+def comparison_table(doc: dict) -> str:
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-    lines += ["| " + " | ".join(c.replace("|", "/") for c in row) + " |" for row in table_rows(doc)]
+    lines += ["| " + " | ".join(c.replace("|", "/") for c in row) + " |" for row in comparison_rows(doc)]
     return "\n".join(lines + ["", summary_line(doc)])
 
 
-def render_html(doc: dict) -> str:
+def comparison_html(doc: dict) -> str:
     import html
 
     from harness.report import CSS
     e = html.escape
     cls = {"worse": "fail", "better": "pass"}
     rows = "".join("<tr>" + "".join(f"<td class='{cls.get(c, '')}'>{e(c)}</td>" for c in row) + "</tr>"
-                   for row in table_rows(doc))
+                   for row in comparison_rows(doc))
     return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>blendbench compare</title><style>{CSS}"
             f"</style></head><body><h1>blendbench compare</h1><p>A: {e(str(doc['a']['source']))}<br>"
             f"B: {e(str(doc['b']['source']))}</p><p><b>{e(summary_line(doc))}</b></p><table><tr>"

@@ -105,7 +105,8 @@ def adapter_for(path: Path, fmt: str, spec, input_range: tuple[float, float] = (
 
 
 def _copy_in(src: Path, root: Path, stem: str) -> tuple[str, str, int]:
-    from quantization.manifest import atomic_write, sha256_bytes
+    from models.atomic import atomic_write
+    from quantization.manifest import sha256_bytes
     data = src.read_bytes()
     rel = f"imported/{stem}{src.suffix.lower()}"
     atomic_write(root / rel, data)

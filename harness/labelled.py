@@ -14,7 +14,7 @@ from typing import Callable
 
 import numpy as np
 
-from harness.accuracy import Variant, measure
+from harness.accuracy import Artifact, measure
 from harness.budget import stage_matches
 
 
@@ -41,7 +41,7 @@ def load_sets(eval_images: str | Path | None = None, eval_data: str | Path | Non
     return out
 
 
-def evaluate(variants: list[Variant], backend_names, sets: list[LabelledSet], models, workdir: Path,
+def evaluate(variants: list[Artifact], backend_names, sets: list[LabelledSet], models, workdir: Path,
              timeout: float, runtimes_for: Callable | None = None, on_step=None,
              include_reference: bool = True) -> dict[tuple[str, str], dict]:
     """{(variant name, backend): {"real_metric", "real_value", "real_n", "real_source", "real_detail"}} for every

@@ -4,7 +4,7 @@ Every step runs even when an earlier one failed where it still can (a failed
 export leaves nothing to validate or bench); each step's outcome and error are
 recorded in the report, which is always written. :func:`run_nightly` holds the
 nightly lock, removes what a killed run left behind and runs the steps with its
-temp files in a scratch folder; :func:`verdict` turns the result into the
+temp files in a scratch folder; :func:`run_summary` turns the result into the
 one-line summary and exit status (0 only when every step passed, validation
 passed and the comparison found no regression). ``blendbench nightly`` is a thin
 wrapper around the two.
@@ -114,7 +114,7 @@ def roofline_step(out_dir: Path, manifest: dict, rows: list[dict], threads) -> d
 def budget_step(rows: list[dict], devices: list[str] | str | None) -> tuple[list[dict], dict]:
     """The frame budget of each device's rows against that device's profile (``devices``: the run's devices,
     or one profile name / None for the default profile; a row without a device name is the first's)."""
-    from harness.budget import device_profile, evaluate, pipelines
+    from harness.budget import budget_entries, device_profile, pipelines
     from harness.pipeline import measure_pre_post_ms
 
     if not isinstance(devices, list):
@@ -131,7 +131,7 @@ def budget_step(rows: list[dict], devices: list[str] | str | None) -> tuple[list
     entries = []
     for d in devices:
         mine = [r for r in rows if (r["device"] if isinstance(r.get("device"), str) else devices[0]) == d]
-        entries += evaluate(mine, device_profile(d), {p: m["p90_ms"] for p, m in pre_post.items()})
+        entries += budget_entries(mine, device_profile(d), {p: m["p90_ms"] for p, m in pre_post.items()})
     return entries, {"pre_post": pre_post, "device": ", ".join(devices)}
 
 
@@ -225,7 +225,7 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
 def clean_stale(out_dir: Path, reports_dir: Path) -> list[Path]:
     """What a killed nightly left behind: temp files of atomic writes in the artifact and report
     folders, and the previous nightly's scratch folder. Call with the nightly lock held."""
-    from quantization.manifest import remove_stale_temp_files
+    from models.atomic import remove_stale_temp_files
 
     gone = remove_stale_temp_files(out_dir) if out_dir.is_dir() else []
     if reports_dir.is_dir():
@@ -287,7 +287,7 @@ def run_nightly(opts: NightlyOptions, console) -> dict:
     return res
 
 
-def verdict(res: dict) -> tuple[str, int]:
+def run_summary(res: dict) -> tuple[str, int]:
     """The one-line summary of a :func:`run_nightly` result and the exit status."""
     from harness.report import failure_summary
 

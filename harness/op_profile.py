@@ -36,7 +36,7 @@ import numpy as np
 TOP_N = 12
 
 
-def summarize(method: str, ops: list[dict], unit: str) -> dict:
+def profile_summary(method: str, ops: list[dict], unit: str) -> dict:
     """The common profile shape from ``[{"name", "type", "ms"}]`` (pure)."""
     by_type: dict[str, float] = defaultdict(float)
     for o in ops:
@@ -133,7 +133,7 @@ def tflite_prefix_profile(path: str | Path, interpreter_cls, threads: int, set_i
             ops[k]["ms"] += ops[j]["ms"]
             ops[k]["fused"] = ops[j]["name"]
             ops[j]["ms"] = 0.0
-    return summarize("prefix differences of the model cut after each op (XNNPACK as delegated)", ops, unit)
+    return profile_summary("prefix differences of the model cut after each op (XNNPACK as delegated)", ops, unit)
 
 
 def ort_profile(path: str | Path, threads: int, feed: dict, budget_s: float = 1.5) -> dict:
@@ -170,13 +170,13 @@ def ort_profile(path: str | Path, threads: int, feed: dict, budget_s: float = 1.
         per[name][1].append(float(ev.get("dur", 0)) / 1e3)
     # the first 3 (warm-up) runs are in the file too: keep each node's last n samples
     ops = [{"name": nm, "type": per[nm][0], "ms": float(np.mean(per[nm][1][-n:]))} for nm in order]
-    return summarize("ONNX Runtime profiler (node kernel time, mean per run)", ops, "wall")
+    return profile_summary("ONNX Runtime profiler (node kernel time, mean per run)", ops, "wall")
 
 
 def layer_profile(per_layer_ms: dict[str, float], layer_types: dict[str, str], method: str) -> dict:
     """A profile from per-layer times (OpenCV DNN's getPerfProfile)."""
     ops = [{"name": n, "type": layer_types.get(n, "?"), "ms": float(ms)} for n, ms in per_layer_ms.items() if ms > 0]
-    return summarize(method, ops, "wall")
+    return profile_summary(method, ops, "wall")
 
 
 def torch_profile(call: Callable[[], object], budget_s: float = 1.0) -> dict:
@@ -192,7 +192,7 @@ def torch_profile(call: Callable[[], object], budget_s: float = 1.0) -> dict:
     ops = [{"name": e.key, "type": e.key, "ms": e.self_cpu_time_total / 1e3 / n}
            for e in p.key_averages() if e.self_cpu_time_total > 0]
     ops.sort(key=lambda o: -o["ms"])
-    return summarize("torch.profiler (self CPU time per aten op, mean per run)", ops, "wall")
+    return profile_summary("torch.profiler (self CPU time per aten op, mean per run)", ops, "wall")
 
 
 def top_ops(profile: dict, n: int = TOP_N) -> list[dict]:

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from harness.budget import stage_matches
+from harness.budget import TASK_PREFIX, stage_matches
 from harness.regression import repeat_medians
 
 LEVEL = 0.95
@@ -43,21 +43,22 @@ def ratio_ci(num: list[float], den: list[float], paired: bool, level: float = LE
     return {"ratio": math.exp(est), "lo": math.exp(est - t * se), "hi": math.exp(est + t * se), "n": n}
 
 
-def _ok(rows: list[dict]) -> list[dict]:
+def _ok_rows(rows: list[dict]) -> list[dict]:
     return [r for r in rows if r.get("status") == "ok" and r.get("p50_ms")]
 
 
 def baseline_ratios(rows: list[dict], baseline: str = "mediapipe") -> list[dict]:
-    """Per our variant x backend x threads with a ``baseline``-release row of the same model family on the
+    """Per our variant x backend x threads with a ``baseline``-release row of the same task on the
     same backend and threads: p50 ratio ours / baseline with its interval (paired repeats), and the p90s."""
-    ok = _ok(rows)
+    ok = _ok_rows(rows)
     base = {(r["model"], r["backend"], int(r["threads"])): r for r in ok if r.get("release") == baseline}
     out = []
     for r in ok:
         if r.get("release", "ours") != "ours" or r.get("format") == "torch":
             continue
         b = next((v for (m, be, t), v in base.items()
-                  if stage_matches(m, r["model"]) and be == r["backend"] and t == int(r["threads"])), None)
+                  if stage_matches(TASK_PREFIX + m, r["model"]) and be == r["backend"] and t == int(r["threads"])),
+                 None)     # a baseline row's model is its task's name
         if b is None:
             continue
         ci = ratio_ci(repeat_medians(r), repeat_medians(b), paired=True)

@@ -16,17 +16,20 @@ import datetime as dt
 import html
 import json
 import os
-import platform
 import secrets
 import subprocess
 from collections import Counter
 from pathlib import Path
 
-from harness.video_report import tables as video_tables
+from models.atomic import atomic_write
 from models.errors import BadInput
+from models.jsonsafe import json_default
 
 from harness.baseline_report import baseline_tables
+from harness.cells import cell
 from harness.labelled import report_table as labelled_table
+from harness.machine import machine_info
+from harness.video_report import tables as video_tables
 
 SCHEMA = 1
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -50,15 +53,6 @@ def git_sha(root: Path = REPO_ROOT) -> str | None:
     if out.returncode != 0:
         return None
     return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
-
-
-def machine_info() -> dict:
-    """Used when the bench step did not report its own machine block."""
-    import psutil
-
-    return {"hostname": platform.node(), "platform": platform.platform(), "processor": platform.processor(),
-            "cpu_count": os.cpu_count(), "memory_gb": round(psutil.virtual_memory().total / 2 ** 30, 1),
-            "python": platform.python_version()}
 
 
 def perf_index(rows: list[dict], device: str) -> dict:
@@ -96,18 +90,12 @@ def build_report(bench: dict | None, *, run_id: str | None = None, manifest: dic
     return rep
 
 
-def _atomic_write(path: Path, data: bytes | str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
-    os.replace(tmp, path)
-
-
 def write_report(report: dict, reports_dir: str | Path = "reports", update_latest: bool = True) -> Path:
     """Write ``<reports_dir>/<run_id>/report.json``, render md + html, point ``latest`` at it."""
     reports_dir = Path(reports_dir)
     run_dir = reports_dir / report["run_id"]
     run_dir.mkdir(parents=True, exist_ok=True)
-    _atomic_write(run_dir / "report.json", json.dumps(report, indent=1, default=_json_default) + "\n")
+    atomic_write(run_dir / "report.json", json.dumps(report, indent=1, default=json_default) + "\n")
     render_run(run_dir)
     if update_latest:
         set_latest(reports_dir, report["run_id"])
@@ -119,19 +107,9 @@ def update_report(run_dir: str | Path, **fields) -> dict:
     run_dir = Path(run_dir)
     rep = load_report(run_dir)
     rep.update(fields)
-    _atomic_write(run_dir / "report.json", json.dumps(rep, indent=1, default=_json_default) + "\n")
+    atomic_write(run_dir / "report.json", json.dumps(rep, indent=1, default=json_default) + "\n")
     render_run(run_dir)
     return rep
-
-
-def _json_default(o):
-    if hasattr(o, "item"):
-        return o.item()
-    if hasattr(o, "tolist"):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def set_latest(reports_dir: Path, run_id: str) -> None:
@@ -200,16 +178,6 @@ def failure_summary(rep: dict) -> str:
     return " | ".join(parts) if parts else "no rows failed or skipped"
 
 
-def _fmt(v, nd=3) -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        return f"{v:.{nd}f}" if abs(v) < 1e5 else f"{v:.3g}"
-    return str(v)
-
-
 def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     """(title, header, rows, note) for every table both renderers show."""
     out = []
@@ -221,24 +189,24 @@ def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     cmp_ = rep.get("comparison")
     if cmp_:
         summary.append(["regressions", cmp_.get("summary", "")])
-    out.append(("Summary", ["", ""], [[a, _fmt(b)] for a, b in summary], ""))
+    out.append(("Summary", ["", ""], [[a, cell(b)] for a, b in summary], ""))
     if rep.get("steps"):
         out.append(("Steps", ["step", "status", "seconds", "detail"],
-                    [[s["name"], s["status"], _fmt(s.get("seconds"), 1), (s.get("error") or s.get("detail") or "")]
+                    [[s["name"], s["status"], cell(s.get("seconds"), 1), (s.get("error") or s.get("detail") or "")]
                      for s in rep["steps"]], ""))
     from harness.report_sections import op_profile_tables, time_tables
     out += time_tables(rep)
     ok = sorted((r for r in rep["rows"] if r.get("status") == "ok"),
                 key=lambda r: (str(r.get("device") or ""), r["model"], r["variant"], r["backend"], r["threads"]))
     out.append(("Latency and accuracy (ok rows)", ROW_COLUMNS,
-                [[_fmt(r.get(c, f"{r['model']}.torch.fp32" if c == "reference" else None), 2 if c.endswith("_mb") else 3)
+                [[cell(r.get(c, f"{r['model']}.torch.fp32" if c == "reference" else None), 2 if c.endswith("_mb") else 3)
                   for c in ROW_COLUMNS] for r in ok],
                 "latency in ms per inference; MNE in %; ΔMNE vs the row's reference (torch fp32 unless it names "
                 "another) in percentage points; "
                 "GFLOP/s achieved at p50 and % of the measured peak at the same thread count"))
     bad = [r for r in rep["rows"] if r.get("status") != "ok"]
     out.append(("Skipped and failed rows", ["device", "model", "variant", "backend", "threads", "status", "reason"],
-                [[_fmt(r.get("device")), r.get("model"), r.get("variant"), r.get("backend"), _fmt(r.get("threads")),
+                [[cell(r.get("device")), r.get("model"), r.get("variant"), r.get("backend"), cell(r.get("threads")),
                   r.get("status"),
                   (r.get("reason") or "")] for r in bad], failure_summary(rep)))
     out += baseline_tables(rep) + labelled_table(rep)
@@ -247,7 +215,7 @@ def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
                 "fps", "passed"]
         out.append((f"Frame budget ({rep.get('device')})", cols,
                     [[("PASS" if e["passed"] else "FAIL") if c == "passed" else
-                      _fmt(e.get(c, "ours" if c == "release" else None), 2) for c in cols]
+                      cell(e.get(c, "ours" if c == "release" else None), 2) for c in cols]
                      for e in sorted(rep["budget"], key=lambda e: (e.get("device") or "", e["pipeline"], e["p90_ms"]))],
                     "pipeline p90 = sum of stage p90s + measured pre/post-processing; headroom = budget − p90"))
     out += video_tables(rep)
@@ -256,34 +224,34 @@ def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
         pk = roof["peak"]
         threads = sorted(pk.get("fp32_gflops", {}), key=int)
         out.append(("Measured peak", ["threads", "fp32 GFLOP/s", "int8 GOP/s", "copy GB/s"],
-                    [[t, _fmt(pk["fp32_gflops"].get(t), 1), _fmt(pk.get("int8_gops", {}).get(t), 1),
-                      _fmt(pk.get("bandwidth_gbs", {}).get(t), 1)] for t in threads],
+                    [[t, cell(pk["fp32_gflops"].get(t), 1), cell(pk.get("int8_gops", {}).get(t), 1),
+                      cell(pk.get("bandwidth_gbs", {}).get(t), 1)] for t in threads],
                     f"torch matmul {pk.get('n')}×{pk.get('n')}, int8 kernel: {pk.get('int8_kernel')}"))
     if roof.get("costs"):
         out.append(("Work per variant (from the ONNX graph)", ["variant", "MFLOP", "weights KB", "activations KB",
                                                                "FLOP/byte"],
-                    [[name, _fmt(c["flops"] / 1e6, 2), _fmt(c["weight_bytes"] / 1e3, 1),
-                      _fmt(c["activation_bytes"] / 1e3, 1), _fmt(c.get("intensity"), 2)]
+                    [[name, cell(c["flops"] / 1e6, 2), cell(c["weight_bytes"] / 1e3, 1),
+                      cell(c["activation_bytes"] / 1e3, 1), cell(c.get("intensity"), 2)]
                      for name, c in sorted(roof["costs"].items()) if "flops" in c], ""))
     out += op_profile_tables(rep)
     if cmp_ and cmp_.get("findings"):
         cols = ["device", "kind", "model", "variant", "backend", "threads", "baseline", "current", "change", "bound",
                 "verdict"]
         out.append(("Comparison with the baseline", cols,
-                    [[_fmt(f.get(c)) for c in cols] for f in cmp_["findings"]], cmp_.get("method", "")))
+                    [[cell(f.get(c)) for c in cols] for f in cmp_["findings"]], cmp_.get("method", "")))
     ov = rep.get("overhead") or {}
     if ov.get("rows"):
         cols = ["variant", "backend", "threads", "p50_ms", "bare_p50_ms", "overhead_pct"]
         out.append(("Harness timing overhead vs a bare engine loop", cols,
-                    [[_fmt(o.get(c)) for c in cols] for o in ov["rows"]],
-                    f"median overhead {_fmt(ov.get('median_pct'), 2)} %"))
+                    [[cell(o.get(c)) for c in cols] for o in ov["rows"]],
+                    f"median overhead {cell(ov.get('median_pct'), 2)} %"))
     if rep.get("protocol"):
-        out.append(("Latency protocol", ["", ""], [[k, _fmt(v)] for k, v in rep["protocol"].items()], ""))
+        out.append(("Latency protocol", ["", ""], [[k, cell(v)] for k, v in rep["protocol"].items()], ""))
     if rep.get("versions"):
-        out.append(("Versions", ["package", "version"], [[k, _fmt(v)] for k, v in sorted(rep["versions"].items())],
+        out.append(("Versions", ["package", "version"], [[k, cell(v)] for k, v in sorted(rep["versions"].items())],
                     ""))
     if rep.get("machine"):
-        out.append(("Machine", ["", ""], [[k, _fmt(v)] for k, v in rep["machine"].items()], ""))
+        out.append(("Machine", ["", ""], [[k, cell(v)] for k, v in rep["machine"].items()], ""))
     return out
 
 
@@ -382,10 +350,10 @@ def render_run(run_dir: str | Path) -> dict[str, Path]:
     for k, png in pngs.items():
         target = plot_dir / f"{k}.png"
         if png:
-            _atomic_write(target, png)
+            atomic_write(target, png)
             files[k] = f"plots/{k}.png"
         elif target.exists():
             target.unlink()
-    _atomic_write(run_dir / "report.md", render_markdown(rep, files))
-    _atomic_write(run_dir / "report.html", render_html(rep, pngs))
+    atomic_write(run_dir / "report.md", render_markdown(rep, files))
+    atomic_write(run_dir / "report.html", render_html(rep, pngs))
     return {"json": run_dir / "report.json", "md": run_dir / "report.md", "html": run_dir / "report.html"}

@@ -4,16 +4,14 @@ from __future__ import annotations
 
 from collections import defaultdict
 
+from harness.cells import cell
+
 PRECISION_ORDER = ("fp32", "fp16", "int8-dynamic", "int8-static")
 PROFILED = "LiteRT (prefix differences), ONNX Runtime (its profiler), OpenCV DNN (getPerfProfile), torch " \
            "(torch.profiler)"
 NOT_PROFILED = "tflite-runtime (its venv has no flatbuffer tools for the prefix models) and tinygrad (its JIT " \
                "replays the kernels as one batch)"
 TOP = 8
-
-
-def _f(v, nd=2) -> str:
-    return "–" if v is None else f"{v:.{nd}f}"
 
 
 def time_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
@@ -28,7 +26,7 @@ def time_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
         for r in rows:
             agg[r[key]][0] += r["bench_s"]
             agg[r[key]][1] += 1
-        body = [[k, _f(s, 1), str(n), _f(100 * s / total, 1)] for k, (s, n) in
+        body = [[k, cell(s, 1), str(n), cell(100 * s / total, 1)] for k, (s, n) in
                 sorted(agg.items(), key=lambda kv: -kv[1][0])]
         note = "wall seconds of the latency workers (every repeat, load and warm-up included)"
         acc = ((rep.get("timing") or {}).get("accuracy_s"))
@@ -37,8 +35,8 @@ def time_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
         out.append((title, [key, "seconds", "rows", "% of latency time"], body, note))
     slow = sorted(rows, key=lambda r: -r["bench_s"])[:10]
     out.append(("Slowest rows to measure", ["variant", "backend", "threads", "seconds", "runs timed", "p50_ms"],
-                [[r["variant"], r["backend"], str(r["threads"]), _f(r["bench_s"], 1), str(r.get("n_runs")),
-                  _f(r.get("p50_ms"), 3)] for r in slow], ""))
+                [[r["variant"], r["backend"], str(r["threads"]), cell(r["bench_s"], 1), str(r.get("n_runs")),
+                  cell(r.get("p50_ms"), 3)] for r in slow], ""))
     return out
 
 
@@ -64,9 +62,9 @@ def op_profile_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], 
         for p in precs:
             for t, ms in by_prec[p]["by_type"].items():
                 types[t] += ms
-        body = [[t] + [_cell(by_prec[p]["by_type"].get(t), totals[p]) for p in precs]
+        body = [[t] + [_ms_share(by_prec[p]["by_type"].get(t), totals[p]) for p in precs]
                 for t, _ in sorted(types.items(), key=lambda kv: -kv[1])]
-        body.append(["total"] + [_f(totals[p], 3) for p in precs])
+        body.append(["total"] + [cell(totals[p], 3) for p in precs])
         unit = by_prec[precs[0]]["unit_ms"]
         out.append((f"Per-op profile: {model} {fmt} on {backend}", ["op type"] + precs, body,
                     f"ms per inference ({unit} time) and % of the profile's total; {by_prec[precs[0]]['method']}"))
@@ -74,7 +72,7 @@ def op_profile_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], 
         for p in precs:
             for o in sorted(by_prec[p]["ops"], key=lambda o: -o["ms"])[:TOP]:
                 name = o["name"] + (f" (+ fused {o['fused'].split(':')[1].split()[0]})" if o.get("fused") else "")
-                top.append([p, name[:80], o["type"], _f(o["ms"], 3), _f(100 * o["ms"] / max(totals[p], 1e-9), 1)])
+                top.append([p, name[:80], o["type"], cell(o["ms"], 3), cell(100 * o["ms"] / max(totals[p], 1e-9), 1)])
         out.append((f"Top ops: {model} {fmt} on {backend}", ["precision", "op", "type", "ms", "%"], top, ""))
     errors = [[f"no profile: {r['variant']} on {r['backend']}", str(r["op_profile"]["error"])[:160]]
               for r in rep.get("rows", []) if (r.get("op_profile") or {}).get("error")]
@@ -85,7 +83,7 @@ def op_profile_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], 
     return out
 
 
-def _cell(ms, total) -> str:
+def _ms_share(ms, total) -> str:
     if ms is None:
         return "–"
     return f"{ms:.3f} ({100 * ms / max(total, 1e-9):.0f} %)"

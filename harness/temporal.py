@@ -188,7 +188,7 @@ def sequence_metrics(s: Streams, lm: np.ndarray, sc: np.ndarray) -> dict:
     return out
 
 
-def summarize(per_seq: list[dict]) -> dict:
+def sequence_means(per_seq: list[dict]) -> dict:
     """Means over sequences of each metric (lags: mean and worst over all events)."""
     def mean(k):
         v = [m[k] for m in per_seq if k in m and np.isfinite(m[k])]
@@ -207,5 +207,5 @@ def evaluate_filters(streams: list[Streams], filters: dict) -> dict[str, dict]:
     out = {}
     for name, cfg in filters.items():
         per = [sequence_metrics(s, *filtered(s, cfg)) for s in streams]
-        out[name] = summarize(per) | {"per_sequence": per}
+        out[name] = sequence_means(per) | {"per_sequence": per}
     return out

@@ -18,23 +18,25 @@ Pass / fail rule (one verdict per variant × runtime, the run's exit code from t
 * a runtime missing on this machine → skip (never fails).
 
 :func:`validate_dir` is the library entry point (nightly builds on it);
-:func:`check` applies the thresholds and :func:`format_table` renders the
+:func:`check_bounds` applies the thresholds and :func:`format_table` renders the
 result — both pure.
 """
 from __future__ import annotations
 
 import json
 import math
-import os
 import tempfile
 import tomllib
 from pathlib import Path
 from typing import Mapping, Sequence
 
+from models.atomic import atomic_write
 from models.errors import BadInput
+from models.jsonsafe import json_clean
 
-from harness.accuracy import Models, bounds_for, evaluate, manifest_variants
+from harness.accuracy import Models, bounds_for, evaluate_variants, manifest_variants
 from harness.backends import validation_runtimes
+from harness.cells import cell_spec
 from harness.progress import Steps
 
 DEFAULT_THRESHOLDS = Path(__file__).with_name("thresholds.toml")
@@ -101,7 +103,7 @@ def load_thresholds(path: str | Path | None = None) -> dict[str, dict[str, float
     return th
 
 
-def check(metrics: Mapping[str, float], bounds: Mapping[str, float]) -> list[dict]:
+def check_bounds(metrics: Mapping[str, float], bounds: Mapping[str, float]) -> list[dict]:
     """[{metric, value, threshold, op, passed}] for every bound. NaN fails. Pure."""
     out = []
     for metric, bound in bounds.items():
@@ -113,7 +115,7 @@ def check(metrics: Mapping[str, float], bounds: Mapping[str, float]) -> list[dic
     return out
 
 
-def _entry(row: dict, thresholds: dict) -> dict:
+def _check_entry(row: dict, thresholds: dict) -> dict:
     m = row.get("metrics") or {}
     e = {"name": row["name"], "model": row["model"], "format": row["format"], "precision": row["precision"],
          "runtime": row["backend"], "runtime_version": row.get("backend_version"), "bytes": row.get("bytes"),
@@ -133,10 +135,10 @@ def _entry(row: dict, thresholds: dict) -> dict:
             e["status"], e["reason"] = "failed", f"no thresholds for precision {row['precision']!r}"
             e["passed"] = False
         else:
-            e["checks"] = check({**m, "dmne_clean": m.get("dmne")}, bounds)
+            e["checks"] = check_bounds({**m, "dmne_clean": m.get("dmne")}, bounds)
             e["passed"] = all(c["passed"] for c in e["checks"])
             if not e["passed"]:
-                e["reason"] = "; ".join(f"{c['metric']} = {_fmt(c['value'])} (needs {c['op']} {c['threshold']:g})"
+                e["reason"] = "; ".join(f"{c['metric']} = {cell_spec(c['value'], '.3g', none='-')} (needs {c['op']} {c['threshold']:g})"
                                         for c in e["checks"] if not c["passed"])
     else:
         e["passed"] = None if row["status"] == "skipped" else False
@@ -191,20 +193,20 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
     registry = Models(models)
     variants = manifest_variants(manifest, artifact_dir)
     if only_models:
-        from harness.bench import select_models
+        from harness.accuracy import select_models
         variants = select_models(variants, only_models, artifact_dir)
     for v in variants:
         _check_io(v, registry)
     with tempfile.TemporaryDirectory(prefix="bb-validate-") as tmp:
         total = sum(1 + len(_runtimes(v, backends)) for v in variants)
         with Steps(progress, total, "validate") as step:
-            rows = evaluate(variants, backends, registry, n, seed, Path(tmp), timeout, on_step=step,
+            rows = evaluate_variants(variants, backends, registry, n, seed, Path(tmp), timeout, on_step=step,
                             runtimes_for=validation_runtimes)
-    entries = [_entry(r, thresholds) for r in rows]
+    entries = [_check_entry(r, thresholds) for r in rows]
     result = {"passed": not any(e["gating"] for e in entries), "n": n, "seed": seed,
               "thresholds": thresholds, "variants": entries}
     if report_dir is not None:
-        write_report(result, report_dir)
+        write_validation_report(result, report_dir)
     return result
 
 
@@ -227,17 +229,12 @@ def _check_io(v, registry: Models) -> None:
                        f"model {v.model} expects {want_out}")
 
 
-def _fmt(v, spec: str = ".3g") -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float) and not math.isfinite(v):
-        return "nan"
-    return format(v, spec)
-
-
 def format_table(result: dict) -> str:
     """Markdown: one row per variant × runtime, then every failed check
     (variant, runtime, metric, value, threshold). Pure."""
+    def num(v, spec=".3g"):
+        return cell_spec(v, spec, none="-")
+
     head = ("| variant | runtime | bytes | max abs | mean abs | cosine min | MNE clean | ΔMNE clean (pp) "
             "| ΔMNE noisy (pp) | thresholds | reference (compared outputs) | result |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -246,9 +243,9 @@ def format_table(result: dict) -> str:
         ref = e.get("reference") or f"{e['model']}.torch.fp32"
         if e.get("compared_outputs"):
             ref += f" ({', '.join(e['compared_outputs'])})"
-        lines.append(f"| {e['name']} | {e['runtime']} | {_fmt(e['bytes'], 'd')} | {_fmt(e['max_abs'])} "
-                     f"| {_fmt(e['mean_abs'])} | {_fmt(e['cosine_min'], '.6f')} | {_fmt(e['mne_clean'], '.3f')} "
-                     f"| {_fmt(e['dmne_clean'], '+.4f')} | {_fmt(e['dmne_noisy'], '+.4f')} | {bounds} | {ref} | {verdict(e)} |")
+        lines.append(f"| {e['name']} | {e['runtime']} | {num(e['bytes'], 'd')} | {num(e['max_abs'])} "
+                     f"| {num(e['mean_abs'])} | {num(e['cosine_min'], '.6f')} | {num(e['mne_clean'], '.3f')} "
+                     f"| {num(e['dmne_clean'], '+.4f')} | {num(e['dmne_noisy'], '+.4f')} | {bounds} | {ref} | {verdict(e)} |")
     fails = [e for e in result["variants"] if e["passed"] is False and e.get("gating", True)]
     secondary = [e for e in result["variants"] if e["passed"] is False and not e.get("gating", True)]
     skips = [e for e in result["variants"] if e["passed"] is None]
@@ -273,7 +270,7 @@ def _failure_lines(entries: list[dict]) -> list[str]:
         bad = [c for c in e["checks"] if not c["passed"]]
         if bad:
             for c in bad:
-                lines.append(f"- {e['name']} on {e['runtime']}: {c['metric']} = {_fmt(c['value'], '.4g')} "
+                lines.append(f"- {e['name']} on {e['runtime']}: {c['metric']} = {cell_spec(c['value'], '.4g', none='-')} "
                              f"(threshold {c['op']} {c['threshold']:g})")
         else:
             reason = e["reason"] if len(e["reason"]) <= 240 else e["reason"][:237] + "..."
@@ -290,28 +287,11 @@ def json_summary(result: dict) -> dict:
             "variants": [{k: e.get(k) for k in keep} for e in result["variants"]]}
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def write_report(result: dict, report_dir: str | Path) -> tuple[Path, Path]:
+def write_validation_report(result: dict, report_dir: str | Path) -> tuple[Path, Path]:
     """reports/validation.md and validation.json (each written to a temp file, then renamed)."""
     d = Path(report_dir)
     d.mkdir(parents=True, exist_ok=True)
     md, js = d / "validation.md", d / "validation.json"
-    _atomic_write(md, "# Validation vs torch fp32\n\n" + format_table(result) + "\n")
-    _atomic_write(js, json.dumps(json_clean(json_summary(result)), indent=2) + "\n")
+    atomic_write(md, "# Validation vs torch fp32\n\n" + format_table(result) + "\n")
+    atomic_write(js, json.dumps(json_clean(json_summary(result)), indent=2) + "\n")
     return md, js
-
-
-def json_clean(obj):
-    """NaN / Inf -> None (strict JSON), recursively."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: json_clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_clean(v) for v in obj]
-    return obj

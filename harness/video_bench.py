@@ -71,7 +71,7 @@ def load_set(spec, split: str, progress=None) -> tuple[list, dict]:
     return seqs, frames
 
 
-def measure(pipes: list[dict], quick: bool = False, filters: dict | None = None, progress=None,
+def measure_video(pipes: list[dict], quick: bool = False, filters: dict | None = None, progress=None,
             detector: str = "auto") -> dict:
     """Rows per pipeline x filter on the test sequences, and the raw/filtered traces for the plot."""
     filters = filters or {"none": FilterConfig("none"), "one-euro": DEFAULTS}
@@ -145,7 +145,7 @@ def sweep(progress=None) -> dict:
             "chosen_coefficients": pick_co and pick_co["filter"], "sequences": [s.name for s in seqs]}
 
 
-def calibration(pipe: dict | None = None, n_ids: int = CALIB_IDS, progress=None, detector: str = "auto") -> dict:
+def neutral_calibration(pipe: dict | None = None, n_ids: int = CALIB_IDS, progress=None, detector: str = "auto") -> dict:
     """Neutral calibration on held-out identities with a rest offset (``calib`` sequences, test split): the
     full pipeline from the renders, and the blendshape model alone on the true landmarks (the calibration
     itself, without the landmark model's error). Default filter on, calibrated on the first 30 frames."""
@@ -225,6 +225,6 @@ def skip_reason(manifest: dict | None) -> str | None:
 
 def nightly_step(artifacts: Path, quick: bool = False) -> dict:
     """The nightly's video section: every pipeline on the test sequences (5 with --quick), the calibration."""
-    video = measure(pipelines_for(artifacts), quick=quick)
-    video["calibration"] = calibration(n_ids=2 if quick else CALIB_IDS)
+    video = measure_video(pipelines_for(artifacts), quick=quick)
+    video["calibration"] = neutral_calibration(n_ids=2 if quick else CALIB_IDS)
     return video

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import io
 
+from harness.cells import cell
+
 COLUMNS = [("pipeline", "pipeline"), ("filter", "filter"), ("jitter_lm", "jitter lm % IOD"),
            ("jitter_coef", "jitter coef"), ("added_lag_lm", "lag lm (max)"),
            ("added_lag_coef", "lag coef (max)"), ("lag_lm", "lag lm vs truth"), ("lag_coef", "lag coef vs truth"),
@@ -14,15 +16,7 @@ NOTE = ("still sequences: jitter = frame-to-frame RMS of the 146 landmarks (% IO
         "sequences: MNE of the 146 landmarks, MAE of the 52 scores; blink peak: mean eyeBlink maximum (truth 1)")
 
 
-def _f(v, nd=3) -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, float):
-        return f"{v:.{nd}f}"
-    return str(v)
-
-
-def table_rows(video: dict) -> list[list[str]]:
+def video_rows(video: dict) -> list[list[str]]:
     out = []
     for r in video.get("rows", []):
         if r.get("status") != "ok":
@@ -31,13 +25,13 @@ def table_rows(video: dict) -> list[list[str]]:
         cells = []
         for k, _ in COLUMNS:
             if k in ("added_lag_lm", "added_lag_coef"):
-                cells.append(f"{_f(r.get(k), 2)} ({_f(r.get(k + '_max'), 2)})")
+                cells.append(f"{cell(r.get(k), 2)} ({cell(r.get(k + '_max'), 2)})")
             elif k in ("lag_lm", "lag_coef"):
-                cells.append(_f(r.get(k), 2))
+                cells.append(cell(r.get(k), 2))
             elif k == "jitter_coef":
-                cells.append(_f(r.get(k), 4))
+                cells.append(cell(r.get(k), 4))
             else:
-                cells.append(_f(r.get(k)))
+                cells.append(cell(r.get(k)))
         out.append(cells)
     return out
 
@@ -55,7 +49,7 @@ def goal_rows(video: dict) -> list[list[str]]:
         lag = max(r.get("added_lag_lm_max") or 0, r.get("added_lag_coef_max") or 0)
         dmne = r["mne"] - raw["mne"] if r.get("mne") is not None else None
         ok = (cut_lm or 0) >= 3 and (cut_co or 0) >= 3 and lag <= 1 and dmne is not None and dmne <= 0.1
-        out.append([pipe, f, _f(cut_lm, 2), _f(cut_co, 2), _f(lag, 2), f"{dmne:+.3f}" if dmne is not None else "–",
+        out.append([pipe, f, cell(cut_lm, 2), cell(cut_co, 2), cell(lag, 2), f"{dmne:+.3f}" if dmne is not None else "–",
                     "PASS" if ok else "FAIL"])
     return out
 
@@ -89,9 +83,9 @@ def tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     if not video:
         return []
     ok = [r for r in video.get("rows", []) if r.get("status") == "ok"]
-    tl = _f(ok[0].get("jitter_lm_truth"), 3) if ok else "–"
-    tc = _f(ok[0].get("jitter_coef_truth"), 4) if ok else "–"
-    out = [("Video: jitter, lag, accuracy (unfiltered vs filtered)", [h for _, h in COLUMNS], table_rows(video),
+    tl = cell(ok[0].get("jitter_lm_truth"), 3) if ok else "–"
+    tc = cell(ok[0].get("jitter_coef_truth"), 4) if ok else "–"
+    out = [("Video: jitter, lag, accuracy (unfiltered vs filtered)", [h for _, h in COLUMNS], video_rows(video),
             NOTE.format(tl=tl, tc=tc) + f"; {len(video.get('sequences', []))} test sequences; detector: "
             f"{video.get('detector', '?')}")]
     goals = goal_rows(video)

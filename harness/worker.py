@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import importlib
 import json
-import math
 import os
 import resource
 import sys
@@ -47,6 +46,9 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
+
+from models.atomic import atomic_open, atomic_write  # noqa: E402  (standard library only: fine in a side venv)
+from models.jsonsafe import json_default_str  # noqa: E402
 
 
 class InputError(ValueError):
@@ -200,12 +202,6 @@ def run_batch(backend, names: NameMap, arrays: dict[str, np.ndarray]) -> dict[st
     return {k: np.concatenate(v, axis=0) for k, v in outs.items()}
 
 
-def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
-
-
 def limit_memory(mb: float | None) -> None:
     """Cap this process's data segment at ``mb`` MiB (None / 0: no cap)."""
     if mb:
@@ -258,7 +254,8 @@ def execute(job: dict) -> dict:
             with np.load(src) as z:
                 arrays = {k: z[k] for k in z.files}
             check_arrays(arrays, names, src)
-            _save_npz(Path(dst), run_batch(backend, names, arrays))
+            with atomic_open(dst) as f:
+                np.savez(f, **run_batch(backend, names, arrays))
         prof = backend.profile()
         if prof:
             res["profile"] = prof
@@ -272,14 +269,6 @@ def execute(job: dict) -> dict:
         return {**res, "status": "failed", "reason": f"{type(e).__name__}: {e}"[:400], "traceback": tb}
     res["peak_rss_mb"] = peak_rss_mb()
     return res
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, float) and math.isnan(o):
-        return None
-    return str(o)
 
 
 def die_with_parent() -> None:
@@ -300,12 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     die_with_parent()
     job = json.loads(Path(argv[0]).read_text() if argv else sys.stdin.read())
     res = execute(job)
-    text = json.dumps(res, default=_json_default)
+    text = json.dumps(res, default=json_default_str)
     if job.get("result"):
-        out = Path(job["result"])
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, out)
+        atomic_write(job["result"], text)
     else:
         print(text)
     return 0 if res["status"] == "ok" else 1

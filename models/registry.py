@@ -54,6 +54,7 @@ class ModelSpec:
     # ({output name: (N, ...)}, EvalSet) -> {"lips", "eyes", "avg"} MNE in %
     score: Callable[[dict[str, np.ndarray], EvalSet], dict[str, float]]
     description: str = ""
+    task: str = ""                               # the task whose contract it follows: "blendshapes", "landmarks"
 
     def example_inputs(self) -> tuple[torch.Tensor, ...]:
         batch = self.calibration(1, 0)

@@ -1,10 +1,15 @@
-"""What both training loops share: the lr schedule, type-checked ``--set`` overrides, the progress bar."""
+"""What both training loops share: the lr schedule, type-checked ``--set`` overrides, the progress bar,
+checkpoints (resumable and shipped) and the parameter count."""
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import fields
+from pathlib import Path
 
+from models.atomic import atomic_open
 from models.errors import BadInput
+from models.jsonsafe import json_default
 
 
 def apply_overrides(cfg, overrides: dict):
@@ -60,3 +65,59 @@ class TrainProgress:
     def __exit__(self, *exc):
         if self.enabled:
             self.p.__exit__(*exc)
+
+
+def count_params(m) -> int:
+    """Parameters of a torch module."""
+    return sum(p.numel() for p in m.parameters())
+
+
+def save_checkpoint(path: Path, model, opt, step: int, cfg, state: dict) -> None:
+    """A resumable checkpoint, written atomically: weights, optimizer, step, the loop's ``state`` (its
+    random generators, wall time, stage record, ...) and the resolved config."""
+    import torch
+    with atomic_open(path) as f:
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict() if opt else None, "step": step,
+                    **state, "config": cfg.to_dict()}, f)
+
+
+SHIPPED_DEFAULTS = {"wall_seconds": None, "evals": [], "stages": []}
+
+
+def export_weights(ckpt: Path, dst: Path, keep: tuple[str, ...] = ("wall_seconds", "stages")) -> dict:
+    """The shipped form of a training checkpoint: weights, config, step and the ``keep`` provenance fields
+    (no optimizer state), written atomically. Returns the shipped fields but the weights, as JSON values."""
+    import torch
+    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    slim = {"model": ck["model"], "config": ck["config"], "step": ck["step"],
+            **{k: ck.get(k, SHIPPED_DEFAULTS.get(k)) for k in keep}}
+    with atomic_open(dst) as f:
+        torch.save(slim, f)
+    return json.loads(json.dumps({k: v for k, v in slim.items() if k != "model"}, default=json_default))
+
+
+def optimizer_step(opt, model, losses: dict, lr: float, max_norm: float) -> dict[str, float]:
+    """One optimizer step at learning rate ``lr`` on ``losses["loss"]``, the gradient norm clipped to
+    ``max_norm``; returns the losses as floats (the step's record)."""
+    import torch
+    for group in opt.param_groups:
+        group["lr"] = lr
+    opt.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
+    opt.step()
+    return {k: float(v.detach()) for k, v in losses.items()}
+
+
+def module_from_checkpoint(ckpt: Path, build):
+    """The eval-mode module of a training checkpoint, built by ``build(config["model"])`` (the checkpoint's own
+    architecture); ValueError if the checkpoint does not fit it."""
+    import torch
+    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    try:
+        m = build(ck["config"]["model"])
+        m.load_state_dict(ck["model"])
+    except (KeyError, TypeError, RuntimeError) as e:
+        raise ValueError(f"{ckpt}: not a checkpoint of this model ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0][:200] if str(e) else ''})") from None
+    return m.eval()

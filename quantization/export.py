@@ -22,12 +22,12 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Iterator
 
+from models.atomic import atomic_write, remove_stale_temp_files
 from models.errors import BadInput
 from models.registry import ModelSpec, get_model, load_checkpoint_module
 
 from .calibration import CalibrationConfig, calibration_samples
-from .manifest import (MANIFEST, SCHEMA, atomic_write, load_manifest, remove_stale_temp_files, sha256_bytes,
-                       sha256_file, write_manifest)
+from .manifest import MANIFEST, SCHEMA, load_manifest, sha256_bytes, sha256_file, write_manifest
 from .variants import ExportJob, Variant, select
 
 LOG = "export.log"
@@ -82,7 +82,7 @@ def export_all(out_dir: str | Path, models: list[str | ModelSpec], checkpoint: s
     code = _code_sha() if reuse else None
     with report as tick, open(out / LOG, "a") as log:
         for spec in specs:
-            module, ckpt_sha = _module(spec, checkpoint)
+            module, ckpt_sha = _checkpoint_module(spec, checkpoint)
             job = None
             for v in chosen:
                 name = v.name(spec.name)
@@ -98,7 +98,7 @@ def export_all(out_dir: str | Path, models: list[str | ModelSpec], checkpoint: s
                         log.write(f"== {name}\n")
                         log.flush()
                         data = v.build(job)
-                    entry = {**_entry(spec, v, data, ckpt_sha, calib), **({"build_key": key} if key else {})}
+                    entry = {**_manifest_entry(spec, v, data, ckpt_sha, calib), **({"build_key": key} if key else {})}
                     atomic_write(out / entry["path"], data)
                 entries.append(entry)
                 save(entries)
@@ -118,7 +118,7 @@ def _spec(m: str | ModelSpec) -> ModelSpec:
         raise BadInput(str(e.args[0])) from None
 
 
-def _module(spec: ModelSpec, checkpoint: str | Path | None):
+def _checkpoint_module(spec: ModelSpec, checkpoint: str | Path | None):
     ckpt = Path(checkpoint) if checkpoint is not None else spec.weights
     if ckpt is None:
         return spec.build().eval(), None
@@ -129,7 +129,7 @@ def _module(spec: ModelSpec, checkpoint: str | Path | None):
     return module.eval(), sha256_file(ckpt)
 
 
-def _entry(spec: ModelSpec, v: Variant, data: bytes, ckpt_sha: str | None, calib: CalibrationConfig) -> dict:
+def _manifest_entry(spec: ModelSpec, v: Variant, data: bytes, ckpt_sha: str | None, calib: CalibrationConfig) -> dict:
     io = lambda ts: [{"name": t.name, "shape": list(t.shape), "dtype": t.dtype} for t in ts]  # noqa: E731
     return {"name": v.name(spec.name), "model": spec.name, "format": v.format, "precision": v.precision,
             "path": v.relpath(spec.name), "sha256": sha256_bytes(data), "bytes": len(data),

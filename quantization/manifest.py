@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
-import tempfile
 from pathlib import Path, PurePosixPath
 
+from models.atomic import atomic_write
 from models.errors import BadInput
 
 SCHEMA = 1
@@ -26,31 +25,6 @@ _ENTRY_FIELDS = {
     "bytes": int, "op_counts": dict, "converter": dict, "source_checkpoint_sha256": (str, type(None)),
     "calibration": (dict, type(None)), "inputs": list, "outputs": list,
 }
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def remove_stale_temp_files(out: Path) -> list[Path]:
-    """Delete the temp files of :func:`atomic_write` (``.<name>.*.tmp``) a killed process left in ``out``."""
-    gone = []
-    for p in Path(out).rglob(".*.tmp"):
-        if p.is_file():
-            p.unlink(missing_ok=True)
-            gone.append(p)
-    return gone
 
 
 def sha256_bytes(data: bytes) -> str:

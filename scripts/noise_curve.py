@@ -25,7 +25,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from models.blendshapes.task import NOISE_SIGMA_IOD, rebuild
-from models.blendshapes.evaluate import neutral_baseline, noise_level_set, oracle_fit, predict
+from models.blendshapes.evaluate import neutral_baseline, noise_level_set, oracle_fit
+from models.blendshapes.task import predict
 from models.face.mne import mne
 from models.registry import load_model
 

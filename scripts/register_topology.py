@@ -1,10 +1,10 @@
 """Regenerate models/face/data/mediapipe_on_ict.npz (MediaPipe's 478 landmarks on the ICT head)."""
 import json
 
-from models import registration
+from models.face import registration
 
 if __name__ == "__main__":
-    res = registration.register()
+    res = registration.register_topology()
     registration.save(res)
     print(json.dumps(res["stats"], indent=1))
     print(f"wrote {registration.OUT}")

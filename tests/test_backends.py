@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.accuracy import Models, evaluate, manifest_variants
+from harness.accuracy import Models, evaluate_variants, manifest_variants
 from harness.backends import BACKENDS, backends_for, resolve_backend
 from harness.backends._tflite import _Tensor
 from harness.bench import ROW_KEYS, run_bench
@@ -41,7 +41,7 @@ def _variant(artifacts, fmt):
 def test_every_backend_agrees_with_torch(artifacts, tmp_path):
     from quantization.manifest import load_manifest
     names = ["onnxruntime", "litert", "tflite-runtime"]
-    rows = evaluate(manifest_variants(load_manifest(artifacts), artifacts), names, Models(), n=8, seed=3,
+    rows = evaluate_variants(manifest_variants(load_manifest(artifacts), artifacts), names, Models(), n=8, seed=3,
                     workdir=tmp_path, timeout=120, include_reference=True)
     got = {(r["format"], r["backend"]): r for r in rows}
     assert set(got) == {("torch", "torch"), ("onnx", "onnxruntime"), ("tflite", "litert"),

@@ -85,13 +85,13 @@ def test_ratios_pair_repeats_of_the_same_run():
 
 
 def test_budget_keeps_each_release_to_its_own_pipeline():
-    from harness.budget import DeviceProfile, evaluate
+    from harness.budget import DeviceProfile, budget_entries
     from harness.ratios import pipeline_ratios
     rows = [_row("landmarks", "landmarks.tflite.fp16", "ours", reps=(2.0,)),
             _row("blendshapes", "blendshapes.tflite.fp16", "ours", reps=(0.4,)),
             _row("landmarks", "mediapipe.landmarks.tflite.fp16", "mediapipe", reps=(5.0,)),
             _row("blendshapes", "mediapipe.blendshapes.tflite.fp16", "mediapipe", reps=(0.6,))]
-    entries = evaluate(rows, DeviceProfile("x", 33.3, 30.0), {"full": 1.0},
+    entries = budget_entries(rows, DeviceProfile("x", 33.3, 30.0), {"full": 1.0},
                        {"full": ["landmarks", "blendshapes"]})
     by = {e["release"]: e for e in entries}
     assert set(by) == {"ours", "mediapipe"} and by["mediapipe"]["variant"] == "mediapipe.full.tflite.fp16"

@@ -10,7 +10,8 @@ import torch
 from models.blendshapes.task import make_eval_set
 from models.face.data_engine import shared_engine
 from models.blendshapes.fitter import FitConfig, Fitter
-from models.blendshapes.mixer import BlendshapeMixer, MixerConfig, count_params, flops_per_sample, rotation_from_6d
+from models.blendshapes.mixer import BlendshapeMixer, MixerConfig, flops_per_sample, rotation_from_6d
+from models.training import count_params
 from models.face.mne import mne
 from models.registry import get_model, load_model
 from models.blendshapes.train import TrainConfig, losses, lr_at, train

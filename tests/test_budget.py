@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from harness.budget import DeviceProfile, device_profile, evaluate, pipelines
+from harness.budget import DeviceProfile, budget_entries, device_profile, pipelines, stage_matches
 from harness.pipeline import measure_pre_post_ms
 from models.errors import BadInput
 
@@ -39,7 +39,7 @@ def test_pass_fail_headroom_and_fps():
     rows = [row("blendshapes", "blendshapes.onnx.fp32", "onnxruntime", 1, 4.0),
             row("blendshapes", "blendshapes.onnx.fp32", "onnxruntime", 2, 12.0),
             row("blendshapes", "blendshapes.tflite.fp32", "litert", 1, None, status="skipped", fmt="tflite")]
-    out = evaluate(rows, prof, {"blendshapes": 1.0}, {"blendshapes": ["blendshapes"]})
+    out = budget_entries(rows, prof, {"blendshapes": 1.0}, {"blendshapes": ["blendshapes"]})
     assert len(out) == 2                                   # the skipped row has no entry
     by_t = {e["threads"]: e for e in out}
     e1 = by_t[1]
@@ -56,9 +56,9 @@ def test_full_pipeline_needs_every_stage_of_the_same_kind():
     defs = {"blendshapes": ["blendshapes"], "full": ["landmarks", "blendshapes"]}
     rows = [row("blendshapes", "blendshapes.onnx.fp32", "onnxruntime", 1, 2.0),
             row("blendshapes", "blendshapes.onnx.int8-dynamic", "onnxruntime", 1, 1.0, precision="int8-dynamic")]
-    assert {e["pipeline"] for e in evaluate(rows, prof, {}, defs)} == {"blendshapes"}
+    assert {e["pipeline"] for e in budget_entries(rows, prof, {}, defs)} == {"blendshapes"}
     rows.append(row("landmarks", "landmarks.onnx.fp32", "onnxruntime", 1, 20.0))
-    full = [e for e in evaluate(rows, prof, {"full": 0.5}, defs) if e["pipeline"] == "full"]
+    full = [e for e in budget_entries(rows, prof, {"full": 0.5}, defs) if e["pipeline"] == "full"]
     assert len(full) == 1                                  # no int8 landmark model: no int8 full pipeline
     assert full[0]["p90_ms"] == pytest.approx(22.5)
     assert full[0]["stages"] == {"landmarks": 20.0, "blendshapes": 2.0}
@@ -90,10 +90,15 @@ def test_nightly_budget_adds_image_pre_processing_to_the_full_pipeline():
     assert by["video"]["pre_post_ms"] == pytest.approx(video["p90_ms"], abs=1e-3)
 
 
-def test_a_stage_names_a_model_family():
+def test_a_stage_names_a_registered_model_exactly_or_a_task():
     prof = DeviceProfile("dev", 33.3, 30.0)
-    rows = [row("blendshapes-tiny", "blendshapes-tiny.onnx.fp32", "onnxruntime", 1, 0.1),
-            row("blendshapes-other", "blendshapes-other.onnx.fp32", "onnxruntime", 1, 0.2),
-            row("blendshapesx", "blendshapesx.onnx.fp32", "onnxruntime", 1, 0.3)]
-    out = evaluate(rows, prof, {}, {"blendshapes": ["blendshapes"]})
-    assert sorted(e["variant"] for e in out) == ["blendshapes-other.onnx.fp32", "blendshapes-tiny.onnx.fp32"]
+    rows = [row(m, f"{m}.onnx.fp32", "onnxruntime", 1, 0.1 * (i + 1))
+            for i, m in enumerate(["blendshapes", "blendshapes-tiny", "blendshapes-other", "blendshapesx",
+                                   "landmarks-tiny"])]
+    out = budget_entries(rows, prof, {}, {"blendshapes": ["blendshapes"]})
+    assert [e["variant"] for e in out] == ["blendshapes.onnx.fp32"]      # not the tests' tiny model, not a prefix
+    out = budget_entries(rows, prof, {}, {"any": ["task:blendshapes"]})
+    assert sorted(e["variant"] for e in out) == ["blendshapes-tiny.onnx.fp32", "blendshapes.onnx.fp32"]
+    assert stage_matches("blendshapes-tiny", "blendshapes-tiny") and not stage_matches("blendshapes", "blendshapes-tiny")
+    assert not stage_matches("task:blendshapes", "blendshapes-other")    # not registered: no task
+    assert stage_matches("task:landmarks", "landmarks-tiny") and not stage_matches("task:landmarks", "blendshapes")

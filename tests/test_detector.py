@@ -12,7 +12,8 @@ needs_egl = pytest.mark.skipif(not ok, reason=f"EGL unavailable: {why}")
 
 def test_network_contract_and_size():
     from models.detector.anchors import N_ANCHORS
-    from models.detector.network import FaceDetector, count_params
+    from models.detector.network import FaceDetector
+    from models.training import count_params
     from models.registry import get_model
     spec = get_model("detector-tiny")
     assert spec.inputs[0].shape == (1, 128, 128, 3) and spec.channel_last

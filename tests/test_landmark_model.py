@@ -32,7 +32,8 @@ def test_only_export_friendly_modules():
 
 
 def test_flops_and_params_reported():
-    from models.landmarks.network import LandmarkConfig, LandmarkNet, count_params, flops
+    from models.landmarks.network import LandmarkConfig, LandmarkNet, flops
+    from models.training import count_params
     m = LandmarkNet(LandmarkConfig())
     assert 0.5e6 < count_params(m) < 3e6
     assert 50e6 < flops(m) < 400e6
@@ -63,8 +64,9 @@ def test_tiny_training_lowers_loss_and_resumes(tmp_path):
     cfg.steps = 14
     res2 = train(cfg, out, progress=False, log=lambda *_: None)
     assert res2["step"] == 14
-    from models.landmarks.train import export_weights
-    meta = export_weights(out, tmp_path / "lm.pt")     # the shipped file keeps the stage record for the card
+    from models.landmarks.train import SHIPPED_FIELDS
+    from models.training import export_weights
+    meta = export_weights(out, tmp_path / "lm.pt", keep=SHIPPED_FIELDS)     # the shipped file keeps the stage record for the card
     assert [(x["from_step"], x["to_step"]) for x in meta["stages"]] == [(0, 12), (12, 14)]
     assert "--model landmarks" in meta["stages"][1]["command"] and "--set p_tracked=0.5" in meta["stages"][1]["command"]
 

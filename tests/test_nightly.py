@@ -5,7 +5,7 @@ import dataclasses
 from pathlib import Path
 
 from harness.cli import build_parser
-from harness.nightly import NightlyOptions, verdict
+from harness.nightly import NightlyOptions, run_summary
 
 
 def test_cli_defaults_are_the_library_defaults():
@@ -20,12 +20,12 @@ def _result(failed=(), regressions=()):
             "seconds": 3.2}
 
 
-def test_verdict_is_ok_only_without_failed_steps_or_regressions():
-    line, status = verdict(_result())
+def test_summary_is_ok_only_without_failed_steps_or_regressions():
+    line, status = run_summary(_result())
     assert status == 0 and line.startswith("nightly r1: OK - 0 regression(s);") and "report /x/r1/report.html" in line
-    line, status = verdict(_result(failed=["bench"]))
+    line, status = run_summary(_result(failed=["bench"]))
     assert status == 1 and "FAIL - failed steps: bench" in line
-    line, status = verdict(_result(regressions=[{"row": 1}]))
+    line, status = run_summary(_result(regressions=[{"row": 1}]))
     assert status == 1 and "FAIL - 1 regression(s)" in line
 
 

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from harness.bench_plan import accuracy_groups, from_validation, latency_config
-from harness.op_profile import summarize
+from harness.op_profile import profile_summary
 from harness.progress import Steps
 from harness.report_sections import op_profile_tables, time_tables
 
 
 def test_summarize_sums_by_type():
-    p = summarize("m", [{"name": "a", "type": "CONV_2D", "ms": 1.0}, {"name": "b", "type": "PAD", "ms": 0.25},
+    p = profile_summary("m", [{"name": "a", "type": "CONV_2D", "ms": 1.0}, {"name": "b", "type": "PAD", "ms": 0.25},
                         {"name": "c", "type": "CONV_2D", "ms": 0.5}], "wall")
     assert p["total_ms"] == 1.75 and p["by_type"] == {"CONV_2D": 1.5, "PAD": 0.25}
     assert list(p["by_type"]) == ["CONV_2D", "PAD"]            # slowest type first
@@ -88,8 +88,8 @@ def test_progress_lines_in_a_log():
 
 
 def test_report_sections():
-    prof = summarize("m", [{"name": "0:CONV_2D", "type": "CONV_2D", "ms": 1.0}], "thread CPU")
-    prof8 = summarize("m", [{"name": "0:CONV_2D", "type": "CONV_2D[int8]", "ms": 0.5},
+    prof = profile_summary("m", [{"name": "0:CONV_2D", "type": "CONV_2D", "ms": 1.0}], "thread CPU")
+    prof8 = profile_summary("m", [{"name": "0:CONV_2D", "type": "CONV_2D[int8]", "ms": 0.5},
                             {"name": "1:PAD", "type": "PAD", "ms": 0.0},
                             {"name": "2:CONV_2D", "type": "CONV_2D[int8]", "ms": 0.25, "fused": "1:PAD [1, 4]"}],
                        "thread CPU")

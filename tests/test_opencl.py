@@ -137,7 +137,7 @@ def _check_device_evidence(prof: dict) -> None:
     assert prof["platform"] == dev.platform and prof["device"] == dev.device
     assert prof["opencl_version"].startswith("OpenCL")
     assert prof["compile_ms"] > 0
-    assert Path(prof["kernel_cache"]["POCL_CACHE_DIR"]).is_relative_to(cld.cache_dir())
+    assert Path(prof["kernel_cache"]["POCL_CACHE_DIR"]).is_relative_to(cld.kernel_cache_dir())
 
 
 def test_no_opencl_platform_is_a_reason_not_a_crash(tmp_path):

@@ -65,7 +65,8 @@ def test_iris_centre_darker_than_sclera():
 
 
 def test_crop_jitter_moves_landmarks_with_the_image():
-    from models.landmarks.appearance import jitter_matrix, warp
+    from models.landmarks.appearance import jitter_matrix
+    from models.landmarks.tracking import warp
     rng = np.random.default_rng(0)
     for _ in range(5):
         ys, xs = np.mgrid[0:256, 0:256]
@@ -86,3 +87,23 @@ def test_random_looks_render(scene):
     assert imgs.shape == (len(b), 256, 256, 3) and imgs.dtype == np.uint8
     assert lms.shape == (len(b), 478, 3) and np.isfinite(lms).all()
     assert imgs.reshape(len(b), -1).std(1).min() > 5
+
+
+def test_render_sets_use_the_renderer_they_are_given(scene):
+    """No hidden singleton: a caller's renderer does the rendering; the default is only the fallback."""
+    from models.landmarks import task
+    _, _, r = scene
+
+    class Counting:
+        def __init__(self, inner):
+            self.inner, self.calls = inner, 0
+
+        def __getattr__(self, name):
+            self.calls += 1
+            return getattr(self.inner, name)
+
+    mine = Counting(r)
+    es = task.make_eval_set(2, 3, noisy=False, renderer=mine)
+    assert mine.calls > 0 and es.inputs["image"].shape == (2, 256, 256, 3)
+    ref = task.make_eval_set(2, 3, noisy=False)                  # the default renderer: the same renders
+    assert np.array_equal(es.inputs["image"], ref.inputs["image"])

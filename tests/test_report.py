@@ -11,7 +11,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from harness.budget import DeviceProfile, evaluate
+from harness.budget import DeviceProfile, budget_entries
 from harness.cli import main
 from harness.plots import pareto_front
 from harness.report import build_report, load_report, resolve_run, write_report
@@ -52,7 +52,7 @@ def synthetic_bench(seed: int = 0) -> dict:
 
 def synthetic_report(run_id: str = "20250101T000000Z-0001", seed: int = 0) -> dict:
     bench = synthetic_bench(seed)
-    budget = evaluate(bench["rows"], DeviceProfile("this-machine", 33.3, 30.0), {"blendshapes": 0.05})
+    budget = budget_entries(bench["rows"], DeviceProfile("this-machine", 33.3, 30.0), {"blendshapes": 0.05})
     steps = [{"name": "bench", "status": "ok", "seconds": 1.0}]
     peak = {"fp32_gflops": {"1": 100.0, "2": 180.0}, "int8_gops": {"1": 400.0, "2": 700.0}, "n": 512,
             "bandwidth_gbs": {"1": 20.0, "2": 25.0}, "int8_kernel": "torch._int_mm"}
@@ -128,7 +128,7 @@ def test_report_without_ok_rows_still_renders(tmp_path):
     run_dir = write_report(rep, tmp_path)
     html = (run_dir / "report.html").read_text()
     assert "no data for this plot" in html and "timeout after 60 s" in html and "BadInput: x" in html
-    assert load_report(run_dir)["machine"]["cpu_count"] >= 1   # machine info even without a bench block
+    assert load_report(run_dir)["machine"]["cores_logical"] >= 1   # machine info even without a bench block
 
 
 def test_pareto_front():

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from harness.cli import main
-from harness.validate import check, format_table, load_thresholds, validate_dir
+from harness.validate import check_bounds, format_table, load_thresholds, validate_dir
 from models.errors import BadInput
 
 MODEL = "blendshapes-tiny"
@@ -144,10 +144,10 @@ def test_thresholds_defaults_override_and_check(tmp_path):
     cfg.write_text("[fp16\n")
     with pytest.raises(BadInput, match="not valid TOML"):
         load_thresholds(cfg)
-    res = check({"max_abs": 2e-4, "dmne_clean": float("nan"), "cosine_min": 0.9},
+    res = check_bounds({"max_abs": 2e-4, "dmne_clean": float("nan"), "cosine_min": 0.9},
                 {"max_abs": 1e-4, "dmne_clean": 1.0, "cosine_min": 0.95})
     assert [c["passed"] for c in res] == [False, False, False]
-    assert check({"max_abs": 0.0}, {"max_abs": 1e-4})[0]["passed"] is True
+    assert check_bounds({"max_abs": 0.0}, {"max_abs": 1e-4})[0]["passed"] is True
 
 
 def test_per_model_thresholds_override_one_model_only(tmp_path):

@@ -207,17 +207,17 @@ def pick_device(spec: str | None = None, devices: list[CLDevice] | None = None) 
     return hits[0], ""
 
 
-def cache_dir() -> Path:
+def kernel_cache_dir() -> Path:
     """Project-local compiled-kernel cache root (``<repo>/.cache/opencl``)."""
     return Path(os.environ.get("BLENDBENCH_OPENCL_CACHE", PROJECT_ROOT / ".cache" / "opencl"))
 
 
 def configure_cache_env() -> dict[str, str]:
-    """Point PoCL / OpenCV / tinygrad kernel caches into :func:`cache_dir`; returns what was set.
+    """Point PoCL / OpenCV / tinygrad kernel caches into :func:`kernel_cache_dir`; returns what was set.
 
     Variables already set by the user are left alone (and reported as they are).
     """
-    root = cache_dir()
+    root = kernel_cache_dir()
     wanted = {
         "POCL_CACHE_DIR": root / "pocl",                      # PoCL's compiled-kernel cache
         "OPENCV_OCL4DNN_CONFIG_PATH": root / "opencv-ocl4dnn",  # OpenCV DNN's auto-tuned conv configs

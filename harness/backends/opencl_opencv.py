@@ -261,7 +261,7 @@ class OpenCLOpenCVBackend:
             "load_ms": round(load_ms, 3),
             "target": target_name,
             "precision": precision_note,
-            "kernel_cache": {"dir": str(cld.cache_dir()), **env["cache_env"]},
+            "kernel_cache": {"dir": str(cld.kernel_cache_dir()), **env["cache_env"]},
             "evidence": {
                 "cv2_ocl_useOpenCL": bool(cv2.ocl.useOpenCL()),
                 "opencv_opened_device": opened,

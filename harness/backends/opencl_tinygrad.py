@@ -184,7 +184,7 @@ class OpenCLTinygradBackend:
             "load_ms": round(self._run_t["load_ms"], 3),
             "target": self._env["DEV"],
             "precision": "fp32",
-            "kernel_cache": {"dir": str(cld.cache_dir()), **self._env["cache_env"]},
+            "kernel_cache": {"dir": str(cld.kernel_cache_dir()), **self._env["cache_env"]},
             "evidence": {
                 "tinygrad_device": self._env["DEV"],
                 "tinygrad_opened_device": opened_name,

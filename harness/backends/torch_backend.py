@@ -97,8 +97,7 @@ def write_reference(spec, path: Path) -> Path:
     blob = {"module": module.eval(), "model": spec.name,
             "inputs": [(t.name, tuple(t.shape), t.dtype) for t in spec.inputs],
             "outputs": [t.name for t in spec.outputs]}
-    path = Path(path)
-    tmp = path.with_suffix(".pt.tmp")
-    torch.save(blob, tmp)
-    tmp.replace(path)
-    return path
+    from models.atomic import atomic_open
+    with atomic_open(path) as f:
+        torch.save(blob, f)
+    return Path(path)

@@ -8,7 +8,7 @@ from pathlib import Path
 from harness.bench import format_rows, run_bench
 from harness.commands.options import add_labelled_options, add_list_options
 from harness.history import DEFAULT_DB
-from harness.validate import json_clean
+from models.jsonsafe import json_clean
 
 
 def register(subparsers) -> None:

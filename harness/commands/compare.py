@@ -38,7 +38,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from harness.compare import bench_artifacts, compare_sides, format_table, is_artifact_dir, load_run, render_html
+    from harness.compare import bench_artifacts, comparison_html, comparison_table, compare_sides, is_artifact_dir, load_run
     from harness.validate import json_clean, load_thresholds
     from models.errors import BadInput
 
@@ -62,8 +62,8 @@ def run(args: argparse.Namespace) -> int:
             side["rows"] = [r for r in side["rows"] if _selected(r, args)]
     doc = compare_sides(a, b, thresholds, tol=args.tolerance / 100)
     if args.html:
-        Path(args.html).write_text(render_html(json_clean(doc)))
-    print(json.dumps(json_clean(doc), indent=1) if args.json else format_table(doc))
+        Path(args.html).write_text(comparison_html(json_clean(doc)))
+    print(json.dumps(json_clean(doc), indent=1) if args.json else comparison_table(doc))
     return 1 if doc["verdict"] == "worse" else 0
 
 

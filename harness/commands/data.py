@@ -1,11 +1,12 @@
 """blendbench data: write a synthetic dataset, or benchmark the data engine."""
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
 import numpy as np
+
+from models.atomic import atomic_open
 
 
 def register(sub):
@@ -53,10 +54,8 @@ def run(args) -> int:
     out = {"landmarks146": data["landmarks146"], "landmarks478": data["landmarks478"], "coeffs": data["coeffs"],
            "rotation": data["rotation"], "translation": data["translation"], "identity": data["identity"],
            "camera": data["camera"], "seed": np.int64(args.seed)}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(args.out.name + ".tmp.npz")
-    np.savez_compressed(tmp, **out)
-    os.replace(tmp, args.out)
+    with atomic_open(args.out) as f:
+        np.savez_compressed(f, **out)
     print(f"wrote {args.out}: {args.n} samples ({args.out.stat().st_size / 1e6:.1f} MB); "
           f"generated at {args.n / gen_s:.0f} samples/s (with all 478 landmarks)")
     return 0

@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
+
+from models.atomic import atomic_open
 
 MAX_COORD = 1e6   # |landmark| bound: pixels of any real image, or cm of a head
 
@@ -98,10 +99,9 @@ def run(args) -> int:
         mae = np.abs(r.coeffs.numpy() - true_c)[:, 1:].mean()
         print(f"coefficient MAE vs truth: {mae:.4f}")
     if args.out:
-        tmp = args.out.with_name(args.out.name + ".tmp.npz")
-        np.savez_compressed(tmp, coeffs=r.coeffs.numpy(), rotation=r.rotation.numpy(),
-                            translation=r.translation.numpy(), scale=r.scale.numpy(), identity=r.identity.numpy())
-        os.replace(tmp, args.out)
+        with atomic_open(args.out) as f:
+            np.savez_compressed(f, coeffs=r.coeffs.numpy(), rotation=r.rotation.numpy(),
+                                translation=r.translation.numpy(), scale=r.scale.numpy(), identity=r.identity.numpy())
         print(f"wrote {args.out}")
     print(json.dumps({"faces_per_s": len(lm) / r.seconds, "mne": m}))
     return 0

@@ -1,11 +1,11 @@
-"""``blendbench nightly``: parse the options, run :func:`harness.nightly.run_nightly`, print its verdict."""
+"""``blendbench nightly``: parse the options, run :func:`harness.nightly.run_nightly`, print its summary line."""
 from __future__ import annotations
 
 import argparse
 
 from harness.commands.options import ListArg, add_labelled_options, add_list_options
 from harness.history import DEFAULT_DB
-from harness.nightly import DEFAULT_MODELS, NightlyOptions, run_nightly, verdict
+from harness.nightly import DEFAULT_MODELS, NightlyOptions, run_nightly, run_summary
 from harness.regression import DEFAULT_ALPHA, DEFAULT_K
 
 
@@ -36,7 +36,7 @@ def register(subparsers) -> None:
                      config_help="thresholds TOML for validate, bench and the regression check (default: "
                                  "harness/thresholds.toml)")
     p.add_argument("--json", action="store_true",
-                   help="print the verdict as JSON (run id, status, failed steps, regressions, ratios, report)")
+                   help="print the run_summary as JSON (run id, status, failed steps, regressions, ratios, report)")
     p.add_argument("--repeats", type=int, help="interleaved repeats per row (default: the bench's, fewer with --quick)")
     p.add_argument("--device", help="device profile in harness/devices.toml this machine is (its rows, history and "
                                     "budget; default: the file's default)")
@@ -64,12 +64,12 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     res = run_nightly(NightlyOptions.from_namespace(args), Console(stderr=True))
-    line, status = verdict(res)
+    line, status = run_summary(res)
     if args.json:
         import json
 
         from harness.nightly import json_verdict
-        from harness.validate import json_clean
+        from models.jsonsafe import json_clean
         print(json.dumps(json_clean(json_verdict(res, line, status)), indent=1, default=str))
     else:
         print(line)

@@ -2,9 +2,9 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
+from models.atomic import atomic_write
 from models.paths import REPO_ROOT
 
 ROW_TITLES = {
@@ -69,9 +69,7 @@ def run(args) -> int:
     for why in res.get("notes", {}).values():
         md += f"\nLandmark rows {why}\n"
     for name, text in (("table1.md", md), ("table1.json", json.dumps(res, indent=1))):
-        tmp = args.out_dir / (name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, args.out_dir / name)
+        atomic_write(args.out_dir / name, text)
     if args.json:
         print(json.dumps({"rows": res["rows"]}))
     else:

@@ -24,12 +24,13 @@ def run(args) -> int:
     from models.errors import BadInput
     if args.model == "landmarks":
         from models.landmarks.train import LandmarkTrainConfig as TrainConfig
-        from models.landmarks.train import export_weights, train
+        from models.landmarks.train import SHIPPED_FIELDS, train
     elif args.model == "detector":
         from models.detector.train import DetectorTrainConfig as TrainConfig
-        from models.detector.train import export_weights, train
+        from models.detector.train import SHIPPED_FIELDS, train
     else:
-        from models.blendshapes.train import TrainConfig, export_weights, train
+        from models.blendshapes.train import SHIPPED_FIELDS, TrainConfig, train
+    from models.training import export_weights
 
     overrides = {}
     for kv in args.set:
@@ -42,6 +43,6 @@ def run(args) -> int:
     res = train(cfg, args.out, resume=not args.no_resume, progress=not args.no_progress)
     print(f"done: step {res['step']}, {res['wall_seconds'] / 60:.1f} min; last losses {res['last']}")
     if args.ship:
-        export_weights(args.out, args.ship)
+        export_weights(args.out, args.ship, keep=SHIPPED_FIELDS)
         print(f"shipped weights: {args.ship}")
     return 0

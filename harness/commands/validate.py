@@ -5,7 +5,8 @@ import argparse
 import json
 
 from harness.commands.options import add_list_options
-from harness.validate import format_table, json_clean, json_summary, validate_dir
+from harness.validate import format_table, json_summary, validate_dir
+from models.jsonsafe import json_clean
 
 
 def register(subparsers) -> None:

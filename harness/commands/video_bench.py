@@ -29,7 +29,7 @@ def register(sub):
 
 def run(args) -> int:
     from harness.progress import Steps
-    from harness.video_bench import calibration, measure, pipelines_for, sweep
+    from harness.video_bench import measure_video, neutral_calibration, pipelines_for, sweep
     from harness.video_report import tables, trace_png
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -43,9 +43,9 @@ def run(args) -> int:
     pipes = pipelines_for(args.artifacts, args.variants.split(",") if args.variants else None)
     n = (5 if args.quick else 11) + len(pipes) + (0 if args.no_calibration else 4)
     with Steps(True, n, "video") as step:
-        video = measure(pipes, quick=args.quick, progress=step, detector=args.detector)
+        video = measure_video(pipes, quick=args.quick, progress=step, detector=args.detector)
         if not args.no_calibration:
-            video["calibration"] = calibration(progress=step, detector=args.detector)
+            video["calibration"] = neutral_calibration(progress=step, detector=args.detector)
     rep = {"video": video}
     (args.out / "video.json").write_text(json.dumps(video, indent=1) + "\n")
     png = trace_png(rep)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import torch
 
-from models.blendshapes.task import NOISE_SIGMA_IOD, add_noise, make_eval_set, rebuild
+from models.blendshapes.task import NOISE_SIGMA_IOD, add_noise, make_eval_set, predict, rebuild
 from models.face.data_engine import shared_engine
 from models.face.data_engine import euler_to_matrix
 from models.blendshapes.fitter import FitConfig, Fitter
@@ -27,17 +27,6 @@ PAPER_TABLE1 = {
     "landmark_model": {"lips": 2.42, "eyes": 2.39, "avg": 2.41},
     "realtime_from_landmark_model": {"lips": 3.76, "eyes": 3.95, "avg": 3.88},
 }
-
-
-@torch.no_grad()
-def predict(model, landmarks: np.ndarray | torch.Tensor, batch: int = 4096):
-    x = torch.as_tensor(landmarks, dtype=torch.float32)
-    cs, rs = [], []
-    for s in range(0, len(x), batch):
-        c, r = model(x[s:s + batch])
-        cs.append(c)
-        rs.append(r)
-    return torch.cat(cs), torch.cat(rs)
 
 
 def rotation_error_deg(r6: torch.Tensor, r_true: torch.Tensor) -> torch.Tensor:
@@ -205,40 +194,42 @@ def noise_level_set(n: int, seed: int, level: float):
 
 
 @functools.lru_cache(maxsize=1)
-def _held_out_renders(n: int, seed: int):
+def _held_out_renders(n: int, seed: int, renderer=None):
     """The end-to-end renders of (n, seed), kept so the clean and the artefact rows render them once."""
     from models.landmarks.appearance import render_samples
-    from models.landmarks.task import EVAL_SEED_OFFSET, renderer
+    from models.landmarks.task import EVAL_SEED_OFFSET, default_renderer
 
     s = seed + EVAL_SEED_OFFSET
     batch = shared_engine().sample(n, torch.Generator().manual_seed(s), full=True)
     rng = np.random.default_rng(s)
-    imgs, lms = render_samples(renderer(), batch, rng, augment=False)
+    imgs, lms = render_samples(renderer or default_renderer(), batch, rng, augment=False)
     imgs.setflags(write=False)
     return batch, imgs, lms, rng.bit_generator.state
 
 
 @torch.no_grad()
 def end_to_end(n: int = 100, seed: int = 0, blendshapes_ckpt=None, landmarks_ckpt=None,
-               artefacts: bool = False) -> dict:
+               artefacts: bool = False, landmark_model=None, renderer=None) -> dict:
     """Image -> landmark model (two passes: box crop, then tracked crop) -> 146 subset -> blendshape model
     -> rebuilt on the true identity and pose.
 
     Held-out renders of the landmark model's eval seeds (``landmark_task``), random looks; ``artefacts``
     adds the camera artefacts (blur, noise, JPEG) but no crop jitter, so the true pose still holds.
     Returns {"landmark_model": MNE of its 146 points, "realtime_from_landmarks": MNE of the rebuilt
-    landmarks, "realtime_true_landmarks": the same model fed the true landmarks} (lips / eyes / avg, %)."""
+    landmarks, "realtime_true_landmarks": the same model fed the true landmarks} (lips / eyes / avg, %).
+    ``landmark_model``: a torch module to use instead of the registered ``landmarks`` (``landmarks_ckpt``);
+    ``renderer``: default ``models.landmarks.task.default_renderer``."""
     from models.landmarks.appearance import LookConfig, degrade
     from models.landmarks.task import predict
     from models.face.topology import subset146
     from models.landmarks.tracking import two_pass
 
-    batch, imgs, lms, rng_state = _held_out_renders(n, seed)
+    batch, imgs, lms, rng_state = _held_out_renders(n, seed, renderer)
     rng = np.random.default_rng()
     rng.bit_generator.state = rng_state   # as if the artefacts were drawn right after the render
     if artefacts:
         imgs = np.stack([degrade(im, rng, LookConfig()) for im in imgs])
-    lm_model = load_model("landmarks", landmarks_ckpt)
+    lm_model = landmark_model if landmark_model is not None else load_model("landmarks", landmarks_ckpt)
     lm, _ = two_pass(lambda x: predict(lm_model, x), imgs.astype(np.float32) / 255.0)   # as the pipeline does
     pred = torch.from_numpy(lm[:, subset146(), :2])
     truth = torch.from_numpy(lms[:, subset146(), :2])

@@ -141,10 +141,6 @@ class BlendshapeMixer(nn.Module):
         return coef, rot
 
 
-def count_params(m: nn.Module) -> int:
-    return sum(p.numel() for p in m.parameters())
-
-
 def flops_per_sample(cfg: MixerConfig) -> int:
     """Multiply-adds x 2 of the convolutions (the norms and activations are a rounding error)."""
     t, c = cfg.tokens, cfg.channels

@@ -1,55 +1,63 @@
-"""Turn a training checkpoint into the shipped weights + model card.
-
-    python models/blendshapes/ship.py runs/blendshapes.ckpt
+"""Ship a training checkpoint as the blendshape model's weights + model card (``blendbench ship blendshapes CKPT``).
 
 A checkpoint of a fine-tune (``init`` = the shipped weights) keeps the shipped card's training record
 as its earlier stage(s), so the card lists every stage and the total wall time.
 
-writes models/blendshapes/weights/blendshapes.pt (weights + configs, no optimizer state),
-models/blendshapes/weights/blendshapes.json (the measured metrics, read by the tests) and
-models/blendshapes/weights/blendshapes.md (the model card).
+:func:`ship` writes, into ``out_dir`` (default: models/blendshapes/weights/), ``blendshapes.pt`` (weights +
+configs, no optimizer state), ``blendshapes.json`` (the measured metrics, read by the tests) and
+``blendshapes.md`` (the model card). Every number is measured on held-out identities; the architecture is
+the checkpoint's own config.
 """
+from __future__ import annotations
+
+import hashlib
 import json
-import sys
 import time
 from pathlib import Path
 
 import torch
 
+from models.atomic import atomic_write
 from models.blendshapes.evaluate import (evaluate_model, identifiability, neutral_baseline, offline_fit_row,
-                             responsiveness, yaw_sweep)
-from models.blendshapes.mixer import BlendshapeMixer, MixerConfig, count_params, flops_per_sample
+                                         responsiveness, yaw_sweep)
+from models.blendshapes.mixer import BlendshapeMixer, MixerConfig, flops_per_sample
 from models.blendshapes.task import WEIGHTS_DIR
-from models.registry import load_model
-from models.blendshapes.train import export_weights
+from models.blendshapes.train import SHIPPED_FIELDS
+from models.training import count_params, export_weights, module_from_checkpoint
 
 EVAL_N, EVAL_SEED = 2000, 0
+N_FIT, N_RESPONSIVENESS, N_YAW = 500, 64, 256        # each capped at ``n``
 
 
-def main(ckpt: Path) -> None:
-    torch.set_num_threads(2)
-    dst = WEIGHTS_DIR / "blendshapes.pt"
-    old = json.loads((WEIGHTS_DIR / "blendshapes.json").read_text()) if (WEIGHTS_DIR / "blendshapes.json").exists() else {}
-    meta = export_weights(ckpt, dst)
+def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = EVAL_N, seed: int = EVAL_SEED,
+         threads: int = 2, log=print) -> dict:
+    """Write ``out_dir``/blendshapes.{pt,json,md} from the training checkpoint ``ckpt``; returns the card.
+    ``n`` held-out samples for the MNE rows (and at most ``n`` for each probe)."""
+    torch.set_num_threads(threads)
+    out_dir = Path(out_dir)
+    dst, card_json = out_dir / "blendshapes.pt", out_dir / "blendshapes.json"
+    old = json.loads(card_json.read_text()) if card_json.exists() else {}
+    model = module_from_checkpoint(ckpt, lambda c: BlendshapeMixer(MixerConfig(**c)))    # before writing anything
+    meta = export_weights(ckpt, dst, keep=SHIPPED_FIELDS)
     this = {"steps": meta["step"], "wall_minutes": round((meta.get("wall_seconds") or 0) / 60, 1),
             "config": meta["config"]}
-    stages = (old.get("train", {}).get("stages") or [old["train"]]) + [this] if meta["config"].get("init") else [this]
-    model = load_model("blendshapes", dst)
-    t0 = time.time()
-    ev = evaluate_model(model, EVAL_N, EVAL_SEED)
-    resp = responsiveness(model)
-    yaw = yaw_sweep(model)
-    base = neutral_baseline(EVAL_N, EVAL_SEED)
-    ident = identifiability()
-    fit_noisy = offline_fit_row(500, EVAL_SEED, noisy=True)
+    earlier = old.get("train", {}).get("stages") or ([old["train"]] if "train" in old else [])
+    stages = earlier + [this] if meta["config"].get("init") else [this]
     cfg = MixerConfig(**meta["config"]["model"])
+    t0 = time.time()
+    ev = evaluate_model(model, n, seed)
+    resp = responsiveness(model, n=min(N_RESPONSIVENESS, n))
+    yaw = yaw_sweep(model, n=min(N_YAW, n))
+    base = neutral_baseline(n, seed)
+    ident = identifiability()
+    fit_noisy = offline_fit_row(min(N_FIT, n), seed, noisy=True)
     card = {
-        "model": "blendshapes", "weights": dst.name, "sha256": __import__("hashlib").sha256(dst.read_bytes()).hexdigest(),
+        "model": "blendshapes", "weights": dst.name, "sha256": hashlib.sha256(dst.read_bytes()).hexdigest(),
         "params": count_params(BlendshapeMixer(cfg)), "flops_per_sample": flops_per_sample(cfg),
         "train": {"steps": sum(st["steps"] for st in stages),
                   "wall_minutes": round(sum(st["wall_minutes"] for st in stages), 1),
                   "config": meta["config"], "stages": stages},
-        "eval": {"n": EVAL_N, "seed": EVAL_SEED, "seconds": round(time.time() - t0, 1)},
+        "eval": {"n": n, "seed": seed, "seconds": round(time.time() - t0, 1)},
         "metrics": {"mne_clean": ev["mne_clean"], "mne_noisy": ev["mne_noisy"], "neutral_baseline": base,
                     "noisy_input_mne": ev["noisy_input_mne"], "rotation_deg_clean": ev["rotation_deg_clean"],
                     "rotation_deg_noisy": ev["rotation_deg_noisy"], "coef_mae_clean": ev["mae_clean"]["mean"],
@@ -58,7 +66,7 @@ def main(ckpt: Path) -> None:
         "responsiveness": resp, "yaw_sweep": yaw, "identifiability": ident,
         "offline_fit_noisy": {"mne": fit_noisy["mne"], "mae_mean": fit_noisy["mae_mean"]},
     }
-    (WEIGHTS_DIR / "blendshapes.json").write_text(json.dumps(card, indent=1))
+    atomic_write(card_json, json.dumps(card, indent=1))
     f = lambda d: f"{d['lips']:.2f} / {d['eyes']:.2f} / {d['avg']:.2f}"  # noqa: E731
     weak = {k: round(v, 2) for k, v in resp.items() if v < 0.5}
     tc = meta["config"]
@@ -75,9 +83,9 @@ def main(ckpt: Path) -> None:
   on 2 CPU cores shared with other work; loss {tc['w_coef']} x L2(coeffs) + {tc['w_lm']} x L2(rebuilt landmarks / IOD)
   + {tc['w_rot']} x L2(rotation), AdamW, batch {tc['batch']}, cosine lr (time-budgeted):
 {stage_lines}
-- Ship: `python models/blendshapes/ship.py <checkpoint>`.
+- Ship: `blendbench ship blendshapes <checkpoint>`.
 
-## Metrics (held-out identities, n={EVAL_N}, seed {EVAL_SEED}; `blendbench eval --full`)
+## Metrics (held-out identities, n={n}, seed {seed}; `blendbench eval --full`)
 
 | | lips / eyes / avg MNE % |
 |---|---|
@@ -94,14 +102,16 @@ def main(ckpt: Path) -> None:
   the motion, in % of IOD. The 12 least distinct: {', '.join(f"{k} {ident[k]['distinct_pct']:.2f}" for k in hard)}
   (jawOpen, for scale: {ident['jawOpen']['distinct_pct']:.2f}; the noisy input is off by 2.4 % per landmark).
 - What an optimizer recovers from the noisy input: the offline fitter (true identity, fitted pose) on the same
-  noisy held-out landmarks scores {f(fit_noisy['mne'])} (n = 500), i.e. {100 * fit_noisy['mne']['avg'] / base['avg']:.0f} % of the
+  noisy held-out landmarks scores {f(fit_noisy['mne'])} (n = {min(N_FIT, n)}), i.e. {100 * fit_noisy['mne']['avg'] / base['avg']:.0f} % of the
   neutral baseline.
 - Yaw sweep -45..45 deg: frontal {yaw['frontal']:.3f} %, worst {yaw['worst']:.3f} % (x{yaw['worst_ratio']:.2f}).
   Left blink under yaw, mean predicted (left, right):
   {', '.join(f"{k}: ({v['blinkL_pred_left']:.2f}, {v['blinkL_pred_right']:.2f})" for k, v in yaw['rows'].items())}.
 """
-    (WEIGHTS_DIR / "blendshapes.md").write_text(md)
-    print(md)
+    atomic_write(out_dir / "blendshapes.md", md)
+    log(f"shipped {dst} (+ {card_json.name}, blendshapes.md)")
+    return card
+
 
 
 def _stage_line(i: int, st: dict) -> str:
@@ -122,7 +132,3 @@ def _stage_line(i: int, st: dict) -> str:
         sets.append(f"init={c['init']}")
     return (f"  {i}. {st['steps']} steps, {st['wall_minutes']} min, lr {c['lr']} -> {c['lr_min']}, data seed {c['seed']}"
             f"{'; ' + ', '.join(extra) if extra else ''}: `blendbench train {' '.join('--set ' + x for x in sets)}`")
-
-
-if __name__ == "__main__":
-    main(Path(sys.argv[1] if len(sys.argv) > 1 else "runs/blendshapes.ckpt"))

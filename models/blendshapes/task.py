@@ -52,6 +52,18 @@ def score(outputs: dict[str, np.ndarray], es: EvalSet) -> dict[str, float]:
         return mne(rebuild(coeffs, es), es.extra["batch"].landmarks146)
 
 
+@torch.no_grad()
+def predict(model, landmarks: np.ndarray | torch.Tensor, batch: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, 52) coefficients and (N, 6) rotations of (N, 146, 2) landmarks with a torch module."""
+    x = torch.as_tensor(landmarks, dtype=torch.float32)
+    cs, rs = [], []
+    for s in range(0, len(x), batch):
+        c, r = model(x[s:s + batch])
+        cs.append(c)
+        rs.append(r)
+    return torch.cat(cs), torch.cat(rs)
+
+
 def calibration(n: int, seed: int) -> dict[str, np.ndarray]:
     """Inputs over the full pose/expression range; half of them with landmark noise."""
     g = torch.Generator().manual_seed(seed + 2 * HELDOUT_SEED_OFFSET)
@@ -65,7 +77,7 @@ def calibration(n: int, seed: int) -> dict[str, np.ndarray]:
 def spec(name, build, weights, description) -> ModelSpec:
     return ModelSpec(name=name, build=build, inputs=INPUTS, outputs=OUTPUTS, weights=weights,
                      channel_last=False, calibration=calibration, eval_set=make_eval_set, score=score,
-                     description=description)
+                     description=description, task="blendshapes")
 
 
 @register_model("blendshapes")

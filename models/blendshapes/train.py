@@ -11,8 +11,6 @@ generator state and the resolved config, so a run resumes where it stopped.
 """
 from __future__ import annotations
 
-import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,8 +21,8 @@ from models.blendshapes.task import NOISE_SIGMA_IOD
 from models.face.data_engine import DataEngine, EngineConfig, shared_engine
 from models.errors import BadInput
 from models import stages
-from models.training import TrainProgress, apply_overrides, lr_at
-from models.blendshapes.mixer import BlendshapeMixer, MixerConfig, count_params, rotation_from_6d
+from models.training import TrainProgress, apply_overrides, count_params, lr_at, optimizer_step, save_checkpoint
+from models.blendshapes.mixer import BlendshapeMixer, MixerConfig, rotation_from_6d
 from models.face.topology import regions146
 
 
@@ -88,13 +86,6 @@ def losses(model, batch, g: torch.Generator, cfg: TrainConfig) -> dict[str, torc
     return {"loss": total, "coef": l_coef, "lm": l_lm, "rot": l_rot}
 
 
-def save_checkpoint(path: Path, model, opt, step: int, gen: torch.Generator, cfg: TrainConfig, extra: dict):
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict() if opt else None, "step": step,
-                "generator": gen.get_state(), "config": cfg.to_dict(), **extra}, tmp)
-    os.replace(tmp, path)
-
-
 def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = True, log=print) -> dict:
     torch.set_num_threads(cfg.threads)
     out = Path(out)
@@ -130,23 +121,18 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
     ctx = TrainProgress(progress, cfg.steps, step)
     with ctx as bar:
         while step < cfg.steps:
-            for group in opt.param_groups:
-                group["lr"] = lr_at(step, cfg, time.time() - t0)
+            lr = lr_at(step, cfg, time.time() - t0)
             batch = eng.sample(cfg.batch, gen)
-            ls = losses(fwd, batch, gen, cfg)
-            opt.zero_grad(set_to_none=True)
-            ls["loss"].backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            opt.step()
+            rec = optimizer_step(opt, model, losses(fwd, batch, gen, cfg), lr, max_norm=1.0)
             step += 1
-            rec = {k: float(v.detach()) for k, v in ls.items()}
             history.append(rec)
             bar.update(step, rec)
             elapsed = time.time() - t0
             timeout = cfg.max_minutes and elapsed > cfg.max_minutes * 60
             if step % cfg.ckpt_every == 0 or step == cfg.steps or timeout:
                 history_stages = stages.update(history_stages, step, elapsed - wall)
-                save_checkpoint(out, model, opt, step, gen, cfg, {"wall_seconds": elapsed, "stages": history_stages})
+                save_checkpoint(out, model, opt, step, cfg,
+                                {"generator": gen.get_state(), "wall_seconds": elapsed, "stages": history_stages})
             if timeout:
                 log(f"time limit reached at step {step}")
                 break
@@ -154,13 +140,4 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
             "first": history[0] if history else None}
 
 
-
-def export_weights(ckpt: Path, dst: Path) -> dict:
-    """Strip a training checkpoint to the shipped form: weights + configs (no optimizer state)."""
-    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
-    slim = {"model": ck["model"], "config": ck["config"], "step": ck["step"],
-            "wall_seconds": ck.get("wall_seconds"), "stages": ck.get("stages", [])}
-    tmp = Path(str(dst) + ".tmp")
-    torch.save(slim, tmp)
-    os.replace(tmp, dst)
-    return json.loads(json.dumps({k: v for k, v in slim.items() if k != "model"}))
+SHIPPED_FIELDS = ("wall_seconds", "stages")      # provenance kept in the shipped weights (models.training.export_weights)

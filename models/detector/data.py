@@ -58,9 +58,9 @@ def render_pool(n: int, seed: int, look: LookConfig | None = None) -> FacePool:
     """``n`` held-out heads rendered with the given look (default: the realism preset), seed ``seed``."""
     from models.face.data_engine import shared_engine
     from models.landmarks.appearance import render_samples
-    from models.landmarks.task import renderer
+    from models.landmarks.task import default_renderer
     batch = shared_engine().sample(n, torch.Generator().manual_seed(seed), full=True)
-    imgs, lms, alphas = render_samples(renderer(), batch, np.random.default_rng(seed), look or LookConfig.preset("real"),
+    imgs, lms, alphas = render_samples(default_renderer(), batch, np.random.default_rng(seed), look or LookConfig.preset("real"),
                                        augment=False, alpha=True)
     return FacePool(list(imgs), list(alphas), list(lms))
 

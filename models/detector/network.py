@@ -98,10 +98,6 @@ class FaceDetector(nn.Module):
         return reg, cls
 
 
-def count_params(m: nn.Module) -> int:
-    return sum(p.numel() for p in m.parameters())
-
-
 def flops(m: nn.Module) -> int:
     from models.landmarks.network import flops as conv_flops
     return conv_flops(m, SIZE)

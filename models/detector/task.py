@@ -119,7 +119,8 @@ def predict(model, images: np.ndarray, batch: int = 32) -> dict[str, np.ndarray]
 
 def spec(name, build, weights, description) -> ModelSpec:
     return ModelSpec(name=name, build=build, inputs=INPUTS, outputs=OUTPUTS, weights=weights, channel_last=True,
-                     calibration=calibration, eval_set=make_eval_set, score=score, description=description)
+                     calibration=calibration, eval_set=make_eval_set, score=score, description=description,
+                     task="detector")
 
 
 @register_model("detector")

@@ -20,9 +20,9 @@ from torch.nn import functional as F
 
 from models import stages
 from models.detector.data import ShardFaces, training_batch
-from models.detector.network import DetectorConfig, FaceDetector, count_params
+from models.detector.network import DetectorConfig, FaceDetector
 from models.errors import BadInput
-from models.training import TrainProgress, apply_overrides, lr_at
+from models.training import TrainProgress, apply_overrides, count_params, lr_at, save_checkpoint
 
 
 @dataclass
@@ -70,12 +70,6 @@ def detector_loss(reg: torch.Tensor, cls: torch.Tensor, labels: torch.Tensor, ta
     l_box = F.smooth_l1_loss(reg[pos], targets[pos], reduction="sum") / npos if pos.any() else reg.sum() * 0
     return {"loss": l_cls + w_box * l_box, "cls": l_cls, "box": l_box}
 
-
-def _save(path: Path, model, opt, step, rng_state, cfg, extra):
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "rng": rng_state,
-                "config": cfg.to_dict(), **extra}, tmp)
-    tmp.replace(path)
 
 
 def train(cfg: DetectorTrainConfig, out: Path, resume: bool = True, progress: bool = True, log=print) -> dict:
@@ -145,8 +139,8 @@ def train(cfg: DetectorTrainConfig, out: Path, resume: bool = True, progress: bo
                     f"at precision {m['precision']:.3f} (threshold {m['threshold']:.2f})")
             if step % cfg.ckpt_every == 0 or step == cfg.steps or timeout:
                 history_stages = stages.update(history_stages, step, elapsed - wall)
-                _save(out, model, opt, step, rng_state, cfg, {"wall_seconds": elapsed, "evals": evals,
-                                                                "stages": history_stages})
+                save_checkpoint(out, model, opt, step, cfg, {"rng": rng_state, "wall_seconds": elapsed,
+                                                             "evals": evals, "stages": history_stages})
                 new = [p for p in existing_shards(shard_cfg) if p not in cache.paths] if cfg.live_shards else []
                 if new:
                     nxt.result()
@@ -160,11 +154,4 @@ def train(cfg: DetectorTrainConfig, out: Path, resume: bool = True, progress: bo
     return {"step": step, "wall_seconds": time.time() - t0, "last": last, "evals": evals}
 
 
-def export_weights(ckpt: Path, dst: Path) -> dict:
-    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
-    slim = {"model": ck["model"], "config": ck["config"], "step": ck["step"], "wall_seconds": ck.get("wall_seconds"),
-            "evals": ck.get("evals", []), "stages": ck.get("stages", [])}
-    tmp = Path(str(dst) + ".tmp")
-    torch.save(slim, tmp)
-    tmp.replace(dst)
-    return {k: v for k, v in slim.items() if k != "model"}
+SHIPPED_FIELDS = ("wall_seconds", "evals", "stages")   # provenance kept in the shipped weights

@@ -162,7 +162,7 @@ def _project(points, tris, neutral, keep_tri):
     return t[k], bary, dist
 
 
-def register() -> dict:
+def register_topology() -> dict:
     d = ict.load_ict()
     neutral = d["neutral"].astype(np.float64)
     mp, _ = canonical_mesh()

@@ -37,7 +37,7 @@ import numpy as np
 from models.face.face_model import face_model
 from models.landmarks.renderer import (GUMS, PART_SPECULAR, SKIN, Appearance, HeadMesh, base_albedo)
 from models.face.topology import connections
-from models.landmarks.tracking import map_points
+from models.landmarks.tracking import warp
 
 SKIN_LIGHT = np.array([0.95, 0.78, 0.67])
 SKIN_DARK = np.array([0.28, 0.17, 0.11])
@@ -332,16 +332,6 @@ def jitter_matrix(rng: np.random.Generator, size: int, cfg: LookConfig | None = 
         dx, dy = rng.uniform(0.2, 0.35) * size * np.array([np.cos(a), np.sin(a)])
     c = size / 2
     return np.array([[s, 0, c - s * c + dx], [0, s, c - s * c + dy]], np.float64)
-
-
-def warp(img: np.ndarray, landmarks: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Apply a (2, 3) similarity to an image (pixel-corner coordinates) and to (K, 3) landmarks."""
-    h, w = img.shape[:2]
-    # cv2 maps pixel centres: shift by half a pixel on both sides of the warp
-    half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
-    mc = (np.linalg.inv(half) @ np.vstack([m, [0, 0, 1]]) @ half)[:2]
-    out = cv2.warpAffine(img, mc, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)
-    return out, map_points(landmarks, m)
 
 
 def render_samples(renderer, batch, rng: np.random.Generator, cfg: LookConfig | None = None,

@@ -170,13 +170,13 @@ def write_fixture(folder: str | Path, n: int = 8, seed: int = 0, size: int = 256
 
     from models.face.data_engine import shared_engine
     from models.landmarks.appearance import render_samples
-    from models.landmarks.task import EVAL_SEED_OFFSET, renderer
+    from models.landmarks.task import EVAL_SEED_OFFSET, default_renderer
     import torch
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     g = torch.Generator().manual_seed(seed + 7 * EVAL_SEED_OFFSET)
     batch = shared_engine().sample(n, g, full=True)
-    imgs, lms = render_samples(renderer(), batch, np.random.default_rng(seed), augment=False)
+    imgs, lms = render_samples(default_renderer(), batch, np.random.default_rng(seed), augment=False)
     for i, (im, lm) in enumerate(zip(imgs, lms)):
         stem = folder / f"render_{seed:03d}_{i:03d}"
         cv2.imwrite(str(stem.with_suffix(".png")), cv2.cvtColor(im, cv2.COLOR_RGB2BGR))

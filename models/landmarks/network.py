@@ -98,9 +98,6 @@ class LandmarkNet(nn.Module):
         return (y * self.scale + self.offset,)
 
 
-def count_params(m: nn.Module) -> int:
-    return sum(p.numel() for p in m.parameters())
-
 
 def flops(m: nn.Module, size: int = SIZE) -> int:
     """Multiply-adds x 2 of the convolutions for one image (BatchNorm folds away; ReLU/add are negligible)."""

@@ -1,27 +1,29 @@
-"""Turn a landmark-training checkpoint into the shipped weights + model card.
+"""Ship a landmark-training checkpoint as the landmark model's weights + model card
+(``blendbench ship landmarks CKPT``).
 
-    python models/landmarks/ship.py runs/landmarks.ckpt
-
-writes models/landmarks/weights/landmarks.pt (weights + config + training evals, no optimizer state),
-models/landmarks/weights/landmarks.json (the measured metrics) and models/landmarks/weights/landmarks.md (the card).
-Every number in the card is measured here, on held-out renders (eval seeds clear of the training shards).
+:func:`ship` writes, into ``out_dir`` (default: models/landmarks/weights/), ``landmarks.pt`` (weights + config +
+training evals, no optimizer state), ``landmarks.json`` (the measured metrics) and ``landmarks.md`` (the card).
+Every number in the card is measured here, on held-out renders (eval seeds clear of the training shards); the
+architecture is the checkpoint's own config.
 """
+from __future__ import annotations
+
+import hashlib
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from models.atomic import atomic_write
 from models.blendshapes.evaluate import end_to_end
-from models.landmarks.network import LandmarkConfig, LandmarkNet, count_params, flops
-from models.landmarks.task import make_eval_set, predict, score_passes
-from models.landmarks.task import WEIGHTS_DIR
-from models.registry import load_model
+from models.landmarks.network import LandmarkConfig, LandmarkNet, flops
+from models.landmarks.task import WEIGHTS_DIR, make_eval_set, predict, score_passes
 from models.stages import lines as stage_lines
 from models.landmarks.tracking import TRACK_RADIUS
-from models.landmarks.train import export_weights
+from models.landmarks.train import SHIPPED_FIELDS
+from models.training import count_params, export_weights, module_from_checkpoint
 
 N_EVAL, N_E2E, SEED = 200, 100, 0
 
@@ -46,22 +48,29 @@ STAGES = [
 ]
 
 
-def main(ckpt: Path) -> None:
-    torch.set_num_threads(2)
-    dst = WEIGHTS_DIR / "landmarks.pt"
-    meta = export_weights(ckpt, dst)
-    model = load_model("landmarks", dst)
+def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, seed: int = SEED,
+         threads: int = 2, log=print) -> dict:
+    """Write ``out_dir``/landmarks.{pt,json,md} from the training checkpoint ``ckpt``; returns the card.
+    ``n`` held-out renders per set (at most ``n`` for the end-to-end rows)."""
+    torch.set_num_threads(threads)
+    out_dir = Path(out_dir)
+    dst = out_dir / "landmarks.pt"
+    model = module_from_checkpoint(ckpt, lambda c: LandmarkNet(LandmarkConfig.from_dict(c)))    # before writing anything
+    meta = export_weights(ckpt, dst, keep=SHIPPED_FIELDS)
+    cfg = meta["config"]
+    net = LandmarkNet(LandmarkConfig.from_dict(cfg["model"]))
+    n_e2e = min(N_E2E, n)
     t0 = time.time()
     sets = {}
     run = lambda x: predict(model, x)  # noqa: E731
     for noisy in (False, True):
         key = "noisy" if noisy else "clean"
-        r = score_passes(run, N_EVAL, SEED, noisy)
+        r = score_passes(run, n, seed, noisy)
         sets[key] = r["tracked"]
         sets[f"box_{key}_one_pass"], sets[f"box_{key}_two_passes"] = r["box_one_pass"], r["box_two_passes"]
-    e2e = end_to_end(N_E2E, SEED)
-    e2e_art = end_to_end(N_E2E, SEED, artefacts=True)
-    x = torch.from_numpy(make_eval_set(1, SEED, False).inputs["image"])
+    e2e = end_to_end(n_e2e, seed, landmark_model=model)
+    e2e_art = end_to_end(n_e2e, seed, artefacts=True, landmark_model=model)
+    x = torch.from_numpy(make_eval_set(1, seed, False).inputs["image"])
     torch.set_num_threads(1)
     with torch.inference_mode():
         for _ in range(5):
@@ -71,22 +80,21 @@ def main(ckpt: Path) -> None:
             t = time.perf_counter()
             model(x)
             ts.append((time.perf_counter() - t) * 1e3)
-    cfg = meta["config"]
-    net = LandmarkNet(LandmarkConfig.from_dict(cfg["model"]))
+    torch.set_num_threads(threads)
     card = {
         "model": "landmarks", "weights": dst.name,
-        "sha256": __import__("hashlib").sha256(dst.read_bytes()).hexdigest(),
+        "sha256": hashlib.sha256(dst.read_bytes()).hexdigest(),
         "params": count_params(net), "flops": flops(net),
         "train": {"steps": meta["step"], "wall_minutes": round((meta.get("wall_seconds") or 0) / 60, 1),
                   "config": cfg, "evals": meta.get("evals", [])},
-        "eval": {"n": N_EVAL, "n_end_to_end": N_E2E, "seed": SEED, "seconds": round(time.time() - t0, 1)},
+        "eval": {"n": n, "n_end_to_end": n_e2e, "seed": seed, "seconds": round(time.time() - t0, 1)},
         "metrics": {"mne_clean": sets["clean"], "mne_noisy": sets["noisy"],
                     **{f"mne_{k}": v for k, v in sets.items() if k.startswith("box_")},
                     "end_to_end": e2e["realtime_from_landmarks"], "end_to_end_artefacts": e2e_art["realtime_from_landmarks"],
                     "landmarks_e2e_set": e2e["landmark_model"], "realtime_true_landmarks": e2e["realtime_true_landmarks"]},
         "torch_ms_1_thread": {"p50": float(np.median(ts)), "p90": float(np.percentile(ts, 90))},
     }
-    (WEIGHTS_DIR / "landmarks.json").write_text(json.dumps(card, indent=1))
+    atomic_write(out_dir / "landmarks.json", json.dumps(card, indent=1))
     f = lambda d: f"{d['lips']:.2f} | {d['eyes']:.2f} | {d['avg']:.2f}"  # noqa: E731
     recorded = meta.get("stages") or []
     stages = "\n".join(stage_lines(recorded) if recorded else
@@ -107,24 +115,24 @@ def main(ckpt: Path) -> None:
 | loss | mean 2D point distance / true IOD (146-subset points counted twice) + {cfg['w_z']} x L1 depth / IOD (why: `models/landmarks/train.py`) |
 | optimizer | AdamW lr {cfg['lr']} -> {cfg['lr_min']}, warm-up {cfg['warmup']}, wall-time cosine (budget {cfg['max_minutes']} min), batch {cfg['batch']}, weight decay {cfg['weight_decay']} |
 | steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores, in {n_stages} stages resuming one checkpoint (below) |
-| command | the stages below, then `python models/landmarks/ship.py runs/landmarks.ckpt` |
+| command | the stages below, then `blendbench ship landmarks runs/landmarks.ckpt` |
 
 Stages (steps: command):
 
 {stages}
 
-## Measured (`python models/landmarks/ship.py`; held-out renders, seed {SEED}; 146-subset MNE in %)
+## Measured (`blendbench ship landmarks`; held-out renders, seed {seed}; 146-subset MNE in %)
 
 | set | lips | eyes | avg |
 |---|---|---|---|
-| **tracked crops** (the model's input in the pipeline), clean renders (n = {N_EVAL}) | {f(sets['clean'])} |
-| tracked crops, camera artefacts (n = {N_EVAL}) | {f(sets['noisy'])} |
+| **tracked crops** (the model's input in the pipeline), clean renders (n = {n}) | {f(sets['clean'])} |
+| tracked crops, camera artefacts (n = {n}) | {f(sets['noisy'])} |
 | box crops (the renders as framed), clean, one pass | {f(sets['box_clean_one_pass'])} |
 | box crops, clean, two passes (box, then the tracked crop the first pass defines: `blendbench run`) | {f(sets['box_clean_two_passes'])} |
 | box crops, camera artefacts + crop jitter, one pass | {f(sets['box_noisy_one_pass'])} |
 | box crops, camera artefacts + crop jitter, two passes | {f(sets['box_noisy_two_passes'])} |
-| end-to-end: image -> landmarks -> `blendshapes` -> 146 rebuilt on the true identity/pose (clean, n = {N_E2E}) | {f(e2e['realtime_from_landmarks'])} |
-| end-to-end with camera artefacts (no crop jitter, so the true pose holds; n = {N_E2E}) | {f(e2e_art['realtime_from_landmarks'])} |
+| end-to-end: image -> landmarks -> `blendshapes` -> 146 rebuilt on the true identity/pose (clean, n = {n_e2e}) | {f(e2e['realtime_from_landmarks'])} |
+| end-to-end with camera artefacts (no crop jitter, so the true pose holds; n = {n_e2e}) | {f(e2e_art['realtime_from_landmarks'])} |
 | (the same `blendshapes` fed the true landmarks) | {f(e2e['realtime_true_landmarks'])} |
 
 Tracked crop: the similarity that puts the eye line level, the landmarks' centroid at the crop centre and their RMS
@@ -138,9 +146,6 @@ after): {curve}.
 torch, 1 thread, this machine (shared): p50 {card['torch_ms_1_thread']['p50']:.1f} ms, p90 {card['torch_ms_1_thread']['p90']:.1f} ms
 per image. Per-variant accuracy and latency (ONNX / TFLite, fp32 / fp16 / int8) are in the nightly report.
 """
-    (WEIGHTS_DIR / "landmarks.md").write_text(md)
-    print(md)
-
-
-if __name__ == "__main__":
-    main(Path(sys.argv[1] if len(sys.argv) > 1 else "runs/landmarks.ckpt"))
+    atomic_write(out_dir / "landmarks.md", md)
+    log(f"shipped {dst} (+ landmarks.json, landmarks.md)")
+    return card

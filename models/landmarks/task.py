@@ -10,6 +10,8 @@ true, normalized by the true inter-ocular distance (``models.face.mne``).
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 
@@ -31,29 +33,28 @@ VAL_SEED_OFFSET = 5 * HELDOUT_SEED_OFFSET   # the validation split (training cur
 TRACK_STREAM = 7                      # rng stream of the tracked-crop perturbation
 EVAL_TRACK_JITTER = TrackJitter(shift_px=0.8, scale_sd=0.016, roll_deg=1.8)   # a first pass's measured error
 
-_RENDERER = None
+@functools.lru_cache(maxsize=1)
+def default_renderer():
+    """The default renderer of this process (one EGL context, made on first use). The functions that render
+    take a ``renderer`` of their own instead (another size, a test's, a second thread's)."""
+    from models.landmarks.renderer import Renderer
+    return Renderer()
 
 
-def renderer():
-    """The process's renderer (one EGL context, made on first use)."""
-    global _RENDERER
-    if _RENDERER is None:
-        from models.landmarks.renderer import Renderer
-        _RENDERER = Renderer()
-    return _RENDERER
-
-
-def render_set(n: int, seed: int, augment: bool, tracked: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def render_set(n: int, seed: int, augment: bool, tracked: bool = False,
+               renderer=None) -> tuple[np.ndarray, np.ndarray]:
     """(n, 256, 256, 3) float32 images in [0, 1] and (n, 478, 3) true landmarks for one seed.
 
     Box crops (``tracked=False``): the renders as the camera framed them, ``augment`` adds the camera
     artefacts and the crop jitter of training. Tracked crops: each render warped to the crop a first
     pass would give (``models.landmarks.tracking``, true landmarks perturbed by ``EVAL_TRACK_JITTER``), then the
-    artefacts if ``augment``."""
-    from models.landmarks.appearance import degrade, render_samples, warp
+    artefacts if ``augment``. ``renderer``: default :func:`default_renderer`."""
+    from models.landmarks.appearance import degrade, render_samples
+    from models.landmarks.tracking import warp
     g = torch.Generator().manual_seed(seed)
     batch = shared_engine().sample(n, g, full=True)
-    imgs, lms = render_samples(renderer(), batch, np.random.default_rng(seed), augment=augment and not tracked)
+    imgs, lms = render_samples(renderer or default_renderer(), batch, np.random.default_rng(seed),
+                               augment=augment and not tracked)
     if tracked:
         rng = np.random.default_rng([seed, TRACK_STREAM])
         out = [warp(im, lm, jittered_align_matrix(lm, rng, EVAL_TRACK_JITTER)) for im, lm in zip(imgs, lms)]
@@ -62,14 +63,16 @@ def render_set(n: int, seed: int, augment: bool, tracked: bool = False) -> tuple
     return imgs.astype(np.float32) / 255.0, lms
 
 
-def make_eval_set(n: int, seed: int, noisy: bool, tracked: bool = True, split: str = "test") -> EvalSet:
+def make_eval_set(n: int, seed: int, noisy: bool, tracked: bool = True, split: str = "test",
+                  renderer=None) -> EvalSet:
     """The held-out set the harness scores: tracked crops (the model's input in the pipeline);
     ``tracked=False`` gives the box crops (the first pass of a still image). ``split``: ``test`` (cards,
-    tables, the harness) or ``val`` (training curves and choices; other seeds)."""
+    tables, the harness) or ``val`` (training curves and choices; other seeds). ``renderer``: default
+    :func:`default_renderer`."""
     if split not in ("test", "val"):
         raise ValueError(f"split {split!r}: expected test or val")
     offset = EVAL_SEED_OFFSET if split == "test" else VAL_SEED_OFFSET
-    imgs, lms = render_set(n, seed + offset, augment=noisy, tracked=tracked)
+    imgs, lms = render_set(n, seed + offset, augment=noisy, tracked=tracked, renderer=renderer)
     return EvalSet(inputs={"image": imgs},
                    extra={"landmarks": lms, "noisy": noisy, "seed": seed, "tracked": tracked, "split": split})
 
@@ -88,12 +91,12 @@ def score(outputs: dict[str, np.ndarray], es: EvalSet) -> dict[str, float]:
     return mne(torch.from_numpy(pred[:, sub, :2]), torch.from_numpy(es.extra["landmarks"][:, sub, :2]))
 
 
-def score_passes(run, n: int, seed: int, noisy: bool) -> dict[str, dict[str, float]]:
+def score_passes(run, n: int, seed: int, noisy: bool, renderer=None) -> dict[str, dict[str, float]]:
     """MNE of a landmark predictor ``run`` ((N, 256, 256, 3) -> (N, 478, 3)) on held-out renders three ways:
     ``tracked`` (the harness's set), ``box_one_pass`` and ``box_two_passes`` (``models.landmarks.tracking.two_pass``)."""
     from models.landmarks.tracking import two_pass
-    tracked = make_eval_set(n, seed, noisy)
-    box = make_eval_set(n, seed, noisy, tracked=False)
+    tracked = make_eval_set(n, seed, noisy, renderer=renderer)
+    box = make_eval_set(n, seed, noisy, tracked=False, renderer=renderer)
     second, first = two_pass(run, box.inputs["image"])
     return {"tracked": score({"landmarks": run(tracked.inputs["image"])}, tracked),
             "box_one_pass": score({"landmarks": first}, box),
@@ -112,7 +115,8 @@ def predict(model, images: np.ndarray, batch: int = 16) -> np.ndarray:
 
 def spec(name, build, weights, description) -> ModelSpec:
     return ModelSpec(name=name, build=build, inputs=INPUTS, outputs=OUTPUTS, weights=weights, channel_last=True,
-                     calibration=calibration, eval_set=make_eval_set, score=score, description=description)
+                     calibration=calibration, eval_set=make_eval_set, score=score, description=description,
+                     task="landmarks")
 
 
 @register_model("landmarks")

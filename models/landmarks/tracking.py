@@ -68,12 +68,22 @@ def map_points(lm: np.ndarray, m: np.ndarray) -> np.ndarray:
     return out
 
 
+def warp(img: np.ndarray, landmarks: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Apply a (2, 3) similarity to an image (pixel-corner coordinates) and to (K, 3) landmarks."""
+    import cv2
+    h, w = img.shape[:2]
+    # cv2 maps pixel centres: shift by half a pixel on both sides of the warp
+    half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
+    mc = (np.linalg.inv(half) @ np.vstack([m, [0, 0, 1]]) @ half)[:2]
+    out = cv2.warpAffine(img, mc, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)
+    return out, map_points(landmarks, m)
+
+
 def two_pass(predict, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Landmarks of (N, 256, 256, 3) float crops the way the pipeline gets them from a still image:
     a first pass on the crop as given, then a second on the tracked crop the first pass's landmarks
     define (warped from the same crop), mapped back. ``predict``: (N, 256, 256, 3) -> (N, 478, 3).
     Returns (second-pass landmarks, first-pass landmarks), both in the given crops' pixels."""
-    from models.landmarks.appearance import warp
     first = predict(images)
     ms = [align_matrix(lm, size=images.shape[1]) for lm in first]
     tracked = np.stack([warp(im, lm, m)[0] for im, lm, m in zip(images, first, ms)])

@@ -27,7 +27,6 @@ config, so ``train`` resumes where it stopped.
 """
 from __future__ import annotations
 
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -38,13 +37,14 @@ import numpy as np
 import torch
 
 from models import stages
-from models.landmarks.appearance import LookConfig, degrade, jitter_matrix, render_samples, warp
+from models.atomic import atomic_open
+from models.landmarks.appearance import LookConfig, degrade, jitter_matrix, render_samples
 from models.landmarks.occluders import occlude
 from models.errors import BadInput
-from models.landmarks.network import LandmarkConfig, LandmarkNet, count_params, flops
+from models.landmarks.network import LandmarkConfig, LandmarkNet, flops
 from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
-from models.landmarks.tracking import jittered_align_matrix
-from models.training import TrainProgress, apply_overrides, lr_at
+from models.landmarks.tracking import jittered_align_matrix, warp
+from models.training import TrainProgress, apply_overrides, count_params, lr_at, optimizer_step, save_checkpoint
 
 SHARD_SEED_STRIDE = 7919      # training shard k of seed s: generator seed s * stride + k (< 1e6, clear of eval seeds)
 WIDE_POSE = dict(yaw_deg=75.0, pitch_deg=45.0, roll_deg=45.0)
@@ -117,14 +117,11 @@ def render_shard(path: Path, index: int, size: int, seed: int, renderer=None, lo
     # the head's coverage (PNG): lets the face detector's training paste the face onto other pictures
     enc_a = [cv2.imencode(".png", a)[1].reshape(-1) for a in alphas]
     alpha_offsets = np.cumsum([0] + [len(e) for e in enc_a]).astype(np.int64)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez(tmp, jpeg=np.concatenate(enc), offsets=offsets, landmarks=lms.astype(np.float32),
-             alpha_png=np.concatenate(enc_a), alpha_offsets=alpha_offsets,
-             seed=np.array([seed, index]), look=np.array(repr(look or LookConfig())), wide=np.array(wide))
-    os.replace(tmp, path)
-    return path
+    with atomic_open(path) as f:
+        np.savez(f, jpeg=np.concatenate(enc), offsets=offsets, landmarks=lms.astype(np.float32),
+                 alpha_png=np.concatenate(enc_a), alpha_offsets=alpha_offsets,
+                 seed=np.array([seed, index]), look=np.array(repr(look or LookConfig())), wide=np.array(wide))
+    return Path(path)
 
 
 def ensure_look(paths: list[Path], cfg: LandmarkTrainConfig) -> None:
@@ -224,14 +221,7 @@ def landmark_loss(pred: torch.Tensor, true: torch.Tensor, w_z: float) -> dict[st
     return {"loss": l_xy + w_z * l_z, "xy": l_xy, "z": l_z, "mne146": 100 * d[:, sub].mean()}
 
 
-def save_checkpoint(path: Path, model, opt, step: int, rng_state: dict, cfg, extra: dict):
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict() if opt else None, "step": step,
-                "rng": rng_state, "config": cfg.to_dict(), **extra}, tmp)
-    os.replace(tmp, path)
-
-
-def evaluate(model, es) -> dict[str, float]:
+def heldout_mne(model, es) -> dict[str, float]:
     from models.landmarks.task import predict, score
     return score({"landmarks": predict(model, es.inputs["image"])}, es)
 
@@ -288,32 +278,26 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
     nxt = pool.submit(cache.batch, cfg.batch, rng, look, cfg.p_tracked)
     with TrainProgress(progress, cfg.steps, step) as bar:
         while step < cfg.steps:
-            for group in opt.param_groups:
-                group["lr"] = lr_at(step, cfg, time.time() - t0)
+            lr = lr_at(step, cfg, time.time() - t0)
             x, y = nxt.result()
             rng_state = rng.bit_generator.state        # sampler state before the batch after this one
             nxt = pool.submit(cache.batch, cfg.batch, rng, look, cfg.p_tracked)
             (pred,) = model(x)
-            ls = landmark_loss(pred, y, cfg.w_z)
-            opt.zero_grad(set_to_none=True)
-            ls["loss"].backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
+            rec = optimizer_step(opt, model, landmark_loss(pred, y, cfg.w_z), lr, max_norm=5.0)
             step += 1
-            rec = {k: float(v.detach()) for k, v in ls.items()}
             history.append(rec)
             bar.update(step, rec)
             elapsed = time.time() - t0
             timeout = cfg.max_minutes and elapsed > cfg.max_minutes * 60
             if step % cfg.eval_every == 0 or step == cfg.steps or timeout:
-                m = evaluate(model, es)
+                m = heldout_mne(model, es)
                 model.train()
                 evals.append({"step": step, "minutes": elapsed / 60, **m})
                 log(f"step {step}: validation MNE lips {m['lips']:.2f} eyes {m['eyes']:.2f} avg {m['avg']:.2f} %")
             if step % cfg.ckpt_every == 0 or step == cfg.steps or timeout:
                 history_stages = stages.update(history_stages, step, elapsed - wall)
-                save_checkpoint(out, model, opt, step, rng_state, cfg,
-                                {"wall_seconds": elapsed, "evals": evals, "stages": history_stages})
+                save_checkpoint(out, model, opt, step, cfg,
+                                {"rng": rng_state, "wall_seconds": elapsed, "evals": evals, "stages": history_stages})
                 new = [p for p in existing_shards(cfg) if p not in cache.paths] if cfg.live_shards else []
                 if new:
                     ensure_look(new, cfg)
@@ -328,12 +312,4 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
             "first": history[0] if history else None, "evals": evals}
 
 
-def export_weights(ckpt: Path, dst: Path) -> dict:
-    """The shipped form of a checkpoint: weights + config + provenance, no optimizer state."""
-    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
-    slim = {"model": ck["model"], "config": ck["config"], "step": ck["step"],
-            "wall_seconds": ck.get("wall_seconds"), "evals": ck.get("evals", []), "stages": ck.get("stages", [])}
-    tmp = Path(str(dst) + ".tmp")
-    torch.save(slim, tmp)
-    os.replace(tmp, dst)
-    return {k: v for k, v in slim.items() if k != "model"}
+SHIPPED_FIELDS = ("wall_seconds", "evals", "stages")   # provenance kept in the shipped weights

@@ -1,0 +1,93 @@
+"""Shipping a checkpoint (``blendbench ship``): weights + card json + md from a tiny checkpoint, into a tmp
+folder (the shipped weights are never touched here)."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from models.training import save_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _blendshape_ckpt(path: Path) -> Path:
+    from tiny_models import TINY_MIXER
+
+    from models.blendshapes.mixer import BlendshapeMixer
+    from models.blendshapes.train import TrainConfig
+    torch.manual_seed(0)
+    save_checkpoint(path, BlendshapeMixer(TINY_MIXER), None, 3, TrainConfig(model=TINY_MIXER),
+                    {"generator": torch.Generator().get_state(), "wall_seconds": 6.0, "stages": []})
+    return path
+
+
+def _landmark_ckpt(path: Path) -> Path:
+    from tiny_models import TINY_LANDMARKS
+
+    from models.landmarks.network import LandmarkNet
+    from models.landmarks.train import LandmarkTrainConfig
+    from models.landmarks.task import render_set
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(LandmarkTrainConfig(model=TINY_LANDMARKS), eval_n=4)
+    net = LandmarkNet(TINY_LANDMARKS)
+    _, lms = render_set(4, 123, augment=False)
+    with torch.no_grad():       # as training starts: the mean shape (random weights alone collapse to a point)
+        net.fc.bias.copy_(((torch.from_numpy(lms.mean(0)) - net.offset) / net.scale).reshape(-1))
+    save_checkpoint(path, net, None, 2, cfg,
+                    {"rng": {}, "wall_seconds": 3.0, "evals": [{"step": 2, "avg": 9.0}], "stages": []})
+    return path
+
+
+def test_ship_blendshapes_writes_weights_card_and_metrics(tmp_path, monkeypatch):
+    from models.blendshapes import ship as ship_module
+    from models.blendshapes.ship import ship
+    from models.blendshapes.task import WEIGHTS_DIR
+    # the offline-fit row costs a minute whatever the size (fixed L-BFGS iterations; the fitter has its own
+    # tests): a stand-in with its shape keeps this test about the shipping
+    fit = {"mne": {"lips": 1.0, "eyes": 1.0, "avg": 1.0}, "mae_mean": 0.1}
+    monkeypatch.setattr(ship_module, "offline_fit_row", lambda n, seed, noisy: {**fit, "n": n, "noisy": noisy})
+    shipped = {p.name: p.stat().st_mtime_ns for p in WEIGHTS_DIR.iterdir()}
+    card = ship(_blendshape_ckpt(tmp_path / "bs.ckpt"), tmp_path / "out", n=16, log=lambda _m: None)
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.iterdir()) == ["blendshapes.json", "blendshapes.md", "blendshapes.pt"]
+    assert json.loads((out / "blendshapes.json").read_text()) == json.loads(json.dumps(card))
+    assert card["train"]["steps"] == 3 and card["eval"]["n"] == 16 and card["params"] < 50_000
+    assert 0 < card["metrics"]["mne_clean"]["avg"] < 100 and card["offline_fit_noisy"]["mne"] == fit["mne"]
+    slim = torch.load(out / "blendshapes.pt", weights_only=False)
+    assert "optimizer" not in slim and slim["step"] == 3 and set(slim) >= {"model", "config", "wall_seconds"}
+    assert "blendbench ship blendshapes" in (out / "blendshapes.md").read_text()
+    assert {p.name: p.stat().st_mtime_ns for p in WEIGHTS_DIR.iterdir()} == shipped
+
+
+def test_ship_landmarks_writes_weights_card_and_metrics(tmp_path):
+    pytest.importorskip("moderngl", reason="the renderer's GL binding")
+    from models.landmarks.ship import ship
+    card = ship(_landmark_ckpt(tmp_path / "lm.ckpt"), tmp_path / "out", n=2, log=lambda _m: None)
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.iterdir()) == ["landmarks.json", "landmarks.md", "landmarks.pt"]
+    assert card["eval"] == {**card["eval"], "n": 2, "n_end_to_end": 2}
+    assert card["train"]["evals"] == [{"step": 2, "avg": 9.0}]
+    assert set(card["metrics"]) >= {"mne_clean", "mne_noisy", "end_to_end", "mne_box_clean_two_passes"}
+    assert "blendbench ship landmarks" in (out / "landmarks.md").read_text()
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "harness.cli", "ship", *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_ship_command_refuses_what_is_not_a_training_checkpoint(tmp_path):
+    bad = tmp_path / "x.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    for args in (["blendshapes", str(tmp_path / "missing.ckpt")], ["blendshapes", str(bad)],
+                 ["landmarks", str(_blendshape_ckpt(tmp_path / "bs.ckpt")), "--out", str(tmp_path / "o")]):
+        r = _cli(*args)
+        err = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(err) == 1 and err[0].startswith("error: "), (args, r.stderr[-800:])
+    assert not (tmp_path / "o" / "landmarks.json").exists()
