@@ -8,6 +8,7 @@ from pathlib import Path
 from harness.bench import format_rows, run_bench
 from harness.commands.options import add_labelled_options, add_list_options
 from harness.history import DEFAULT_DB
+from models.atomic import atomic_write
 from models.jsonsafe import json_clean
 
 
@@ -47,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
                        eval_images=args.eval_images, eval_data=args.eval_data)
     text = json.dumps(json_clean(result), indent=2)
     if args.out:
-        Path(args.out).write_text(text + "\n")
+        atomic_write(args.out, text + "\n")
     print(text if args.json else format_rows(result))
     if args.store:
         run_dir = store_bench(result, args.dir, args.reports, args.db)
