@@ -37,6 +37,8 @@ from typing import Sequence
 
 from models.errors import BadInput
 
+from quantization.manifest import sha256_file
+
 RESOURCE_PREFIX = "device:"
 CACHE_ENV = "BLENDBENCH_ARTIFACT_CACHE"
 POLL_S = 1.0
@@ -96,24 +98,16 @@ def pick_devices(wanted: Sequence[str] | None) -> list[str]:
 
 
 # ------------------------------------------------------------------ device-host side
-def cache_dir() -> Path:
+def artifact_cache_dir() -> Path:
     return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "blendbench" / "artifacts")
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def cached_artifact(sha: str, suffix: str, blob_ref) -> Path:
     """The artifact of content hash ``sha`` in this host's cache, fetched from the object store when absent."""
-    root = cache_dir()
+    root = artifact_cache_dir()
     root.mkdir(parents=True, exist_ok=True)
     path = root / f"{sha}{suffix}"
-    if path.is_file() and _sha256(path) == sha:
+    if path.is_file() and sha256_file(path) == sha:
         return path
     import ray
     data = ray.get(blob_ref)
@@ -185,7 +179,7 @@ def plan_jobs(artifact_dir: Path, devices: Sequence[str], backends: Sequence[str
         files[e["sha256"]] = artifact_dir / e["path"]
         ref = e.get("reference") or {}
         if isinstance(ref, dict) and ref.get("path"):      # an imported file's reference travels with it
-            ref = {**ref, "sha256": ref.get("sha256") or _sha256(artifact_dir / ref["path"])}
+            ref = {**ref, "sha256": ref.get("sha256") or sha256_file(artifact_dir / ref["path"])}
             e = {**e, "reference": ref}
             files[ref["sha256"]] = artifact_dir / ref["path"]
         for cls in backends_for(e["format"], selected):
