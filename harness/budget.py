@@ -78,7 +78,7 @@ def device_profile(name: str | None = None, path: Path = DEVICES_TOML) -> Device
 
 
 def pipelines(path: Path = DEVICES_TOML) -> dict[str, list[str]]:
-    return {k: list(v) for k, v in load_config(path).get("pipelines", {"blendshapes": ["blendshapes"]}).items()}
+    return {k: list(v) for k, v in load_config(path).get("pipelines", {"blendshapes": ["task:blendshapes"]}).items()}
 
 
 def variant_kind(row: dict) -> str:
@@ -122,6 +122,11 @@ def stage_matches(stage: str, model: str) -> bool:
     if stage.startswith(TASK_PREFIX):
         return model_task(model) == stage[len(TASK_PREFIX):]
     return model == stage
+
+
+def stage_task(stage: str) -> str | None:
+    """The task a stage runs: its ``task:<task>``, or the task of the model it names."""
+    return stage[len(TASK_PREFIX):] if stage.startswith(TASK_PREFIX) else model_task(stage)
 
 
 def model_task(model: str) -> str | None:

@@ -114,7 +114,7 @@ def roofline_step(out_dir: Path, manifest: dict, rows: list[dict], threads) -> d
 def budget_step(rows: list[dict], devices: list[str] | str | None) -> tuple[list[dict], dict]:
     """The frame budget of each device's rows against that device's profile (``devices``: the run's devices,
     or one profile name / None for the default profile; a row without a device name is the first's)."""
-    from harness.budget import budget_entries, device_profile, pipelines
+    from harness.budget import budget_entries, device_profile, pipelines, stage_task
     from harness.pipeline import measure_pre_post_ms
 
     if not isinstance(devices, list):
@@ -123,7 +123,7 @@ def budget_step(rows: list[dict], devices: list[str] | str | None) -> tuple[list
     # (crop, scale to [0, 1]) for a pipeline that starts at the landmark model; measured here, where the
     # nightly runs (a device host times the models only)
     measured = {"landmarks": measure_pre_post_ms("landmarks"), "image": measure_pre_post_ms("image")}
-    pre_post = {p: measured["image" if stages[0] == "landmarks" else "landmarks"]
+    pre_post = {p: measured["image" if stage_task(stages[0]) == "landmarks" else "landmarks"]
                 for p, stages in pipelines().items()}
     if "video" in pre_post:
         from harness.video_bench import video_pre_post

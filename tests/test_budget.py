@@ -19,7 +19,7 @@ def test_default_profile_is_this_machine_at_30_fps():
     assert p.name == "this-machine"
     assert p.budget_ms == pytest.approx(33.3)
     assert p.fps_target == 30
-    assert pipelines()["blendshapes"] == ["blendshapes"]
+    assert pipelines()["blendshapes"] == ["task:blendshapes"]
 
 
 def test_unknown_profile_and_bad_config_are_bad_input(tmp_path):
