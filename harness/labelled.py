@@ -15,7 +15,7 @@ from typing import Callable
 import numpy as np
 
 from harness.accuracy import Artifact, measure
-from harness.budget import stage_matches
+from harness.budget import TASK_PREFIX, stage_matches
 
 
 @dataclass
@@ -27,7 +27,7 @@ class LabelledSet:
     score: Callable[[dict, object], dict]
 
     def applies(self, model: str) -> bool:
-        return stage_matches(self.task, model)
+        return stage_matches(TASK_PREFIX + self.task, model)      # every registered model of the set's task
 
 
 def load_sets(eval_images: str | Path | None = None, eval_data: str | Path | None = None) -> list[LabelledSet]:
