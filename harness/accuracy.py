@@ -19,6 +19,7 @@ import numpy as np
 from models.errors import BadInput
 
 from harness.backends import BACKENDS
+from harness.output_metrics import task_metrics
 from harness.runner import run_worker
 
 EVAL_SETS = ("clean", "noisy")
@@ -39,6 +40,9 @@ class Artifact:
     reference: dict | None = None           # imported files: what they are compared with (None: the task's fp32)
     compare_outputs: list[str] | None = None    # outputs that can be compared with the reference (None: all)
     release: str = "ours"                   # "ours" for exported variants; an import's --release label
+    sha256: str | None = None                 # the artifact's (the row key carries it)
+    checkpoint_sha256: str | None = None      # exported variants: the source checkpoint's, what their reference is
+    checkpoint: str | None = None             # exported variants: the source checkpoint's recorded path
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -65,7 +69,8 @@ def manifest_variants(manifest, artifact_dir: Path) -> list[Artifact]:
             ref = {**ref, "path": str(Path(artifact_dir) / ref["path"])}
         out.append(Artifact(name=d["name"], model=d["model"], format=d["format"], precision=d["precision"],
                            path=str(path if path.is_absolute() else Path(artifact_dir) / path),
-                           bytes=d.get("bytes"),
+                           bytes=d.get("bytes"), sha256=d.get("sha256"),
+                           checkpoint_sha256=d.get("source_checkpoint_sha256"), checkpoint=d.get("source_checkpoint"),
                            inputs=[_io_name(t) for t in d.get("inputs") or []] or None,
                            outputs=[_io_name(t) for t in d.get("outputs") or []] or None,
                            adapter=d.get("adapter"), reference=ref, compare_outputs=d.get("compare_outputs"),
@@ -83,13 +88,22 @@ def select_models(variants: list[Artifact], patterns: Sequence[str], where) -> l
     return keep
 
 
-def reference_key(v: Artifact) -> tuple:
-    """Variants with the same key share one reference run."""
+def reference_key(v: Artifact, models: "Models | None" = None) -> tuple:
+    """Artifacts with the same key share one reference run (exported ones: the same source checkpoint)."""
     ref = v.reference or {"kind": "task"}
     kind = ref.get("kind", "task")
     if kind == "self":
         return (v.model, "self", v.path)
+    if kind == "task" and models is not None:
+        return (v.model, kind, models.source(v))
     return (v.model, kind, ref.get("path"))
+
+
+def reference_label(v: Artifact, models: "Models") -> str:
+    """What a row of ``v`` says its reference is: the source checkpoint (exported) or the import's named one."""
+    if v.reference is None:
+        return models.source(v).label()
+    return v.reference_name
 
 
 def _io_name(t) -> str:
@@ -99,11 +113,14 @@ def _io_name(t) -> str:
 class Models:
     """Model specs by name: the registry, or injected specs (tests). The torch
     reference always reaches its worker as a pickled module written here from
-    the spec (shipped weights), so an injected spec runs like a registered one."""
+    the variant's source checkpoint (``harness.reference``; ``checkpoint``: a file
+    given by the user to look at first), so an injected spec runs like a registered one."""
 
-    def __init__(self, models: Mapping | None = None):
+    def __init__(self, models: Mapping | None = None, checkpoint: str | Path | None = None):
         self._given = dict(models or {})
         self._cache: dict = {}
+        self._sources: dict = {}
+        self.checkpoint = checkpoint
 
     def spec(self, name: str):
         if name in self._given:
@@ -113,18 +130,39 @@ class Models:
             self._cache[name] = get_model(name)
         return self._cache[name]
 
+    def source(self, v: Artifact):
+        """The ``harness.reference.Reference`` of an exported variant: the checkpoint whose sha256 its
+        manifest entry records (BadInput when no file has it)."""
+        from harness.reference import resolve
+        if v.reference is not None:          # an import naming the task: the model's shipped weights
+            return self._shipped(self.spec(v.model))
+        key = (v.model, v.checkpoint_sha256, v.checkpoint)
+        if key not in self._sources:
+            self._sources[key] = resolve(self.spec(v.model), v.checkpoint_sha256, v.checkpoint, self.checkpoint,
+                                         v.name)
+        return self._sources[key]
+
     def reference(self, name: str, workdir: Path, of: Artifact | None = None) -> Artifact:
-        """The reference run of model ``name``: its torch fp32 (shipped weights), or what the imported
-        variant ``of`` names (a checkpoint in torch, another file or itself on the primary runtime)."""
+        """The reference run of model ``name``: for an exported variant ``of``, torch fp32 of the
+        checkpoint it was exported from (``source``; without ``of``, the shipped weights); for an
+        imported one, what it names (a checkpoint in torch, another file or itself on the primary runtime)."""
         from harness.backends.torch_backend import write_reference
+        from harness.reference import Reference
         spec = self.spec(name)
         ref = (of.reference if of is not None else None) or {"kind": "task"}
         io = {"inputs": [t.name for t in spec.inputs], "outputs": [t.name for t in spec.outputs]}
-        if ref["kind"] in ("task", "checkpoint"):
-            own = ref["kind"] == "checkpoint"
-            path = Path(workdir) / (f"{name}.ref-{ref['sha256'][:12]}.torch.pt" if own else f"{name}.torch.pt")
+        if ref["kind"] == "task":
+            src = self.source(of) if of is not None else self._shipped(spec)
+            path = Path(workdir) / f"{name}.{(src.sha256 or 'build')[:12]}.torch.pt"
             if not path.is_file():
-                write_reference(dataclasses.replace(spec, weights=Path(ref["path"])) if own else spec, path)
+                write_reference(spec, path, src.path)
+            return Artifact(name=f"{name}.torch.fp32", model=name, format="torch", precision="fp32", path=str(path),
+                           sha256=src.sha256, checkpoint_sha256=src.sha256,
+                           checkpoint=str(src.path) if src.path else None, **io)
+        if ref["kind"] == "checkpoint":
+            path = Path(workdir) / f"{name}.ref-{ref['sha256'][:12]}.torch.pt"
+            if not path.is_file():
+                write_reference(spec, path, Path(ref["path"]))
             return Artifact(name=ref.get("name") or f"{name}.torch.fp32", model=name, format="torch",
                            precision="fp32", path=str(path), **io)
         if ref["kind"] == "self":
@@ -133,6 +171,14 @@ class Models:
         outs = [o["task"] for o in adapter["outputs"]] if adapter else io["outputs"]
         return Artifact(name=ref.get("name") or Path(ref["path"]).name, model=name, format=ref["format"],
                        precision="?", path=ref["path"], inputs=io["inputs"], outputs=outs, adapter=adapter)
+
+    @staticmethod
+    def _shipped(spec):
+        from harness.reference import Reference
+        from quantization.manifest import sha256_file
+        w = spec.weights
+        return Reference(spec.name, sha256_file(w), w) if w is not None and Path(w).is_file() \
+            else Reference(spec.name, None, None)
 
 
 def eval_sets(spec, n: int, seed: int) -> dict:
@@ -198,7 +244,9 @@ def output_metrics(spec, sets: dict, ref: dict[str, dict[str, np.ndarray]],
 
     ``outputs``: the outputs that can be compared (an imported file may lack some, e.g. MediaPipe's
     blendshape model has no rotation); default all of the reference's.
-    Keys: max_abs, mean_abs, cosine, cosine_min (over clean+noisy), per_output,
+    Keys: max_abs, mean_abs, cosine, cosine_min (over clean+noisy), per_output, the per-output task
+    metrics of ``harness.output_metrics.task_metrics`` (coef_p99, rot_p99_deg, point_p99_px, ...; "task"
+    names the output / coefficient behind each),
     mne_lips/eyes/avg (clean), mne_*_noisy, ref_mne_avg(_noisy), dmne, dmne_noisy (pp)."""
     coef = spec.outputs[0].name
     if outputs is not None:
@@ -206,6 +254,7 @@ def output_metrics(spec, sets: dict, ref: dict[str, dict[str, np.ndarray]],
         out = {s: {k: d[k] for k in outputs} for s, d in out.items()}
     cat = lambda d: {k: np.concatenate([d[s][k] for s in EVAL_SETS]) for k in d["clean"]}  # noqa: E731
     m = tensor_diffs(cat(ref), cat(out), coef)
+    m.update(task_metrics(spec.outputs, cat(ref), cat(out)))
     for s in EVAL_SETS:
         suffix = "" if s == "clean" else "_noisy"
         if not _finite(out[s]):
@@ -239,7 +288,7 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
     rows: list[dict] = []
     groups: dict[tuple, list[Artifact]] = {}
     for v in variants:
-        groups.setdefault(reference_key(v), []).append(v)
+        groups.setdefault(reference_key(v, models), []).append(v)
     step = on_step or (lambda _msg: None)
     sets_of: dict[str, tuple] = {}
     for key, vs in groups.items():
@@ -253,9 +302,10 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
         ref_backend = "torch" if ref_v.format == "torch" else PRIMARY[ref_v.format]
         step(f"{ref_v.name} on {ref_backend}")
         ref_res, ref_out = _measure_reference(ref_v, BACKENDS[ref_backend](), npz, workdir, timeout)
+        label = reference_label(vs[0], models)
         if include_reference and key[1] == "task":
             row = {**ref_v.to_dict(), **ref_v.row_fields(), "backend": "torch", "backend_version": ref_res.get("version"),
-                   "io_mapping": ref_res.get("io_mapping")}
+                   "io_mapping": ref_res.get("io_mapping"), "reference": label}
             if ref_out is None:
                 rows.append({**row, "status": "failed", "reason": ref_res.get("reason", ""), "metrics": None})
             else:
@@ -264,7 +314,7 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
         for v in vs:
             for cls in runtimes_for(v.format, backend_names):
                 b = cls()
-                row = {**v.to_dict(), **v.row_fields(), "backend": b.name, "metrics": None}
+                row = {**v.to_dict(), **v.row_fields(), "backend": b.name, "metrics": None, "reference": label}
                 ok, why = b.available()
                 if not ok:
                     rows.append({**row, "status": "skipped", "reason": f"skipped: {why}", "backend_version": None})

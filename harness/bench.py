@@ -6,8 +6,9 @@ own worker subprocess with a timeout; repeats are interleaved round-robin over
 all configurations so that drift hits all alike; each worker measures load
 time, warms up, times runs until both a minimum count and a minimum time are
 reached, and times a bare engine-call loop on the same loaded file, in
-alternating blocks (the harness overhead). Accuracy rows come from
-``harness.accuracy`` on the same held-out set for every backend.
+alternating blocks (the harness overhead). Every row's own outputs (this backend,
+this thread count) are checked on the held-out sets in the first repeat's worker,
+after its timing (``harness.row_checks``).
 """
 from __future__ import annotations
 
@@ -21,10 +22,10 @@ from typing import Mapping, Sequence
 
 from models.errors import BadInput
 
-from harness.accuracy import (Artifact, Models, eval_sets, evaluate_variants, manifest_variants, select_models,
+from harness.accuracy import (Artifact, Models, eval_sets, manifest_variants, reference_key, select_models,
                               write_eval_npz)
 from harness.backends import BACKENDS, backends_for, resolve_backend
-from harness.bench_plan import accuracy_groups, from_validation, latency_config, op_profile_job
+from harness.bench_plan import latency_config, op_profile_job
 from harness.machine import machine_info
 from harness.runner import run_worker
 from harness.progress import Steps
@@ -81,16 +82,21 @@ def empty_row(v: Artifact, backend: str, threads: int, status: str = "ok", reaso
     """A row of ``v`` on ``backend`` x ``threads`` with every key of ``ROW_KEYS``, nothing measured yet."""
     r = dict.fromkeys(ROW_KEYS)
     r.update(model=v.model, variant=v.name, format=v.format, precision=v.precision, backend=backend,
-             threads=threads, status=status, reason=reason, bytes=v.bytes, **v.row_fields())
+             threads=threads, status=status, reason=reason, bytes=v.bytes, sha256=v.sha256, **v.row_fields())
     return r
 
 
 def _merge_latency(row: dict, reps: list[dict]) -> None:
-    """Pool the repeats of one configuration into ``row`` (pure on its inputs)."""
-    times = [t for r in reps for t in r["latency"]["times_ms"]]
+    """Pool the repeats of one configuration into ``row`` (pure on its inputs). Every repeat gives the
+    same number of timed runs (its first n, n = the fewest any repeat timed): a worker stops on time, so
+    a slow repeat times fewer runs, and pooling all of them would lean the percentiles toward the fast
+    repeats (docs/regression.md)."""
+    n = min(len(r["latency"]["times_ms"]) for r in reps)
+    times = [t for r in reps for t in r["latency"]["times_ms"][:n]]
     row.update(latency_stats(times))
     row.pop("max_ms", None)
     row["repeats"] = len(reps)
+    row["runs_per_repeat"] = n
     row["repeat_p50_ms"] = [r["latency"]["p50_ms"] for r in reps]
     row["repeat_mean_ms"] = [r["latency"]["mean_ms"] for r in reps]
     row["load_ms"] = statistics.median(r["load_ms"] for r in reps)
@@ -105,45 +111,14 @@ def _merge_latency(row: dict, reps: list[dict]) -> None:
                                                 if r["latency"].get("overhead_pct") is not None)
 
 
-def _merge_accuracy(row: dict, acc: dict | None) -> None:
-    if not acc:
-        return
-    if acc["status"] != "ok":
-        row["accuracy_status"] = acc["status"]
-        row["accuracy_reason"] = acc["reason"]
-        return
-    m = acc["metrics"]
-    row["accuracy_from"], row["accuracy_n"] = acc.get("from", "bench"), acc.get("n")
-    row.update(mne_lips=m["mne_lips"], mne_eyes=m["mne_eyes"], mne_avg=m["mne_avg"],
-               mne_avg_noisy=m["mne_avg_noisy"], dmne=m["dmne"], dmne_noisy=m["dmne_noisy"],
-               max_abs=m["max_abs"], mean_abs=m["mean_abs"], cosine=m["cosine"], cosine_min=m["cosine_min"],
-               per_output=m.get("per_output"))
-
-
-def _wrong_numbers(row: dict, thresholds: Mapping) -> str | None:
-    """Why the row's outputs are wrong (validation thresholds of its precision), None if they are not. Pure."""
-    from harness.accuracy import bounds_for
-    from harness.validate import check_bounds
-    bounds = bounds_for(thresholds, row.get("model") or "", row["precision"])
-    if row.get("max_abs") is None or not bounds:
-        return None
-    m = {"max_abs": row["max_abs"], "mean_abs": row.get("mean_abs"), "cosine_min": row.get("cosine_min"),
-         "dmne_clean": row.get("dmne"), "dmne_noisy": row.get("dmne_noisy")}
-    bad = [c for c in check_bounds(m, bounds) if not c["passed"]]
-    if not bad:
-        return None
-    return "wrong numbers: " + "; ".join(
-        f"{c['metric']} = {'nan' if c['value'] is None or c['value'] != c['value'] else format(c['value'], '.4g')}"
-        f" (needs {c['op']} {c['threshold']:g})" for c in bad)
-
-
 def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, threads: Sequence[int] = (1, 2),
               quick: bool = False, repeats: int | None = None, progress: bool = True, *,
               models: Mapping | None = None, timeout: float | None = None, n_eval: int | None = None,
               seed: int = 7, accuracy: bool = True, protocol: Mapping | None = None,
-              op_profiles: bool | None = None, validated: Mapping | None = None,
-              config: str | Path | None = None, only_models: Sequence[str] | None = None,
-              eval_images: str | Path | None = None, eval_data: str | Path | None = None) -> dict:
+              op_profiles: bool | None = None, config: str | Path | None = None,
+              only_models: Sequence[str] | None = None, eval_images: str | Path | None = None,
+              eval_data: str | Path | None = None, checkpoint: str | Path | None = None,
+              known_limits: str | Path | None = None) -> dict:
     """Benchmark every variant of ``artifact_dir/manifest.json`` (plus the torch
     fp32 reference of each model) on every selected backend that loads it.
 
@@ -156,9 +131,10 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     ``protocol``: overrides of the latency settings (keys of ``FULL``);
     ``op_profiles``: per-op times (``harness.op_profile``) of each variant x backend at the first
     thread count, each in a worker of its own after the repeats (default: not with ``quick``);
-    ``validated``: a ``validate_dir`` result on the same artifacts, whose (variant, runtime) metrics
-    are taken instead of running those again (``harness.bench_plan``); ``config``: a thresholds TOML
-    (``harness.validate.load_thresholds``) for the "wrong numbers" check; ``only_models``: bench only the
+    ``config``: a thresholds TOML (``harness.validate.load_thresholds``) for the rows' accuracy bounds;
+    ``checkpoint``: where the variants' source checkpoint is, if not at the recorded path
+    (``harness.reference``); ``known_limits``: engine-limits file (default ``harness/known_limits.toml``);
+    ``only_models``: bench only the
     manifest's variants of these models (globs); ``eval_images`` / ``eval_data``: labelled data of the
     landmark / blendshape task, scored per row beside the synthetic MNE (``harness.labelled``).
 
@@ -166,17 +142,15 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     "versions": {backend: version|None}, "overhead": {"median_pct", "rows":
     [{variant, backend, threads, p50_ms, bare_p50_ms, overhead_pct}]},
     "protocol": {...}}``. A row has every key of the CONTRACTS.md row schema
-    (``ROW_KEYS``; ``gflops`` and ``device`` are None here) plus "bytes",
-    "repeats", "repeat_p50_ms", "repeat_mean_ms", "bare_p50_ms",
-    "overhead_pct", "backend_version", "max_abs", "mean_abs", "cosine", "cosine_min", "bench_s"
-    (wall seconds of its latency workers) and "op_profile" (where the runtime gives one).
-    Failed configurations (crash, hang, load error) and unavailable backends
-    are rows with status "failed" / "skipped" and the reason; an engine whose
-    load says "unsupported: ..." (an OpenCL engine that cannot run this graph)
-    gives a "skipped" row with reason "skipped: unsupported: ...". A row whose
-    outputs miss the validation thresholds of its precision (NaN, zeros, wrong
-    numbers) is "failed" with reason "wrong numbers: <metric> = <value> (needs
-    ...)", its latency kept. The run goes on.
+    (``ROW_KEYS``; ``gflops`` is None here) plus "bytes", "sha256" (the artifact's), "reference",
+    "repeats", "runs_per_repeat", "repeat_p50_ms", "repeat_mean_ms", "bare_p50_ms", "overhead_pct",
+    "backend_version", "bench_s" (wall seconds of its latency workers), "op_profile" (where the runtime
+    gives one), the accuracy and per-output metrics of its own outputs (``harness.row_checks``; slow
+    engines, a backend class's ``eval_n``, on fewer samples per set) and "device" (OpenCL rows: the
+    proof of device). Statuses: "ok"; "failed" (crash, hang, load error, or ``accuracy (<metric>
+    <value> > <bound>)``, its latency kept); "skipped" (backend missing, or the engine says
+    "unsupported: ..."); "fallback" (an OpenCL engine ran the net on its CPU target); "unsupported"
+    (a known engine limit, ``harness/known_limits.toml``). The run goes on.
     """
     artifact_dir = Path(artifact_dir)
     cfg = {**(QUICK if quick else FULL), **(protocol or {})}
@@ -187,8 +161,11 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     op_profiles = (not quick) if op_profiles is None else op_profiles
     if not threads or any(t < 1 for t in threads):
         raise BadInput(f"--threads {threads}: thread counts must be positive integers")
-    registry = Models(models)
     from harness import labelled
+    from harness.row_checks import apply_known_limits, check_rows, device_proof, load_known_limits, references
+    from harness.row_checks import read_outputs
+    limits = load_known_limits(known_limits)
+    registry = Models(models, checkpoint)
     real_sets = labelled.load_sets(eval_images, eval_data) if accuracy else []
     variants, problems = bench_variants(artifact_dir)
     if only_models:
@@ -211,9 +188,12 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
         try:
             for m in model_names:
                 registry.spec(m)
-            # the torch reference (which needs the weights) only when torch rows are asked for;
-            # accuracy builds its own reference in evaluate_variants()
-            refs = [registry.reference(m, work) for m in model_names] if want_torch else []
+            first: dict = {}
+            for v in variants:
+                if v.name not in problems and reference_key(v, registry)[1] == "task":
+                    first.setdefault(v.model, v)
+            # the torch rows run the reference of each model's exported variants (their source checkpoint)
+            refs = [registry.reference(m, work, of=v) for m, v in first.items()] if want_torch else []
         except KeyError as e:
             raise BadInput(f"{artifact_dir / 'manifest.json'}: {e.args[0]}") from None
         all_variants = refs + variants
@@ -237,15 +217,16 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
             sets = eval_sets(registry.spec(model), 1, seed)
             feeds[model] = write_eval_npz({"clean": sets["clean"]}, work, f"{model}-latency")["clean"]
         ok_variants = [v for v in variants if v.name not in problems]
-        covered = from_validation(validated)[1]
-        n_acc = (len(dict.fromkeys(v.model for v in ok_variants)) +
-                 sum(len([c for c in backends_for(v.format, selected) if c.name not in covered])
-                     for v in ok_variants)) if accuracy else 0
+        n_of = {id(row): min(n_eval, int(getattr(b, "eval_n", None) or n_eval)) for row, _, b in configs}
+        want = {(reference_key(v, registry), n_of[id(row)]) for row, v, _ in configs} if accuracy else set()
         results: dict[int, list[dict]] = {id(r): [] for r, _, _ in configs}
-        acc_rows: dict[tuple[str, str], dict] = {}
+        outputs: dict[int, dict | None] = {}
         n_lat = sum(min(repeats, getattr(b, "max_repeats", None) or repeats) for _r, _v, b in configs)
         profiled = [(r, v, b) for r, v, b in configs if r["threads"] == threads[0] and callable(getattr(b, "op_profile", None))]
-        with Steps(progress, n_acc + n_lat + (len(profiled) if op_profiles else 0), "bench") as step:
+        with Steps(progress, len(want) + n_lat + (len(profiled) if op_profiles else 0), "bench") as step:
+            t_acc = time.perf_counter()
+            refs_out = references(configs, want, registry, seed, work, timeout, step)
+            accuracy_s = time.perf_counter() - t_acc
             for rep in range(repeats):
                 for row, v, b in configs:
                     if row["status"] != "ok" or rep >= (getattr(b, "max_repeats", None) or repeats):
@@ -254,6 +235,10 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                     job = {"artifact": v.path, "threads": row["threads"], "inputs": v.inputs,
                            "outputs": v.outputs, "adapter": v.adapter,
                            "latency": {**latency_config(cfg, b, protocol, rep), "feed": str(feeds[v.model])}}
+                    ref = refs_out.get((reference_key(v, registry), n_of[id(row)])) if rep == 0 else None
+                    if ref:     # the row's own outputs, from the first repeat's worker after its timing
+                        dsts = {s: work / f"out-{id(row)}-{s}.npz" for s in ref["npz"]}
+                        job["run"] = [[str(ref["npz"][s]), str(dsts[s])] for s in ref["npz"]]
                     res = run_worker(b, job, timeout=timeout, workdir=work)
                     row["bench_s"] = round((row.get("bench_s") or 0.0) + res.get("wall_s", 0.0), 2)
                     if res.get("unsupported"):
@@ -265,37 +250,28 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                                    loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
                         continue
                     results[id(row)].append(res)
+                    if rep == 0:
+                        device_proof(row, res.get("profile"))
+                        if ref:
+                            outputs[id(row)] = read_outputs(dsts)
             if op_profiles:     # per-op times once per variant x backend, fewest threads, in a worker of its own
                 for row, v, b in profiled:
                     if row["status"] == "ok":
                         step(f"{v.name} {b.name} t={row['threads']} per-op profile")
                         row["op_profile"] = op_profile_job(b, v, row["threads"], feeds[v.model], timeout, work)
-            t_acc = time.perf_counter()
-            if accuracy and ok_variants:
-                known, covered = from_validation(validated)
-                acc_rows.update(known)
-                names = [c for c in selected if c is not BACKENDS["torch"]]
-                groups = accuracy_groups(names, n_eval, covered) or ({n_eval: []} if want_torch else {})
-                for i, (n, group) in enumerate(sorted(groups.items(), reverse=True)):
-                    for a in evaluate_variants(ok_variants, group, registry, n, seed, work, timeout, on_step=step,
-                                      include_reference=want_torch and i == 0):
-                        acc_rows[(a["name"], a["backend"])] = {**a, "n": n}
-            accuracy_s = time.perf_counter() - t_acc
             real = labelled.evaluate(ok_variants, [c for c in selected if c is not BACKENDS["torch"]], real_sets,
                                      registry, work, timeout, on_step=step, include_reference=want_torch) \
                 if real_sets and ok_variants else {}
     from harness.validate import load_thresholds
-    limits = load_thresholds(config) if accuracy else {}
     for row in rows:
         reps = results.get(id(row))
-        if row["status"] == "ok" and reps:
+        if row["status"] in ("ok", "fallback") and reps:
             _merge_latency(row, reps)
         if row["status"] != "skipped":
-            _merge_accuracy(row, acc_rows.get((row["variant"], row["backend"])))
             row.update(real.get((row["variant"], row["backend"]), {}))
-        wrong = _wrong_numbers(row, limits) if row["status"] == "ok" else None
-        if wrong:   # a fast row of wrong numbers is a failure, never reported as right
-            row.update(status="failed", reason=wrong)
+    if accuracy:
+        check_rows(configs, refs_out, outputs, n_of, registry, load_thresholds(config))
+    apply_known_limits(rows, limits, versions)
     ovh = [{"variant": r["variant"], "backend": r["backend"], "threads": r["threads"], "p50_ms": r["p50_ms"],
             "bare_p50_ms": r.get("bare_p50_ms"), "overhead_pct": r.get("overhead_pct")}
            for r in rows if r["status"] == "ok" and r.get("overhead_pct") is not None]
@@ -304,7 +280,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
             "overhead": {"median_pct": statistics.median(o["overhead_pct"] for o in ovh) if ovh else None,
                          "rows": ovh},
             "protocol": {**cfg, "repeats": repeats, "threads": threads, "n_eval": n_eval, "seed": seed,
-                         "timeout_s": timeout},
+                         "timeout_s": timeout, "latency_pooling": "equal runs per repeat (the first n of each)"},
             "timing": {"accuracy_s": round(accuracy_s, 2)}}
 
 

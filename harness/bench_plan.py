@@ -9,10 +9,10 @@
   a worker of its own after the latency repeats.
 * The bare-loop overhead measurement runs in the first repeat only (it doubles a worker's timed
   work and is a per-row figure, not a latency that the regression check compares).
-* Accuracy: a (variant, runtime) that ``validate`` already ran on the same held-out sets takes its
-  metrics from the validation (the same files, samples and reference), so the bench does not run
-  them a second time; slow engines evaluate ``eval_n`` samples per set (their accuracy is a check
-  that the engine computes the same function, not a statistic to a tenth of a percent).
+* Accuracy: every row runs the held-out sets in its first repeat's worker, after its timing (no
+  extra worker; ``harness.row_checks``); slow engines evaluate ``eval_n`` samples per set (a backend
+  class attribute: their accuracy is a check that the engine computes the same function, not a
+  statistic to a tenth of a percent).
 """
 from __future__ import annotations
 
@@ -25,40 +25,6 @@ def latency_config(cfg: Mapping, backend, user_protocol: Mapping | None, rep: in
     first repeat only."""
     own = {} if user_protocol else dict(getattr(backend, "latency_protocol", None) or {})
     return {**cfg, **own, "bare": rep == 0}
-
-
-def accuracy_groups(backends: list[type], n_eval: int, skip: set[str]) -> dict[int, list[type]]:
-    """{samples per set: [backend classes]} of the backends still to evaluate (not in ``skip``)."""
-    out: dict[int, list[type]] = {}
-    for cls in backends:
-        if getattr(cls, "name", None) in skip:
-            continue
-        n = min(n_eval, int(getattr(cls, "eval_n", None) or n_eval))
-        out.setdefault(n, []).append(cls)
-    return out
-
-
-def from_validation(validation: Mapping | None) -> tuple[dict[tuple[str, str], dict], set[str]]:
-    """Accuracy rows ``{(variant, runtime): {"status", "reason", "metrics"}}`` from a ``validate_dir``
-    result, and the runtimes it covered (empty when there is no validation)."""
-    if not validation:
-        return {}, set()
-    rows: dict[tuple[str, str], dict] = {}
-    n = validation.get("n")
-    for e in validation.get("variants", []):
-        if e.get("status") == "skipped":
-            continue
-        metrics = None
-        if e.get("status") == "ok":
-            metrics = {"mne_lips": e.get("mne_lips"), "mne_eyes": e.get("mne_eyes"), "mne_avg": e.get("mne_clean"),
-                       "mne_avg_noisy": e.get("mne_noisy"), "dmne": e.get("dmne_clean"),
-                       "dmne_noisy": e.get("dmne_noisy"), "max_abs": e.get("max_abs"),
-                       "mean_abs": e.get("mean_abs"), "cosine": e.get("cosine"), "cosine_min": e.get("cosine_min"),
-                       "per_output": e.get("per_output")}
-        rows[(e["name"], e["runtime"])] = {"status": e["status"] if metrics else "failed",
-                                           "reason": e.get("reason", ""), "metrics": metrics, "from": "validate",
-                                           "n": n}
-    return rows, {runtime for _name, runtime in rows}
 
 
 def op_profile_job(backend, v, threads: int, feed, timeout: float, workdir) -> dict:

@@ -132,7 +132,8 @@ def judge(a: dict, b: dict, how: str, paired: bool, thresholds: dict, tol: float
            "bytes_a": a.get("bytes"), "bytes_b": b.get("bytes"),
            "bytes_ratio": b["bytes"] / a["bytes"] if a.get("bytes") and b.get("bytes") else None,
            "p50_a": a.get("p50_ms"), "p50_b": b.get("p50_ms"), "reasons": []}
-    measured = lambda r: r.get("status") == "ok" or (r.get("reason") or "").startswith("wrong numbers")  # noqa: E731
+    # timed and scored, but outside its bounds (harness.row_checks: "accuracy (<metric> <value> > <bound>)")
+    measured = lambda r: r.get("status") == "ok" or (r.get("reason") or "").startswith("accuracy (")  # noqa: E731
     for side, r in (("A", a), ("B", b)):
         if r.get("status") != "ok" and measured(r):   # timed and scored, but outside its validation bounds
             out["reasons"].append(f"{side} {r['reason'][:160]}")

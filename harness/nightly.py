@@ -5,9 +5,10 @@ export leaves nothing to validate or bench); each step's outcome and error are
 recorded in the report, which is always written. :func:`run_nightly` holds the
 nightly lock, removes what a killed run left behind and runs the steps with its
 temp files in a scratch folder; :func:`run_summary` turns the result into the
-one-line summary and exit status (0 only when every step passed, validation
-passed and the comparison found no regression). ``blendbench nightly`` is a thin
-wrapper around the two.
+one-line summary and exit status (``harness.exitcodes``: 0 clean; 1 a regression
+against the history; 3 a gate failure: a failed step, a variant that failed
+validation or a bench row that failed; 3 wins over 1). ``blendbench nightly`` is a
+thin wrapper around the two.
 """
 from __future__ import annotations
 
@@ -55,6 +56,7 @@ class NightlyOptions:
     eval_data: str | None = None    # labelled blendshape data (.npz)
     cluster: str | None = None      # Ray address: bench on the device hosts of this cluster
     devices: list[str] | None = None  # with cluster: these devices (default: every device in it)
+    checkpoint: str | None = None   # one model's weights instead of the shipped ones (export, and the reference)
     command: str = "nightly"        # recorded in the report's "args", as the CLI's namespace had it
 
     @classmethod
@@ -148,8 +150,8 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
 
         # an artifact built from the same weights, code, calibration and converters is kept (exports are
         # deterministic): the step's detail says how many
-        return export_all(out_dir, args.models, calib_n=64 if args.quick else 256, variants=args.variants,
-                          progress=True, reuse=True)
+        return export_all(out_dir, args.models, checkpoint=args.checkpoint, calib_n=64 if args.quick else 256,
+                          variants=args.variants, progress=True, reuse=True)
 
     manifest = steps.run("export", export)
     no_artifacts = None if manifest else "export failed"
@@ -175,7 +177,7 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
         from harness.validate import validate_dir
 
         return validate_dir(out_dir, n=64 if args.quick else 256, backends=args.backends, progress=True,
-                            config=args.config)
+                            config=args.config, checkpoint=args.checkpoint)
 
     validation = steps.run("validate", validate, skip_reason=no_artifacts)
     if validation is not None and not validation.get("passed"):
@@ -289,12 +291,18 @@ def run_nightly(opts: NightlyOptions, console) -> dict:
 
 def run_summary(res: dict) -> tuple[str, int]:
     """The one-line summary of a :func:`run_nightly` result and the exit status."""
+    from harness.exitcodes import CLEAN, GATE_FAILURE, REGRESSION
     from harness.report import failure_summary
 
     rep, cmp_ = res["report"], res["comparison"]
-    problems = []
+    problems, gate = [], False
     if res["failed_steps"]:
         problems.append("failed steps: " + ", ".join(res["failed_steps"]))
+        gate = True
+    failed_rows = sum(r.get("status") == "failed" for r in rep.get("rows", []))
+    if failed_rows:
+        problems.append(f"{failed_rows} row(s) failed (not known engine limits)")
+        gate = True
     if cmp_ and cmp_["regressions"]:
         problems.append(cmp_["summary"])
     rows_note = failure_summary(rep)
@@ -302,7 +310,7 @@ def run_summary(res: dict) -> tuple[str, int]:
     detail = "; ".join(problems) if problems else (cmp_["summary"] if cmp_ else "not compared")
     line = (f"nightly {rep['run_id']}: {word} - {detail}; {rows_note}; {res['seconds']:.0f} s; "
             f"report {res['run_dir'] / 'report.html'}")
-    return line, 1 if problems else 0
+    return line, GATE_FAILURE if gate else REGRESSION if problems else CLEAN
 
 
 def json_verdict(res: dict, line: str, status: int) -> dict:

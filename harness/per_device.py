@@ -16,7 +16,7 @@ def bench_step(args, out_dir: Path, devices: list[str], validation: dict | None)
     if args.repeats:
         kw["repeats"] = args.repeats
     extra = {"op_profiles": args.op_profiles, "config": args.config, "eval_images": args.eval_images,
-             "eval_data": args.eval_data}
+             "eval_data": args.eval_data, "checkpoint": args.checkpoint}
     if args.cluster:
         from harness.cluster import bench_on_cluster
 
@@ -24,8 +24,8 @@ def bench_step(args, out_dir: Path, devices: list[str], validation: dict | None)
                                 bench_kw={k: v for k, v in extra.items() if v is not None}, **kw)
     from harness.bench import run_bench
 
-    # the validated (variant, runtime) pairs are not run again (validation ran on this machine)
-    res = run_bench(out_dir, progress=True, validated=validation, **extra, **kw)
+    # every row checks its own outputs (harness.row_checks), so the validation is not reused here
+    res = run_bench(out_dir, progress=True, **extra, **kw)
     for r in res["rows"]:
         r["device"] = devices[0]
     return res

@@ -37,10 +37,19 @@ for a run: each of the n latency rows compared is tested at alpha / n
 when the noise model holds. A bound past zero on the fast side is an
 improvement (reported, never failing).
 
-Accuracy: a row whose ΔMNE vs torch fp32 (clean or noisy) exceeds the validation
-threshold for its precision (``harness/thresholds.toml``, read through
-``harness.validate.load_thresholds``) is a regression.
-Status: a row that was ok in the newest baseline run and now failed is one too.
+Artifact identity: a row's key is (model, variant, backend, threads) and the artifact's sha256.
+A baseline row of another sha256 (new weights, a new converter) is not this file's baseline: the
+row starts a new baseline (finding kind "latency", verdict "new baseline", the report says so).
+Rows stored before the sha256 was recorded match by name.
+
+Accuracy against history: the row's own bounds are the gate (``harness.row_checks``: a row
+that misses one is failed). On top, an ok row whose MNE, ΔMNE or per-output error
+(``TRACKED``) is worse than in the newest baseline run's row of the same name by more than
+``ACCURACY_SLACK`` of its bound (``harness/thresholds.toml``; MNE uses the ΔMNE bound) is a
+regression (kind "accuracy:<metric>"), even while inside the bound.
+Status: a row that was ok in the newest baseline run and now is failed, skipped, fallback,
+unsupported or missing is a regression (kind "status"); a row that was not ok and now is, is
+reported ("fixed"), as is a known engine limit that no longer reproduces (``known_limit_fixed``).
 """
 from __future__ import annotations
 
@@ -50,6 +59,9 @@ import zlib
 
 import numpy as np
 
+from harness.regression_findings import (ACCURACY_SLACK, accuracy_findings, drop_changed, row_key,
+                                         status_findings)
+
 DEFAULT_K = 5
 DEFAULT_ALPHA = 0.05     # family-wise per run: split over the latency rows compared (Bonferroni)
 DEFAULT_BOOT = 2000
@@ -58,14 +70,6 @@ MIN_REPEATS = 3          # fewer repeats than this and < 3 stored runs: no laten
 CM_NOTE = " divided by the common-mode factor of their round-robin pass"
 PER_REPEAT = True        # normalize each repeat by its own pass's common-mode factor
 MIN_COMMON_ROWS = 4      # rows a run shares with the others before its common-mode factor is estimated
-# row field -> metric name in harness.validate.load_thresholds() (from harness/thresholds.toml)
-ACCURACY_METRICS = {"dmne": "dmne_clean", "dmne_noisy": "dmne_noisy"}
-
-
-def row_key(r: dict) -> tuple:
-    return (r["model"], r["variant"], r["backend"], int(r["threads"]))
-
-
 def repeat_medians(row: dict) -> list[float]:
     """The row's per-repeat medians in ms (``repeat_p50_ms``); the row's p50 alone if it has none."""
     reps = row.get("repeat_p50_ms")
@@ -148,8 +152,15 @@ def run_noise(history: list[list[float]], rng: np.random.Generator, n_boot: int 
 
 
 def latency_test(current: list[float], baseline: list[list[float]], history: list[list[float]] | None = None,
-                 alpha: float = DEFAULT_ALPHA, n_boot: int = DEFAULT_BOOT, seed: int = 0) -> dict:
+                 alpha: float = DEFAULT_ALPHA, n_boot: int = DEFAULT_BOOT, seed: int = 0,
+                 method: str = "bootstrap") -> dict:
     """Compare per-repeat medians of the current run with those of the baseline runs.
+
+    ``method="bootstrap"`` (the nightly's): medians, a hierarchical bootstrap SE plus :func:`run_noise`.
+    ``"pooled"`` (measured and rejected, docs/regression.md): means of the log repeat medians, SE
+    ``sw^2 (1/n_cur + 1/(n_rep m)) + s_run^2 (1 + 1/m)`` with ``sw`` the row's within-run SD pooled over
+    its runs; more power at 3 repeats, but its A/A rate was 13x its nominal alpha on this machine
+    (heavy-tailed repeats), so it would break the nightly's false-alarm budget.
 
     Returns ``{"baseline_ms", "current_ms", "change_pct", "lower_pct", "upper_pct", "run_sd_pct",
     "verdict"}`` with verdict "regression" / "improvement" / "ok"; change and bounds are
@@ -161,15 +172,23 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
     runs = [np.log(np.asarray(b, dtype=float)) for b in baseline if len(b)]
     if c.size == 0 or not runs:
         raise ValueError("latency_test needs current samples and at least one baseline run")
-    lc = float(np.median(c))
-    lb = float(np.median([np.median(r) for r in runs]))
-    med_c = _median_boot(c, rng, n_boot)
-    per_run = np.stack([_median_boot(r, rng, n_boot) for r in runs])            # (m, n_boot)
-    pick = rng.integers(0, len(runs), size=(n_boot, len(runs)))
-    med_b = np.median(per_run[pick, np.arange(n_boot)[:, None]], axis=1)
-    s_run = run_noise(history if history is not None else baseline, rng)
-    # SE of the log ratio: bootstrap (repeats, baseline runs) + run-to-run noise of the current run
-    se = math.sqrt(float(np.var(med_c - med_b)) + (s_run or 0.0) ** 2)
+    hist = [np.log(np.asarray(h, dtype=float)) for h in (history if history is not None else baseline) if len(h)]
+    if method == "pooled":
+        lc, lb = float(np.mean(c)), float(np.mean([r.mean() for r in runs]))
+        sw, s_run = _pooled_noise(c, [*runs, *hist])
+        m = len(runs)
+        n_rep = float(np.mean([r.size for r in runs]))
+        se = math.sqrt(sw ** 2 * (1 / c.size + 1 / (n_rep * m)) + (s_run or 0.0) ** 2 * (1 + 1 / m))
+    else:
+        lc = float(np.median(c))
+        lb = float(np.median([np.median(r) for r in runs]))
+        med_c = _median_boot(c, rng, n_boot)
+        per_run = np.stack([_median_boot(r, rng, n_boot) for r in runs])            # (m, n_boot)
+        pick = rng.integers(0, len(runs), size=(n_boot, len(runs)))
+        med_b = np.median(per_run[pick, np.arange(n_boot)[:, None]], axis=1)
+        s_run = run_noise(history if history is not None else baseline, rng)
+        # SE of the log ratio: bootstrap (repeats, baseline runs) + run-to-run noise of the current run
+        se = math.sqrt(float(np.var(med_c - med_b)) + (s_run or 0.0) ** 2)
     z = statistics.NormalDist().inv_cdf(1 - alpha)
     lo, hi = (lc - lb) - z * se, (lc - lb) + z * se
     verdict = "regression" if lo > 0 else "improvement" if hi < 0 else "ok"
@@ -179,6 +198,26 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
     return {"baseline_ms": round(math.exp(lb), 5), "current_ms": round(math.exp(lc), 5),
             "change_pct": pct(lc - lb), "lower_pct": pct(lo), "upper_pct": pct(hi),
             "run_sd_pct": None if s_run is None else pct(s_run), "verdict": verdict}
+
+
+def _pooled_noise(current: np.ndarray, stored: list[np.ndarray]) -> tuple[float, float | None]:
+    """(within-run SD pooled over the current and stored runs with >= 2 repeats, run-to-run SD of the
+    stored runs beyond it; None: < 3 stored runs) of log repeat medians. A stored run given twice (the
+    baseline is part of the history) counts once; the current run's level never enters the run-to-run SD."""
+    seen, uniq = set(), []
+    for r in stored:
+        key = r.tobytes()
+        if key not in seen:
+            seen.add(key)
+            uniq.append(r)
+    every = [current, *uniq]
+    df = sum(r.size - 1 for r in every if r.size > 1)
+    sw = math.sqrt(sum(float(((r - r.mean()) ** 2).sum()) for r in every if r.size > 1) / df) if df else 0.0
+    if len(uniq) < 3:
+        return sw, None
+    means = np.array([r.mean() for r in uniq])
+    n_rep = float(np.mean([r.size for r in uniq]))
+    return sw, math.sqrt(max(0.0, float(np.var(means, ddof=1)) - sw ** 2 / n_rep))
 
 
 def _repeat_maps(current_rows: list[dict], runs: list[dict], common_mode: bool):
@@ -205,37 +244,35 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
     ``noise_runs``: the longer window used for run-to-run noise (defaults to the baseline);
     ``common_mode``: divide each run's latencies by its common-mode factor first (module docstring).
     """
+    from harness.accuracy import bounds_for
     thresholds = thresholds or {}
-    noise_runs = noise_runs if noise_runs is not None else baseline_runs
-    findings, latency = [], []
-    base_ok = [{row_key(r): r for r in run["rows"] if r.get("status") == "ok"} for run in baseline_runs]
+    newest = {row_key(r): r for r in baseline_runs[0]["rows"]} if baseline_runs else {}
+    baseline_runs, changed = drop_changed(current_rows, baseline_runs)
+    noise_runs, _ = drop_changed(current_rows, noise_runs if noise_runs is not None else baseline_runs)
+    findings, latency = status_findings(current_rows, newest), []
     reps, factors, cm_reps = _repeat_maps(current_rows, list(baseline_runs) + list(noise_runs), common_mode)
     base_reps = [reps[run["run_id"]] for run in baseline_runs]
     noise_reps = [reps[run["run_id"]] for run in noise_runs]
     for r in sorted(current_rows, key=row_key):
         key = row_key(r)
         where = dict(zip(("model", "variant", "backend", "threads"), key))
-        if r.get("status") == "failed" and base_ok and key in base_ok[0]:
-            findings.append({"kind": "status", **where, "baseline": "ok", "current": "failed",
-                             "verdict": "regression", "detail": r.get("reason")})
         if r.get("status") != "ok":
             continue
-        from harness.accuracy import bounds_for
         lim = bounds_for(thresholds, r.get("model") or "", r.get("precision") or "") or {}
-        for field, metric in ACCURACY_METRICS.items():
-            if lim.get(metric) is not None and r.get(field) is not None:
-                bad = r[field] > lim[metric]
-                findings.append({"kind": f"accuracy:{field}", **where, "baseline": None, "current": r[field],
-                                 "bound": lim[metric], "verdict": "regression" if bad else "ok",
-                                 "detail": f"{field} {r[field]:.4f} {'>' if bad else '<='} {metric} threshold "
-                                           f"{lim[metric]:g}"})
+        old = newest.get(key)
+        findings += accuracy_findings(r, old if old and old.get("status") == "ok" else None, lim, where)
         cur = reps["current"].get(key, [])
         base = [b[key] for b in base_reps if b.get(key)]
         if not cur:
             continue
         if not base:
+            if key in changed:
+                old_sha, new_sha = changed[key]
+                detail = f"artifact changed (sha256 {old_sha[:12]} -> {new_sha[:12]}): a new baseline starts"
+            else:
+                detail = "no ok row for this key in the baseline runs"
             findings.append({"kind": "latency", **where, "current": r.get("p50_ms"),
-                             "verdict": "no baseline", "detail": "no ok row for this key in the baseline runs"})
+                             "verdict": "new baseline" if key in changed else "no baseline", "detail": detail})
             continue
         hist = [h[key] for h in noise_reps if h.get(key)]
         latency.append((key, where, cur, base, hist))
@@ -268,12 +305,22 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
     summary = summarize(regressions, baseline_runs)
     if shift:
         summary += f"; every row moved together ({shift['verdict']}, {shift['change']}, not a verdict)"
+    fresh = sum(f["verdict"] == "new baseline" for f in findings)
+    if fresh:
+        summary += f"; {fresh} row(s) start a new baseline (artifact sha256 changed)"
+    fixed = [f for f in findings if f["verdict"] == "fixed"]
+    if fixed:
+        known = sum(f["kind"] == "known-limit" for f in fixed)
+        summary += f"; {len(fixed) - known} row(s) fixed" + (f", {known} known limit(s) no longer reproduce"
+                                                            if known else "")
     return {"k": len(baseline_runs), "alpha": alpha, "baseline_runs": [b["run_id"] for b in baseline_runs],
             "findings": findings, "regressions": len(regressions), "summary": summary,
             "per_row_alpha": per_row_alpha, "common_mode": cm,
             "method": f"latency: one-sided bound (alpha {alpha:g} per run, {per_row_alpha:.2g} per row) on per-repeat "
                       f"medians{CM_NOTE if common_mode else ''} vs the median of the last {len(baseline_runs)} runs, "
-                      f"bootstrap SE plus measured run-to-run noise; accuracy: ΔMNE vs thresholds.toml; status: ok -> failed"}
+                      f"bootstrap SE plus measured run-to-run noise, rows of another artifact sha256 excluded (new baseline); "
+                      f"accuracy: worse than the newest baseline by > {ACCURACY_SLACK:g} x the bound; "
+                      f"status: ok -> failed/skipped/fallback/unsupported/missing"}
 
 
 def summarize(regressions: list[dict], baseline_runs: list[dict]) -> str:
@@ -287,7 +334,7 @@ def summarize(regressions: list[dict], baseline_runs: list[dict]) -> str:
         if f["kind"] == "latency":
             parts.append(f"{what} latency {f['change']} (bound {f['bound']})")
         elif f["kind"] == "status":
-            parts.append(f"{what} now fails: {(f.get('detail') or '').splitlines()[0][:80]}")
+            parts.append(f"{what} ok -> {f['current']}: {(f.get('detail') or '').splitlines()[0][:80]}")
         else:
             parts.append(f"{what} {f['detail']}")
     more = f" and {len(regressions) - 4} more" if len(regressions) > 4 else ""

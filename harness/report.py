@@ -34,7 +34,8 @@ from harness.video_report import tables as video_tables
 SCHEMA = 1
 REPO_ROOT = Path(__file__).resolve().parent.parent
 ROW_COLUMNS = ["device", "model", "variant", "backend", "threads", "p50_ms", "p90_ms", "p99_ms", "peak_rss_mb",
-               "mne_avg", "mne_avg_noisy", "dmne", "reference", "gflops", "pct_peak"]
+               "mne_avg", "mne_avg_noisy", "dmne", "coef_p99", "rot_p99_deg", "point_p99_px", "reference", "gflops",
+               "pct_peak"]
 
 
 def new_run_id(now: dt.datetime | None = None) -> str:
@@ -167,7 +168,7 @@ def status_counts(rep: dict) -> Counter:
 def failure_summary(rep: dict) -> str:
     """One line: how many rows failed/skipped/lost (a device host died) and the commonest reasons."""
     parts = []
-    for status in ("failed", "skipped", "lost"):
+    for status in ("failed", "fallback", "unsupported", "skipped", "lost"):
         reasons = Counter((r.get("reason") or "no reason given").splitlines()[0][:120]
                           for r in rep["rows"] if r.get("status") == status)
         if reasons:
@@ -202,10 +203,13 @@ def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
                 [[cell(r.get(c, f"{r['model']}.torch.fp32" if c == "reference" else None), 2 if c.endswith("_mb") else 3)
                   for c in ROW_COLUMNS] for r in ok],
                 "latency in ms per inference; MNE in %; ΔMNE vs the row's reference (torch fp32 unless it names "
-                "another) in percentage points; "
+                "another) in percentage points; coef p99 = worst coefficient's p99 error, rot p99 in degrees, point p99 "
+                "in crop pixels (this row's own outputs); "
                 "GFLOP/s achieved at p50 and % of the measured peak at the same thread count"))
+    from .gate_tables import limiting_table, opencl_table
+    out += [t for t in (limiting_table(rep["rows"], rep.get("validation")), opencl_table(rep["rows"])) if t]
     bad = [r for r in rep["rows"] if r.get("status") != "ok"]
-    out.append(("Skipped and failed rows", ["device", "model", "variant", "backend", "threads", "status", "reason"],
+    out.append(("Failed, fallback, unsupported, skipped and lost rows", ["device", "model", "variant", "backend", "threads", "status", "reason"],
                 [[cell(r.get("device")), r.get("model"), r.get("variant"), r.get("backend"), cell(r.get("threads")),
                   r.get("status"),
                   (r.get("reason") or "")] for r in bad], failure_summary(rep)))

@@ -71,7 +71,8 @@ def tiny_spec(name: str = "tiny-mixer", config: dict | None = None):
 
     return ModelSpec(name=name, build=build,
                      inputs=(TensorSpec("landmarks", (1, N_POINTS, 2)),),
-                     outputs=(TensorSpec("blendshapes", (1, 52)), TensorSpec("rotation6d", (1, 6))),
+                     outputs=(TensorSpec("blendshapes", (1, 52), kind="coefficients"),
+                              TensorSpec("rotation6d", (1, 6), kind="rotation6d")),
                      weights=None, channel_last=False,
                      calibration=lambda n, seed: {"landmarks": _landmarks(n, seed)},
                      eval_set=eval_set, score=score, description="tiny Mixer for harness tests")

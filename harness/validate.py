@@ -34,14 +34,16 @@ from models.atomic import atomic_write
 from models.errors import BadInput
 from models.jsonsafe import json_clean
 
-from harness.accuracy import Models, bounds_for, evaluate_variants, manifest_variants
+from harness.accuracy import Models, bounds_for, evaluate_variants, manifest_variants, reference_key
 from harness.backends import validation_runtimes
 from harness.cells import cell_spec
+from harness.output_metrics import METRICS, metrics_for
 from harness.progress import Steps
 
 DEFAULT_THRESHOLDS = Path(__file__).with_name("thresholds.toml")
-UPPER = ("max_abs", "mean_abs", "dmne_clean", "dmne_noisy")   # value <= bound
-LOWER = ("cosine_min",)                                       # value >= bound
+GENERIC = ("max_abs", "mean_abs", "dmne_clean", "dmne_noisy")  # any model
+UPPER = GENERIC + tuple(METRICS)                               # value <= bound
+LOWER = ("cosine_min",)                                        # value >= bound
 _KEYS = set(UPPER) | set(LOWER) | {"dmne"}
 
 
@@ -104,18 +106,56 @@ def load_thresholds(path: str | Path | None = None) -> dict[str, dict[str, float
 
 
 def check_bounds(metrics: Mapping[str, float], bounds: Mapping[str, float]) -> list[dict]:
-    """[{metric, value, threshold, op, passed}] for every bound. NaN fails. Pure."""
+    """[{metric, value, threshold, op, passed, ratio}] for every bound. NaN fails. ``ratio`` is how
+    close the value is to its bound (1 = on it; for a lower bound, of 1 - value to 1 - bound). Pure."""
     out = []
     for metric, bound in bounds.items():
         value = metrics.get(metric)
         lower = metric in LOWER
         ok = value is not None and math.isfinite(value) and (value >= bound if lower else value <= bound)
+        if value is None or not math.isfinite(value):
+            ratio = math.inf
+        elif lower:
+            ratio = (1.0 - value) / max(1.0 - bound, 1e-12)
+        else:
+            ratio = value / bound if bound > 0 else (0.0 if value <= 0 else math.inf)
         out.append({"metric": metric, "value": value, "threshold": bound, "op": ">=" if lower else "<=",
-                    "passed": bool(ok)})
+                    "passed": bool(ok), "ratio": ratio})
     return out
 
 
-def _check_entry(row: dict, thresholds: dict) -> dict:
+def compared(outputs_spec, names) -> tuple:
+    """The outputs a row is compared on (an imported file may lack some: bounds on those do not apply)."""
+    return tuple(t for t in outputs_spec if not names or t.name in names)
+
+
+def applicable(bounds: Mapping[str, float], outputs_spec) -> dict[str, float]:
+    """The bounds whose metric this model produces (a coefficient bound means nothing to a landmark model)."""
+    own = metrics_for(outputs_spec) | set(GENERIC) | set(LOWER)
+    return {k: v for k, v in bounds.items() if k in own}
+
+
+def limiting(checks: list[dict], task: dict | None) -> dict | None:
+    """The check closest to (or furthest past) its bound, with the output (and coefficient) behind it."""
+    if not checks:
+        return None
+    c = max(checks, key=lambda c: c["ratio"])
+    w = (task or {}).get(c["metric"]) or {}
+    return {"metric": c["metric"], "value": c["value"], "threshold": c["threshold"], "op": c["op"],
+            "ratio": c["ratio"], "passed": c["passed"], "output": w.get("output"), "worst": w.get("worst")}
+
+
+def failure_text(c: dict, task: dict | None = None) -> str:
+    """``coef_p99 0.082 > 0.05 (eyeBlinkLeft)`` / ``rot_p99_deg 3.1° > 2°`` for one failed check."""
+    from harness.output_metrics import describe
+    unit = METRICS.get(c["metric"], ("", ""))[1]
+    text = describe(c["metric"], c["value"], task)
+    head, _, who = text.partition(" (")
+    op = "<" if c["op"] == ">=" else ">"
+    return f"{head} {op} {c['threshold']:g}{unit}" + (f" ({who}" if who else "")
+
+
+def _check_entry(row: dict, thresholds: dict, outputs_spec=()) -> dict:
     m = row.get("metrics") or {}
     e = {"name": row["name"], "model": row["model"], "format": row["format"], "precision": row["precision"],
          "runtime": row["backend"], "runtime_version": row.get("backend_version"), "bytes": row.get("bytes"),
@@ -126,7 +166,8 @@ def _check_entry(row: dict, thresholds: dict) -> dict:
          "mne_lips": m.get("mne_lips"), "mne_eyes": m.get("mne_eyes"),
          "ref_mne_clean": m.get("ref_mne_avg"), "ref_mne_noisy": m.get("ref_mne_avg_noisy"),
          "dmne_clean": m.get("dmne"), "dmne_noisy": m.get("dmne_noisy"),
-         "per_output": m.get("per_output"), "checks": [],
+         "per_output": m.get("per_output"), "task": m.get("task"), "checks": [], "limiting": None,
+         **{k: m.get(k) for k in METRICS if k in m},
          "release": row.get("release", "ours"), "reference": row.get("reference"),
          "compared_outputs": row.get("compared_outputs"), "adapter": row.get("adapter")}
     if row["status"] == "ok":
@@ -135,11 +176,12 @@ def _check_entry(row: dict, thresholds: dict) -> dict:
             e["status"], e["reason"] = "failed", f"no thresholds for precision {row['precision']!r}"
             e["passed"] = False
         else:
-            e["checks"] = check_bounds({**m, "dmne_clean": m.get("dmne")}, bounds)
+            e["checks"] = check_bounds({**m, "dmne_clean": m.get("dmne")}, applicable(bounds, outputs_spec))
+            e["limiting"] = limiting(e["checks"], m.get("task"))
             e["passed"] = all(c["passed"] for c in e["checks"])
             if not e["passed"]:
-                e["reason"] = "; ".join(f"{c['metric']} = {cell_spec(c['value'], '.3g', none='-')} (needs {c['op']} {c['threshold']:g})"
-                                        for c in e["checks"] if not c["passed"])
+                e["reason"] = "accuracy: " + "; ".join(failure_text(c, m.get("task"))
+                                                       for c in e["checks"] if not c["passed"])
     else:
         e["passed"] = None if row["status"] == "skipped" else False
     # wrong numbers fail the run on any runtime; "cannot run" only on the primary one
@@ -166,7 +208,7 @@ def verdict(e: dict) -> str:
 def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, config: str | Path | None = None,
                  backends: Sequence | None = None, models: Mapping | None = None, timeout: float = 300.0,
                  progress: bool = False, report_dir: str | Path | None = None,
-                 only_models: Sequence[str] | None = None) -> dict:
+                 only_models: Sequence[str] | None = None, checkpoint: str | Path | None = None) -> dict:
     """Validate every variant of ``artifact_dir/manifest.json`` on its format's validation runtimes.
 
     ``n`` held-out samples per set (clean and noisy, ``spec.eval_set(n, seed, noisy)``);
@@ -175,7 +217,9 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
     runtimes outside it, the OpenCL engines, are dropped; test-only classes are kept);
     ``models`` {model name: ModelSpec} to use instead of the registry (tests);
     ``timeout`` seconds per worker; ``report_dir``: also write validation.md / .json there;
-    ``only_models``: validate only the variants of these models (globs).
+    ``only_models``: validate only the variants of these models (globs);
+    ``checkpoint``: a file to look at first for the variants' source checkpoint (the reference is
+    the checkpoint whose sha256 the manifest records, ``harness.reference``).
 
     Returns ``{"passed": bool, "n": n, "seed": seed, "thresholds": {...},
     "variants": [{"name", "model", "format", "precision", "runtime", "runtime_version", "bytes",
@@ -190,19 +234,21 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
     artifact_dir = Path(artifact_dir)
     thresholds = load_thresholds(config)
     manifest = load_manifest(artifact_dir)
-    registry = Models(models)
+    registry = Models(models, checkpoint)
     variants = manifest_variants(manifest, artifact_dir)
     if only_models:
         from harness.accuracy import select_models
         variants = select_models(variants, only_models, artifact_dir)
     for v in variants:
         _check_io(v, registry)
+        reference_key(v, registry)  # an exported variant's missing or different checkpoint: bad input, before any work
     with tempfile.TemporaryDirectory(prefix="bb-validate-") as tmp:
         total = sum(1 + len(_runtimes(v, backends)) for v in variants)
         with Steps(progress, total, "validate") as step:
             rows = evaluate_variants(variants, backends, registry, n, seed, Path(tmp), timeout, on_step=step,
                             runtimes_for=validation_runtimes)
-    entries = [_check_entry(r, thresholds) for r in rows]
+    entries = [_check_entry(r, thresholds, compared(registry.spec(r["model"]).outputs, r.get("compared_outputs")))
+               for r in rows]
     result = {"passed": not any(e["gating"] for e in entries), "n": n, "seed": seed,
               "thresholds": thresholds, "variants": entries}
     if report_dir is not None:
@@ -229,23 +275,42 @@ def _check_io(v, registry: Models) -> None:
                        f"model {v.model} expects {want_out}")
 
 
+def _task_cell(e: dict, metric: str, spec: str = ".3g") -> str:
+    v = e.get(metric)
+    if v is None:
+        return "-"
+    who = ((e.get("task") or {}).get(metric) or {}).get("worst")
+    return cell_spec(v, spec, none="-") + (f" ({who})" if who else "")
+
+
+def limiting_text(e: dict) -> str:
+    """``coef_p99 0.021 / 0.05 (blendshapes: jawOpen)``: the metric closest to its bound."""
+    lim = e.get("limiting")
+    if not lim:
+        return "-"
+    where = ": ".join(x for x in (lim.get("output"), lim.get("worst")) if x)
+    return f"{lim['metric']} {cell_spec(lim['value'], '.3g', none='-')} / {lim['threshold']:g}" + (f" ({where})" if where else "")
+
+
 def format_table(result: dict) -> str:
-    """Markdown: one row per variant × runtime, then every failed check
-    (variant, runtime, metric, value, threshold). Pure."""
+    """Markdown: one row per variant × runtime with the per-output task metrics, the metric closest to
+    its bound and the reference, then every failed check (variant, runtime, metric in its units, value,
+    bound). Pure."""
     def num(v, spec=".3g"):
         return cell_spec(v, spec, none="-")
 
-    head = ("| variant | runtime | bytes | max abs | mean abs | cosine min | MNE clean | ΔMNE clean (pp) "
-            "| ΔMNE noisy (pp) | thresholds | reference (compared outputs) | result |")
+    head = ("| variant | runtime | bytes | max abs | coef p99 (worst) | rot p99 (°) | point p99 (px) "
+            "| ΔMNE clean (pp) | ΔMNE noisy (pp) | closest to its bound (value / bound) "
+            "| reference (compared outputs) | result |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for e in result["variants"]:
-        bounds = ", ".join(f"{c['metric']} {c['op']} {c['threshold']:g}" for c in e["checks"]) or "-"
         ref = e.get("reference") or f"{e['model']}.torch.fp32"
         if e.get("compared_outputs"):
             ref += f" ({', '.join(e['compared_outputs'])})"
         lines.append(f"| {e['name']} | {e['runtime']} | {num(e['bytes'], 'd')} | {num(e['max_abs'])} "
-                     f"| {num(e['mean_abs'])} | {num(e['cosine_min'], '.6f')} | {num(e['mne_clean'], '.3f')} "
-                     f"| {num(e['dmne_clean'], '+.4f')} | {num(e['dmne_noisy'], '+.4f')} | {bounds} | {ref} | {verdict(e)} |")
+                     f"| {_task_cell(e, 'coef_p99')} | {_task_cell(e, 'rot_p99_deg')} "
+                     f"| {_task_cell(e, 'point_p99_px')} | {num(e['dmne_clean'], '+.4f')} "
+                     f"| {num(e['dmne_noisy'], '+.4f')} | {limiting_text(e)} | {ref} | {verdict(e)} |")
     fails = [e for e in result["variants"] if e["passed"] is False and e.get("gating", True)]
     secondary = [e for e in result["variants"] if e["passed"] is False and not e.get("gating", True)]
     skips = [e for e in result["variants"] if e["passed"] is None]
@@ -270,8 +335,7 @@ def _failure_lines(entries: list[dict]) -> list[str]:
         bad = [c for c in e["checks"] if not c["passed"]]
         if bad:
             for c in bad:
-                lines.append(f"- {e['name']} on {e['runtime']}: {c['metric']} = {cell_spec(c['value'], '.4g', none='-')} "
-                             f"(threshold {c['op']} {c['threshold']:g})")
+                lines.append(f"- {e['name']} on {e['runtime']}: {failure_text(c, e.get('task'))}")
         else:
             reason = e["reason"] if len(e["reason"]) <= 240 else e["reason"][:237] + "..."
             lines.append(f"- {e['name']} on {e['runtime']}: {e['status']}: {reason}")
@@ -282,7 +346,8 @@ def json_summary(result: dict) -> dict:
     """The ``--json`` document: {"passed", "variants": [...]} without per-output detail."""
     keep = ("name", "model", "format", "precision", "runtime", "runtime_version", "bytes", "status", "reason",
             "max_abs", "mean_abs", "cosine", "cosine_min", "mne_clean", "mne_noisy", "dmne_clean", "dmne_noisy",
-            "passed", "primary", "gating", "checks", "release", "reference", "compared_outputs", "adapter")
+            *METRICS, "task", "limiting", "passed", "primary", "gating", "checks", "release", "reference",
+            "compared_outputs", "adapter")
     return {"passed": result["passed"], "n": result["n"], "seed": result["seed"],
             "variants": [{k: e.get(k) for k in keep} for e in result["variants"]]}
 

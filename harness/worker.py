@@ -250,6 +250,7 @@ def execute(job: dict) -> dict:
                     res["op_profile"] = backend.op_profile(names.feed(sample))
                 except Exception as e:  # a profile that cannot be taken (e.g. a prefix XNNPACK refuses) is no failed row
                     res["op_profile"] = {"error": f"{type(e).__name__}: {str(e).strip()[:200]}"}
+            res["peak_rss_mb"] = peak_rss_mb()      # before the accuracy sets below load their arrays
         for src, dst in job.get("run") or []:
             with np.load(src) as z:
                 arrays = {k: z[k] for k in z.files}
@@ -267,7 +268,7 @@ def execute(job: dict) -> dict:
     except Exception as e:
         tb = traceback.format_exc(limit=3).strip().splitlines()[-1]
         return {**res, "status": "failed", "reason": f"{type(e).__name__}: {e}"[:400], "traceback": tb}
-    res["peak_rss_mb"] = peak_rss_mb()
+    res.setdefault("peak_rss_mb", peak_rss_mb())
     return res
 
 

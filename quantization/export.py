@@ -82,7 +82,7 @@ def export_all(out_dir: str | Path, models: list[str | ModelSpec], checkpoint: s
     code = _code_sha() if reuse else None
     with report as tick, open(out / LOG, "a") as log:
         for spec in specs:
-            module, ckpt_sha = _checkpoint_module(spec, checkpoint)
+            module, ckpt_sha, ckpt_path = _checkpoint_module(spec, checkpoint)
             job = None
             for v in chosen:
                 name = v.name(spec.name)
@@ -98,7 +98,7 @@ def export_all(out_dir: str | Path, models: list[str | ModelSpec], checkpoint: s
                         log.write(f"== {name}\n")
                         log.flush()
                         data = v.build(job)
-                    entry = {**_manifest_entry(spec, v, data, ckpt_sha, calib), **({"build_key": key} if key else {})}
+                    entry = {**_manifest_entry(spec, v, data, ckpt_sha, calib, ckpt_path), **({"build_key": key} if key else {})}
                     atomic_write(out / entry["path"], data)
                 entries.append(entry)
                 save(entries)
@@ -121,20 +121,21 @@ def _spec(m: str | ModelSpec) -> ModelSpec:
 def _checkpoint_module(spec: ModelSpec, checkpoint: str | Path | None):
     ckpt = Path(checkpoint) if checkpoint is not None else spec.weights
     if ckpt is None:
-        return spec.build().eval(), None
+        return spec.build().eval(), None, None
     try:
         module = load_checkpoint_module(ckpt, spec.build)
-    except ValueError as e:
+    except (ValueError, FileNotFoundError) as e:
         raise BadInput(str(e)) from None
-    return module.eval(), sha256_file(ckpt)
+    return module.eval(), sha256_file(ckpt), str(Path(ckpt).resolve())
 
 
-def _manifest_entry(spec: ModelSpec, v: Variant, data: bytes, ckpt_sha: str | None, calib: CalibrationConfig) -> dict:
+def _manifest_entry(spec: ModelSpec, v: Variant, data: bytes, ckpt_sha: str | None, calib: CalibrationConfig,
+                    ckpt_path: str | None = None) -> dict:
     io = lambda ts: [{"name": t.name, "shape": list(t.shape), "dtype": t.dtype} for t in ts]  # noqa: E731
     return {"name": v.name(spec.name), "model": spec.name, "format": v.format, "precision": v.precision,
             "path": v.relpath(spec.name), "sha256": sha256_bytes(data), "bytes": len(data),
             "op_counts": v.op_counts(data), "converter": v.converter_versions(),
-            "source_checkpoint_sha256": ckpt_sha,
+            "source_checkpoint_sha256": ckpt_sha, "source_checkpoint": ckpt_path,
             "calibration": calib.record(v.calib_method) if v.calibrated else None,
             "inputs": io(spec.inputs), "outputs": io(spec.outputs)}
 

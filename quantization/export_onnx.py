@@ -64,19 +64,23 @@ def fp16(job: ExportJob) -> bytes:
     return model.SerializeToString()
 
 
-def int8_dynamic(job: ExportJob) -> bytes:
+def int8_dynamic(job: ExportJob, exclude: tuple[str, ...] = (), only: list[str] | None = None) -> bytes:
+    """``exclude``: node names kept in float; ``only``: quantize these nodes alone (``harness.sensitivity``)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     with tempfile.TemporaryDirectory() as tmp:
         pre, out = _preprocessed(job, Path(tmp)), Path(tmp) / "out.onnx"
+        exclude = tuple(exclude) + _float_first(onnx.load(str(pre)), job.spec.name, "int8-dynamic")
         quantize_dynamic(str(pre), str(out), op_types_to_quantize=["Conv", "MatMul", "Gemm"],
-                         per_channel=False, weight_type=QuantType.QUInt8)
+                         per_channel=False, weight_type=QuantType.QUInt8, nodes_to_exclude=list(exclude),
+                         nodes_to_quantize=only)
         model = onnx.load(str(out))
     check(model, job)
     return model.SerializeToString()
 
 
-def int8_static(job: ExportJob) -> bytes:
+def int8_static(job: ExportJob, exclude: tuple[str, ...] = (), only: list[str] | None = None) -> bytes:
+    """``exclude``: node names kept in float; ``only``: quantize these nodes alone (``harness.sensitivity``)."""
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -84,13 +88,28 @@ def int8_static(job: ExportJob) -> bytes:
         # The output head keeps float activations (int8 weights only), as in the TFLite int8-static file: the
         # landmark model's last conv has the pixel scale folded in, so an int8 output is a ~1 px grid.
         heads = head_nodes(onnx.load(str(pre)))
+        exclude = tuple(exclude) + _float_first(onnx.load(str(pre)), job.spec.name, "int8-static")
         quantize_static(str(pre), str(out), OrtDataReader(job.samples), quant_format=QuantFormat.QDQ,
                         per_channel=True, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
                         calibrate_method=ort_method(job.calib.method), op_types_to_quantize=["Conv", "Clip", "Relu"],
-                        nodes_to_exclude=heads)
-        model = int8_weights(onnx.load(str(out)), heads)
+                        nodes_to_exclude=heads + list(exclude), nodes_to_quantize=only)
+        model = int8_weights(onnx.load(str(out)), [h for h in heads if h not in exclude and (only is None or h in only)])
     check(model, job)
     return model.SerializeToString()
+
+
+def _float_first(model: onnx.ModelProto, name: str, precision: str) -> tuple[str, ...]:
+    """The first convolutions that stay float for this model and scheme (``quantization/float_layers.toml``)."""
+    from .float_layers import float_first
+    n = float_first(name, precision)
+    return tuple(node.name for node in model.graph.node if node.op_type == "Conv")[:n]
+
+
+def quantizable_nodes(job: ExportJob) -> list[tuple[str, str]]:
+    """(name, op) of the nodes the int8 variants quantize, as named in the pre-processed graph."""
+    with tempfile.TemporaryDirectory() as tmp:
+        model = onnx.load(str(_preprocessed(job, Path(tmp))))
+    return [(n.name, n.op_type) for n in model.graph.node if n.op_type in ("Conv", "MatMul", "Gemm")]
 
 
 # ops a graph output may pass through after the head's last convolution (as export_tflite._PASS_THROUGH)

@@ -75,9 +75,25 @@ def fp16(job: ExportJob) -> bytes:
 
 
 def int8_dynamic(job: ExportJob) -> bytes:
-    from ai_edge_quantizer import recipe
+    from ai_edge_quantizer import qtyping, recipe, recipe_manager
 
-    return _quantize(job, recipe.dynamic_wi8_afp32(), calibrate=False)
+    keep = first_convs(job, "int8-dynamic")
+    if not keep:
+        return _quantize(job, recipe.dynamic_wi8_afp32(), calibrate=False)
+    # the model's first convolutions stay float (quantization/float_layers.toml); every other conv as
+    # dynamic_wi8_afp32 does it (the Mixer's only weight ops are convolutions)
+    rm = recipe_manager.RecipeManager()
+    for name in conv_outputs(job.base("tflite")):
+        if name not in keep:
+            for op in (qtyping.TFLOperationName.CONV_2D, qtyping.TFLOperationName.DEPTHWISE_CONV_2D):
+                rm.add_dynamic_config(regex=re.escape(name) + ";$", operation_name=op, num_bits=8)
+    return _quantize(job, rm.get_quantization_recipe(), calibrate=False)
+
+
+def first_convs(job: ExportJob, precision: str) -> list[str]:
+    """The first convolutions that stay float for this model and scheme (``quantization/float_layers.toml``)."""
+    from .float_layers import float_first
+    return conv_outputs(job.base("tflite"))[:float_first(job.spec.name, precision)]
 
 
 def int8_static(job: ExportJob) -> bytes:
@@ -95,7 +111,7 @@ def int8_static(job: ExportJob) -> bytes:
     # type only) and runs it as a separate op over every pixel of the 258x258 input: 0.5 ms of a 3.3 ms
     # int8 landmark file (docs/quantization.md, scripts/int8_profile.py).
     base = job.base("tflite")
-    stems = stem_convs(base)
+    stems = stem_convs(base) + first_convs(job, "int8-static")     # + the first ones float_layers.toml keeps
     int8_convs = [n for n in conv_outputs(base) if n not in stems]
     for name in int8_convs:
         for op in (ops.CONV_2D, ops.DEPTHWISE_CONV_2D):

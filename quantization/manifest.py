@@ -79,6 +79,8 @@ def load_manifest(out_dir: str | Path) -> dict:
                 raise BadInput(f"{where}: missing field {key!r}")
             if not isinstance(e[key], typ) or (typ is int and isinstance(e[key], bool)):
                 raise BadInput(f"{where}: field {key!r} has type {type(e[key]).__name__}")
+        if not isinstance(e.get("source_checkpoint"), (str, type(None))):
+            raise BadInput(f"{where}: field 'source_checkpoint' has type {type(e['source_checkpoint']).__name__}")
         if e["name"] in seen:
             raise BadInput(f"{where}: duplicate name")
         seen.add(e["name"])

@@ -13,4 +13,10 @@ fi
 # torch first, pinned: the CPU build on disk (a bare `torch` would pull a CUDA build).
 python -m pip install -q torch==2.13.0
 python -m pip install -q -e '.[dev]'
-blendbench setup-runtimes || echo "warning: side runtimes not set up; their backends will be skipped"
+if [ "${CI:-}" = "true" ]; then
+    # CI: a backend the README promises (tflite-runtime's venv, PoCL) that cannot be set up fails the run here
+    blendbench setup-runtimes
+    clinfo -l 2>/dev/null | grep -q "Platform" || { echo "error: no OpenCL platform after installing PoCL" >&2; exit 1; }
+else
+    blendbench setup-runtimes || echo "warning: side runtimes not set up; their backends will be skipped"
+fi

@@ -1,6 +1,9 @@
-"""Measure the regression check: A/A false-alarm rate and detection of a 15 % slowdown.
+"""Measure the regression check: A/A false-alarm rate and detection of a 10 % slowdown of one row,
+at the nightly's real configuration (its repeats per row, its latency row count for the Bonferroni
+split, k = 5 baseline runs, per-pass common-mode normalization).
 
-    python scripts/regression_power.py [--artifacts artifacts] [--runs 6] [--repeats 20] [--json out.json]
+    python scripts/regression_power.py [--artifacts artifacts] [--runs 6] [--repeats 12] [--json out.json]
+    python scripts/regression_power.py --from-json out.json --trial-repeats 3 --rows 75
 
 Measurements are real and go through the harness's own bench path
 (``harness.bench.run_bench``: one worker subprocess per repeat, repeats
@@ -8,8 +11,8 @@ interleaved round-robin). Each of ``--runs`` runs times, with 1 thread, the
 variant under test (default ``<model>.onnx.fp32``) on ONNX Runtime, the other
 variants of ``COMMON_VARIANTS`` on ONNX Runtime / LiteRT (the rows a run's
 common-mode factor is estimated from, as in a nightly), and, interleaved with
-them, the ONNX variants on ``Slowed15``, a test-only backend wrapper that makes
-every call take 15 % longer than the engine call it wraps.
+them, the ONNX variants on ``Slowed``, a test-only backend wrapper that makes
+every call take ``FACTOR`` (1.10) times as long as the engine call it wraps.
 
 The runs are then judged exactly as ``blendbench nightly`` judges a row
 (``harness.regression.latency_test``, per-row alpha = family alpha / rows),
@@ -49,7 +52,8 @@ if str(REPO) not in sys.path:
 
 from harness.backends.onnxruntime_backend import OnnxRuntimeBackend  # noqa: E402
 
-FACTOR = 1.15
+FACTOR = 1.10
+METHOD = "bootstrap"  # --method: harness.regression.latency_test's
 PER_PASS = True       # --normalize pass (each round-robin pass by its own factor) or run (one factor per run)
 # variants exported when no artifacts are given: the one under test plus the common-mode rows
 COMMON_VARIANTS = "onnx.fp32,onnx.int8-dynamic,tflite.fp32,tflite.fp16,tflite.int8-dynamic"
@@ -61,9 +65,9 @@ def _spin_until(t_end: float) -> None:
         pass
 
 
-class Slowed15(OnnxRuntimeBackend):
-    """Test-only: ONNX Runtime with every call stretched to 1.15 x its own duration."""
-    name = "onnxruntime-slow15"
+class Slowed(OnnxRuntimeBackend):
+    """Test-only: ONNX Runtime with every call stretched to FACTOR x its own duration."""
+    name = "onnxruntime-slowed"
 
     def run(self, inputs):
         t0 = time.perf_counter()
@@ -171,10 +175,14 @@ def _test(cur_run: dict, hist_runs: list[dict], key: str, k: int, alpha_row: flo
         runs, _ = normalize_runs(runs, per_repeat=PER_PASS)
         cm_flag = latency_test(cm[0], cm[1:k + 1], cm[1:], alpha_row, seed=seed)["verdict"] == "regression"
     cur, hist = runs[0][key], [r[key] for r in runs[1:]]
-    return latency_test(cur, hist[:k], hist, alpha_row, seed=seed)["verdict"] == "regression", cm_flag
+    return latency_test(cur, hist[:k], hist, alpha_row, seed=seed, method=METHOD)["verdict"] == "regression", cm_flag
 
 
-def judge(plain, slow, key, k, alpha_row, trials, seed, common_mode):
+def judge(plain, slow, key, k, alpha_row, trials, seed, common_mode, trial_repeats=None, synthetic=False):
+    """Sequential and resampled trials; ``synthetic``: the slowed row is the plain row's own repeats x FACTOR
+    (an exact slowdown on the measured noise) instead of the wrapper's measured repeats."""
+    if synthetic:
+        slow = [[x * FACTOR for x in run[key]] for run in plain]
     from harness.regression import NOISE_WINDOW
 
     seq = {"aa": [], "slow": [], "aa_cm": []}
@@ -189,9 +197,11 @@ def judge(plain, slow, key, k, alpha_row, trials, seed, common_mode):
     kk = min(k, len(plain) - 1)
 
     def boot_run(run: dict) -> dict:
-        # repeat i of every row ran in the same round-robin pass: resample passes, not values
+        # repeat i of every row ran in the same round-robin pass: resample passes, not values; a nightly
+        # has trial_repeats of them (drawn without replacement, as distinct passes)
         n = min(len(v) for v in run.values())
-        idx = rng.integers(0, n, size=n)
+        m = min(n, trial_repeats or n)
+        idx = rng.choice(n, size=m, replace=False) if trial_repeats else rng.integers(0, n, size=n)
         return {r: [v[i] for i in idx] for r, v in run.items()}
     for t in range(trials):
         j = int(rng.integers(len(plain)))
@@ -231,20 +241,31 @@ def main(argv=None) -> int:
     p.add_argument("--model", default="blendshapes", help="model to export when there are no artifacts")
     p.add_argument("--variant", help="variant name (default: <model>.onnx.fp32)")
     p.add_argument("--runs", type=int, default=6, help="measured runs (default: 6)")
-    p.add_argument("--repeats", type=int, default=20, help="repeats per run (default: 20)")
+    p.add_argument("--repeats", type=int, default=12, help="repeats measured per run (default: 12)")
+    p.add_argument("--trial-repeats", type=int, default=3,
+                   help="repeats per row in a judged trial: the nightly's default (default: 3)")
     p.add_argument("-k", type=int, default=5, help="baseline runs (default: 5, as nightly)")
     p.add_argument("--alpha", type=float, default=0.05, help="family-wise alpha per nightly (default: 0.05)")
-    p.add_argument("--rows", type=int, default=24,
-                   help="latency rows in a nightly the alpha is split over (default: 24)")
+    p.add_argument("--rows", type=int, default=75,
+                   help="latency rows a nightly splits alpha over: 74 ok rows + the common-mode row of nightly "
+                        "20261212T124756Z-d9f0 (default: 75)")
     p.add_argument("--trials", type=int, default=2000, help="resampled trials (default: 2000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, help="also write the numbers (and the measured per-repeat medians) here")
     p.add_argument("--from-json", type=Path, help="judge the samples of an earlier --json again, measuring nothing")
+    p.add_argument("--synthetic", action="store_true",
+                   help="slow the row by exactly FACTOR on its own measured repeats (the spin-wait wrapper's "
+                        "extra time is not exact under load: it measured x1.21 for a x1.10 setting)")
+    p.add_argument("--factor", type=float, default=1.10, help="injected slowdown (default 1.10)")
+    p.add_argument("--method", choices=("bootstrap", "pooled"), default="bootstrap",
+                   help="latency_test method (default: bootstrap, the nightly's)")
     p.add_argument("--normalize", choices=("pass", "run"), default="pass",
                    help="common-mode factor per round-robin pass (as nightly) or one per run (default: pass)")
     args = p.parse_args(argv)
-    global PER_PASS
+    global PER_PASS, FACTOR, METHOD
     PER_PASS = args.normalize == "pass"
+    METHOD = args.method
+    FACTOR = args.factor
     if args.runs < 3:
         raise SystemExit("--runs must be >= 3 (run-to-run noise needs 3 stored runs)")
 
@@ -260,11 +281,12 @@ def main(argv=None) -> int:
             art, name, specs = variant_dir(args.artifacts, args.model, args.variant, Path(tmp))
             print(f"measuring {name} on onnxruntime, 1 thread, with the common-mode rows: {args.runs} runs x "
                   f"{args.repeats} repeats, plain and x{FACTOR} wrapper interleaved", flush=True)
-            plain, slow = measure(art, name, args.runs, args.repeats, regression_power.Slowed15, specs)
+            plain, slow = measure(art, name, args.runs, args.repeats, regression_power.Slowed, specs)
     key = f"{name}|onnxruntime"
     noise = noise_summary(plain, key)
     injected = float(np.median([np.median(s) / np.median(q[key]) for s, q in zip(slow, plain)]))
-    out = {"variant": name, "runs": args.runs, "repeats": args.repeats, "k": args.k, "alpha_family": args.alpha,
+    out = {"variant": name, "runs": args.runs, "repeats": args.repeats, "trial_repeats": args.trial_repeats,
+           "factor": FACTOR, "k": args.k, "alpha_family": args.alpha,
            "rows": args.rows, "normalize": args.normalize, "common_mode_rows": sorted(plain[0]), "noise": noise,
            "measured_slowdown": round(injected, 4), "samples": {"plain": plain, "slowed": slow}, "settings": {}}
     for label in ("raw", "normalized"):
@@ -276,7 +298,8 @@ def main(argv=None) -> int:
     for common_mode in (False, True):
         for setting, n_rows in (("one row", 1), (f"nightly of {args.rows} rows", args.rows)):
             alpha_row = args.alpha / n_rows
-            seq, res = judge(plain, slow, key, args.k, alpha_row, args.trials, args.seed, common_mode)
+            seq, res = judge(plain, slow, key, args.k, alpha_row, args.trials, args.seed, common_mode,
+                             args.trial_repeats, args.synthetic)
             title = f"{setting}, {'common-mode normalized' if common_mode else 'raw'}"
             cur = out["settings"][title] = {"alpha_row": alpha_row, "common_mode": common_mode}
             print(f"-- {title}: per-row alpha {alpha_row:.4g}")
@@ -291,11 +314,12 @@ def main(argv=None) -> int:
                     print(f"   {label:24s} {src:10s}: {k:4d}/{n:<4d} = {100 * k / max(n, 1):5.1f} %  "
                           f"(95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)")
             fa, det = cur["aa_resampled"]["rate"], cur["slow_resampled"]["rate"]
-            print(f"   => A/A false-alarm rate {100 * fa:.1f} %, 15 % slowdown detection {100 * det:.1f} %"
+            print(f"   => A/A false-alarm rate {100 * fa:.2f} %, {FACTOR - 1:.0%} slowdown detection {100 * det:.1f} %"
                   + (f"; whole nightly false alarm <= {min(1.0, n_rows * fa):.1%} (Bonferroni)"
                      if n_rows > 1 else ""))
     out["seconds"] = round(time.perf_counter() - t0, 1)
-    print(f"({args.runs} runs x {args.repeats} repeats, k={args.k}, {out['seconds']:.0f} s)")
+    print(f"({args.runs} runs x {args.repeats} repeats measured, trials of {args.trial_repeats} repeats, "
+          f"k={args.k}, {out['seconds']:.0f} s)")
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
     return 0

@@ -6,6 +6,7 @@ a missing backend each become a row with the reason while the run goes on.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -140,6 +141,7 @@ def test_tflite_runtime_backend_names_its_venv_or_skips():
         assert probe.returncode != 0        # the side venv stays torch-free
     else:
         assert why == "tflite-runtime env not set up (run blendbench setup-runtimes)"
+        assert os.environ.get("CI") != "true", f"CI=true: a promised backend is missing: {why}"
 
 
 def test_quantized_tensor_io_uses_scale_and_zero_point():

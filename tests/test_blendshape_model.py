@@ -190,7 +190,11 @@ def test_table1_json_cli(tmp_path):
     rows = json.loads(r.stdout.strip().splitlines()[-1])["rows"]
     assert set(rows["pairwise_diff"]) == {"lips", "eyes", "avg"}
     if shipped.exists():
-        assert {"neutral_baseline", "offline_fit", "realtime_clean", "realtime_noisy"} <= set(rows)
+        assert {"neutral_baseline", "offline_fit", "offline_fit_identity_fitted", "realtime_clean",
+                "realtime_noisy"} <= set(rows)
+        doc = json.loads((tmp_path / "table1.json").read_text())
+        assert doc["given"]["offline_fit_identity_fitted"].startswith("nothing") and "realtime_clean" in doc["coef_mae"]
+        assert "| handed of the truth |" in (tmp_path / "table1.md").read_text()
     notes = json.loads((tmp_path / "table1.json").read_text())["notes"]
     if "landmark_rows" not in notes:     # rendered: both landmark rows are there
         assert {"landmark_model", "realtime_from_landmark_model"} <= set(rows)

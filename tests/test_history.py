@@ -149,7 +149,7 @@ def test_compare_latency_accuracy_and_status():
     base = [{"run_id": f"r0{i}", "rows": make_run(f"r0{i}", seed=i)["rows"]} for i in range(3)]
     cur = make_run("r10", seed=10)["rows"]
     cur[0]["repeat_p50_ms"] = [x * 1.3 for x in cur[0]["repeat_p50_ms"]]       # fp32 1t: 30 % slower
-    cur[2]["dmne"] = 0.5                                                        # int8 1t: beyond 0.3
+    cur[2]["dmne"] = cur[2]["dmne"] + 0.1                                      # int8 1t: 0.1 worse > 0.2 x 0.3
     cur[3].update(status="failed", reason="worker crashed: signal 11")          # int8 2t: was ok
     thresholds = {"fp32": {"dmne_clean": 0.01, "dmne_noisy": 0.01},
                   "int8-dynamic": {"dmne_clean": 0.3, "dmne_noisy": 0.3}}
@@ -158,6 +158,19 @@ def test_compare_latency_accuracy_and_status():
     assert regs == {("latency", "blendshapes.onnx.fp32", 1), ("accuracy:dmne", "blendshapes.onnx.int8-dynamic", 1),
                     ("status", "blendshapes.onnx.int8-dynamic", 2)}
     assert c["regressions"] == 3 and c["summary"].startswith("3 regression(s)")
+    gone = [r for r in make_run("r12", seed=12)["rows"] if r["threads"] == 1]          # the 2-thread rows missing
+    missing = {(f["variant"], f["current"]) for f in compare(gone, base, thresholds)["findings"] if f["kind"] == "status"}
+    assert missing == {("blendshapes.onnx.fp32", "missing"), ("blendshapes.onnx.int8-dynamic", "missing")}
+    new = make_run("r13", seed=13)["rows"]
+    for r in base[0]["rows"] + base[1]["rows"] + base[2]["rows"]:
+        r["sha256"] = "a" * 64
+    for r in new:
+        r["sha256"] = "a" * 64 if r["variant"].endswith("int8-dynamic") else "b" * 64
+    new[0]["repeat_p50_ms"] = [x * 1.3 for x in new[0]["repeat_p50_ms"]]              # new file: not a regression
+    c = compare(new, base, thresholds)
+    fresh = [f for f in c["findings"] if f["verdict"] == "new baseline"]
+    assert {f["variant"] for f in fresh} == {"blendshapes.onnx.fp32"} and "sha256 aaaaaaaaaaaa -> bbbbbbbbbbbb" \
+        in fresh[0]["detail"] and c["regressions"] == 0 and "start a new baseline" in c["summary"]
     assert compare(make_run("r11", seed=11)["rows"], base, thresholds)["regressions"] == 0
     assert compare(cur, [], thresholds)["summary"] == "no baseline yet (first stored run)"
 
@@ -198,7 +211,7 @@ def test_nightly_records_failures_and_still_writes_the_report(tmp_path, monkeypa
         monkeypatch.setitem(sys.modules, name, mod)
     args = ["nightly", "--db", str(tmp_path / "h.sqlite"), "--reports", str(tmp_path / "reports"),
             "--out", str(tmp_path / "art"), "--threads", "1", "--no-baselines"]
-    assert main(args) == 1                                  # validate failed
+    assert main(args) == 3                                  # validate failed: a gate failure
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert "FAIL" in line and "failed steps: validate" in line
     rep = json.loads((tmp_path / "reports" / "latest" / "report.json").read_text())

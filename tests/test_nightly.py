@@ -20,13 +20,17 @@ def _result(failed=(), regressions=()):
             "seconds": 3.2}
 
 
-def test_summary_is_ok_only_without_failed_steps_or_regressions():
+def test_summary_exit_codes_clean_regression_gate_failure():
     line, status = run_summary(_result())
     assert status == 0 and line.startswith("nightly r1: OK - 0 regression(s);") and "report /x/r1/report.html" in line
     line, status = run_summary(_result(failed=["bench"]))
-    assert status == 1 and "FAIL - failed steps: bench" in line
+    assert status == 3 and "FAIL - failed steps: bench" in line                    # gate failure
     line, status = run_summary(_result(regressions=[{"row": 1}]))
-    assert status == 1 and "FAIL - 1 regression(s)" in line
+    assert status == 1 and "FAIL - 1 regression(s)" in line                        # regression only
+    res = _result(regressions=[{"row": 1}])
+    res["report"]["rows"] = [{"status": "failed"}, {"status": "unsupported"}, {"status": "ok"}]
+    line, status = run_summary(res)
+    assert status == 3 and "1 row(s) failed" in line                               # a failed row wins over 1
 
 
 def test_json_verdict_and_list_options():

@@ -7,7 +7,7 @@ import io
 import numpy as np
 import pytest
 
-from harness.bench_plan import accuracy_groups, from_validation, latency_config
+from harness.bench_plan import latency_config
 from harness.op_profile import profile_summary
 from harness.progress import Steps
 from harness.report_sections import op_profile_tables, time_tables
@@ -52,30 +52,6 @@ def test_latency_config_bounds_slow_engines_and_bare_once():
     assert latency_config(cfg, Slow(), None, 2)["bare"] is False
     assert latency_config(cfg, Slow(), {"min_runs": 5}, 1)["min_runs"] == 50     # a caller's protocol wins
     assert latency_config(cfg, object(), None, 1)["min_runs"] == 50
-
-
-def test_accuracy_groups_and_validation_reuse():
-    class Fast:
-        name = "onnxruntime"
-
-    class Cl:
-        name, eval_n = "opencl-opencv", 64
-
-    class Lite:
-        name = "litert"
-    val = {"n": 256, "variants": [
-        {"name": "m.onnx.fp32", "runtime": "onnxruntime", "status": "ok", "reason": "", "mne_clean": 2.4,
-         "mne_noisy": 2.5, "mne_lips": 2.3, "mne_eyes": 2.0, "dmne_clean": 0.0, "dmne_noisy": 0.0, "max_abs": 1e-5,
-         "mean_abs": 1e-6, "cosine": 1.0, "cosine_min": 1.0},
-        {"name": "m.tflite.fp32", "runtime": "tflite-runtime", "status": "skipped", "reason": "skipped: no venv"},
-        {"name": "m.onnx.int8", "runtime": "onnxruntime", "status": "failed", "reason": "cannot load"}]}
-    rows, covered = from_validation(val)
-    assert covered == {"onnxruntime"}
-    assert rows[("m.onnx.fp32", "onnxruntime")]["metrics"]["mne_avg"] == 2.4
-    assert rows[("m.onnx.fp32", "onnxruntime")]["n"] == 256
-    assert rows[("m.onnx.int8", "onnxruntime")]["status"] == "failed"
-    assert accuracy_groups([Fast, Cl, Lite], 256, covered) == {256: [Lite], 64: [Cl]}
-    assert from_validation(None) == ({}, set())
 
 
 def test_progress_lines_in_a_log():

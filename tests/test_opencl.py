@@ -21,7 +21,15 @@ from harness.backends import opencl_device as cld
 
 ROOT = Path(__file__).resolve().parents[1]
 _DEVICES, _REASON = cld.list_devices()
-needs_opencl = pytest.mark.skipif(not _DEVICES, reason=f"skipped: {_REASON} (apt-get install pocl-opencl-icd)")
+# a user's machine without PoCL skips these; CI (CI=true) must have it (test_ci_has_an_opencl_device)
+needs_opencl = pytest.mark.skipif(not _DEVICES and os.environ.get("CI") != "true",
+                                  reason=f"skipped: {_REASON} (apt-get install pocl-opencl-icd)")
+
+
+def test_ci_has_an_opencl_device():
+    if os.environ.get("CI") != "true" and not _DEVICES:
+        pytest.skip(f"{_REASON} (a user's machine; CI must have PoCL)")
+    assert _DEVICES, f"CI=true: PoCL, a promised backend, is missing: {_REASON}"
 
 _CHILD = textwrap.dedent("""
     import json, sys

@@ -7,6 +7,7 @@ bad input is one clear error line (exit 2).
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from harness.validate import check_bounds, format_table, load_thresholds, valida
 from models.errors import BadInput
 
 MODEL = "blendshapes-tiny"
+TINY_BOUNDS = Path(__file__).with_name("tiny_thresholds.toml")
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +32,7 @@ def artifacts(tmp_path_factory):
 @pytest.fixture(scope="module")
 def result(artifacts, tmp_path_factory):
     return validate_dir(artifacts, n=16, backends=["onnxruntime", "litert", "tflite-runtime"],
-                        report_dir=tmp_path_factory.mktemp("reports"))
+                        report_dir=tmp_path_factory.mktemp("reports"), config=TINY_BOUNDS)
 
 
 def test_every_variant_passes_on_its_primary_runtime(result):
@@ -44,8 +46,11 @@ def test_every_variant_passes_on_its_primary_runtime(result):
             seen.add((e["format"], e["precision"]))
     assert len(seen) == 8
     fp32 = rows[(f"{MODEL}.onnx.fp32", "onnxruntime")]
-    assert [c["metric"] for c in fp32["checks"]] == ["max_abs", "dmne_clean", "dmne_noisy"]
+    assert [c["metric"] for c in fp32["checks"]] == ["max_abs", "coef_p99", "rot_p99_deg", "dmne_clean",
+                                                      "dmne_noisy"]       # no point_p99_px: no points output
     assert fp32["checks"][0]["threshold"] == 1e-4 and fp32["max_abs"] < 1e-5
+    assert fp32["coef_p99"] < 1e-5 and fp32["rot_p99_deg"] < 1e-3 and fp32["task"]["coef_p99"]["output"] == "blendshapes"
+    assert fp32["limiting"]["metric"] in {c["metric"] for c in fp32["checks"]}
 
 
 def test_tflite_runtime_rows_are_reported_not_hidden(result):
@@ -54,6 +59,7 @@ def test_tflite_runtime_rows_are_reported_not_hidden(result):
     for e in rows:
         if e["status"] == "skipped":
             assert "setup-runtimes" in e["reason"] and e["passed"] is None
+            assert os.environ.get("CI") != "true", f"CI=true: tflite-runtime, a promised backend, is missing: {e['reason']}"
         elif e["status"] == "failed":                 # e.g. int8-static: INT8 SQRT unsupported in 2.14
             assert e["passed"] is False and "cannot load" in e["reason"]
             assert e["gating"] is False and e["primary"] is False
@@ -76,14 +82,14 @@ def test_validation_runs_on_the_named_runtimes_only():
 
 def test_table_names_variant_runtime_metric_value_threshold(result):
     table = format_table(result)
-    assert table.startswith("| variant | runtime | bytes | max abs |")
-    assert f"| {MODEL}.tflite.fp32 | litert |" in table and "max_abs <= 0.0001" in table
+    assert table.startswith("| variant | runtime | bytes | max abs | coef p99 (worst) | rot p99 (°) |")
+    assert f"| {MODEL}.tflite.fp32 | litert |" in table and "closest to its bound" in table
     assert table.splitlines()[-1].startswith(("PASSED: ", "FAILED: "))
 
 
 def test_cli_json_exit_codes_and_config(artifacts, tmp_path, capsys):
     rc = main(["validate", str(artifacts), "--json", "--backend", "onnxruntime", "--n", "8",
-               "--report-dir", str(tmp_path / "rep")])
+               "--report-dir", str(tmp_path / "rep"), "--config", str(TINY_BOUNDS)])
     doc = json.loads(capsys.readouterr().out)
     assert rc == 0 and doc["passed"] is True and len(doc["variants"]) == 4
     assert {"name", "format", "precision", "runtime", "max_abs", "dmne_clean", "dmne_noisy", "passed"} \
@@ -95,9 +101,9 @@ def test_cli_json_exit_codes_and_config(artifacts, tmp_path, capsys):
     strict.write_text('[int8-dynamic]\nmax_abs = 1e-9\n')
     rc = main(["validate", str(artifacts), "--backend", "onnxruntime", "--n", "8", "--config", str(strict)])
     out = capsys.readouterr().out
-    assert rc == 1
+    assert rc == 3
     line = next(ln for ln in out.splitlines() if ln.startswith(f"- {MODEL}.onnx.int8-dynamic on onnxruntime"))
-    assert "max_abs = " in line and "(threshold <= 1e-09)" in line
+    assert "max_abs " in line and "> 1e-09" in line
 
 
 def test_wrong_numbers_on_a_runtime_that_loads_the_file_fail_with_numbers(artifacts):
@@ -107,7 +113,7 @@ def test_wrong_numbers_on_a_runtime_that_loads_the_file_fail_with_numbers(artifa
     for e in rows:
         assert e["runtime"] == "test-skewed" and e["status"] == "ok" and e["passed"] is False
         assert e["max_abs"] >= 0.04 and e["dmne_clean"] > 0.5
-        assert "dmne_clean = " in e["reason"]
+        assert e["reason"].startswith("accuracy: ") and "dmne_clean " in e["reason"]
 
 
 def test_bad_input_is_one_clear_line(artifacts, tmp_path, capsys):
@@ -133,11 +139,14 @@ def test_bad_input_is_one_clear_line(artifacts, tmp_path, capsys):
 
 def test_thresholds_defaults_override_and_check(tmp_path):
     th = load_thresholds()
-    assert th["fp32"] == {"max_abs": 1e-4, "dmne_clean": 0.01, "dmne_noisy": 0.01}
-    assert th["fp16"]["dmne_clean"] == 0.05 and th["int8-static"]["dmne_noisy"] == 0.3
+    assert th["fp32"] == {"max_abs": 1e-4, "coef_p99": 1e-4, "rot_p99_deg": 0.01, "point_p99_px": 1e-3,
+                          "dmne_clean": 0.01, "dmne_noisy": 0.01}
+    assert th["fp16"]["dmne_clean"] == 0.02 and th["int8-static"]["dmne_noisy"] == 0.1
+    assert th["blendshapes.int8-static"]["coef_p99"] == 0.05 and th["blendshapes.fp16"]["rot_p99_deg"] == 0.2
     cfg = tmp_path / "t.toml"
     cfg.write_text("[fp16]\ndmne_noisy = 0.2\n")
-    assert load_thresholds(cfg)["fp16"] == {"dmne_clean": 0.05, "dmne_noisy": 0.2}
+    assert load_thresholds(cfg)["fp16"] == {"coef_p99": 0.01, "rot_p99_deg": 0.2, "dmne_clean": 0.02,
+                                            "dmne_noisy": 0.2}
     cfg.write_text("[fp16]\nspeed = 1\n")
     with pytest.raises(BadInput, match="unknown metric 'speed'"):
         load_thresholds(cfg)
@@ -155,15 +164,46 @@ def test_per_model_thresholds_override_one_model_only(tmp_path):
     th = load_thresholds()
     assert bounds_for(th, "landmarks", "fp32")["max_abs"] == 1e-3        # pixels, not coefficients
     assert bounds_for(th, "blendshapes", "fp32")["max_abs"] == 1e-4
-    assert bounds_for(th, "landmarks", "fp16") == th["fp16"]
+    assert bounds_for(th, "landmarks", "fp16")["point_p99_px"] == 0.1
     assert bounds_for(th, "landmarks", "fp64") is None
     cfg = tmp_path / "t.toml"
     cfg.write_text("[blendshapes.int8-static]\ndmne = 0.5\n")
     assert bounds_for(load_thresholds(cfg), "blendshapes", "int8-static")["dmne_noisy"] == 0.5
-    assert bounds_for(load_thresholds(cfg), "landmarks", "int8-static")["dmne_noisy"] == 0.3
+    assert bounds_for(load_thresholds(cfg), "landmarks", "int8-static")["dmne_noisy"] == 0.1
     for text, msg in (("[nosuchmodel.fp32]\nmax_abs = 1\n", "unknown table"),
                       ("[landmarks.fp64]\nmax_abs = 1\n", "unknown precision table"),
                       ("[landmarks.fp32]\nspeed = 1\n", r"\[landmarks.fp32\] unknown metric")):
         cfg.write_text(text)
         with pytest.raises(BadInput, match=msg):
             load_thresholds(cfg)
+
+
+def test_every_check_has_a_why_comment_per_model_table():
+    from harness.validate import DEFAULT_THRESHOLDS
+    lines = DEFAULT_THRESHOLDS.read_text().splitlines()
+    tables = [i for i, ln in enumerate(lines) if ln.startswith("[")]
+    assert {lines[i] for i in tables} >= {f"[{m}.{p}]" for m in ("blendshapes", "landmarks")
+                                          for p in ("fp32", "fp16", "int8-dynamic", "int8-static")}
+    for i in tables:
+        assert lines[i + 1].startswith("#"), f"{lines[i]} has no comment saying why its bounds"
+
+
+def test_mutated_fp32_files_fail_naming_the_coefficient_and_the_rotation(artifacts, tmp_path):
+    """The gate's own mutation check: one coefficient's head channel x 1.2 fails naming that coefficient;
+    the rotation head tilted fails naming the rotation error in degrees; the untouched file passes."""
+    from harness.mutation import copy_variant, mutate
+    from models.face.topology import blendshape_names
+    name = f"{MODEL}.onnx.fp32"
+    k = blendshape_names().index("jawOpen")
+    mutate(artifacts, tmp_path / "coef", name, "blendshapes", channel=k, factor=1.2)
+    mutate(artifacts, tmp_path / "rot", name, "rotation6d", channel=1, mix_from=0, amount=0.1)
+    copy_variant(artifacts, tmp_path / "control", name)
+    runs = {d: validate_dir(tmp_path / d, n=16, backends=["onnxruntime"]) for d in ("coef", "rot", "control")}
+    assert runs["control"]["passed"] is True
+    coef = runs["coef"]["variants"][0]
+    assert runs["coef"]["passed"] is False and "coef_p99" in coef["reason"] and "(jawOpen)" in coef["reason"]
+    assert coef["task"]["coef_p99"]["worst"] == "jawOpen"
+    rot = runs["rot"]["variants"][0]
+    assert runs["rot"]["passed"] is False and "rot_p99_deg" in rot["reason"] and "°" in rot["reason"]
+    assert rot["rot_p99_deg"] > 0.1                    # 30x the fp32 bound
+    assert "(jawOpen)" in format_table(runs["coef"]) and "rot_p99_deg" in format_table(runs["rot"])

@@ -2,8 +2,8 @@
 
 Its "artifact" is a registered model name (``models.registry.load_model``,
 shipped weights) or a ``.pt`` file written by :func:`write_reference` (a whole
-pickled module plus its I/O names), which is how the harness runs a ModelSpec
-that is not in the registry (tests). torch is imported in ``load`` only.
+pickled module plus its I/O names: the harness's reference, built from the
+checkpoint a variant was exported from, ``harness.reference``). torch is imported in ``load`` only.
 """
 from __future__ import annotations
 
@@ -88,12 +88,12 @@ class TorchBackend:
         return None
 
 
-def write_reference(spec, path: Path) -> Path:
-    """Pickle ``spec``'s eval-mode module (shipped weights if any) with its I/O
-    names, for the torch backend to load in a worker. Returns ``path``."""
+def write_reference(spec, path: Path, checkpoint: Path | None = None) -> Path:
+    """Pickle ``spec``'s eval-mode module with ``checkpoint``'s weights (None: the spec's own build)
+    and its I/O names, for the torch backend to load in a worker. Returns ``path``."""
     import torch
     from models.registry import load_checkpoint_module
-    module = load_checkpoint_module(spec.weights, spec.build) if spec.weights else spec.build()
+    module = load_checkpoint_module(checkpoint, spec.build) if checkpoint else spec.build()
     blob = {"module": module.eval(), "model": spec.name,
             "inputs": [(t.name, tuple(t.shape), t.dtype) for t in spec.inputs],
             "outputs": [t.name for t in spec.outputs]}

@@ -10,6 +10,7 @@ from harness.commands.options import add_labelled_options, add_list_options
 from harness.history import DEFAULT_DB
 from models.atomic import atomic_write
 from models.jsonsafe import json_clean
+from harness.exitcodes import CLEAN, GATE_FAILURE, HELP
 
 
 def register(subparsers) -> None:
@@ -19,8 +20,12 @@ def register(subparsers) -> None:
                     "that loads it, for each thread count. Each configuration runs in its own subprocess with a "
                     "timeout (a crash or hang becomes a failed row); repeats are interleaved round-robin; each "
                     "worker reports load time, p50/p90/p99/mean/std/min, peak RSS and a bare engine-loop p50 "
-                    "(harness overhead); MNE and ΔMNE vs torch fp32 come from the same held-out set. "
-                    "Backends that are missing give rows 'skipped: <reason>'. Exits 1 if any row failed.")
+                    "(harness overhead); each row's own outputs (this backend, this thread count) are checked on the "
+                    "held-out sets against the bounds of harness/thresholds.toml: a miss makes the row "
+                    "'failed: accuracy (<metric> <value> > <bound>)'. OpenCL rows carry their proof of device; a net "
+                    "run on the CPU target is 'fallback: ran on CPU'. Engine limits known per engine version "
+                    "(harness/known_limits.toml) are 'unsupported (known: ...)'. Backends that are missing give "
+                    "rows 'skipped: <reason>'. " + HELP)
     p.add_argument("dir", help="artifact directory written by `blendbench export --out DIR`")
     add_list_options(p, threads_default=[1, 2])
     p.add_argument("--quick", action="store_true", help="short smoke run: 1 repeat, ~0.1 s per config, 32 samples")
@@ -29,6 +34,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-accuracy", action="store_true", help="latency only")
     add_labelled_options(p)
     p.add_argument("--timeout", type=float, metavar="S", help="seconds per subprocess (default 180; quick 60)")
+    p.add_argument("--checkpoint", metavar="PT", help="the variants' source checkpoint, if not at the recorded path")
     p.add_argument("--json", action="store_true", help="print the whole result (rows, machine, versions) as JSON")
     p.add_argument("--out", metavar="FILE", help="also write the JSON result to FILE")
     p.add_argument("--store", action="store_true",
@@ -45,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     result = run_bench(args.dir, backends=args.backends, threads=args.threads or [1, 2], quick=args.quick,
                        repeats=args.repeats, progress=not args.json, n_eval=args.n, accuracy=not args.no_accuracy,
                        timeout=args.timeout, config=args.config, only_models=args.models,
-                       eval_images=args.eval_images, eval_data=args.eval_data)
+                       eval_images=args.eval_images, eval_data=args.eval_data,
+                       checkpoint=args.checkpoint)
     text = json.dumps(json_clean(result), indent=2)
     if args.out:
         atomic_write(args.out, text + "\n")
@@ -53,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     if args.store:
         run_dir = store_bench(result, args.dir, args.reports, args.db)
         print(f"stored as run {run_dir.name}: {run_dir / 'report.html'}")
-    return 1 if any(r["status"] == "failed" for r in result["rows"]) else 0
+    return GATE_FAILURE if any(r["status"] == "failed" for r in result["rows"]) else CLEAN
 
 
 def store_bench(result: dict, artifact_dir: str, reports: str, db: str) -> Path:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 
 from harness.commands.options import ListArg, add_labelled_options, add_list_options
+from harness.exitcodes import HELP
 from harness.history import DEFAULT_DB
 from harness.nightly import DEFAULT_MODELS, NightlyOptions, run_nightly, run_summary
 from harness.regression import DEFAULT_ALPHA, DEFAULT_K
@@ -19,8 +20,8 @@ def register(subparsers) -> None:
                     "check the frame budget, write reports/<run-id>/report.{json,md,html}, store the run in the "
                     "history (SQLite or PostgreSQL, one transaction) and compare each device with the median "
                     "of its last k stored runs of the same mode. With --cluster each bench job runs on the host "
-                    "that owns its device. Exits 1 on a regression, a validation failure, a failed step or a "
-                    "lost row, with a one-line summary; the report is written in every case. With the two shipped models the "
+                    "that owns its device; a row of another artifact sha256 starts a new baseline. One-line summary; the "
+                    "report is written in every case. " + HELP + " With the two shipped models the "
                     "default settings take about 30 minutes on 2 cores (the benchmark is 26 of them); "
                     "--quick a few.",
     )
@@ -56,6 +57,8 @@ def register(subparsers) -> None:
                    help="leave out MediaPipe's released models (baseline rows; `blendbench fetch-baselines`)")
     p.add_argument("--op-profiles", dest="op_profiles", action="store_true", default=None,
                    help="per-op profiles of each variant x backend (default: on, off with --quick)")
+    p.add_argument("--checkpoint", help="with one model in --models: export (and compare against) these weights "
+                   "instead of the shipped ones")
     p.add_argument("--lock-wait", type=float, default=10.0,
                    help="seconds to wait for another nightly's lock before refusing (default: 10)")
 

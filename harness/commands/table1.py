@@ -12,6 +12,7 @@ ROW_TITLES = {
     "pairwise_diff_no_mouthClose": "  ... without mouthClose (implausible alone)",
     "neutral_baseline": "All-neutral prediction (baseline)",
     "offline_fit": "Offline registration (L-BFGS fit)",
+    "offline_fit_identity_fitted": "Offline registration, identity fitted (nothing true handed)",
     "realtime_clean": "Real-time model, clean input",
     "realtime_noisy": "Real-time model, noisy input (~2.4 % MNE)",
     "landmark_model": "Landmark model on held-out renders (paper: face mesh model)",
@@ -34,14 +35,18 @@ def register(sub):
 
 
 def to_markdown(res: dict) -> str:
-    paper = res.get("paper", {})
-    lines = ["| row | ours lips | ours eyes | ours avg | paper lips | paper eyes | paper avg |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+    paper, given = res.get("paper", {}), res.get("given", {})
+    lines = ["| row | handed of the truth | ours lips | ours eyes | ours avg | paper lips | paper eyes | paper avg |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
     for key, row in res["rows"].items():
         p = paper.get(key, {})
         f = lambda d, k: f"{d[k]:.2f}" if k in d else "-"  # noqa: E731
-        lines.append(f"| {ROW_TITLES.get(key, key)} | {f(row, 'lips')} | {f(row, 'eyes')} | {f(row, 'avg')} | "
-                     f"{f(p, 'lips')} | {f(p, 'eyes')} | {f(p, 'avg')} |")
+        lines.append(f"| {ROW_TITLES.get(key, key)} | {given.get(key, '-')} | {f(row, 'lips')} | {f(row, 'eyes')} | "
+                     f"{f(row, 'avg')} | {f(p, 'lips')} | {f(p, 'eyes')} | {f(p, 'avg')} |")
+    if res.get("coef_mae"):
+        lines += ["", "Coefficient MAE vs the true coefficients (mean over the 51 shapes; no identity or pose enters it):",
+                  "", "| row | MAE |", "|---|---:|"]
+        lines += [f"| {ROW_TITLES.get(k, k)} | {v:.4f} |" for k, v in res["coef_mae"].items()]
     return "\n".join(lines)
 
 

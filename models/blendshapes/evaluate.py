@@ -235,34 +235,55 @@ def end_to_end(n: int = 100, seed: int = 0, blendshapes_ckpt=None, landmarks_ckp
     truth = torch.from_numpy(lms[:, subset146(), :2])
     bs = load_model("blendshapes", blendshapes_ckpt)
     rebuilt = lambda x: shared_engine().rebuild146(bs(x)[0], batch.identity, batch.rotation, batch.translation)  # noqa: E731
+    with torch.no_grad():
+        mae = float((bs(pred)[0] - batch.coeffs).abs()[:, 1:].mean())     # nothing true handed: coefficients vs truth
     return {"landmark_model": mne(pred, truth), "realtime_from_landmarks": mne(rebuilt(pred), truth),
-            "realtime_true_landmarks": mne(rebuilt(truth), truth), "n": n, "seed": seed, "artefacts": artefacts}
+            "realtime_true_landmarks": mne(rebuilt(truth), truth), "coef_mae_from_landmarks": mae,
+            "n": n, "seed": seed, "artefacts": artefacts}
+
+
+# what each Table-1 row is handed of the truth (the paper's rows are not told): fit = used to compute the
+# coefficients, score = the coefficients are rebuilt on it before the MNE is taken
+GIVEN = {
+    "pairwise_diff": "mean identity", "pairwise_diff_no_mouthClose": "mean identity",
+    "neutral_baseline": "true identity + pose (score)",
+    "offline_fit": "true identity (fit) + true identity and pose (score)",
+    "offline_fit_identity_fitted": "nothing: own identity and pose (fit and score)",
+    "realtime_clean": "true identity + pose (score)", "realtime_noisy": "true identity + pose (score)",
+    "landmark_model": "nothing", "realtime_from_landmark_model": "true identity + pose (score)",
+}
 
 
 def table1(checkpoint=None, n: int = 2000, n_fit: int = 500, seed: int = 0, n_images: int = 100) -> dict:
     model = load_model("blendshapes", checkpoint)
     ev = evaluate_model(model, n, seed)
     fit = offline_fit_row(n_fit, seed)
+    fit_id = offline_fit_row(n_fit, seed, fit_identity=True)
     rows = {
         "pairwise_diff": pairwise_difference(),
         "pairwise_diff_no_mouthClose": pairwise_difference(exclude=("mouthClose",)),
         "neutral_baseline": neutral_baseline(n, seed),
         "offline_fit": fit["mne"],
+        "offline_fit_identity_fitted": fit_id["mne_own_pose"],
         "realtime_clean": ev["mne_clean"],
         "realtime_noisy": ev["mne_noisy"],
     }
+    # coefficient MAE vs the true coefficients (mean over the 51 shapes): no identity or pose enters it
+    coef_mae = {"offline_fit": fit["mae_mean"], "offline_fit_identity_fitted": fit_id["mae_mean"],
+                "realtime_clean": ev["mae_clean"]["mean"], "realtime_noisy": ev["mae_noisy"]["mean"]}
     notes = {}
     if n_images:
         try:
             e2e = end_to_end(n_images, seed, checkpoint)
             rows["landmark_model"] = e2e["landmark_model"]
             rows["realtime_from_landmark_model"] = e2e["realtime_from_landmarks"]
+            coef_mae["realtime_from_landmark_model"] = e2e["coef_mae_from_landmarks"]
         # no EGL (BadInput), no moderngl (ImportError), missing/corrupt landmark weights (OSError, ValueError):
         # the landmark rows are left out, with the reason; anything else is a bug and propagates
         except (ValueError, OSError, ImportError) as e:
             notes["landmark_rows"] = f"skipped: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
     return {"rows": rows, "paper": PAPER_TABLE1, "n": n, "n_fit": n_fit, "seed": seed, "n_images": n_images,
-            "notes": notes,
+            "notes": notes, "coef_mae": coef_mae, "given": GIVEN,
             "fit_faces_per_s": fit["faces_per_s"], "rotation_deg": ev["rotation_deg_clean"],
             "noisy_input_mne": ev["noisy_input_mne"]}
 

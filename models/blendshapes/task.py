@@ -24,7 +24,14 @@ NOISE_MNE_PCT = 2.4
 NOISE_SIGMA_IOD = NOISE_MNE_PCT / 100 / np.sqrt(np.pi / 2)   # E|N(0, s^2 I_2)| = s sqrt(pi/2)
 
 INPUTS = (TensorSpec("landmarks", (1, 146, 2)),)
-OUTPUTS = (TensorSpec("blendshapes", (1, 52)), TensorSpec("rotation6d", (1, 6)))
+OUTPUTS = (TensorSpec("blendshapes", (1, 52), kind="coefficients"),
+           TensorSpec("rotation6d", (1, 6), kind="rotation6d"))
+
+
+def outputs() -> tuple[TensorSpec, ...]:
+    """OUTPUTS with the 52 coefficient names (read from the shared data when a spec is made, not at import)."""
+    from models.face.topology import blendshape_names
+    return (TensorSpec("blendshapes", (1, 52), kind="coefficients", labels=blendshape_names()), OUTPUTS[1])
 
 def add_noise(landmarks: torch.Tensor, g: torch.Generator, sigma_iod: float = NOISE_SIGMA_IOD) -> torch.Tensor:
     r = regions146()
@@ -38,6 +45,20 @@ def make_eval_set(n: int, seed: int, noisy: bool) -> EvalSet:
     x = add_noise(b.landmarks146, g) if noisy else b.landmarks146
     return EvalSet(inputs={"landmarks": x.numpy().astype(np.float32)},
                    extra={"batch": b, "noisy": noisy, "seed": seed})
+
+
+# The training monitor's own split (models/blendshapes/train.py): never the held-out test seeds that the
+# model card, Table 1 and the harness score on (HELDOUT_SEED_OFFSET, and 2x for the calibration data).
+VALIDATION_SEED_OFFSET = 6 * HELDOUT_SEED_OFFSET
+
+
+def make_validation_set(n: int, seed: int, noisy: bool = False) -> EvalSet:
+    """Validation samples for training curves and stage choices (not the test split of ``make_eval_set``)."""
+    g = torch.Generator().manual_seed(seed + VALIDATION_SEED_OFFSET)
+    b = shared_engine().sample(n, g)
+    x = add_noise(b.landmarks146, g) if noisy else b.landmarks146
+    return EvalSet(inputs={"landmarks": x.numpy().astype(np.float32)},
+                   extra={"batch": b, "noisy": noisy, "seed": seed, "split": "validation"})
 
 
 def rebuild(coeffs: np.ndarray | torch.Tensor, es: EvalSet) -> torch.Tensor:
@@ -75,7 +96,7 @@ def calibration(n: int, seed: int) -> dict[str, np.ndarray]:
 
 
 def spec(name, build, weights, description) -> ModelSpec:
-    return ModelSpec(name=name, build=build, inputs=INPUTS, outputs=OUTPUTS, weights=weights,
+    return ModelSpec(name=name, build=build, inputs=INPUTS, outputs=outputs(), weights=weights,
                      channel_last=False, calibration=calibration, eval_set=make_eval_set, score=score,
                      description=description, task="blendshapes")
 

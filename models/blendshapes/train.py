@@ -48,6 +48,8 @@ class TrainConfig:
     p_isolated: float = 0.15       # share of samples with one shape (or L/R pair) alone: teaches weak shapes
     yaw_deg: float = 45.0          # training yaw range (eval stays at the data engine's +-45)
     init: str = ""                 # start from these weights (fine-tune: fresh optimizer and schedule)
+    eval_every: int = 500          # validation MNE every this many steps (0: never)
+    val_n: int = 512               # validation samples (task.make_validation_set: its own seed, not the test split)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -94,7 +96,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
     model = BlendshapeMixer(cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
-    step, wall, history_stages = 0, 0.0, []
+    step, wall, history_stages, val = 0, 0.0, [], []
     if cfg.init and not (resume and out.exists()):
         ck = torch.load(cfg.init, map_location="cpu", weights_only=False)
         if ck.get("config", {}).get("model") != cfg.model.to_dict():
@@ -110,6 +112,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
             opt.load_state_dict(ck["optimizer"])
         gen.set_state(ck["generator"])
         step, wall, history_stages = ck["step"], ck.get("wall_seconds", 0.0), ck.get("stages", [])
+        val = ck.get("validation", [])
         log(f"resumed {out} at step {step}")
     log(f"model: {count_params(model):,} params; data seed {cfg.seed}; {cfg.steps} steps x batch {cfg.batch}")
     history_stages = stages.begin(history_stages, "blendshapes", cfg, step, out)
@@ -129,15 +132,35 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
             bar.update(step, rec)
             elapsed = time.time() - t0
             timeout = cfg.max_minutes and elapsed > cfg.max_minutes * 60
+            if cfg.eval_every and (step % cfg.eval_every == 0 or step == cfg.steps):
+                val.append({"step": step, **validation_mne(model, cfg)})
+                log(f"step {step}: validation MNE clean {val[-1]['clean']:.3f} % / noisy {val[-1]['noisy']:.3f} %")
             if step % cfg.ckpt_every == 0 or step == cfg.steps or timeout:
                 history_stages = stages.update(history_stages, step, elapsed - wall)
                 save_checkpoint(out, model, opt, step, cfg,
-                                {"generator": gen.get_state(), "wall_seconds": elapsed, "stages": history_stages})
+                                {"generator": gen.get_state(), "wall_seconds": elapsed, "stages": history_stages,
+                                 "validation": val})
             if timeout:
                 log(f"time limit reached at step {step}")
                 break
     return {"step": step, "wall_seconds": time.time() - t0, "last": history[-1] if history else None,
-            "first": history[0] if history else None}
+            "first": history[0] if history else None, "validation": val}
+
+
+@torch.no_grad()
+def validation_mne(model, cfg: TrainConfig) -> dict:
+    """MNE avg (%) on the validation split (clean and noisy), the training monitor; the model is put back
+    in train mode. The split has its own seed (``task.VALIDATION_SEED_OFFSET``): stage choices made on this
+    curve leave the test split (model card, Table 1) untouched."""
+    from models.blendshapes.task import make_validation_set, score
+    model.eval()
+    out = {}
+    for name, noisy in (("clean", False), ("noisy", True)):
+        es = make_validation_set(cfg.val_n, cfg.seed, noisy)
+        coef = model(torch.from_numpy(es.inputs["landmarks"]))[0].numpy()
+        out[name] = float(score({"blendshapes": coef}, es)["avg"])
+    model.train()
+    return out
 
 
 SHIPPED_FIELDS = ("wall_seconds", "stages")      # provenance kept in the shipped weights (models.training.export_weights)

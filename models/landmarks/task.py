@@ -26,7 +26,7 @@ from models.landmarks.tracking import TrackJitter, jittered_align_matrix
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 INPUTS = (TensorSpec("image", (1, 256, 256, 3)),)
-OUTPUTS = (TensorSpec("landmarks", (1, 478, 3)),)
+OUTPUTS = (TensorSpec("landmarks", (1, 478, 3), kind="points"),)
 EVAL_SEED_OFFSET = 3 * HELDOUT_SEED_OFFSET
 CALIB_SEED_OFFSET = 4 * HELDOUT_SEED_OFFSET
 VAL_SEED_OFFSET = 5 * HELDOUT_SEED_OFFSET   # the validation split (training curves, choices): apart from the test split

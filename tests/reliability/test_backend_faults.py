@@ -17,9 +17,9 @@ FAULTS = {  # backend -> (status, text the reason must hold)
     "harness.testing:CrashingBackend": ("failed", "crashed: signal SIGSEGV"),
     "harness.testing:HangingBackend": ("failed", "timeout after 8s"),
     "harness.testing:OOMBackend": ("failed", "out of memory (limit 1024 MB)"),
-    "harness.testing:NaNBackend": ("failed", "wrong numbers: max_abs = nan"),
-    "harness.testing:ZerosBackend": ("failed", "wrong numbers: max_abs"),
-    "harness.testing:SkewedBackend": ("failed", "wrong numbers: max_abs"),
+    "harness.testing:NaNBackend": ("failed", "accuracy (max_abs nan > "),
+    "harness.testing:ZerosBackend": ("failed", "accuracy (max_abs "),
+    "harness.testing:SkewedBackend": ("failed", "accuracy (max_abs "),
     "harness.testing:UnsupportedBackend": ("skipped", "skipped: unsupported: test engine has no kernel"),
     "harness.testing:MissingBackend": ("skipped", "skipped: test-missing is not installed on purpose"),
 }

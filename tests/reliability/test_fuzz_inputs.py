@@ -369,9 +369,9 @@ def test_cli_bad_inputs_are_one_line_exit_2(good, tmp_path):
         assert err and err[-1].startswith("error: ") and len([ln for ln in err if ln.startswith("error")]) == 1
         assert named in err[-1], (args, err[-1])
         count("CLI (subprocess, exit 2)", "clear_error")
-    # bench goes on past a corrupt artifact: a failed row naming the file (exit 1), no traceback
+    # bench goes on past a corrupt artifact: a failed row naming the file (exit 3, a gate failure), no traceback
     p = _cli("bench", str(trunc), "--quick", "--backend", "onnxruntime,litert", "--threads", "1")
-    assert p.returncode == 1 and "Traceback" not in p.stderr and "corrupt TFLite flatbuffer" in p.stdout, p.stdout
+    assert p.returncode == 3 and "Traceback" not in p.stderr and "corrupt TFLite flatbuffer" in p.stdout, p.stdout
 
 
 def test_zz_report_counts(record_property):

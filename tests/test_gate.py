@@ -1,0 +1,146 @@
+"""The gate's own pieces: per-output metrics, the reference checkpoint, row checks, known limits,
+latency pooling."""
+from __future__ import annotations
+
+import math
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from harness.output_metrics import rotation_angle_deg, task_metrics
+from harness.row_checks import accuracy, apply_known_limits, device_proof, load_known_limits
+from harness.validate import load_thresholds, validate_dir
+from models.errors import BadInput
+from models.registry import TensorSpec
+
+MODEL = "blendshapes-tiny"
+
+
+def _r6(deg: float) -> np.ndarray:
+    """6D of a rotation by ``deg`` about z (first two columns, column-major)."""
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, s, 0.0, -s, c, 0.0]])
+
+
+def test_rotation_error_is_the_geodesic_angle_in_degrees():
+    assert rotation_angle_deg(_r6(0), _r6(10))[0] == pytest.approx(10.0, abs=1e-6)
+    assert rotation_angle_deg(_r6(30) * 3.0, _r6(-15))[0] == pytest.approx(45.0, abs=1e-6)   # scale-free
+
+
+def test_task_metrics_name_the_worst_coefficient_and_nan_fails():
+    outs = (TensorSpec("blendshapes", (1, 4), kind="coefficients", labels=("a", "b", "c", "d")),
+            TensorSpec("rotation6d", (1, 6), kind="rotation6d"), TensorSpec("landmarks", (1, 5, 3), kind="points"))
+    rng = np.random.default_rng(0)
+    ref = {"blendshapes": rng.random((100, 4)), "rotation6d": np.repeat(_r6(0), 100, 0),
+           "landmarks": rng.random((100, 5, 3)) * 256}
+    out = {k: v.copy() for k, v in ref.items()}
+    out["blendshapes"][:, 2] += 0.2
+    out["rotation6d"] = np.repeat(_r6(3), 100, 0)
+    out["landmarks"][..., 0] += 0.5
+    m = task_metrics(outs, ref, out)
+    assert m["coef_p99"] == pytest.approx(0.2) and m["task"]["coef_p99"]["worst"] == "c"
+    assert m["rot_p99_deg"] == pytest.approx(3.0, abs=1e-6) and m["point_p99_px"] == pytest.approx(0.5)
+    out["blendshapes"][0, 0] = np.nan
+    assert math.isnan(task_metrics(outs, ref, out)["coef_p99"])
+
+
+def test_a_row_outside_its_bounds_fails_with_the_metric_and_a_fallback_row_is_labelled():
+    th = load_thresholds()
+    outs = (TensorSpec("blendshapes", (1, 52), kind="coefficients"), TensorSpec("rotation6d", (1, 6), kind="rotation6d"))
+    row = {"model": "blendshapes", "precision": "int8-static", "status": "ok", "reason": ""}
+    m = {"max_abs": 0.3, "dmne": 0.02, "dmne_noisy": 0.01, "coef_p99": 0.12, "rot_p99_deg": 0.5,
+         "task": {"coef_p99": {"output": "blendshapes", "worst": "jawOpen"}}}
+    accuracy(row, m, th, outs)
+    assert row["status"] == "failed" and row["reason"] == "accuracy (coef_p99 0.12 > 0.05 (jawOpen))"
+    assert row["limiting"]["metric"] == "coef_p99"
+    r = {"status": "ok", "reason": "", "backend": "opencl-opencv"}
+    device_proof(r, {"platform": "Portable Computing Language", "device": "cpu-x", "ran_on_opencl": False,
+                     "target": "OPENCL", "evidence": {"layers": 9, "layer_targets": {"OCV/CPU": 9},
+                                                      "cpu_fallback_layers": 0}})
+    assert r["status"] == "fallback" and r["reason"].startswith("fallback: ran on CPU (9 layers on OCV/CPU")
+    assert r["opencl"]["platform"] == "Portable Computing Language" and r["opencl"]["ran_on_opencl"] is False
+
+
+def test_known_engine_limits_are_unsupported_known_and_a_fixed_one_is_flagged(tmp_path):
+    limits = load_known_limits()
+    rows = [{"variant": "landmarks.tflite.fp16", "backend": "opencl-opencv", "status": "failed",
+             "reason": "crashed: signal SIGSEGV"},
+            {"variant": "blendshapes.tflite.int8-static", "backend": "opencl-opencv", "status": "ok", "reason": ""},
+            {"variant": "landmarks.tflite.fp32", "backend": "opencl-opencv", "status": "failed",
+             "reason": "crashed: signal SIGSEGV"}]
+    apply_known_limits(rows, limits, {"opencl-opencv": "4.14.0.94"})
+    assert rows[0]["status"] == "unsupported" and rows[0]["reason"].startswith("unsupported (known: OpenCV DNN 4.14")
+    assert "segfaults" in rows[1]["known_limit_fixed"]
+    assert rows[2]["status"] == "failed"                       # not a known limit: a new failure
+    other = [{"variant": "landmarks.tflite.fp16", "backend": "opencl-opencv", "status": "failed",
+              "reason": "crashed: signal SIGSEGV"}]
+    apply_known_limits(other, limits, {"opencl-opencv": "4.15.0"})
+    assert other[0]["status"] == "failed"                      # another engine version: not known
+    bad = tmp_path / "k.toml"
+    bad.write_text('[[limit]]\nbackend = "x"\n')
+    with pytest.raises(BadInput, match="misses"):
+        load_known_limits(bad)
+
+
+def test_every_repeat_gives_the_same_number_of_timed_runs():
+    from harness.bench import _merge_latency
+    fast = {"latency": {"times_ms": [1.0] * 90, "p50_ms": 1.0, "mean_ms": 1.0}, "load_ms": 1, "loadavg_before": 0,
+            "loadavg_after": 0}
+    slow = {"latency": {"times_ms": [3.0] * 30, "p50_ms": 3.0, "mean_ms": 3.0}, "load_ms": 1, "loadavg_before": 0,
+            "loadavg_after": 0}
+    row: dict = {}
+    _merge_latency(row, [fast, slow, fast])
+    assert row["runs_per_repeat"] == 30 and row["n_runs"] == 90
+    assert row["mean_ms"] == pytest.approx(5.0 / 3)                # pooled all: (180 + 90) / 210 = 1.29
+
+
+@pytest.fixture(scope="module")
+def other_checkpoint(tmp_path_factory):
+    from models.registry import get_model
+    d = tmp_path_factory.mktemp("ckpt")
+    with torch.random.fork_rng():
+        torch.manual_seed(123)                                 # not the tiny model's own seeded weights
+        state = get_model(MODEL).build().state_dict()
+        state = {k: v + 0.05 * torch.randn_like(v) if v.is_floating_point() else v for k, v in state.items()}
+    torch.save({"model": state}, d / "other.pt")
+    return d / "other.pt"
+
+
+def test_export_checkpoint_then_validate_uses_that_checkpoint_as_reference(other_checkpoint, tmp_path):
+    from quantization.export import export_all
+    art = tmp_path / "art"
+    m = export_all(art, [MODEL], checkpoint=other_checkpoint, variants="onnx.fp32,tflite.fp32", progress=False)
+    assert m["variants"][0]["source_checkpoint"] == str(other_checkpoint.resolve())
+    res = validate_dir(art, n=8, backends=["onnxruntime", "litert"])
+    assert res["passed"], [e["reason"] for e in res["variants"]]
+    assert all("other.pt" in e["reference"] for e in res["variants"])
+    moved = tmp_path / "moved.pt"
+    shutil.move(other_checkpoint, moved)
+    with pytest.raises(BadInput, match=r"exported from a checkpoint with sha256 .* is missing.*--checkpoint"):
+        validate_dir(art, n=8, backends=["onnxruntime"])
+    assert validate_dir(art, n=8, backends=["onnxruntime"], checkpoint=moved)["passed"]
+    wrong = tmp_path / "wrong.pt"
+    torch.save({"model": {}}, wrong)
+    with pytest.raises(BadInput, match=r"--checkpoint .*wrong.pt has sha256"):
+        validate_dir(art, n=8, backends=["onnxruntime"], checkpoint=wrong)
+    shutil.move(moved, other_checkpoint)
+
+
+def test_sensitivity_table_one_layer_in_float(capsys):
+    from harness.cli import main
+    from harness.sensitivity import format_table, sensitivity
+    res = sensitivity(MODEL, "int8-static", "float-one", n=8, calib_n=16, layers=["/embed_points/Conv"])
+    assert [r["layer"] for r in res["rows"]] == ["(all layers quantized)", "(fp32 file)", "/embed_points/Conv"]
+    assert res["rows"][1]["metrics"]["coef_p99"] == 0 and res["rows"][0]["metrics"]["coef_p99"] > 0
+    table = format_table(res)
+    assert "| /embed_points/Conv | Conv |" in table and "coef_p99" in table and "rot_p99_deg" in table
+    assert main(["sensitivity", MODEL, "--layers", "/nope", "--n", "4", "--calib-n", "8"]) == 2
+    assert "no such node /nope" in capsys.readouterr().err
+
+
+def test_float_layers_config_keeps_the_first_convolutions_float():
+    from quantization.float_layers import float_first
+    assert float_first("blendshapes", "int8-static") == 6 and float_first("blendshapes", "int8-dynamic") == 2
+    assert float_first("landmarks", "int8-static") == 0 and float_first(MODEL, "int8-dynamic") == 0
