@@ -51,7 +51,7 @@ def _nan_if_bad(a: np.ndarray, b: np.ndarray) -> bool:
     return not (np.isfinite(a).all() and np.isfinite(b).all())
 
 
-def output_metrics(kind: str, ref: np.ndarray, out: np.ndarray, labels=()) -> dict:
+def metrics_of_output(kind: str, ref: np.ndarray, out: np.ndarray, labels=()) -> dict:
     """The metrics of one output (module docstring); ``detail`` holds what a report names."""
     ref, out = np.asarray(ref, np.float64), np.asarray(out, np.float64)
     n = len(ref)
@@ -94,7 +94,7 @@ def task_metrics(outputs_spec, ref: dict[str, np.ndarray], out: dict[str, np.nda
     for t in outputs_spec:
         if t.name not in ref or t.name not in out:
             continue
-        m = output_metrics(getattr(t, "kind", ""), ref[t.name], out[t.name], getattr(t, "labels", ()))
+        m = metrics_of_output(getattr(t, "kind", ""), ref[t.name], out[t.name], getattr(t, "labels", ()))
         detail = m.pop("detail")
         for k, v in m.items():
             if k not in res or not (res[k] >= v):     # NaN wins: it must fail

@@ -72,7 +72,7 @@ def read_outputs(dsts: dict) -> dict | None:
 def check_rows(configs, refs: dict, outputs: dict, n_of: dict, registry, thresholds: Mapping) -> None:
     """Every measured row's own outputs against its reference and bounds (:func:`accuracy`); a row whose
     outputs equal, bit for bit, those of the same file and backend at another thread count reuses them."""
-    from harness.accuracy import compare, reference_key
+    from harness.accuracy import output_metrics, reference_key
     from harness.validate import compared
     seen: dict = {}
     for row, v, _b in configs:
@@ -91,7 +91,7 @@ def check_rows(configs, refs: dict, outputs: dict, n_of: dict, registry, thresho
             metrics, note = same[1], f"outputs bit-identical to the {same[2]}-thread row: metrics reused"
         else:
             try:
-                metrics, note = compare(registry.spec(v.model), ref["sets"], ref["out"], out, v.compare_outputs), ""
+                metrics, note = output_metrics(registry.spec(v.model), ref["sets"], ref["out"], out, v.compare_outputs), ""
             except (KeyError, ValueError) as e:
                 row.update(status="failed", reason=f"accuracy: the outputs do not match the model's ({e})")
                 continue

@@ -64,7 +64,7 @@ def sensitivity(target: str, scheme: str = "int8-static", mode: str = "float-one
                 calib_n: int = 128, calib_seed: int = 0, layers: list[str] | None = None, progress=None) -> dict:
     """{"model", "scheme", "mode", "n", "rows": [{"layer", "op", "metrics": {...}}], "bounds"}; the first
     rows are "(all layers quantized)" and "(fp32 file)". ``layers``: only these node names."""
-    from harness.accuracy import bounds_for, compare
+    from harness.accuracy import bounds_for, output_metrics
     from harness.validate import load_thresholds
     from quantization import export_onnx
     if scheme not in SCHEMES:
@@ -91,7 +91,7 @@ def sensitivity(target: str, scheme: str = "int8-static", mode: str = "float-one
     out = []
     for r in rows:
         tick(f"{scheme} {mode}: {r['layer']}")
-        m = compare(spec, sets, ref, _run_onnx(r["data"](), sets, ins, outs))
+        m = output_metrics(spec, sets, ref, _run_onnx(r["data"](), sets, ins, outs))
         out.append({"layer": r["layer"], "op": r["op"], "metrics": m})
     return {"model": spec.name, "scheme": scheme, "mode": mode, "n": n, "seed": seed, "calib_n": calib_n,
             "rows": out, "bounds": bounds_for(load_thresholds(), spec.name, scheme) or {}}
