@@ -76,7 +76,7 @@ def test_report_files_from_synthetic_rows(tmp_path):
     assert resolve_run("latest", tmp_path) == run_dir.resolve()
 
     md = (run_dir / "report.md").read_text()
-    assert "## Failed, fallback, unsupported and skipped rows" in md
+    assert "## Failed, fallback, unsupported, skipped and lost rows" in md
     assert "1 row failed: 1 × worker crashed: signal 11 (SIGSEGV)" in md
     assert "2 rows skipped" in md and "tflite-runtime side venv not set up" in md
     assert "## Frame budget (this-machine)" in md and "PASS" in md
