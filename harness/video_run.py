@@ -23,9 +23,11 @@ def add_video_arguments(p) -> None:
                    help="map the user's rest scores to 0 (1 stays 1): the median of the first N frames, or of a "
                         "neutral picture")
     from harness.video import DETECTORS
-    g.add_argument("--detector", choices=DETECTORS, default="auto",
-                   help="face detector for the first frame and re-detection: auto = the project's (task detector) "
-                        "when its weights ship, else OpenCV's Haar cascade (default auto)")
+    g.add_argument("--detector", default="auto", metavar="|".join(DETECTORS) + "|mediapipe|NAME|FILE",
+                   help="face detector: for a video, of the first frame and re-detection (" + ", ".join(DETECTORS) +
+                        "; auto = the project's (task detector) when its weights ship, else OpenCV's Haar cascade); "
+                        "for a picture, auto/project = the project's, mediapipe = MediaPipe's BlazeFace (packaged "
+                        "fallback), or a registered name / .onnx / .tflite file (default auto)")
     g.add_argument("--fps", type=float, help="frame rate (default: the video's, 30 for a frames folder)")
     g.add_argument("--max-frames", type=int, help="stop after this many frames")
 

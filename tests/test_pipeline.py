@@ -80,17 +80,18 @@ def test_bad_images_raise_badinput(tmp_path, photo):
 
 def test_cli_json_and_overlay(tmp_path, photo, capsys):
     ov = tmp_path / "ov.png"
-    assert main(["run", str(photo), "--landmarks", TINY[0], "--blendshapes", TINY[1], "--json",
+    assert main(["run", str(photo), "--landmarks", TINY[0], "--blendshapes", TINY[1], "--json", "--no-detector",
                  "--overlay", str(ov)]) == 0
-    doc = json.loads(capsys.readouterr().out)
-    assert np.array(doc["landmarks"]).shape == (478, 3)
+    (doc,) = json.loads(capsys.readouterr().out)          # a list of faces; --no-detector: the centred crop's
+    assert np.array(doc["landmarks"]).shape == (478, 3) and doc["box"] is None and doc["score"] is None
     assert len(doc["blendshapes"]) == 52 and np.array(doc["rotation"]).shape == (3, 3)
     assert ov.is_file() and np.asarray(Image.open(ov)).shape[2] == 3
 
 
 def test_cli_text_output_and_bad_file(tmp_path, photo, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert main(["run", str(photo), "--landmarks", TINY[0], "--blendshapes", TINY[1], "--top", "3"]) == 0
+    assert main(["run", str(photo), "--landmarks", TINY[0], "--blendshapes", TINY[1], "--top", "3",
+                 "--detector", "detector-tiny"]) == 0
     out = capsys.readouterr().out
     assert "overlay: astronaut.landmarks.png" in out and (tmp_path / "astronaut.landmarks.png").is_file()
     (tmp_path / "bad.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")
@@ -139,3 +140,27 @@ def test_region_warp_matches_the_full_frame_warp(side, roll):
     off = m.copy()
     off[:, 2] += 5000                                  # the crop lies wholly outside the frame: black
     assert not warp_to_crop(img, off).any()
+
+
+def test_faces_from_the_detector_each_get_their_own_crop(photo, monkeypatch):
+    """Pipeline.faces: one Result per detected box (box, score, landmarks in the image), best first."""
+    from models.detector.detect import Detection
+    pipe = Pipeline(*TINY, detector="detector-tiny")
+    found = [Detection((150.0, 60.0, 300.0, 240.0), 0.97), Detection((20.0, 300.0, 80.0, 370.0), 0.71)]
+    monkeypatch.setattr(type(pipe.detector_stage), "__call__", lambda self, img, n=1, t=None: found[:n])
+    img = load_image(photo)
+    faces = pipe.faces(img, 2)
+    assert [f.score for f in faces] == [0.97, 0.71] and faces[1].box == (20.0, 300.0, 80.0, 370.0)
+    assert "detect" in faces[0].ms and faces[0].to_json()["box"] == [150.0, 60.0, 300.0, 240.0]
+    assert np.abs(faces[0].crop.corners() - faces[1].crop.corners()).max() > 50       # each face its own crop
+    assert len(pipe.faces(img, 1)) == 1
+
+
+def test_cli_max_faces_json_is_a_list(tmp_path, photo, capsys):
+    assert main(["run", str(photo), "--landmarks", TINY[0], "--blendshapes", TINY[1], "--json",
+                 "--detector", "detector-tiny", "--max-faces", "3"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert isinstance(doc, list) and len(doc) <= 3
+    for f in doc:
+        assert len(f["box"]) == 4 and 0 <= f["score"] <= 1 and len(f["blendshapes"]) == 52
+    assert main(["run", str(photo), "--max-faces", "0"]) == 2

@@ -14,18 +14,21 @@ it); the blendshape model reads the 146 points in an upright frame (image
 pixels shifted and scaled as the crop is, not rotated), so its rotation is the
 camera's.
 
+With a detector (``detector``: ``Pipeline.faces``) and no box, the faces are found first
+(``models.detector.detect``) and each detected box makes its first crop.
+
 One module per job: ``image`` (decoding, fuzz hardening), ``crop`` (crop and
-warp geometry), ``stage`` (a model on a backend), ``face`` (the pipeline),
+warp geometry), ``stage`` (a model on a backend), ``detect`` (the detector stage), ``face`` (the pipeline),
 ``overlay`` (drawing), ``timing`` (per-frame app-side cost).
 """
 from harness.pipeline.crop import (CROP, Crop, TrackedCrop, crop_for, crop_input, parse_box, upright_points,
                                    warp_to_crop)
 from harness.pipeline.face import Pipeline, Result, task_io
 from harness.pipeline.image import IMAGE_FORMATS, MAX_PIXELS, check_image, load_image, to_rgb8
-from harness.pipeline.overlay import overlay, save_png
+from harness.pipeline.overlay import overlay, overlay_faces, save_png
 from harness.pipeline.stage import FILE_BACKENDS, Stage
 from harness.pipeline.timing import measure_pre_post_ms
 
 __all__ = ["CROP", "Crop", "TrackedCrop", "crop_for", "crop_input", "parse_box", "upright_points", "warp_to_crop",
            "Pipeline", "Result", "task_io", "IMAGE_FORMATS", "MAX_PIXELS", "check_image", "load_image", "to_rgb8",
-           "overlay", "save_png", "FILE_BACKENDS", "Stage", "measure_pre_post_ms"]
+           "overlay", "overlay_faces", "save_png", "FILE_BACKENDS", "Stage", "measure_pre_post_ms"]

@@ -29,9 +29,13 @@ class Result:
     crop_landmarks: np.ndarray            # (478, 3) crop pixels
     ms: dict[str, float] = field(default_factory=dict)
     passes: int = 1                       # landmark passes behind the result (2: on the tracked crop)
+    box: tuple | None = None              # the face box the first crop was made from (detector's or --box)
+    score: float | None = None            # the detector's score (None: a given box or the centred crop)
 
     def to_json(self) -> dict:
-        return {"landmarks": np.round(self.landmarks, 3).tolist(),
+        return {"box": None if self.box is None else [round(float(v), 2) for v in self.box],
+                "score": None if self.score is None else round(float(self.score), 4),
+                "landmarks": np.round(self.landmarks, 3).tolist(),
                 "blendshapes": {k: round(float(v), 6) for k, v in self.blendshapes.items()},
                 "rotation": np.round(self.rotation, 6).tolist()}
 
@@ -48,7 +52,7 @@ class Pipeline:
     landmarks no crop can be made from, the first pass is the result (``Result.passes`` says which)."""
 
     def __init__(self, landmarks: str = "landmarks", blendshapes: str = "blendshapes", backend: str | None = None,
-                 threads: int = 1, box=None, margin: float = 1.8, passes: int = 2):
+                 threads: int = 1, box=None, margin: float = 1.8, passes: int = 2, detector: str | None = None):
         from models.face.topology import blendshape_names, subset146
         if passes not in (1, 2):
             raise BadInput(f"--passes {passes}: must be 1 (box crop) or 2 (box crop, then tracked crop)")
@@ -57,21 +61,39 @@ class Pipeline:
         self.blendshape_stage = Stage(blendshapes, backend, threads, inputs=bs_in, outputs=bs_out)
         self.box, self.margin, self.passes = box, margin, passes
         self.sub, self.names = subset146(), blendshape_names()
+        self.detector_stage = None
+        if detector is not None and box is None:
+            from harness.pipeline.detect import DetectorStage
+            self.detector_stage = DetectorStage(detector, backend, threads)
 
-    def crop_for(self, img: np.ndarray) -> Crop:
-        return crop_for(img, self.box, self.margin)
+    def crop_for(self, img: np.ndarray, box=None) -> Crop:
+        return crop_for(img, self.box if box is None else box, self.margin)
+
+    def faces(self, img: np.ndarray, max_faces: int = 1) -> list[Result]:
+        """One Result per face, best first: the detector's faces (up to ``max_faces``; none found, an empty
+        list), or the given box / centred crop when the pipeline has no detector. ``ms["detect"]`` on the first."""
+        img = check_image(img)
+        if self.detector_stage is None:
+            return [self(img)]
+        t0 = time.perf_counter()
+        found = self.detector_stage(img, max_faces)
+        ms = (time.perf_counter() - t0) * 1e3
+        out = [self(img, box=d.box, score=d.score) for d in found]
+        if out:
+            out[0].ms["detect"] = ms
+        return out
 
     def _landmarks(self, img: np.ndarray, crop) -> np.ndarray:
         (lm,) = self.landmark_stage(crop_input(img, crop))
         return np.asarray(lm, np.float32).reshape(478, 3)
 
-    def __call__(self, img: np.ndarray) -> Result:
+    def __call__(self, img: np.ndarray, box=None, score: float | None = None) -> Result:
         import torch
 
         from models.blendshapes.mixer import rotation_from_6d
         t0 = time.perf_counter()
         img = check_image(img)
-        crop = self.crop_for(img)
+        crop = self.crop_for(img, box)
         lm = self._landmarks(img, crop)
         t1 = time.perf_counter()
         ms = {"landmarks": (t1 - t0) * 1e3}
@@ -94,4 +116,6 @@ class Pipeline:
         named = dict(zip(self.names, scores.tolist()))
         t4 = time.perf_counter()
         ms.update(blendshapes=(t3 - t2) * 1e3, post=(t4 - t3) * 1e3, total=(t4 - t0) * 1e3)
-        return Result(lm_image, named, rot.astype(np.float64), crop, lm, ms, passes)
+        given = box if box is not None else self.box
+        return Result(lm_image, named, rot.astype(np.float64), crop, lm, ms, passes,
+                      None if given is None else tuple(float(v) for v in given), score)

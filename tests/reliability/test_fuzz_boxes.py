@@ -159,5 +159,5 @@ def test_cli_bad_images_are_one_line_exit_2(tmp_path):
         assert named in err[0], (args, err[0])
         count("CLI (subprocess)", "clear_error")
     p = _cli("run", str(good), "--landmarks", TINY[0], "--blendshapes", TINY[1], "--json", "--box=-4,2,30,40")
-    assert p.returncode == 0 and len(json.loads(p.stdout)["blendshapes"]) == 52, p.stderr[-600:]
+    assert p.returncode == 0 and len(json.loads(p.stdout)[0]["blendshapes"]) == 52, p.stderr[-600:]
     count("CLI (subprocess)", "accepted")
