@@ -29,7 +29,7 @@ from harness.progress import stamp
 from harness.per_device import bench_step, compare_step
 from harness.regression import DEFAULT_ALPHA, DEFAULT_K
 
-DEFAULT_MODELS = ("landmarks", "blendshapes")
+DEFAULT_MODELS = ("landmarks", "blendshapes", "detector")
 SCRATCH = ".nightly-tmp"
 
 

@@ -116,7 +116,7 @@ def load_checkpoint_module(path: Path, build: Callable[[], nn.Module]) -> nn.Mod
 
 
 # The folders under models/ that are models: each has a ``task.py`` that registers it.
-MODEL_PACKAGES = ("blendshapes", "landmarks")
+MODEL_PACKAGES = ("blendshapes", "landmarks", "detector")
 # Extra modules that register models, comma-separated: import paths or ``.py`` files (e.g. the tests'
 # tiny models); the harness's worker subprocesses inherit them through the environment.
 PLUGINS_ENV = "BLENDBENCH_MODEL_PLUGINS"

@@ -41,24 +41,31 @@ def default_renderer():
     return Renderer()
 
 
-def render_set(n: int, seed: int, augment: bool, tracked: bool = False,
-               renderer=None) -> tuple[np.ndarray, np.ndarray]:
+def render_set(n: int, seed: int, augment: bool, tracked: bool = False, renderer=None, look=None,
+               engine=None) -> tuple[np.ndarray, np.ndarray]:
     """(n, 256, 256, 3) float32 images in [0, 1] and (n, 478, 3) true landmarks for one seed.
 
     Box crops (``tracked=False``): the renders as the camera framed them, ``augment`` adds the camera
     artefacts and the crop jitter of training. Tracked crops: each render warped to the crop a first
     pass would give (``models.landmarks.tracking``, true landmarks perturbed by ``EVAL_TRACK_JITTER``), then the
-    artefacts if ``augment``. ``renderer``: default :func:`default_renderer`."""
+    artefacts if ``augment``. ``renderer``: default :func:`default_renderer`. ``look`` (a ``LookConfig``; default
+    the plain look of the card's sets) also brings its glasses / occluders onto the renders
+    (``scripts/realism_factors.py`` scores each factor so); ``engine`` another DataEngine (e.g. wider poses)."""
     from models.landmarks.appearance import degrade, render_samples
     from models.landmarks.tracking import warp
     g = torch.Generator().manual_seed(seed)
-    batch = shared_engine().sample(n, g, full=True)
-    imgs, lms = render_samples(renderer or default_renderer(), batch, np.random.default_rng(seed),
+    batch = (engine or shared_engine()).sample(n, g, full=True)
+    imgs, lms = render_samples(renderer or default_renderer(), batch, np.random.default_rng(seed), look,
                                augment=augment and not tracked)
+    if look is not None and (look.glasses_p > 0 or look.occluder_p > 0):
+        from models.landmarks.occluders import occlude
+        occ = np.random.default_rng([seed, TRACK_STREAM + 1])
+        imgs = np.stack([occlude(im, lm, occ, look) for im, lm in zip(imgs, lms)]) if len(imgs) else imgs
     if tracked:
         rng = np.random.default_rng([seed, TRACK_STREAM])
         out = [warp(im, lm, jittered_align_matrix(lm, rng, EVAL_TRACK_JITTER)) for im, lm in zip(imgs, lms)]
-        imgs = np.stack([degrade(im, rng) if augment else im for im, _ in out]) if out else imgs
+        iod = lambda lm: float(np.linalg.norm(lm[263, :2] - lm[33, :2]))  # noqa: E731
+        imgs = np.stack([degrade(im, rng, look, iod(lm)) if augment else im for im, lm in out]) if out else imgs
         lms = np.stack([lm for _, lm in out]) if out else lms
     return imgs.astype(np.float32) / 255.0, lms
 
