@@ -1,26 +1,50 @@
 """The face-detector stage: a registered detector (torch) or an exported file on a harness backend, as the
 ``run`` that :func:`models.detector.detect.detect_faces` feeds its views to (one view per call: exported
-files take a batch of one)."""
+files take a batch of one). ``mediapipe`` is the packaged fallback: MediaPipe's BlazeFace (short range,
+``face_detector.tflite`` of the Face Landmarker bundle, Apache-2.0; ``harness.baselines.detector_path``),
+its input mapped from [0, 1] to its [-1, 1] and its boxes re-encoded as our anchors' offsets, in our box
+convention (its boxes are tighter: x ``MP_BOX_SCALE`` about a centre ``MP_BOX_RAISE`` of the side higher,
+as measured against its own landmark model's extents on the package photos)."""
 from __future__ import annotations
 
 import numpy as np
 
 from harness.pipeline.stage import Stage
 
+MP_BOX_SCALE = 1.2
+MP_BOX_RAISE = 0.05
+
 
 class DetectorStage:
     def __init__(self, ref: str = "detector", backend: str | None = None, threads: int = 1):
         from harness.pipeline.face import task_io
         inputs, outputs = task_io("detector")
+        self.mediapipe = ref == "mediapipe"
+        if self.mediapipe:
+            from harness.baselines import detector_path
+            ref = str(detector_path())
         self.stage = Stage(ref, backend, threads, inputs=inputs, outputs=outputs)
-        self.kind = self.stage.kind
+        self.kind = "mediapipe:" + self.stage.kind if self.mediapipe else self.stage.kind
 
     def run(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        outs = [self.stage(v[None]) for v in np.asarray(x, np.float32)]
-        return (np.concatenate([np.asarray(o[0]).reshape(1, 896, 4) for o in outs]),
-                np.concatenate([np.asarray(o[1]).reshape(1, 896, 1) for o in outs]))
+        x = np.asarray(x, np.float32)
+        outs = [self.stage((v * 2.0 - 1.0 if self.mediapipe else v)[None]) for v in x]
+        reg = np.concatenate([np.asarray(o[0]).reshape(1, 896, -1) for o in outs])
+        cls = np.concatenate([np.asarray(o[1]).reshape(1, 896, 1) for o in outs])
+        return (mediapipe_to_offsets(reg) if self.mediapipe else reg), cls
 
     def __call__(self, img: np.ndarray, max_faces: int = 1, threshold: float | None = None):
         from models.detector.detect import detect_faces
         from models.detector.task import THRESHOLD
         return detect_faces(img, max_faces, self.run, THRESHOLD if threshold is None else threshold)
+
+
+def mediapipe_to_offsets(reg: np.ndarray) -> np.ndarray:
+    """(N, 896, 16) MediaPipe regressors (centre / size in 128-px units of fixed-size anchors, 6 keypoints)
+    -> (N, 896, 4) offsets of our anchors (``models.detector.anchors.encode``) of the box in our convention."""
+    from models.detector.anchors import SIZE, VARIANCE, anchors
+    a = anchors()
+    c = a[:, :2] + reg[..., :2] / SIZE
+    wh = np.maximum(reg[..., 2:4] / SIZE, 1e-4) * MP_BOX_SCALE
+    c = c - np.stack([np.zeros_like(wh[..., 1]), MP_BOX_RAISE * wh[..., 1] / MP_BOX_SCALE], -1)
+    return (np.concatenate([(c - a[:, :2]) / a[:, 2:], np.log(wh / a[:, 2:])], -1) * VARIANCE).astype(np.float32)

@@ -1,0 +1,104 @@
+"""Turn a detector-training checkpoint into the shipped weights + model card.
+
+    python models/detector/ship.py runs/detector.ckpt
+
+writes models/detector/weights/detector.pt (weights + config + training evals, no optimizer state),
+detector.json (the measured metrics) and detector.md (the card). Every number is measured here, on the
+test split of composed held-out images (``models.detector.task.make_eval_set``: heads rendered for the
+set, seeds apart from the training shards and from the validation pool the training curve used).
+"""
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.detector.network import DetectorConfig, FaceDetector, count_params, flops
+from models.detector.task import SMALL_PX, THRESHOLD, WEIGHTS_DIR, make_eval_set, predict, score
+from models.detector.train import export_weights
+from models.registry import load_model
+from models.stages import lines as stage_lines
+
+N_EVAL, SEED = 300, 0
+
+
+def main(ckpt: Path) -> None:
+    torch.set_num_threads(2)
+    dst = WEIGHTS_DIR / "detector.pt"
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    meta = export_weights(ckpt, dst)
+    model = load_model("detector", dst)
+    t0 = time.time()
+    sets = {}
+    for noisy in (False, True):
+        es = make_eval_set(N_EVAL, SEED, noisy)
+        sets["b" if noisy else "a"] = score(predict(model, es.inputs["image"]), es)
+    x = torch.from_numpy(make_eval_set(1, SEED, False).inputs["image"])
+    torch.set_num_threads(1)
+    with torch.inference_mode():
+        for _ in range(5):
+            model(x)
+        ts = []
+        for _ in range(50):
+            t = time.perf_counter()
+            model(x)
+            ts.append((time.perf_counter() - t) * 1e3)
+    cfg = meta["config"]
+    net = FaceDetector(DetectorConfig.from_dict(cfg["model"]))
+    card = {"model": "detector", "weights": dst.name,
+            "sha256": __import__("hashlib").sha256(dst.read_bytes()).hexdigest(),
+            "params": count_params(net), "flops": flops(net),
+            "train": {"steps": meta["step"], "wall_minutes": round((meta.get("wall_seconds") or 0) / 60, 1),
+                      "config": cfg, "evals": meta.get("evals", [])},
+            "eval": {"n_images": N_EVAL, "seed": SEED, "seconds": round(time.time() - t0, 1)},
+            "metrics": {"test_a": sets["a"], "test_b": sets["b"]},
+            "torch_ms_1_thread": {"p50": float(np.median(ts)), "p90": float(np.percentile(ts, 90))}}
+    (WEIGHTS_DIR / "detector.json").write_text(json.dumps(card, indent=1))
+    bar = all(s["recall"] >= 0.95 and s["precision"] >= 0.95 for s in sets.values())
+    f = lambda s: (f"{s['ap']:.3f} | {s['recall']:.3f} | {s['precision']:.3f} | {s['recall_at_p95']:.3f} | "  # noqa: E731
+                   f"{s['recall_large']:.3f} | {s['n_faces']} ({s['n_small']} < {SMALL_PX} px)")
+    curve = ", ".join(f"{e['step']} {e['ap']:.3f}" for e in card["train"]["evals"])
+    md = f"""# detector: BlazeFace-like face detector (shipped weights)
+
+`models/detector/weights/detector.pt`: registry name `detector` (`models/detector/task.py`); architecture
+`models/detector/network.py`, config `{json.dumps(cfg['model'])}`.
+
+| | |
+|---|---|
+| input | `image` [1, 128, 128, 3] float32 in [0, 1], NHWC RGB: the whole picture letterboxed (and, for pictures over 320 px, overlapping tiles: `models/detector/detect.py`) |
+| outputs | `regressors` [1, 896, 4] box offsets of the 896 anchors (16x16 x 2 + 8x8 x 6; decoding `models/detector/anchors.py`), `classificators` [1, 896, 1] logits |
+| box | the extent of the face's 478 landmarks (forehead to chin, cheek to cheek); `blendbench run` crops it with margin 1.8, the framing of the landmark model's box crops |
+| params / FLOPs | {card['params']:,} / {card['flops'] / 1e6:.0f} MFLOPs per view |
+| data | heads of the landmark renders with the realism look (`{cfg['data_dir']}`, {cfg['shards']} shards at most, taken in as they were rendered), 0-6 per image, box side 7-110 px, on package pictures / gradients / noise / clutter, camera artefacts (`models/detector/data.py`) |
+| loss | focal loss (alpha 0.25, gamma 2) + smooth-L1 box offsets, per positive anchor (IoU >= 0.45, best anchor always) |
+| optimizer | AdamW lr {cfg['lr']} -> {cfg['lr_min']}, warm-up {cfg['warmup']}, wall-time cosine (budget {cfg['max_minutes']} min), batch {cfg['batch']} |
+| steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores (1 thread) |
+
+Stages (steps: command):
+
+{chr(10).join(stage_lines(meta.get('stages') or []))}
+
+## Measured (`python models/detector/ship.py`; test split, {N_EVAL} composed images per set, seed {SEED})
+
+Threshold {THRESHOLD} (`detect_faces`' default), IoU >= 0.5 with the true box.
+
+| set | AP@0.5 | recall | precision | best recall at precision >= 0.95 | recall, faces >= {SMALL_PX} px | true faces |
+|---|---|---|---|---|---|---|
+| test composition A | {f(sets['a'])} |
+| test composition B | {f(sets['b'])} |
+
+Bar of issue 19 (recall >= 95 % at precision >= 95 % on held-out renders): **{'met' if bar else 'not met'}**.
+
+Training curve (validation pool, its own seeds; AP by step): {curve}.
+
+torch, 1 thread, this machine (shared): p50 {card['torch_ms_1_thread']['p50']:.1f} ms, p90
+{card['torch_ms_1_thread']['p90']:.1f} ms per 128x128 view.
+"""
+    (WEIGHTS_DIR / "detector.md").write_text(md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1] if len(sys.argv) > 1 else "runs/detector.ckpt"))
