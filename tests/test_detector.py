@@ -160,3 +160,20 @@ def test_composed_heldout_images_and_export_variants(tmp_path):
     m = export_all(tmp_path, [get_model("detector-tiny")], calib_n=4, calib_seed=0, method="minmax",
                    variants="onnx.fp32,tflite.int8-static", progress=False)
     assert {e["name"] for e in m["variants"]} == {"detector-tiny.onnx.fp32", "detector-tiny.tflite.int8-static"}
+
+
+def test_mediapipe_boxes_reencoded_in_our_convention(tmp_path):
+    from harness.pipeline.detect import MP_BOX_RAISE, MP_BOX_SCALE, mediapipe_to_offsets
+    from models.detector.anchors import SIZE, anchors, decode
+    a = anchors()
+    reg = np.zeros((1, 896, 16), np.float32)
+    reg[0, :, :2] = (np.array([0.4, 0.6]) - a[:, :2]) * SIZE     # every anchor says: centre (0.4, 0.6), side 0.25
+    reg[0, :, 2:4] = 0.25 * SIZE
+    box = decode(mediapipe_to_offsets(reg))[0, 123]
+    side = 0.25 * MP_BOX_SCALE
+    assert np.allclose(box, [0.4 - side / 2, 0.6 - MP_BOX_RAISE * 0.25 - side / 2,
+                             0.4 + side / 2, 0.6 - MP_BOX_RAISE * 0.25 + side / 2], atol=1e-5)
+    from harness.baselines import detector_path
+    from models.errors import BadInput
+    with pytest.raises(BadInput, match="fetch-baselines"):
+        detector_path(tmp_path)
