@@ -26,6 +26,7 @@ from models.landmarks.train import SHIPPED_FIELDS
 from models.training import count_params, export_weights, module_from_checkpoint
 
 N_EVAL, N_E2E, SEED = 200, 100, 0
+PRIOR = " (a fine-tune: the weights it started from had 22,389 steps, 355 min, the first 7 stages)"
 
 # How the shipped weights were trained (steps, command, note), for checkpoints from before the trainer recorded its
 # stages (models/stages.py; newer checkpoints carry them and the card lists those). Each stage resumed the same
@@ -97,9 +98,14 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
     atomic_write(out_dir / "landmarks.json", json.dumps(card, indent=1))
     f = lambda d: f"{d['lips']:.2f} | {d['eyes']:.2f} | {d['avg']:.2f}"  # noqa: E731
     recorded = meta.get("stages") or []
-    stages = "\n".join(stage_lines(recorded) if recorded else
-                       [f"- {steps}: `{cmd}`{note}" for steps, cmd, note in STAGES])
-    n_stages = len(recorded or STAGES)
+    old = [f"- {steps}: `{cmd}`{note}" for steps, cmd, note in STAGES]
+    if recorded and cfg.get("init"):      # a fine-tune of the shipped weights: their history, then this run's
+        stages = "\n".join(old + [f"- then from those weights (`init={cfg['init']}`, steps counted anew):"]
+                           + ["  " + line for line in stage_lines(recorded)])
+        n_stages = len(STAGES) + len(recorded)
+    else:
+        stages = "\n".join(stage_lines(recorded) if recorded else old)
+        n_stages = len(recorded or STAGES)
     curve = ", ".join(f"{e['step']} {e['avg']:.2f}" for e in card["train"]["evals"])
     md = f"""# landmarks: MobileNetV2 face landmark model (shipped weights)
 
@@ -111,10 +117,10 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
 | input | `image` [1, 256, 256, 3] float32 in [0, 1], NHWC RGB face crop |
 | output | `landmarks` [1, 478, 3]: x, y in crop pixels, z relative depth |
 | params / FLOPs | {card['params']:,} / {card['flops'] / 1e6:.0f} MFLOPs per image |
-| data | {cfg['shards']} cached shards x {cfg['shard_size']} renders (`{cfg['data_dir']}`, shard k drawn with seed (data seed, k)), data seed {cfg['seed']}, camera artefacts on the fly; each sample on a box crop (crop jitter) or, with probability `p_tracked` = {cfg.get('p_tracked', 0.0)}, on a tracked crop (`models/landmarks/tracking.py`: eyes level, landmark RMS radius {TRACK_RADIUS:g} px, perturbed) |
+| data | {cfg['shards']} cached shards x {cfg['shard_size']} renders (`{cfg['data_dir']}`, shard k drawn with seed (data seed, k)), data seed {cfg['seed']}, look `{cfg.get('look', 'plain')}` (realism factors `{cfg.get('factors', 'all') if cfg.get('look') == 'real' else 'none'}`, `models/landmarks/appearance.py`), wide poses on odd shards: {cfg.get('wide_poses', False)}; camera artefacts on the fly; each sample on a box crop (crop jitter) or, with probability `p_tracked` = {cfg.get('p_tracked', 0.0)}, on a tracked crop (`models/landmarks/tracking.py`: eyes level, landmark RMS radius {TRACK_RADIUS:g} px, perturbed) |
 | loss | mean 2D point distance / true IOD (146-subset points counted twice) + {cfg['w_z']} x L1 depth / IOD (why: `models/landmarks/train.py`) |
 | optimizer | AdamW lr {cfg['lr']} -> {cfg['lr_min']}, warm-up {cfg['warmup']}, wall-time cosine (budget {cfg['max_minutes']} min), batch {cfg['batch']}, weight decay {cfg['weight_decay']} |
-| steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores, in {n_stages} stages resuming one checkpoint (below) |
+| steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores{PRIOR if cfg.get('init') else ''}, in {n_stages} stages (below) |
 | command | the stages below, then `blendbench ship landmarks runs/landmarks.ckpt` |
 
 Stages (steps: command):
@@ -140,8 +146,8 @@ radius at {TRACK_RADIUS:g} px, made from the first pass's landmarks (from the la
 tracked sets make it from the true landmarks perturbed as much as a first pass errs (centre 0.8 px, scale 1.6 %,
 roll 1.8 deg, one s.d.). The end-to-end rows run both passes.
 
-Training curve (held-out MNE avg % on {cfg['eval_n']} renders, by step; box crops up to step 14,300, tracked crops
-after): {curve}.
+Training curve ({'VALIDATION split (its own seeds, apart from the test split above)' if cfg.get('init') else 'held-out'} MNE avg % on
+{cfg['eval_n']} renders, by step{'' if cfg.get('init') else '; box crops up to step 14,300, tracked crops after'}): {curve}.
 
 torch, 1 thread, this machine (shared): p50 {card['torch_ms_1_thread']['p50']:.1f} ms, p90 {card['torch_ms_1_thread']['p90']:.1f} ms
 per image. Per-variant accuracy and latency (ONNX / TFLite, fp32 / fp16 / int8) are in the nightly report.
