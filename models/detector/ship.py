@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from models.detector.network import DetectorConfig, FaceDetector, count_params, flops
-from models.detector.task import SMALL_PX, THRESHOLD, WEIGHTS_DIR, make_eval_set, predict, score
+from models.detector.task import SMALL_PX, WEIGHTS_DIR, make_eval_set, operating_threshold, predict, score
 from models.detector.train import export_weights
 from models.registry import load_model
 from models.stages import lines as stage_lines
@@ -31,10 +31,12 @@ def main(ckpt: Path) -> None:
     meta = export_weights(ckpt, dst)
     model = load_model("detector", dst)
     t0 = time.time()
+    val = make_eval_set(N_EVAL, SEED, True, split="val")
+    threshold = operating_threshold(predict(model, val.inputs["image"]), val)   # chosen on validation only
     sets = {}
     for noisy in (False, True):
         es = make_eval_set(N_EVAL, SEED, noisy)
-        sets["b" if noisy else "a"] = score(predict(model, es.inputs["image"]), es)
+        sets["b" if noisy else "a"] = score(predict(model, es.inputs["image"]), es, threshold)
     x = torch.from_numpy(make_eval_set(1, SEED, False).inputs["image"])
     torch.set_num_threads(1)
     with torch.inference_mode():
@@ -53,7 +55,7 @@ def main(ckpt: Path) -> None:
             "train": {"steps": meta["step"], "wall_minutes": round((meta.get("wall_seconds") or 0) / 60, 1),
                       "config": cfg, "evals": meta.get("evals", [])},
             "eval": {"n_images": N_EVAL, "seed": SEED, "seconds": round(time.time() - t0, 1)},
-            "metrics": {"test_a": sets["a"], "test_b": sets["b"]},
+            "threshold": threshold, "metrics": {"test_a": sets["a"], "test_b": sets["b"]},
             "torch_ms_1_thread": {"p50": float(np.median(ts)), "p90": float(np.percentile(ts, 90))}}
     (WEIGHTS_DIR / "detector.json").write_text(json.dumps(card, indent=1))
     bar = all(s["recall"] >= 0.95 and s["precision"] >= 0.95 for s in sets.values())
@@ -82,7 +84,9 @@ Stages (steps: command):
 
 ## Measured (`python models/detector/ship.py`; test split, {N_EVAL} composed images per set, seed {SEED})
 
-Threshold {THRESHOLD} (`detect_faces`' default), IoU >= 0.5 with the true box.
+Threshold {threshold:g}: the lowest score at which precision stays >= 0.95 on the VALIDATION pool ({N_EVAL}
+composed images of its own heads), stored in `detector.json` and used by `detect_faces` by default; a detection
+counts when its IoU with a true box is >= 0.5.
 
 | set | AP@0.5 | recall | precision | best recall at precision >= 0.95 | recall, faces >= {SMALL_PX} px | true faces |
 |---|---|---|---|---|---|---|

@@ -10,6 +10,7 @@ error in the slot the harness compares across variants (lower is better, like MN
 """
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -26,12 +27,23 @@ OUTPUTS = (TensorSpec("regressors", (1, 896, 4)), TensorSpec("classificators", (
 TEST_SEED_OFFSET = 6 * HELDOUT_SEED_OFFSET
 VAL_SEED_OFFSET = 7 * HELDOUT_SEED_OFFSET
 CALIB_SEED_OFFSET = 8 * HELDOUT_SEED_OFFSET
-THRESHOLD = 0.5          # score of a reported face (detect_faces' default)
+def _shipped_threshold(default: float = 0.5) -> float:
+    """The operating threshold chosen on the validation pool when the weights were shipped (``ship.py``)."""
+    import json
+    try:
+        return float(json.loads((WEIGHTS_DIR / "detector.json").read_text())["threshold"])
+    except (OSError, KeyError, ValueError):
+        return default
+
+
+THRESHOLD = _shipped_threshold()   # score of a reported face (detect_faces' default)
 IOU_MATCH = 0.5
 SMALL_PX = 12            # faces smaller than this (box side, input px) are reported apart too
 
 
+@lru_cache(maxsize=4)
 def _pool(n_images: int, seed: int):
+    """The held-out heads of one split (the clean and noisy compositions share them)."""
     from models.detector.data import render_pool
     return render_pool(max(16, min(160, n_images // 3)), seed)
 
@@ -65,7 +77,15 @@ def detections(reg: np.ndarray, cls: np.ndarray, min_score: float = 0.05, max_ou
     return out
 
 
-def score(outputs: dict[str, np.ndarray], es: EvalSet) -> dict[str, float]:
+def operating_threshold(outputs: dict[str, np.ndarray], es: EvalSet, min_precision: float = 0.95) -> float:
+    """The lowest score threshold at which precision stays >= ``min_precision`` (the most recall), on ``es``."""
+    grid = np.round(np.arange(0.1, 0.951, 0.025), 3)
+    ok = [t for t in grid if score(outputs, es, float(t))["precision"] >= min_precision]
+    return float(min(ok)) if ok else float(grid[-1])
+
+
+def score(outputs: dict[str, np.ndarray], es: EvalSet, threshold: float | None = None) -> dict[str, float]:
+    threshold = THRESHOLD if threshold is None else threshold
     reg = np.asarray(outputs["regressors"], np.float32).reshape(len(es), 896, 4)
     cls = np.asarray(outputs["classificators"], np.float32).reshape(len(es), 896, 1)
     dets = detections(reg, cls)
@@ -95,13 +115,13 @@ def score(outputs: dict[str, np.ndarray], es: EvalSet) -> dict[str, float]:
     mr = np.concatenate([[0], recall, [recall[-1] if len(recall) else 0]])
     mp = np.maximum.accumulate(mp[::-1])[::-1]
     ap = float(np.sum((mr[1:] - mr[:-1]) * mp[1:]))
-    at = sc >= THRESHOLD
+    at = sc >= threshold
     r_at = float(tp[at].sum() / max(n_gt, 1))
     p_at = float(tp[at].sum() / max(at.sum(), 1))
     big_tp = np.array([r[1] and not r[2] for r in recs], bool)
     r_big = float(big_tp[at].sum() / max(n_gt - n_small, 1))
     ok95 = precision >= 0.95
-    return {"ap": ap, "recall": r_at, "precision": p_at, "threshold": THRESHOLD,
+    return {"ap": ap, "recall": r_at, "precision": p_at, "threshold": threshold,
             "recall_at_p95": float(recall[ok95].max()) if ok95.any() else 0.0,
             "recall_large": r_big, "n_faces": n_gt, "n_small": n_small, "avg": 100.0 * (1.0 - ap)}
 
