@@ -17,8 +17,9 @@ MP_BOX_RAISE = 0.05
 
 class DetectorStage:
     def __init__(self, ref: str = "detector", backend: str | None = None, threads: int = 1):
-        from harness.pipeline.face import task_io
-        inputs, outputs = task_io("detector")
+        from models.registry import get_model
+        spec = get_model("detector")
+        inputs, outputs = [t.name for t in spec.inputs], [t.name for t in spec.outputs]
         self.mediapipe = ref == "mediapipe"
         if self.mediapipe:
             from harness.baselines import detector_path

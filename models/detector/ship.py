@@ -1,6 +1,6 @@
 """Turn a detector-training checkpoint into the shipped weights + model card.
 
-    python models/detector/ship.py runs/detector.ckpt
+    blendbench ship detector runs/detector.ckpt
 
 writes models/detector/weights/detector.pt (weights + config + training evals, no optimizer state),
 detector.json (the measured metrics) and detector.md (the card). Every number is measured here, on the
@@ -8,28 +8,31 @@ test split of composed held-out images (``models.detector.task.make_eval_set``: 
 set, seeds apart from the training shards and from the validation pool the training curve used).
 """
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from models.detector.network import DetectorConfig, FaceDetector, count_params, flops
+from models.atomic import atomic_write
+from models.detector.network import DetectorConfig, FaceDetector, flops
 from models.detector.task import SMALL_PX, WEIGHTS_DIR, make_eval_set, operating_threshold, predict, score
-from models.detector.train import export_weights
-from models.registry import load_model
 from models.stages import lines as stage_lines
+from models.training import count_params, export_weights, module_from_checkpoint
 
 N_EVAL, SEED = 300, 0
 
 
-def main(ckpt: Path) -> None:
-    torch.set_num_threads(2)
-    dst = WEIGHTS_DIR / "detector.pt"
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    meta = export_weights(ckpt, dst)
-    model = load_model("detector", dst)
+def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, seed: int = SEED,
+         threads: int = 2, log=print) -> dict:
+    """Write ``out_dir``/detector.{pt,json,md} from the training checkpoint ``ckpt``; returns the card."""
+    torch.set_num_threads(threads)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dst = out_dir / "detector.pt"
+    model = module_from_checkpoint(ckpt, lambda c: FaceDetector(DetectorConfig.from_dict(c))).eval()
+    meta = export_weights(ckpt, dst, keep=("wall_seconds", "evals", "stages"))
+    N_EVAL, SEED = n, seed                                                   # noqa: N806 (the card's names)
     t0 = time.time()
     val = make_eval_set(N_EVAL, SEED, True, split="val")
     threshold = operating_threshold(predict(model, val.inputs["image"]), val)   # chosen on validation only
@@ -57,7 +60,7 @@ def main(ckpt: Path) -> None:
             "eval": {"n_images": N_EVAL, "seed": SEED, "seconds": round(time.time() - t0, 1)},
             "threshold": threshold, "metrics": {"test_a": sets["a"], "test_b": sets["b"]},
             "torch_ms_1_thread": {"p50": float(np.median(ts)), "p90": float(np.percentile(ts, 90))}}
-    (WEIGHTS_DIR / "detector.json").write_text(json.dumps(card, indent=1))
+    atomic_write(out_dir / "detector.json", json.dumps(card, indent=1))
     bar = all(s["recall"] >= 0.95 and s["precision"] >= 0.95 for s in sets.values())
     f = lambda s: (f"{s['ap']:.3f} | {s['recall']:.3f} | {s['precision']:.3f} | {s['recall_at_p95']:.3f} | "  # noqa: E731
                    f"{s['recall_large']:.3f} | {s['n_faces']} ({s['n_small']} < {SMALL_PX} px)")
@@ -82,7 +85,7 @@ Stages (steps: command):
 
 {chr(10).join(stage_lines(meta.get('stages') or []))}
 
-## Measured (`python models/detector/ship.py`; test split, {N_EVAL} composed images per set, seed {SEED})
+## Measured (`blendbench ship detector runs/detector.ckpt`; test split, {N_EVAL} composed images per set, seed {SEED})
 
 Threshold {threshold:g}: the lowest score at which precision stays >= 0.95 on the VALIDATION pool ({N_EVAL}
 composed images of its own heads), stored in `detector.json` and used by `detect_faces` by default; a detection
@@ -100,9 +103,6 @@ Training curve (validation pool, its own seeds; AP by step): {curve}.
 torch, 1 thread, this machine (shared): p50 {card['torch_ms_1_thread']['p50']:.1f} ms, p90
 {card['torch_ms_1_thread']['p90']:.1f} ms per 128x128 view.
 """
-    (WEIGHTS_DIR / "detector.md").write_text(md)
-    print(md)
-
-
-if __name__ == "__main__":
-    main(Path(sys.argv[1] if len(sys.argv) > 1 else "runs/detector.ckpt"))
+    atomic_write(out_dir / "detector.md", md)
+    log(md)
+    return card
