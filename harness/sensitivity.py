@@ -97,7 +97,7 @@ def sensitivity(target: str, scheme: str = "int8-static", mode: str = "float-one
             "rows": out, "bounds": bounds_for(load_thresholds(), spec.name, scheme) or {}}
 
 
-def format_table(res: dict) -> str:
+def sensitivity_table(res: dict) -> str:
     """Markdown: one row per layer, the per-output metrics (worst coefficient named) and ΔMNE. Pure."""
     shown = [k for k in SHOWN if any(r["metrics"].get(k) is not None for r in res["rows"])]
     what = "kept in float (the rest quantized)" if res["mode"] == "float-one" else "quantized alone"

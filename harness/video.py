@@ -161,16 +161,37 @@ DETECTORS = ("auto", "project", "haar")
 def default_detector(which: str = "auto") -> tuple[Detector, float, str]:
     """(detector, crop margin, name). "project": the project's detector (task ``detector``; boxes = the 478
     landmarks' extent, crop side 1.8x as ``blendbench run --box``); "haar": OpenCV's cascade; "auto": the
-    project's when its weights ship, else the cascade."""
+    project's when its weights ship and its card meets ``DETECTOR_BAR``, else the cascade."""
     if which not in DETECTORS:
         raise BadInput(f"--detector {which!r}: unknown; known: {', '.join(DETECTORS)}")
     det = project_detector() if which != "haar" else None
-    if det is not None:
+    why = "no shipped weights for task detector yet" if det is None else project_detector_shortfall()
+    if det is not None and (which == "project" or why is None):
         return det, 1.8, "blendbench detector"
     if which == "project":
         raise BadInput("--detector project: task detector is not registered with shipped weights here")
-    return haar_detector(), HAAR_MARGIN, "opencv-haar-frontalface" + (
-        "" if which == "haar" else " (no shipped weights for task detector yet)")
+    return haar_detector(), HAAR_MARGIN, "opencv-haar-frontalface" + ("" if which == "haar" else f" ({why})")
+
+
+# "auto" takes the project's detector only once its card shows it at the issue's bar on the test split.
+DETECTOR_BAR = {"recall": 0.95, "precision": 0.95}
+
+
+def project_detector_shortfall() -> str | None:
+    """Why the shipped detector is not good enough for "auto" (its card's test-split recall / precision below
+    ``DETECTOR_BAR``), or None when it is."""
+    import json
+    from models.detector.task import WEIGHTS_DIR
+    card = WEIGHTS_DIR / "detector.json"
+    try:
+        metrics = json.loads(card.read_text())["metrics"]
+    except (OSError, ValueError, KeyError):
+        return f"{card.name}: no test-split metrics"
+    worst = {k: min(float(m[k]) for m in metrics.values()) for k in DETECTOR_BAR}
+    if all(worst[k] >= bar for k, bar in DETECTOR_BAR.items()):
+        return None
+    return "shipped detector below its bar: " + ", ".join(f"{k} {worst[k]:.2f} < {bar}" for k, bar in DETECTOR_BAR.items()
+                                                          if worst[k] < bar)
 
 
 # ---- tracking -----------------------------------------------------------------------------------

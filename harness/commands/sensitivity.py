@@ -25,7 +25,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from harness.sensitivity import format_table, sensitivity
+    from harness.sensitivity import sensitivity, sensitivity_table
     from models.jsonsafe import json_clean
     from models.errors import BadInput
     if args.n < 1 or args.calib_n < 1:
@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     res = sensitivity(args.target, args.scheme, args.mode, n=args.n, calib_n=args.calib_n,
                       layers=[x.strip() for x in args.layers.split(",")] if args.layers else None,
                       progress=lambda msg: console.print(f"  {msg}"))
-    print(format_table(res))
+    print(sensitivity_table(res))
     if args.json:
         rows = [{"layer": r["layer"], "op": r["op"], **{k: v for k, v in r["metrics"].items() if k != "per_output"}}
                 for r in res["rows"]]
