@@ -121,3 +121,21 @@ def module_from_checkpoint(ckpt: Path, build):
         raise ValueError(f"{ckpt}: not a checkpoint of this model ({type(e).__name__}: "
                          f"{str(e).splitlines()[0][:200] if str(e) else ''})") from None
     return m.eval()
+
+
+def resume_checkpoint(out: Path, model, opt, rng, cfg, log=print) -> tuple[int, float, list, list]:
+    """Load a training checkpoint at ``out`` into ``model``, ``opt`` and the numpy ``rng`` (in place) and return
+    (step, wall seconds, evals, recorded stages); a fresh start when there is none. A checkpoint of another model
+    config is refused: training on would silently mix two architectures."""
+    import torch
+    if not Path(out).exists():
+        return 0, 0.0, [], []
+    ck = torch.load(out, map_location="cpu", weights_only=False)
+    if ck.get("config", {}).get("model") != cfg.model.to_dict():
+        raise BadInput(f"{out}: checkpoint has a different model config; use another --out or --no-resume")
+    model.load_state_dict(ck["model"])
+    if ck.get("optimizer"):
+        opt.load_state_dict(ck["optimizer"])
+    rng.bit_generator.state = ck["rng"]
+    log(f"resumed {out} at step {ck['step']}")
+    return ck["step"], ck.get("wall_seconds", 0.0), ck.get("evals", []), ck.get("stages", [])

@@ -22,7 +22,7 @@ from models import stages
 from models.detector.data import ShardFaces, training_batch
 from models.detector.network import DetectorConfig, FaceDetector
 from models.errors import BadInput
-from models.training import TrainProgress, apply_overrides, count_params, lr_at, save_checkpoint
+from models.training import TrainProgress, apply_overrides, count_params, lr_at, resume_checkpoint, save_checkpoint
 
 
 @dataclass
@@ -83,16 +83,8 @@ def train(cfg: DetectorTrainConfig, out: Path, resume: bool = True, progress: bo
     model = FaceDetector(cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 1 << 21])
-    step, wall, evals, history_stages = 0, 0.0, [], []
-    if resume and out.exists():
-        ck = torch.load(out, map_location="cpu", weights_only=False)
-        if ck.get("config", {}).get("model") != cfg.model.to_dict():
-            raise BadInput(f"{out}: checkpoint has a different model config; use another --out or --no-resume")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        rng.bit_generator.state = ck["rng"]
-        step, wall, evals, history_stages = ck["step"], ck.get("wall_seconds", 0.0), ck.get("evals", []), ck.get("stages", [])
-        log(f"resumed {out} at step {step}")
+    step, wall, evals, history_stages = (resume_checkpoint(out, model, opt, rng, cfg, log) if resume
+                                         else (0, 0.0, [], []))
     history_stages = stages.begin(history_stages, "detector", cfg, step, out)
     shard_cfg = LandmarkTrainConfig(data_dir=cfg.data_dir, shards=cfg.shards)
     if not cfg.live_shards:

@@ -44,7 +44,8 @@ from models.errors import BadInput
 from models.landmarks.network import LandmarkConfig, LandmarkNet, flops
 from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
 from models.landmarks.tracking import jittered_align_matrix, warp
-from models.training import TrainProgress, apply_overrides, count_params, lr_at, optimizer_step, save_checkpoint
+from models.training import (TrainProgress, apply_overrides, count_params, lr_at, optimizer_step, resume_checkpoint,
+                             save_checkpoint)
 
 SHARD_SEED_STRIDE = 7919      # training shard k of seed s: generator seed s * stride + k (< 1e6, clear of eval seeds)
 WIDE_POSE = dict(yaw_deg=75.0, pitch_deg=45.0, roll_deg=45.0)
@@ -234,18 +235,8 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
     model = LandmarkNet(cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 1 << 20])
-    step, wall, evals, history_stages = 0, 0.0, [], []
-    if resume and out.exists():
-        ck = torch.load(out, map_location="cpu", weights_only=False)
-        if ck.get("config", {}).get("model") != cfg.model.to_dict():
-            raise BadInput(f"{out}: checkpoint has a different model config; use another --out or --no-resume")
-        model.load_state_dict(ck["model"])
-        if ck.get("optimizer"):
-            opt.load_state_dict(ck["optimizer"])
-        rng.bit_generator.state = ck["rng"]
-        step, wall, evals = ck["step"], ck.get("wall_seconds", 0.0), ck.get("evals", [])
-        history_stages = ck.get("stages", [])
-        log(f"resumed {out} at step {step}")
+    step, wall, evals, history_stages = (resume_checkpoint(out, model, opt, rng, cfg, log) if resume
+                                         else (0, 0.0, [], []))
     history_stages = stages.begin(history_stages, "landmarks", cfg, step, out)
     if cfg.live_shards:
         ensure_look(existing_shards(cfg), cfg)
