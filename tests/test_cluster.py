@@ -154,7 +154,7 @@ def test_a_device_host_killed_mid_run_leaves_its_rows_lost(cluster, pg_url, tmp_
         time.sleep(0.05)
     cluster.kill(victim)
     rc, out, err = _finish(p)
-    assert rc == 1 and "failed steps: bench" in out, out + err[-3000:]
+    assert rc == 3 and "failed steps: bench" in out, out + err[-3000:]     # lost rows: a gate failure
     rep = json.loads((tmp_path / "rep" / "latest" / "report.json").read_text())
     by = {r["device"]: r for r in rep["rows"]}
     assert by["lab-x86-a"]["status"] == "ok" and by["lab-x86-a"]["p50_ms"] > 0

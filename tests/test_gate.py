@@ -130,11 +130,11 @@ def test_export_checkpoint_then_validate_uses_that_checkpoint_as_reference(other
 
 def test_sensitivity_table_one_layer_in_float(capsys):
     from harness.cli import main
-    from harness.sensitivity import format_table, sensitivity
+    from harness.sensitivity import sensitivity, sensitivity_table
     res = sensitivity(MODEL, "int8-static", "float-one", n=8, calib_n=16, layers=["/embed_points/Conv"])
     assert [r["layer"] for r in res["rows"]] == ["(all layers quantized)", "(fp32 file)", "/embed_points/Conv"]
     assert res["rows"][1]["metrics"]["coef_p99"] == 0 and res["rows"][0]["metrics"]["coef_p99"] > 0
-    table = format_table(res)
+    table = sensitivity_table(res)
     assert "| /embed_points/Conv | Conv |" in table and "coef_p99" in table and "rot_p99_deg" in table
     assert main(["sensitivity", MODEL, "--layers", "/nope", "--n", "4", "--calib-n", "8"]) == 2
     assert "no such node /nope" in capsys.readouterr().err
