@@ -139,3 +139,26 @@ def resume_checkpoint(out: Path, model, opt, rng, cfg, log=print) -> tuple[int, 
     rng.bit_generator.state = ck["rng"]
     log(f"resumed {out} at step {ck['step']}")
     return ck["step"], ck.get("wall_seconds", 0.0), ck.get("evals", []), ck.get("stages", [])
+
+
+def torch_latency_ms(model, x, runs: int = 50, warmup: int = 5) -> dict[str, float]:
+    """p50 / p90 in ms of ``model(x)`` on one torch thread (the model card's reference speed); the process's
+    thread count is restored afterwards."""
+    import time
+
+    import numpy as np
+    import torch
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.inference_mode():
+            for _ in range(warmup):
+                model(x)
+            ts = []
+            for _ in range(runs):
+                t = time.perf_counter()
+                model(x)
+                ts.append((time.perf_counter() - t) * 1e3)
+    finally:
+        torch.set_num_threads(threads)
+    return {"p50": float(np.median(ts)), "p90": float(np.percentile(ts, 90))}

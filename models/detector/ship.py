@@ -11,14 +11,13 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from models.atomic import atomic_write
 from models.detector.network import DetectorConfig, FaceDetector, flops
 from models.detector.task import SMALL_PX, WEIGHTS_DIR, make_eval_set, operating_threshold, predict, score
 from models.stages import lines as stage_lines
-from models.training import count_params, export_weights, module_from_checkpoint
+from models.training import count_params, export_weights, module_from_checkpoint, torch_latency_ms
 
 N_EVAL, SEED = 300, 0
 
@@ -41,15 +40,7 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
         es = make_eval_set(N_EVAL, SEED, noisy)
         sets["b" if noisy else "a"] = score(predict(model, es.inputs["image"]), es, threshold)
     x = torch.from_numpy(make_eval_set(1, SEED, False).inputs["image"])
-    torch.set_num_threads(1)
-    with torch.inference_mode():
-        for _ in range(5):
-            model(x)
-        ts = []
-        for _ in range(50):
-            t = time.perf_counter()
-            model(x)
-            ts.append((time.perf_counter() - t) * 1e3)
+    latency = torch_latency_ms(model, x)
     cfg = meta["config"]
     net = FaceDetector(DetectorConfig.from_dict(cfg["model"]))
     card = {"model": "detector", "weights": dst.name,
@@ -59,7 +50,7 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
                       "config": cfg, "evals": meta.get("evals", [])},
             "eval": {"n_images": N_EVAL, "seed": SEED, "seconds": round(time.time() - t0, 1)},
             "threshold": threshold, "metrics": {"test_a": sets["a"], "test_b": sets["b"]},
-            "torch_ms_1_thread": {"p50": float(np.median(ts)), "p90": float(np.percentile(ts, 90))}}
+            "torch_ms_1_thread": latency}
     atomic_write(out_dir / "detector.json", json.dumps(card, indent=1))
     bar = all(s["recall"] >= 0.95 and s["precision"] >= 0.95 for s in sets.values())
     f = lambda s: (f"{s['ap']:.3f} | {s['recall']:.3f} | {s['precision']:.3f} | {s['recall_at_p95']:.3f} | "  # noqa: E731

@@ -13,7 +13,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from models.atomic import atomic_write
@@ -23,7 +22,7 @@ from models.landmarks.task import WEIGHTS_DIR, make_eval_set, predict, score_pas
 from models.stages import lines as stage_lines
 from models.landmarks.tracking import TRACK_RADIUS
 from models.landmarks.train import SHIPPED_FIELDS
-from models.training import count_params, export_weights, module_from_checkpoint
+from models.training import count_params, export_weights, module_from_checkpoint, torch_latency_ms
 
 N_EVAL, N_E2E, SEED = 200, 100, 0
 PRIOR = " (a fine-tune: the weights it started from had 22,389 steps, 355 min, the first 7 stages)"
@@ -72,16 +71,7 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
     e2e = end_to_end(n_e2e, seed, landmark_model=model)
     e2e_art = end_to_end(n_e2e, seed, artefacts=True, landmark_model=model)
     x = torch.from_numpy(make_eval_set(1, seed, False).inputs["image"])
-    torch.set_num_threads(1)
-    with torch.inference_mode():
-        for _ in range(5):
-            model(x)
-        ts = []
-        for _ in range(50):
-            t = time.perf_counter()
-            model(x)
-            ts.append((time.perf_counter() - t) * 1e3)
-    torch.set_num_threads(threads)
+    latency = torch_latency_ms(model, x)
     card = {
         "model": "landmarks", "weights": dst.name,
         "sha256": hashlib.sha256(dst.read_bytes()).hexdigest(),
@@ -93,7 +83,7 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
                     **{f"mne_{k}": v for k, v in sets.items() if k.startswith("box_")},
                     "end_to_end": e2e["realtime_from_landmarks"], "end_to_end_artefacts": e2e_art["realtime_from_landmarks"],
                     "landmarks_e2e_set": e2e["landmark_model"], "realtime_true_landmarks": e2e["realtime_true_landmarks"]},
-        "torch_ms_1_thread": {"p50": float(np.median(ts)), "p90": float(np.percentile(ts, 90))},
+        "torch_ms_1_thread": latency,
     }
     atomic_write(out_dir / "landmarks.json", json.dumps(card, indent=1))
     f = lambda d: f"{d['lips']:.2f} | {d['eyes']:.2f} | {d['avg']:.2f}"  # noqa: E731
