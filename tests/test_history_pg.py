@@ -10,7 +10,7 @@ import pytest
 
 from harness.history import History, HistoryLocked, nightly_lock
 from harness.migrations import LATEST, MIGRATIONS
-from test_history import make_run
+from test_history import CRASH, make_run
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -49,24 +49,6 @@ def test_store_read_back_and_per_device_reads(db_url):
         with pytest.raises(Exception, match="already stored"):
             h.store_run(make_run("r01"))
         assert len(h.run_rows("r01")) == 4
-
-
-CRASH = """
-import os, signal, sys
-sys.path.insert(0, {repo!r}); sys.path.insert(0, {tests!r})
-from test_history import make_run
-from harness.history import History
-
-class Bomb(dict):          # the 3rd row kills the process while its run's transaction is open
-    def get(self, k, d=None):
-        if k == "repeat_p50_ms":
-            os.kill(os.getpid(), signal.SIGKILL)
-        return super().get(k, d)
-
-run = make_run("r99")
-run["rows"][2] = Bomb(run["rows"][2])
-History({db!r}).store_run(run)
-"""
 
 
 def test_killed_store_leaves_nothing_on_postgres(pg_url):
