@@ -10,6 +10,8 @@ coefficient vectors) and the task metric (MNE lips / eyes / avg via
 from __future__ import annotations
 
 import dataclasses
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
@@ -23,6 +25,8 @@ from harness.output_metrics import task_metrics
 from harness.runner import run_worker
 
 EVAL_SETS = ("clean", "noisy")
+# accuracy workers run at once (measuring outputs, never latency): one per core, at most two
+PARALLEL_WORKERS = max(1, min(2, os.cpu_count() or 1))
 
 
 @dataclass
@@ -182,8 +186,10 @@ class Models:
 
 
 def eval_sets(spec, n: int, seed: int) -> dict:
-    """The held-out sets every variant and backend sees: {"clean": EvalSet, "noisy": EvalSet}."""
-    return {s: spec.eval_set(n, seed, s == "noisy") for s in EVAL_SETS}
+    """The held-out sets every variant and backend sees: {"clean": EvalSet, "noisy": EvalSet} (made once per
+    process, ``harness.eval_cache``)."""
+    from harness import eval_cache
+    return eval_cache.sets(spec, n, seed, lambda: {s: spec.eval_set(n, seed, s == "noisy") for s in EVAL_SETS})
 
 
 def write_eval_npz(sets: dict, workdir: Path, model: str) -> dict[str, Path]:
@@ -282,6 +288,7 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
     the torch reference's own row (zero diffs, its MNE) comes first per model.
     ``runtimes_for(fmt, backend_names) -> [class]`` picks the backends per
     format (default ``harness.backends.backends_for``)."""
+    from harness import eval_cache
     from harness.backends import PRIMARY, backends_for
     runtimes_for = runtimes_for or backends_for
     workdir = Path(workdir)
@@ -301,7 +308,7 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
         ref_v = models.reference(model, workdir, of=vs[0])
         ref_backend = "torch" if ref_v.format == "torch" else PRIMARY[ref_v.format]
         step(f"{ref_v.name} on {ref_backend}")
-        ref_res, ref_out = _measure_reference(ref_v, BACKENDS[ref_backend](), npz, workdir, timeout)
+        ref_res, ref_out = _measure_reference(ref_v, BACKENDS[ref_backend](), npz, workdir, timeout, (spec, n, seed))
         label = reference_label(vs[0], models)
         if include_reference and key[1] == "task":
             row = {**ref_v.to_dict(), **ref_v.row_fields(), "backend": "torch", "backend_version": ref_res.get("version"),
@@ -311,6 +318,7 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
             else:
                 rows.append({**row, "status": "ok", "reason": "",
                              "metrics": output_metrics(spec, sets, ref_out, ref_out)})
+        todo: list[tuple[dict, Artifact, object]] = []
         for v in vs:
             for cls in runtimes_for(v.format, backend_names):
                 b = cls()
@@ -325,26 +333,40 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
                     rows.append({**row, "status": "failed",
                                  "reason": f"reference {ref_v.name} on {ref_backend} failed: {ref_res.get('reason')}"})
                     continue
-                step(f"{v.name} on {b.name}")
-                res, out = measure(v, b, npz, workdir, timeout)
+                rows.append(row)
+                todo.append((row, v, b))
+
+        def run(job):
+            row, v, b = job
+            step(f"{v.name} on {b.name}")
+            res, out = measure(v, b, npz, workdir, timeout)
+            if out is not None:
+                eval_cache.remember_outputs(v, b.name, 1, spec, n, seed, out)
+            return res, out
+
+        # accuracy is not timed: the workers of a group run side by side, one per core
+        with ThreadPoolExecutor(max(1, min(PARALLEL_WORKERS, len(todo)))) as pool:
+            for (row, v, _b), (res, out) in zip(todo, pool.map(run, todo)):
                 if out is None:
-                    rows.append({**row, "status": "failed", "reason": res.get("reason", "")})
+                    row.update(status="failed", reason=res.get("reason", ""))
                     continue
                 try:
-                    metrics = output_metrics(spec, sets, ref_out, out, v.compare_outputs)
+                    row.update(status="ok", reason="", metrics=output_metrics(spec, sets, ref_out, out, v.compare_outputs),
+                               io_mapping=res.get("io_mapping"))
                 except (KeyError, ValueError) as e:
-                    rows.append({**row, "status": "failed", "reason": f"outputs do not match the model: {e}"})
-                    continue
-                rows.append({**row, "status": "ok", "reason": "", "metrics": metrics,
-                             "io_mapping": res.get("io_mapping")})
+                    row.update(status="failed", reason=f"outputs do not match the model: {e}")
     return rows
 
 
-def _measure_reference(ref_v: Artifact, backend, npz, workdir, timeout):
+def _measure_reference(ref_v: Artifact, backend, npz, workdir, timeout, sets_of: tuple):
+    """The reference's outputs on the sets of ``sets_of`` = (spec, n, seed), run once per process
+    (``harness.eval_cache``: validate and bench share them)."""
+    from harness import eval_cache
     ok, why = backend.available()
     if not ok:
         return {"status": "failed", "reason": f"{backend.name} is not available: {why}"}, None
-    return measure(ref_v, backend, npz, workdir, timeout)
+    return eval_cache.reference_outputs(ref_v, backend.name, *sets_of,
+                                        lambda: measure(ref_v, backend, npz, workdir, timeout))
 
 
 def bounds_for(thresholds: dict, model: str, precision: str) -> dict | None:

@@ -8,7 +8,11 @@ time, warms up, times runs until both a minimum count and a minimum time are
 reached, and times a bare engine-call loop on the same loaded file, in
 alternating blocks (the harness overhead). Every row's own outputs (this backend,
 this thread count) are checked on the held-out sets in the first repeat's worker,
-after its timing (``harness.row_checks``).
+after its timing (``harness.row_checks``): a row of the same file, runtime, thread
+count and samples as a check ``validate`` ran in this process takes that worker's
+outputs (``harness.eval_cache``); a row at another thread count than the first runs
+the first ``SUBSET_N`` samples per set, and only if its numbers differ from the
+first thread count's there, the whole sets.
 """
 from __future__ import annotations
 
@@ -22,8 +26,9 @@ from typing import Mapping, Sequence
 
 from models.errors import BadInput
 
-from harness.accuracy import (Artifact, Models, eval_sets, manifest_variants, reference_key, select_models,
-                              write_eval_npz)
+from harness import eval_cache
+from harness.accuracy import (Artifact, Models, eval_sets, manifest_variants, measure, reference_key,
+                              select_models, write_eval_npz)
 from harness.backends import BACKENDS, backends_for, resolve_backend
 from harness.bench_plan import latency_config, op_profile_job
 from harness.machine import machine_info
@@ -31,8 +36,10 @@ from harness.runner import run_worker
 from harness.progress import Steps
 from harness.worker import latency_stats
 
-QUICK = {"warmup_runs": 3, "warmup_s": 0.05, "min_runs": 20, "min_s": 0.1, "max_s": 10.0, "block": 10}
-FULL = {"warmup_runs": 10, "warmup_s": 0.3, "min_runs": 50, "min_s": 0.5, "max_s": 5.0, "block": 20}
+QUICK = {"warmup_runs": 3, "warmup_s": 0.05, "min_runs": 20, "min_s": 0.1, "max_s": 10.0, "block": 10,
+         "slow_runs": 5, "slow_s": 0.3}
+FULL = {"warmup_runs": 10, "warmup_s": 0.3, "min_runs": 50, "min_s": 0.5, "max_s": 5.0, "block": 20,
+        "slow_runs": 10, "slow_s": 1.0}
 ROW_KEYS = ("model", "variant", "format", "precision", "backend", "threads", "status", "reason",
             "p50_ms", "p90_ms", "p99_ms", "mean_ms", "std_ms", "min_ms", "n_runs", "load_ms", "peak_rss_mb",
             "loadavg_before", "loadavg_after", "mne_lips", "mne_eyes", "mne_avg", "mne_avg_noisy",
@@ -163,7 +170,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
         raise BadInput(f"--threads {threads}: thread counts must be positive integers")
     from harness import labelled
     from harness.row_checks import apply_known_limits, check_rows, device_proof, load_known_limits, references
-    from harness.row_checks import read_outputs
+    from harness.row_checks import SUBSET_N, first_k, identical, read_outputs, subset_feed
     limits = load_known_limits(known_limits)
     registry = Models(models, checkpoint)
     real_sets = labelled.load_sets(eval_images, eval_data) if accuracy else []
@@ -221,6 +228,9 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
         want = {(reference_key(v, registry), n_of[id(row)]) for row, v, _ in configs} if accuracy else set()
         results: dict[int, list[dict]] = {id(r): [] for r, _, _ in configs}
         outputs: dict[int, dict | None] = {}
+        from_validate: set[int] = set()
+        subset_same: set[int] = set()
+        first_of = {(v.name, b.name): id(r) for r, v, b in configs if r["threads"] == threads[0]}
         n_lat = sum(min(repeats, getattr(b, "max_repeats", None) or repeats) for _r, _v, b in configs)
         profiled = [(r, v, b) for r, v, b in configs if r["threads"] == threads[0] and callable(getattr(b, "op_profile", None))]
         with Steps(progress, len(want) + n_lat + (len(profiled) if op_profiles else 0), "bench") as step:
@@ -236,9 +246,17 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                            "outputs": v.outputs, "adapter": v.adapter,
                            "latency": {**latency_config(cfg, b, protocol, rep), "feed": str(feeds[v.model])}}
                     ref = refs_out.get((reference_key(v, registry), n_of[id(row)])) if rep == 0 else None
+                    done = eval_cache.measured_outputs(v, b.name, row["threads"], registry.spec(v.model), n_of[id(row)],
+                                              seed) if ref else None
+                    if done is not None:    # validate's worker ran this file on this runtime and thread count
+                        outputs[id(row)], ref = done, None
+                        from_validate.add(id(row))
+                    base = outputs.get(first_of.get((v.name, b.name))) if ref and row["threads"] != threads[0] else None
+                    k = SUBSET_N if base is not None and SUBSET_N < n_of[id(row)] else None
                     if ref:     # the row's own outputs, from the first repeat's worker after its timing
+                        feed_npz = subset_feed(ref, k, work) if k else ref["npz"]
                         dsts = {s: work / f"out-{id(row)}-{s}.npz" for s in ref["npz"]}
-                        job["run"] = [[str(ref["npz"][s]), str(dsts[s])] for s in ref["npz"]]
+                        job["run"] = [[str(feed_npz[s]), str(dsts[s])] for s in ref["npz"]]
                     res = run_worker(b, job, timeout=timeout, workdir=work)
                     row["bench_s"] = round((row.get("bench_s") or 0.0) + res.get("wall_s", 0.0), 2)
                     if res.get("unsupported"):
@@ -252,8 +270,14 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                     results[id(row)].append(res)
                     if rep == 0:
                         device_proof(row, res.get("profile"))
-                        if ref:
-                            outputs[id(row)] = read_outputs(dsts)
+                        got = read_outputs(dsts) if ref else None
+                        if ref and k and got is not None and identical(first_k(base, k), got):
+                            outputs[id(row)] = base
+                            subset_same.add(id(row))
+                        elif ref and k:     # other numbers at this thread count: the whole sets, to be scored
+                            outputs[id(row)] = measure(v, b, ref["npz"], work, timeout, row["threads"])[1]
+                        elif ref:
+                            outputs[id(row)] = got
             if op_profiles:     # per-op times once per variant x backend, fewest threads, in a worker of its own
                 for row, v, b in profiled:
                     if row["status"] == "ok":
@@ -271,6 +295,13 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
             row.update(real.get((row["variant"], row["backend"]), {}))
     if accuracy:
         check_rows(configs, refs_out, outputs, n_of, registry, load_thresholds(config))
+        for row, _v, _b in configs:
+            if id(row) in from_validate:
+                row["accuracy_note"] = ("outputs from validate's worker (same file, runtime, thread count and "
+                                        "samples)")
+            elif id(row) in subset_same:
+                row["accuracy_note"] = (f"outputs on the first {SUBSET_N} samples per set bit-identical to the "
+                                        f"{threads[0]}-thread row's: its metrics reused")
     apply_known_limits(rows, limits, versions)
     ovh = [{"variant": r["variant"], "backend": r["backend"], "threads": r["threads"], "p50_ms": r["p50_ms"],
             "bare_p50_ms": r.get("bare_p50_ms"), "overhead_pct": r.get("overhead_pct")}

@@ -12,7 +12,10 @@
 * Accuracy: every row runs the held-out sets in its first repeat's worker, after its timing (no
   extra worker; ``harness.row_checks``); slow engines evaluate ``eval_n`` samples per set (a backend
   class attribute: their accuracy is a check that the engine computes the same function, not a
-  statistic to a tenth of a percent).
+  statistic to a tenth of a percent). Nothing is run twice: the sets and the reference's outputs are
+  made once per process (``harness.eval_cache``), a 1-thread row on a validation runtime takes
+  validate's outputs, and another thread count runs 16 samples per set unless its numbers differ.
+  Validate's workers run two at a time (accuracy is never timed).
 """
 from __future__ import annotations
 

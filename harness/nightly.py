@@ -283,6 +283,8 @@ def run_nightly(opts: NightlyOptions, console) -> dict:
         if gone:
             console.print(f"[yellow]removed {len(gone)} leftover(s) of an interrupted run: "
                           f"{', '.join(p.name for p in gone[:3])}{' ...' if len(gone) > 3 else ''}[/]")
+        from harness import eval_cache
+        stack.callback(eval_cache.clear)    # the held-out sets and outputs validate and bench shared
         with scratch_dir(Path(opts.reports)):
             res = run_steps(opts, console, devices)
     res["cleaned"], res["seconds"] = gone, time.perf_counter() - t0

@@ -24,7 +24,10 @@ def bench_step(args, out_dir: Path, devices: list[str], validation: dict | None)
                                 bench_kw={k: v for k, v in extra.items() if v is not None}, **kw)
     from harness.bench import run_bench
 
-    # every row checks its own outputs (harness.row_checks), so the validation is not reused here
+    # every row checks its own outputs (harness.row_checks); on validate's samples, a row of the same file,
+    # runtime and thread count as a validate check takes that worker's outputs (harness.eval_cache)
+    if validation and validation.get("n"):
+        kw["n_eval"] = int(validation["n"])
     res = run_bench(out_dir, progress=True, **extra, **kw)
     for r in res["rows"]:
         r["device"] = devices[0]

@@ -4,7 +4,8 @@
   count) into the row and fails it (``failed``, reason ``accuracy (<metric> <value> > <bound>)``) when a
   bound of ``thresholds.toml`` is missed: a failed row is out of the budget's pass list and in the exit
   code. A row whose outputs are bit-identical to the 1-thread row of the same file and backend says so
-  (``accuracy_note``) and reuses its metrics.
+  (``accuracy_note``) and reuses its metrics; a row at another thread count shows that on the first
+  ``SUBSET_N`` samples per set (``subset_feed``) and runs the whole sets only when they differ.
 * :func:`device_proof` copies an OpenCL engine's proof of device (``profile()``: platform, device,
   ``ran_on_opencl``, layer targets, CPU-fallback layer counts) into ``row["opencl"]`` (``row["device"]``
   is the device profile the row was measured on); a net the engine
@@ -50,10 +51,33 @@ def references(configs, want: set, registry, seed: int, work: Path, timeout: flo
             ref_v = registry.reference(v.model, work, of=v)
             step(f"{ref_v.name} reference outputs ({n} per set)")
             backend = BACKENDS["torch" if ref_v.format == "torch" else PRIMARY[ref_v.format]]()
-            res, ref_out = _measure_reference(ref_v, backend, npz, work, timeout)
+            res, ref_out = _measure_reference(ref_v, backend, npz, work, timeout, (registry.spec(v.model), n, seed))
             out[key] = {"sets": sets, "npz": npz, "out": ref_out, "reason": res.get("reason", ""),
                         "label": reference_label(v, registry), "n": n}
     return out
+
+
+SUBSET_N = 16      # samples per set a row at another thread count runs first (bench: ``subset_feed``)
+
+
+def subset_feed(ref: dict, k: int, work: Path) -> dict[str, Path]:
+    """The first ``k`` samples per set of ``ref``'s held-out inputs, as npz files (written once per reference).
+    A row at another thread count than the first runs these; bit-identical to the first-thread row's outputs
+    on them, that row's metrics stand, else the row runs the whole sets (``bench``)."""
+    if k not in ref.setdefault("subset_npz", {}):
+        paths = {}
+        for s, p in ref["npz"].items():
+            dst = Path(work) / f"{Path(p).stem}.first{k}.npz"
+            with np.load(p) as z:
+                np.savez(dst, **{name: z[name][:k] for name in z.files})
+            paths[s] = dst
+        ref["subset_npz"][k] = paths
+    return ref["subset_npz"][k]
+
+
+def first_k(out: dict, k: int) -> dict:
+    """{set: {output: array}} cut to the first ``k`` samples of every set (pure)."""
+    return {s: {name: a[:k] for name, a in o.items()} for s, o in out.items()}
 
 
 def read_outputs(dsts: dict) -> dict | None:

@@ -116,6 +116,22 @@ class SkewedBackend(LiteRTBackend):
         return out
 
 
+class ThreadSkewedBackend(OnnxRuntimeBackend):
+    """onnxruntime whose numbers go wrong (+0.05 on the first output) only with more than one thread: a
+    bug the 1-thread row cannot show, which the other thread count's own check must catch."""
+    name = "test-thread-skewed"
+
+    def load(self, path, threads: int) -> None:
+        super().load(path, threads)
+        self._skew = np.float32(0.05 if threads > 1 else 0.0)
+
+    def run(self, inputs):
+        out = super().run(inputs)
+        first = next(iter(out))
+        out[first] = out[first] + self._skew
+        return out
+
+
 class SlowedBackend(OnnxRuntimeBackend):
     """onnxruntime with every call made ``BLENDBENCH_SLOWDOWN`` (fraction) slower
     by busy-waiting after it: an injected regression of known size."""

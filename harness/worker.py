@@ -159,13 +159,19 @@ def measure_latency(backend, feed: dict[str, np.ndarray], cfg: dict) -> dict:
     """Warm-up until both ``warmup_runs`` and ``warmup_s``; then blocks of
     ``block`` harness runs (``backend.run``), each followed by a block of bare
     engine calls (``backend.bare``) when asked, until the harness runs reach
-    both ``min_runs`` and ``min_s`` (or ``max_s`` / ``max_runs``)."""
+    both ``min_runs`` and ``min_s`` (or ``max_s`` / ``max_runs``, or for a slow
+    engine both ``slow_runs`` and ``slow_s``)."""
     run = lambda: backend.run(feed)  # noqa: E731
     warm: list[float] = []
     t0 = time.perf_counter()
-    while len(warm) < cfg.get("warmup_runs", 10) or time.perf_counter() - t0 < cfg.get("warmup_s", 0.3):
+    # a slow engine (tens of ms a run) is done warming after 2 runs and ``slow_s``, timing after
+    # ``slow_runs`` runs and ``slow_s``: 50 runs of 64 ms (tflite-runtime's int8-dynamic at 2 threads) would
+    # cost 3 s a repeat for a p50 that 16 runs give as well
+    slow_runs, slow_s = cfg.get("slow_runs"), cfg.get("slow_s")
+    while (len(warm) < cfg.get("warmup_runs", 10) or time.perf_counter() - t0 < cfg.get("warmup_s", 0.3)):
         _timed(run, 1, warm)
-        if time.perf_counter() - t0 > cfg.get("max_s", 60.0):
+        elapsed = time.perf_counter() - t0
+        if elapsed > cfg.get("max_s", 60.0) or (slow_s and len(warm) >= 2 and elapsed >= slow_s):
             break
     bare_fn = backend.bare(feed) if cfg.get("bare", True) and hasattr(backend, "bare") else None
     if bare_fn is not None:
@@ -176,7 +182,11 @@ def measure_latency(backend, feed: dict[str, np.ndarray], cfg: dict) -> dict:
     spent = bare_spent = 0.0
     min_runs, min_s = cfg.get("min_runs", 50), cfg.get("min_s", 1.0)
     max_s, max_runs = cfg.get("max_s", 60.0), cfg.get("max_runs", 200_000)
-    while (len(times) < min_runs or spent < min_s) and spent < max_s and len(times) < max_runs:
+    def enough() -> bool:
+        return ((len(times) >= min_runs and spent >= min_s) or spent >= max_s or len(times) >= max_runs
+                or bool(slow_runs and slow_s and len(times) >= slow_runs and spent >= slow_s))
+
+    while not enough():
         spent += _timed(run, block, times)
         if bare_fn is not None:
             bare_spent += _timed(bare_fn, block, bare)

@@ -31,3 +31,12 @@ def pg_url(pg_server):
     """A fresh, empty PostgreSQL database for one test."""
     from pg_server import fresh_database
     return fresh_database(pg_server)
+
+
+@pytest.fixture(autouse=True)
+def _fresh_eval_cache():
+    """Each test starts with no held-out sets or outputs remembered from another (harness.eval_cache)."""
+    from harness import eval_cache
+    eval_cache.clear()
+    yield
+    eval_cache.clear()

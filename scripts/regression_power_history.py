@@ -1,0 +1,122 @@
+"""Regression power measured on real nightlies: A/A false alarms and a 10 % slowdown of one row caught.
+
+    python scripts/regression_power_history.py --db reports/history.sqlite [--mode full] [--factor 1.10]
+                                               [--rows-per-run 0] [--json out.json]
+
+Every stored run of the mode (same artifacts: rows of another sha256 are left out by the check itself) is
+the "current" run once, judged by the nightly's own check (``harness.regression.compare``, the nightly's
+alpha, k and per-pass common mode) against the other runs as its baseline (the newest k of them):
+
+* A/A: the run as it was measured; any latency regression is a false alarm (the per-nightly rate, and
+  per row);
+* slowdown: one ok latency row's repeat medians (and p50) multiplied by ``--factor``, the others as
+  measured, the row's verdict read (``--rows-per-run`` rows drawn per run, 0 = all of them).
+
+The runs are real nightlies, so this is the power at the nightly's real configuration (its repeats, its
+row count for the Bonferroni split, its machine). Few runs give wide intervals: they are printed (Wilson).
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+def slowed(rows: list[dict], i: int, factor: float) -> list[dict]:
+    out = copy.deepcopy(rows)
+    r = out[i]
+    r["repeat_p50_ms"] = [x * factor for x in r.get("repeat_p50_ms") or [r["p50_ms"]]]
+    r["p50_ms"] = r["p50_ms"] * factor
+    return out
+
+
+def measure(runs: list[dict], k: int, factor: float, rows_per_run: int, alpha: float, seed: int = 0) -> dict:
+    from harness.regression import compare, row_key
+    from harness.validate import load_thresholds
+    thresholds = load_thresholds()
+    rng = np.random.default_rng(seed)
+    aa_runs = aa_rows = aa_tests = 0
+    caught = tried = 0
+    per_run = []
+    for j, cur in enumerate(runs):
+        base = [r for i, r in enumerate(runs) if i != j][:k]
+        res = compare(cur["rows"], base, thresholds, alpha=alpha)
+        lat = [f for f in res["findings"] if f["kind"] == "latency" and "stats" in f]
+        alarms = [f for f in lat if f["verdict"] == "regression"]
+        aa_runs += bool(alarms)
+        aa_rows += len(alarms)
+        aa_tests += len(lat)
+        tested = {(f["model"], f["variant"], f["backend"], f["threads"]) for f in lat}
+        idx = [i for i, r in enumerate(cur["rows"]) if r.get("status") == "ok" and row_key(r) in tested]
+        if rows_per_run and len(idx) > rows_per_run:
+            idx = sorted(rng.choice(idx, rows_per_run, replace=False).tolist())
+        hit = 0
+        for i in idx:
+            res_s = compare(slowed(cur["rows"], i, factor), base, thresholds, alpha=alpha)
+            key = row_key(cur["rows"][i])
+            f = next(f for f in res_s["findings"] if f["kind"] == "latency" and
+                     (f["model"], f["variant"], f["backend"], f["threads"]) == key)
+            hit += f["verdict"] == "regression"
+        caught += hit
+        tried += len(idx)
+        per_run.append({"run_id": cur["run_id"], "baseline": [b["run_id"] for b in base], "latency_rows": len(lat),
+                        "false_alarms": [f"{f['variant']} {f['backend']} t={f['threads']} {f['change']}" for f in alarms],
+                        "slowed_rows": len(idx), "caught": hit, "per_row_alpha": res["per_row_alpha"]})
+        print(f"{cur['run_id']}: {len(lat)} latency rows, A/A alarms {len(alarms)}, "
+              f"x{factor:g} caught {hit}/{len(idx)}", flush=True)
+    return {"factor": factor, "k": k, "alpha": alpha, "runs": len(runs),
+            "aa_nightlies": [aa_runs, len(runs), wilson(aa_runs, len(runs))],
+            "aa_rows": [aa_rows, aa_tests, wilson(aa_rows, aa_tests)],
+            "caught": [caught, tried, wilson(caught, tried)], "per_run": per_run}
+
+
+def main(argv=None) -> int:
+    from harness.history import History
+    from harness.regression import DEFAULT_ALPHA, DEFAULT_K
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--db", required=True)
+    ap.add_argument("--mode", default="full")
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--factor", type=float, default=1.10)
+    ap.add_argument("--k", type=int, default=DEFAULT_K)
+    ap.add_argument("--alpha", type=float, default=DEFAULT_ALPHA)
+    ap.add_argument("--rows-per-run", type=int, default=0)
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+    with History(a.db, create=False) as h:
+        runs = h.recent(100, mode=a.mode, device=a.device)
+    if len(runs) < 2:
+        raise SystemExit(f"error: {a.db}: {len(runs)} stored {a.mode} run(s); need at least 2")
+    res = measure(runs, a.k, a.factor, a.rows_per_run, a.alpha)
+    n, t, (lo, hi) = res["aa_nightlies"]
+    print(f"A/A: {n}/{t} nightlies with a false alarm (95 % CI {100 * lo:.0f}-{100 * hi:.0f} %)")
+    n, t, (lo, hi) = res["aa_rows"]
+    print(f"A/A per row: {n}/{t} (95 % CI {100 * lo:.2f}-{100 * hi:.2f} %)")
+    n, t, (lo, hi) = res["caught"]
+    print(f"one row x{a.factor:g} caught: {n}/{t} = {100 * n / max(1, t):.1f} % (95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)")
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
