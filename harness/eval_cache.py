@@ -11,7 +11,7 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Callable
 
-MAX_ENTRIES = 6
+MAX_ENTRIES = 12
 _SETS: OrderedDict = OrderedDict()
 _REFS: OrderedDict = OrderedDict()
 
@@ -55,6 +55,8 @@ def reference_outputs(ref_v, backend_name: str, spec, n: int, seed: int, compute
     res, out = compute()
     if out is not None:
         _remember(_REFS, key, (res, out))
+        # the reference ran at 1 thread: these are also the outputs of its own bench row at 1 thread
+        remember_outputs(ref_v, backend_name, 1, spec, n, seed, out)
     return res, out
 
 

@@ -18,11 +18,15 @@ import tempfile
 import time
 from pathlib import Path
 
+from harness import warm_pool
 from harness.backends import backend_ref
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # RLIMIT_DATA of every worker: far above what any engine here needs, far below a runaway's appetite
 DEFAULT_MEM_LIMIT_MB = int(os.environ.get("BLENDBENCH_WORKER_MEM_MB", "8192"))
+# backends with ``warm_imports`` fork their workers from a warm parent (harness.worker_server);
+# BLENDBENCH_COLD_WORKERS=1 spawns a fresh interpreter per job for every backend
+WARM = os.environ.get("BLENDBENCH_COLD_WORKERS", "") not in ("1", "true", "yes")
 
 
 def _tail(path: Path, n: int = 6) -> str:
@@ -45,6 +49,19 @@ def _sys_path_for(cls: type) -> list[str]:
         return [] if (REPO_ROOT / top).exists() else [str(folder)]
     depth = cls.__module__.count(".")
     return [str(folder.parents[depth - 1] if depth else folder)]
+
+
+def _spawn(python: str, env: dict, job_path: Path, stderr_path: Path, timeout: float) -> int | None:
+    """A fresh interpreter for the job: its exit code, None on timeout (killed)."""
+    with open(stderr_path, "wb") as err:
+        proc = subprocess.Popen([python, "-m", "harness.worker", str(job_path)], cwd=REPO_ROOT, env=env,
+                                stdin=subprocess.DEVNULL, stdout=err, stderr=err, start_new_session=True)
+        try:
+            return proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            return None
 
 
 def run_worker(backend, job: dict, timeout: float, workdir: Path | None = None) -> dict:
@@ -78,15 +95,11 @@ def run_worker(backend, job: dict, timeout: float, workdir: Path | None = None) 
                TF_CPP_MIN_LOG_LEVEL="2", PYTHONDONTWRITEBYTECODE="1")
     load_before = os.getloadavg()[0]
     t0 = time.perf_counter()
-    with open(stderr_path, "wb") as err:
-        proc = subprocess.Popen([python, "-m", "harness.worker", str(job_path)], cwd=REPO_ROOT, env=env,
-                                stdin=subprocess.DEVNULL, stdout=err, stderr=err, start_new_session=True)
-        try:
-            rc = proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-            rc = None
+    warm = getattr(backend, "warm_imports", None)
+    rc = warm_pool.run((python, job["module"], threads, tuple(job["sys_path"])), env, tuple(warm), job_path,
+                       stderr_path, timeout) if warm is not None and WARM else warm_pool.COLD
+    if rc is warm_pool.COLD:
+        rc = _spawn(python, env, job_path, stderr_path, timeout)
     wall = time.perf_counter() - t0
     meta = {"loadavg_before": load_before, "loadavg_after": os.getloadavg()[0], "wall_s": wall}
     try:

@@ -10,6 +10,7 @@ from ._tflite import TFLiteInterpreterBackend
 class LiteRTBackend(TFLiteInterpreterBackend):
     name = "litert"
     python = None
+    warm_imports = ("numpy", "ai_edge_litert.interpreter")    # harness.worker_server
 
     def version(self) -> str:
         return importlib.metadata.version("ai-edge-litert")

@@ -17,6 +17,7 @@ class OnnxRuntimeBackend:
     name = "onnxruntime"
     formats = ("onnx",)
     python = None
+    warm_imports = ("numpy", "onnxruntime")    # harness.worker_server: imported once, forked per job
 
     def __init__(self):
         self._sess = None

@@ -19,6 +19,7 @@ class TorchBackend:
     name = "torch"
     formats = ("torch",)
     python = None
+    warm_imports = ("numpy", "torch")    # harness.worker_server
 
     def __init__(self, checkpoint: str | None = None):
         self.checkpoint = checkpoint        # for a registered name: weights other than the shipped ones
