@@ -96,7 +96,7 @@ def run_worker(backend, job: dict, timeout: float, workdir: Path | None = None) 
     load_before = os.getloadavg()[0]
     t0 = time.perf_counter()
     warm = getattr(backend, "warm_imports", None)
-    rc = warm_pool.run_job((python, job["module"], threads, tuple(job["sys_path"])), env, tuple(warm), job_path,
+    rc = warm_pool.run_forked((python, job["module"], threads, tuple(job["sys_path"])), env, tuple(warm), job_path,
                        stderr_path, timeout) if warm is not None and WARM else warm_pool.COLD
     if rc is warm_pool.COLD:
         rc = _spawn(python, env, job_path, stderr_path, timeout)

@@ -1,6 +1,6 @@
 """Warm worker parents (``harness.worker_server``), one per (interpreter, backend module, threads, sys.path).
 
-:func:`run_job` hands a job to an idle server of its key (starting one when all are busy: validate runs two
+:func:`run_forked` hands a job to an idle server of its key (starting one when all are busy: validate runs two
 jobs at once), waits for the child's exit with the job's timeout and kills the child's process group when
 it runs over, exactly as a spawned worker is killed. It returns the child's exit code (negative: the
 signal), None on timeout, or :data:`COLD` when no warm parent could take the job (it died, or would not
@@ -80,7 +80,7 @@ def _give_back(key: tuple, srv: _Server) -> None:
         _idle.setdefault(key, []).append(srv)
 
 
-def run_job(key: tuple, env: dict, preload: tuple, job_path: Path, stderr_path: Path, timeout: float):
+def run_forked(key: tuple, env: dict, preload: tuple, job_path: Path, stderr_path: Path, timeout: float):
     """Run ``job_path`` in a child of a warm server of ``key``: exit code, None (timed out), or COLD."""
     try:
         srv = _take(key, preload, env)
