@@ -30,7 +30,7 @@ from harness import eval_cache
 from harness.accuracy import (Artifact, Models, eval_sets, manifest_variants, measure, reference_key,
                               select_models, write_eval_npz)
 from harness.backends import BACKENDS, backends_for, resolve_backend
-from harness.bench_plan import latency_config, op_profile_job
+from harness.bench_plan import cached_op_profile, latency_config, op_profile_job, store_op_profiles
 from harness.machine import machine_info
 from harness.runner import run_worker
 from harness.progress import Steps
@@ -279,10 +279,15 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                         elif ref:
                             outputs[id(row)] = got
             if op_profiles:     # per-op times once per variant x backend, fewest threads, in a worker of its own
+                fresh = []
                 for row, v, b in profiled:
                     if row["status"] == "ok":
-                        step(f"{v.name} {b.name} t={row['threads']} per-op profile")
-                        row["op_profile"] = op_profile_job(b, v, row["threads"], feeds[v.model], timeout, work)
+                        kept = cached_op_profile(artifact_dir, v, b, row["threads"])
+                        step(f"{v.name} {b.name} t={row['threads']} per-op profile" + (" (kept)" if kept else ""))
+                        row["op_profile"] = kept or op_profile_job(b, v, row["threads"], feeds[v.model], timeout, work)
+                        if not kept:
+                            fresh.append((v, b, row["threads"], row["op_profile"]))
+                store_op_profiles(artifact_dir, fresh)
             real = labelled.evaluate(ok_variants, [c for c in selected if c is not BACKENDS["torch"]], real_sets,
                                      registry, work, timeout, on_step=step, include_reference=want_torch) \
                 if real_sets and ok_variants else {}

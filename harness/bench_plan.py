@@ -6,7 +6,8 @@
 * An engine that loads for seconds per worker (tinygrad: ONNX import, compile, JIT capture) runs
   ``max_repeats`` interleaved repeats (class attribute) instead of the bench's three.
 * Per-op profiles (``op_profile_job``) run once per variant x backend at the first thread count, each in
-  a worker of its own after the latency repeats.
+  a worker of its own after the latency repeats, and are kept beside the manifest (``op_profiles.json``):
+  a nightly re-measures a profile when the file or the runtime version changed or it is a week old.
 * The bare-loop overhead measurement runs in the first repeat only (it doubles a worker's timed
   work and is a per-row figure, not a latency that the regression check compares).
 * Accuracy: every row runs the held-out sets in its first repeat's worker, after its timing (no
@@ -19,6 +20,7 @@
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Mapping
 
 
@@ -30,9 +32,58 @@ def latency_config(cfg: Mapping, backend, user_protocol: Mapping | None, rep: in
     return {**cfg, **own, "bare": rep == 0}
 
 
+PROFILE_CACHE = "op_profiles.json"     # beside the manifest: the profiles of these very files
+PROFILE_MAX_AGE_DAYS = 7.0
+
+
+def _profile_key(v, backend, threads: int) -> str:
+    version = backend.version() if callable(getattr(backend, "version", None)) else "?"
+    return f"{v.sha256 or v.path}|{backend.name}|{version}|t{threads}"
+
+
+def cached_op_profile(artifact_dir, v, backend, threads: int, now: float | None = None) -> dict | None:
+    """The stored profile of this file x runtime version x threads if younger than ``PROFILE_MAX_AGE_DAYS``
+    (a per-op profile says where the time goes, not a figure the gate compares: a nightly re-measures it
+    when the file or the runtime changes, or once a week), else None."""
+    import json
+    import time
+    try:
+        store = json.loads((Path(artifact_dir) / PROFILE_CACHE).read_text())
+    except (OSError, ValueError):
+        return None
+    hit = store.get(_profile_key(v, backend, threads)) if isinstance(store, dict) else None
+    now = time.time() if now is None else now
+    if not isinstance(hit, dict) or now - float(hit.get("measured_unix", 0)) > PROFILE_MAX_AGE_DAYS * 86400:
+        return None
+    return hit
+
+
+def store_op_profiles(artifact_dir, profiled: list) -> None:
+    """Keep the fresh profiles (``[(v, backend, threads, profile)]``) for the next nightlies (atomic)."""
+    import json
+
+    from models.atomic import atomic_write
+    path = Path(artifact_dir) / PROFILE_CACHE
+    try:
+        store = json.loads(path.read_text())
+        store = store if isinstance(store, dict) else {}
+    except (OSError, ValueError):
+        store = {}
+    for v, b, t, prof in profiled:
+        if prof and not prof.get("error"):
+            store[_profile_key(v, b, t)] = prof
+    try:
+        atomic_write(path, json.dumps(store))
+    except OSError:
+        pass
+
+
 def op_profile_job(backend, v, threads: int, feed, timeout: float, workdir) -> dict:
     """Per-op profile of one variant x backend in a worker of its own (``harness.op_profile``): a runtime
     that crashes on a cut model costs the profile, never a latency row. ``{"error": reason}`` when none."""
+    import time
+    from datetime import datetime, timezone
+
     from harness.runner import run_worker
     job = {"artifact": v.path, "threads": threads, "inputs": v.inputs, "outputs": v.outputs,
            "adapter": getattr(v, "adapter", None), "op_profile": True,
@@ -40,5 +91,7 @@ def op_profile_job(backend, v, threads: int, feed, timeout: float, workdir) -> d
                        "bare": False}}
     res = run_worker(backend, job, timeout=timeout, workdir=workdir)
     if res.get("op_profile"):
-        return res["op_profile"]
+        now = time.time()
+        return {**res["op_profile"], "measured_unix": now,
+                "measured": datetime.fromtimestamp(now, timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
     return {"error": res.get("reason") or "the runtime gave no per-op profile"}

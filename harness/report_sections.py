@@ -79,7 +79,9 @@ def op_profile_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], 
     if out or errors:
         out.insert(0, ("Per-op profiles: which runtimes give one", ["", ""],
                        [["profiled", PROFILED], ["not profiled", NOT_PROFILED]] + errors,
-                       "one profile per variant x backend, at the first thread count, in the last repeat's worker"))
+                       "one profile per variant x backend, at the first thread count, in a worker of its own; "
+                       "measured again when the file or the runtime changes or after 7 days (its date: "
+                       "op_profile.measured in report.json)"))
     return out
 
 

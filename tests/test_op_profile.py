@@ -94,3 +94,27 @@ def test_export_reuses_an_artifact_built_from_the_same_inputs(tmp_path):
     (tmp_path / first["variants"][0]["path"]).write_bytes(b"changed")       # a file that no longer matches
     third = export_all(tmp_path, ["blendshapes"], variants="onnx.fp32", progress=False, reuse=True)
     assert third["reused"] == [] and load_manifest(tmp_path)["variants"][0]["sha256"] == first["variants"][0]["sha256"]
+
+
+def test_op_profiles_are_kept_beside_the_manifest_for_a_week_per_file_and_runtime(tmp_path):
+    from types import SimpleNamespace
+
+    from harness.bench_plan import PROFILE_MAX_AGE_DAYS, cached_op_profile, store_op_profiles
+
+    class B:
+        name = "onnxruntime"
+
+        def __init__(self, version="1.0"):
+            self._v = version
+
+        def version(self):
+            return self._v
+
+    v = SimpleNamespace(sha256="ab" * 32, path="x.onnx")
+    prof = {"ops": [{"name": "conv", "type": "Conv", "ms": 1.0}], "total_ms": 1.0, "measured_unix": 1000.0}
+    store_op_profiles(tmp_path, [(v, B(), 1, prof), (v, B(), 2, {"error": "no profile"})])
+    assert cached_op_profile(tmp_path, v, B(), 1, now=1000.0 + 3600) == prof
+    assert cached_op_profile(tmp_path, v, B(), 2, now=1000.0) is None              # errors are not kept
+    assert cached_op_profile(tmp_path, v, B("1.1"), 1, now=1000.0) is None         # another runtime version
+    assert cached_op_profile(tmp_path, SimpleNamespace(sha256="cd" * 32, path="x.onnx"), B(), 1, now=1000.0) is None
+    assert cached_op_profile(tmp_path, v, B(), 1, now=1000.0 + PROFILE_MAX_AGE_DAYS * 86400 + 1) is None

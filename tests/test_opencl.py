@@ -232,3 +232,23 @@ def test_int8_graph_opencv_cannot_import_is_unsupported(models, tmp_path):
                                         "outputs": str(tmp_path / "q_out.npz")}])
     err = res[str(q)].get("error", "")
     assert err.startswith("unsupported: OpenCV DNN") and "int8" in err, res
+
+
+@pytest.mark.opencl
+@needs_opencl
+def test_tinygrad_replays_a_cached_jit_with_the_same_numbers_on_opencl(models, tmp_path):
+    """A worker that finds the captured JIT of the file skips tinygrad's import and compile: same outputs,
+    still proven on the CL device."""
+    case = models["mixer"]
+    env = {"BLENDBENCH_OPENCL_CACHE": str(tmp_path / "cache")}
+    job = [{k: case[k] for k in ("model", "inputs", "outputs")}]
+    first = _run_child("opencl-tinygrad", job, env=env)[case["model"]]
+    out_first = dict(np.load(case["outputs"]))
+    second = _run_child("opencl-tinygrad", job, env=env)[case["model"]]
+    out_second = dict(np.load(case["outputs"]))
+    assert first["profile"]["evidence"]["jit_cache"]["hit"] is False
+    ev = second["profile"]["evidence"]
+    assert ev["jit_cache"]["hit"] is True and ev["kernels_first_run"] > 0 and set(ev["jit_kernel_devices"]) == {"CL"}
+    assert second["profile"]["ran_on_opencl"] is True
+    for k in out_first:
+        assert np.array_equal(out_first[k], out_second[k])

@@ -96,27 +96,33 @@ class OpenCLTinygradBackend:
 
         self._Tensor = Tensor
         t0 = time.perf_counter()
-        try:
-            runner = OnnxRunner(path)
-        except NotImplementedError as e:
-            raise RuntimeError(f"unsupported: tinygrad {self.version()} ONNX import: {e}") from e
-        runner.to(tg_dev)
-        self._inputs = list(runner.graph_inputs)
-        self._input_shapes = {n: tuple(d if isinstance(d, int) else -1 for d in runner.graph_inputs[n].shape)
-                              for n in self._inputs}
-        self._outputs = list(runner.graph_outputs)
+        jit_file = self._jit_file(path, dev, threads)
+        cached = self._load_jit(jit_file)
+        if cached is None:
+            try:
+                runner = OnnxRunner(path)
+            except NotImplementedError as e:
+                raise RuntimeError(f"unsupported: tinygrad {self.version()} ONNX import: {e}") from e
+            runner.to(tg_dev)
+            self._inputs = list(runner.graph_inputs)
+            self._input_shapes = {n: tuple(d if isinstance(d, int) else -1 for d in runner.graph_inputs[n].shape)
+                                  for n in self._inputs}
+            self._outputs = list(runner.graph_outputs)
+            outputs = self._outputs
 
-        def step(**feeds):
-            outs = runner(feeds)
-            return tuple(outs[n].contiguous().realize() for n in self._outputs)
+            def step(**feeds):
+                outs = runner(feeds)
+                return tuple(outs[n].contiguous().realize() for n in outputs)
 
-        self._jit = TinyJit(step)
+            self._jit = TinyJit(step)
+        else:
+            self._jit, self._inputs, self._input_shapes, self._outputs = cached
         opened = Device[tg_dev]
         load_ms = (time.perf_counter() - t0) * 1e3
 
         rng = np.random.default_rng(0)
-        example = {n: rng.random([max(1, int(d)) if isinstance(d, int) else 1 for d in runner.graph_inputs[n].shape],
-                                 dtype=np.float32) for n in self._inputs}
+        example = {n: rng.random([max(1, int(d)) if d > 0 else 1 for d in self._input_shapes[n]], dtype=np.float32)
+                   for n in self._inputs}
         GlobalCounters.reset()
         t1 = time.perf_counter()
         try:
@@ -129,12 +135,44 @@ class OpenCLTinygradBackend:
         t2 = time.perf_counter()
         self.run(example)  # second call: the JIT captures the kernels
         capture_ms = (time.perf_counter() - t2) * 1e3
+        if cached is None:
+            self._save_jit(jit_file)
+        self._jit_cache = {"file": str(jit_file), "hit": cached is not None}
         self._run_t = {"load_ms": load_ms, "compile_ms": compile_ms, "jit_capture_ms": capture_ms}
         self._first_kernels = first_kernels
         self._opened = opened
         self._first_outputs = first
         self._env = {"DEV": tg_dev, "cache_env": cache, "thread_env": thread_env, "env_set_after_import": late}
         self._dev = dev
+
+    def _jit_file(self, path: Path, dev, threads: int) -> Path:
+        """Where the captured JIT of this file on this device and thread count is kept: a worker that finds
+        it skips tinygrad's ONNX import, scheduling and compile (8-20 s for the landmark model) and
+        replays the same kernels."""
+        import hashlib
+        digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:24]
+        dev_id = hashlib.sha256(f"{dev.platform}|{dev.device}|{dev.driver_version}".encode()).hexdigest()[:12]
+        return cld.kernel_cache_dir() / "tinygrad" / "jit" / f"{digest}-{self.version()}-{dev_id}-t{threads}.pkl"
+
+    def _load_jit(self, jit_file: Path):
+        import pickle
+        try:
+            with open(jit_file, "rb") as f:
+                return pickle.load(f)
+        except FileNotFoundError:
+            return None
+        except Exception:      # a cache from another tinygrad build, or cut short: built again below
+            return None
+
+    def _save_jit(self, jit_file: Path) -> None:
+        import pickle
+
+        from models.atomic import atomic_write
+        try:
+            jit_file.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(jit_file, pickle.dumps((self._jit, self._inputs, self._input_shapes, self._outputs)))
+        except Exception:      # no cache then; the row is measured all the same
+            pass
 
     def input_meta(self) -> list[tuple[str, tuple[int, ...], str]]:
         return [(n, self._input_shapes[n], "float32") for n in self._inputs]
@@ -195,6 +233,7 @@ class OpenCLTinygradBackend:
                 "jit_kernel_devices": dict(kdevs),
                 "jit_kernel_names": names[:50],
                 "jit_capture_ms": round(self._run_t["jit_capture_ms"], 3),
+                "jit_cache": self._jit_cache,
                 "thread_env": self._env["thread_env"],
                 "env_set_after_import": self._env["env_set_after_import"],
             },
