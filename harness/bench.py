@@ -38,7 +38,7 @@ from harness.worker import latency_stats
 
 QUICK = {"warmup_runs": 3, "warmup_s": 0.05, "min_runs": 20, "min_s": 0.1, "max_s": 10.0, "block": 10,
          "slow_runs": 5, "slow_s": 0.3}
-FULL = {"warmup_runs": 10, "warmup_s": 0.3, "min_runs": 50, "min_s": 0.5, "max_s": 5.0, "block": 20,
+FULL = {"warmup_runs": 10, "warmup_s": 0.2, "min_runs": 50, "min_s": 0.3, "max_s": 5.0, "block": 20,
         "slow_runs": 10, "slow_s": 1.0}
 ROW_KEYS = ("model", "variant", "format", "precision", "backend", "threads", "status", "reason",
             "p50_ms", "p90_ms", "p99_ms", "mean_ms", "std_ms", "min_ms", "n_runs", "load_ms", "peak_rss_mb",

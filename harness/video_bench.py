@@ -11,6 +11,7 @@ A pipeline is a landmark + blendshape pair of one variant kind: torch fp32 from 
 from __future__ import annotations
 
 import itertools
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from models.face.sequences import make_sequence
 
 VAL_SET = (("still", 0), ("still", 1), ("smooth", 0), ("blink", 0), ("mouth_step", 0), ("turn_step", 0))
 CALIB_IDS = 4
+VIDEO_WORKERS = max(1, min(2, os.cpu_count() or 1))    # pipelines recorded at once (measure_video)
 CALIB_FRAMES = 30
 SWEEP_MIN_CUTOFF = (0.1, 0.25, 0.5, 1.0, 2.0)
 SWEEP_BETA = (5.0, 10.0, 20.0, 40.0, 80.0)
@@ -61,6 +63,35 @@ def record(pipe: dict, seqs: list, frames: dict, threads: int = 1, detector: str
     return [run_streams(make, s, frames[s.name]) for s in seqs]
 
 
+def _record_one(pipe: dict, spec, detector: str, seqs=None, frames=None) -> tuple[list | None, str]:
+    """(streams, "") of one pipeline over the sequences of ``spec``, or (None, the one-line reason)."""
+    try:
+        if seqs is None:
+            seqs, frames = load_set(spec, "test")     # a pool worker: the frames come from the render cache
+        return record(pipe, seqs, frames, detector=detector), ""
+    except Exception as e:
+        return None, f"{type(e).__name__}: {e}".splitlines()[0][:300]
+
+
+def _record_all(pipes: list[dict], spec, detector: str, seqs, frames):
+    """Each pipeline's streams, in order; two pipelines at a time in worker processes when there are
+    several (the video rows measure accuracy and jitter, not time; the frame times are not reported)."""
+    if len(pipes) < 2 or VIDEO_WORKERS < 2:
+        return [_record_one(p, spec, detector, seqs, frames) for p in pipes]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+    with ProcessPoolExecutor(VIDEO_WORKERS, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_record_one, p, spec, detector) for p in pipes]
+        out = []
+        for p, f in zip(pipes, futures):
+            try:
+                out.append(f.result())
+            except BrokenProcessPool:   # the pool could not run it (e.g. a script without a __main__ guard)
+                out.append(_record_one(p, spec, detector, seqs, frames))
+        return out
+
+
 def load_set(spec, split: str, progress=None) -> tuple[list, dict]:
     seqs = [make_sequence(k, seed, split) for k, seed in spec]
     frames = {}
@@ -75,14 +106,13 @@ def measure_video(pipes: list[dict], quick: bool = False, filters: dict | None =
             detector: str = "auto") -> dict:
     """Rows per pipeline x filter on the test sequences, and the raw/filtered traces for the plot."""
     filters = filters or {"none": FilterConfig("none"), "one-euro": DEFAULTS}
-    seqs, frames = load_set(QUICK_SET if quick else TEST_SET, "test", progress)
+    spec = QUICK_SET if quick else TEST_SET
+    seqs, frames = load_set(spec, "test", progress)
     rows, traces = [], None
-    for pipe in pipes:
-        try:
-            streams = record(pipe, seqs, frames, detector=detector)
-        except Exception as e:   # a variant that will not load or run is a row, not a crash
-            rows += [{"pipeline": pipe["pipeline"], "filter": f, "status": "failed",
-                      "reason": f"{type(e).__name__}: {e}".splitlines()[0][:300]} for f in filters]
+    for pipe, (streams, error) in zip(pipes, _record_all(pipes, spec, detector, seqs, frames)):
+        if error:   # a variant that will not load or run is a row, not a crash
+            rows += [{"pipeline": pipe["pipeline"], "filter": f, "status": "failed", "reason": error}
+                     for f in filters]
             continue
         res = evaluate_filters(streams, filters)
         for f, summary in res.items():
