@@ -82,15 +82,27 @@ def detect(task: str, task_inputs: list[tuple[str, tuple]], task_outputs: list[t
             "file_inputs": [n for n, _ in file_inputs], "file_outputs": [n for n, _ in file_outputs]}
 
 
+def _own_name(name: str, own: list[str], k: int) -> str:
+    """``name`` if the runtime has it, else the runtime's ``k``-th name (same position in the file)."""
+    return name if name in own or k >= len(own) else own[k]
+
+
 class AdaptedBackend:
     """A loaded backend seen through an adapter: task names and shapes in, task names and shapes out."""
 
     def __init__(self, backend, adapter: dict):
         self._b = backend
         self._a = adapter
+        order = [n for n, _s, _d in backend.input_meta()] if hasattr(backend, "input_meta") else []
         meta = {n: (tuple(s), d) for n, s, d in backend.input_meta()} if hasattr(backend, "input_meta") else {}
         self._meta = meta
         self.name = backend.name
+        # the adapter names the file's tensors as the importing runtime saw them; another runtime may name
+        # them otherwise (OpenCV's TFLite importer: no "serving_default_...:0"), so by position then
+        self._in = {i["file"]: _own_name(i["file"], order, k) for k, i in enumerate(adapter["inputs"])}
+        outs = list(backend.output_names()) if hasattr(backend, "output_names") else []
+        files = adapter.get("file_outputs") or [o["file"] for o in adapter["outputs"]]
+        self._out = {f: _own_name(f, outs, k) for k, f in enumerate(files)}
 
     def version(self) -> str:
         return self._b.version()
@@ -111,12 +123,13 @@ class AdaptedBackend:
             x = np.asarray(inputs[i["task"]], dtype=np.float32)
             if i.get("scale", 1.0) != 1.0 or i.get("offset", 0.0) != 0.0:
                 x = x * np.float32(i["scale"]) + np.float32(i["offset"])
-            feed[i["file"]] = np.ascontiguousarray(x.reshape(i["shape"]), dtype=np.float32)
+            feed[self._in[i["file"]]] = np.ascontiguousarray(x.reshape(i["shape"]), dtype=np.float32)
         return feed
 
     def run(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         res = self._b.run(self._feed(inputs))
-        return {o["task"]: np.asarray(res[o["file"]]).reshape(o["shape"]) for o in self._a["outputs"]}
+        return {o["task"]: np.asarray(res[self._out.get(o["file"], o["file"])]).reshape(o["shape"])
+                for o in self._a["outputs"]}
 
     def bare(self, inputs: dict[str, np.ndarray]) -> Callable[[], object] | None:
         return self._b.bare(self._feed(inputs)) if hasattr(self._b, "bare") else None
