@@ -20,7 +20,9 @@ import json
 import os
 import statistics
 import tempfile
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -30,16 +32,18 @@ from harness import eval_cache
 from harness.accuracy import (Artifact, Models, eval_sets, manifest_variants, measure, reference_key,
                               select_models, write_eval_npz)
 from harness.backends import BACKENDS, backends_for, resolve_backend
-from harness.bench_plan import cached_op_profile, latency_config, op_profile_job, store_op_profiles
+from harness.bench_plan import cached_op_profile, latency_config, op_profile_job, pass_groups, store_op_profiles
 from harness.machine import machine_info
 from harness.runner import run_worker
 from harness.progress import Steps
 from harness.worker import latency_stats
 
+# rows_at_once: rows of t threads are timed cpu_count // t at a time (harness.bench_plan.pass_groups): on 2
+# cores two 1-thread rows side by side, a 2-thread row alone; False times one row at a time
 QUICK = {"warmup_runs": 3, "warmup_s": 0.05, "min_runs": 20, "min_s": 0.1, "max_s": 10.0, "block": 10,
-         "slow_runs": 5, "slow_s": 0.3}
+         "slow_runs": 5, "slow_s": 0.3, "rows_at_once": True}
 FULL = {"warmup_runs": 10, "warmup_s": 0.2, "min_runs": 50, "min_s": 0.3, "max_s": 5.0, "block": 20,
-        "slow_runs": 10, "slow_s": 1.0}
+        "slow_runs": 10, "slow_s": 1.0, "rows_at_once": True}
 ROW_KEYS = ("model", "variant", "format", "precision", "backend", "threads", "status", "reason",
             "p50_ms", "p90_ms", "p99_ms", "mean_ms", "std_ms", "min_ms", "n_runs", "load_ms", "peak_rss_mb",
             "loadavg_before", "loadavg_after", "mne_lips", "mne_eyes", "mne_avg", "mne_avg_noisy",
@@ -237,47 +241,58 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
             t_acc = time.perf_counter()
             refs_out = references(configs, want, registry, seed, work, timeout, step)
             accuracy_s = time.perf_counter() - t_acc
-            for rep in range(repeats):
-                for row, v, b in configs:
-                    if row["status"] != "ok" or rep >= (getattr(b, "max_repeats", None) or repeats):
-                        continue
+            lock = threading.Lock()
+
+            def measure_row(row, v, b, rep):
+                with lock:
                     step(f"{v.name} {b.name} t={row['threads']} [{rep + 1}/{repeats}]")
-                    job = {"artifact": v.path, "threads": row["threads"], "inputs": v.inputs,
-                           "outputs": v.outputs, "adapter": v.adapter,
-                           "latency": {**latency_config(cfg, b, protocol, rep), "feed": str(feeds[v.model])}}
-                    ref = refs_out.get((reference_key(v, registry), n_of[id(row)])) if rep == 0 else None
-                    done = eval_cache.measured_outputs(v, b.name, row["threads"], registry.spec(v.model), n_of[id(row)],
-                                              seed) if ref else None
-                    if done is not None:    # validate's worker ran this file on this runtime and thread count
-                        outputs[id(row)], ref = done, None
-                        from_validate.add(id(row))
-                    base = outputs.get(first_of.get((v.name, b.name))) if ref and row["threads"] != threads[0] else None
-                    k = SUBSET_N if base is not None and SUBSET_N < n_of[id(row)] else None
-                    if ref:     # the row's own outputs, from the first repeat's worker after its timing
+                job = {"artifact": v.path, "threads": row["threads"], "inputs": v.inputs,
+                       "outputs": v.outputs, "adapter": v.adapter,
+                       "latency": {**latency_config(cfg, b, protocol, rep), "feed": str(feeds[v.model])}}
+                ref = refs_out.get((reference_key(v, registry), n_of[id(row)])) if rep == 0 else None
+                done = eval_cache.measured_outputs(v, b.name, row["threads"], registry.spec(v.model), n_of[id(row)],
+                                                   seed) if ref else None
+                if done is not None:    # validate's worker ran this file on this runtime and thread count
+                    outputs[id(row)], ref = done, None
+                    from_validate.add(id(row))
+                base = outputs.get(first_of.get((v.name, b.name))) if ref and row["threads"] != threads[0] else None
+                k = SUBSET_N if base is not None and SUBSET_N < n_of[id(row)] else None
+                if ref:     # the row's own outputs, from the first repeat's worker after its timing
+                    with lock:
                         feed_npz = subset_feed(ref, k, work) if k else ref["npz"]
-                        dsts = {s: work / f"out-{id(row)}-{s}.npz" for s in ref["npz"]}
-                        job["run"] = [[str(feed_npz[s]), str(dsts[s])] for s in ref["npz"]]
-                    res = run_worker(b, job, timeout=timeout, workdir=work)
-                    row["bench_s"] = round((row.get("bench_s") or 0.0) + res.get("wall_s", 0.0), 2)
-                    if res.get("unsupported"):
-                        row.update(status="skipped", reason=f"skipped: {res['unsupported']}",
-                                   loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
+                    dsts = {s: work / f"out-{id(row)}-{s}.npz" for s in ref["npz"]}
+                    job["run"] = [[str(feed_npz[s]), str(dsts[s])] for s in ref["npz"]]
+                res = run_worker(b, job, timeout=timeout, workdir=work)
+                row["bench_s"] = round((row.get("bench_s") or 0.0) + res.get("wall_s", 0.0), 2)
+                if res.get("unsupported"):
+                    row.update(status="skipped", reason=f"skipped: {res['unsupported']}",
+                               loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
+                    return
+                if res.get("status") != "ok":
+                    row.update(status="failed", reason=res.get("reason", "failed"),
+                               loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
+                    return
+                results[id(row)].append(res)
+                if rep == 0:
+                    device_proof(row, res.get("profile"))
+                    got = read_outputs(dsts) if ref else None
+                    if ref and k and got is not None and identical(first_k(base, k), got):
+                        outputs[id(row)] = base
+                        subset_same.add(id(row))
+                    elif ref and k:     # other numbers at this thread count: the whole sets, to be scored
+                        outputs[id(row)] = measure(v, b, ref["npz"], work, timeout, row["threads"])[1]
+                    elif ref:
+                        outputs[id(row)] = got
+
+            for rep in range(repeats):
+                todo = [(r, v, b) for r, v, b in configs
+                        if r["status"] == "ok" and rep < (getattr(b, "max_repeats", None) or repeats)]
+                for group in pass_groups(todo, threads, cfg.get("rows_at_once", True)):
+                    if len(group) == 1:
+                        measure_row(*group[0], rep)
                         continue
-                    if res.get("status") != "ok":
-                        row.update(status="failed", reason=res.get("reason", "failed"),
-                                   loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
-                        continue
-                    results[id(row)].append(res)
-                    if rep == 0:
-                        device_proof(row, res.get("profile"))
-                        got = read_outputs(dsts) if ref else None
-                        if ref and k and got is not None and identical(first_k(base, k), got):
-                            outputs[id(row)] = base
-                            subset_same.add(id(row))
-                        elif ref and k:     # other numbers at this thread count: the whole sets, to be scored
-                            outputs[id(row)] = measure(v, b, ref["npz"], work, timeout, row["threads"])[1]
-                        elif ref:
-                            outputs[id(row)] = got
+                    with ThreadPoolExecutor(len(group)) as pool:
+                        list(pool.map(lambda c: measure_row(*c, rep), group))
             if op_profiles:     # per-op times once per variant x backend, fewest threads, in a worker of its own
                 fresh = []
                 for row, v, b in profiled:

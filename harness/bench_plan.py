@@ -32,6 +32,21 @@ def latency_config(cfg: Mapping, backend, user_protocol: Mapping | None, rep: in
     return {**cfg, **own, "bare": rep == 0}
 
 
+def pass_groups(todo: list, threads, at_once: bool = True) -> list[list]:
+    """One round-robin pass as groups of rows timed together: the first thread count's rows first (another
+    thread count's row checks its outputs against them), then each other thread count's; a group holds as
+    many rows of ``t`` threads as the machine has cores for (``cpu_count // t``: 2 one-thread rows on 2 cores,
+    one 2-thread row), one row each when ``at_once`` is off. Pure but for ``os.cpu_count``."""
+    import os
+    cores = os.cpu_count() or 1
+    out: list[list] = []
+    for t in [threads[0], *[x for x in dict.fromkeys(threads) if x != threads[0]]]:
+        rows = [c for c in todo if c[0]["threads"] == t]
+        n = max(1, cores // max(1, int(t))) if at_once else 1
+        out += [rows[i:i + n] for i in range(0, len(rows), n)]
+    return out
+
+
 PROFILE_CACHE = "op_profiles.json"     # beside the manifest: the profiles of these very files
 PROFILE_MAX_AGE_DAYS = 7.0
 

@@ -124,15 +124,33 @@ def filter_streams(cfg: FilterConfig, landmarks: np.ndarray, coeffs: np.ndarray,
     return out_l, out_c
 
 
+# the full pipeline's eyeBlink reading on a closed eye, measured on the validation blink sequences (torch
+# fp32) by `blendbench video-bench --eye-ceiling` (reports/video/eye_ceiling.json; a test pins these to it).
+# Our landmark model closes rendered eyelids only part way (eyeBlink peaks ~0.45 through the pipeline, 0.89
+# on the true landmarks): a calibration that kept 1 as the top would leave every blink at half.
+EYE_CEILING = {"eyeBlinkLeft": 0.45, "eyeBlinkRight": 0.45}
+
+
+def eye_ceiling() -> dict[int, float]:
+    """:data:`EYE_CEILING` by coefficient index (MediaPipe's order)."""
+    from models.face.topology import blendshape_names
+    names = blendshape_names()
+    return {names.index(k): v for k, v in EYE_CEILING.items()}
+
+
 class NeutralCalibration:
     """Rest scores of one user -> 0, 1 stays 1. Feed ``observe`` the scores of neutral frames until ``ready``
     (``n`` of them; the rest is their median), or give ``rest`` directly (from a neutral picture). Indices in
-    ``untouched`` pass through (``_neutral``, output 0, is high at rest by design)."""
+    ``untouched`` pass through (``_neutral``, output 0, is high at rest by design). ``ceiling`` {index: value}:
+    for those coefficients (the eye blinks, :func:`eye_ceiling`) the pipeline's closed-eye reading is mapped
+    to 1 instead of 1 itself: (s - rest) / (ceiling - rest)."""
 
-    def __init__(self, n: int = 30, rest: np.ndarray | None = None, untouched: tuple[int, ...] = (0,)):
+    def __init__(self, n: int = 30, rest: np.ndarray | None = None, untouched: tuple[int, ...] = (0,),
+                 ceiling: dict[int, float] | None = None):
         if rest is None and n < 1:
             raise BadInput(f"--calibrate-neutral {n}: need at least one frame")
         self.n, self.untouched = n, list(untouched)
+        self.ceiling = dict(ceiling or {})
         self.seen: list[np.ndarray] = []
         self.rest = None if rest is None else np.clip(np.asarray(rest, np.float64), 0.0, 0.95)
 
@@ -151,14 +169,19 @@ class NeutralCalibration:
         s = np.asarray(scores, np.float64)
         if not self.ready:
             return s
-        out = np.clip((s - self.rest) / (1.0 - self.rest), 0.0, 1.0)
+        top = np.ones_like(self.rest)
+        for i, c in self.ceiling.items():
+            if i < len(top):
+                top[i] = max(float(c), float(self.rest[i]) + 0.05)
+        out = np.clip((s - self.rest) / (top - self.rest), 0.0, 1.0)
         out[self.untouched] = s[self.untouched]
         return out
 
 
-def calibrate_streams(coeffs: np.ndarray, n: int, untouched: tuple[int, ...] = (0,)) -> tuple[np.ndarray, np.ndarray]:
+def calibrate_streams(coeffs: np.ndarray, n: int, untouched: tuple[int, ...] = (0,),
+                      ceiling: dict[int, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(T, C) scores calibrated on their own first ``n`` frames, as the live loop does; returns (out, rest)."""
-    cal = NeutralCalibration(n, untouched=untouched)
+    cal = NeutralCalibration(n, untouched=untouched, ceiling=ceiling)
     out = np.empty_like(coeffs, np.float64)
     for i, s in enumerate(coeffs):
         cal.observe(s)

@@ -35,9 +35,12 @@ def drop_changed(current_rows: list[dict], runs: list[dict]) -> tuple[list[dict]
 
 
 def accuracy_findings(r: dict, base: dict | None, lim: dict, where: dict) -> list[dict]:
-    """The tracked metrics of an ok row worse than the newest baseline's by more than the slack."""
+    """The tracked metrics of an ok row worse than the newest baseline's by more than the slack; only
+    against a baseline row scored on as many held-out samples (another sample count is another set:
+    its MNE is not comparable)."""
     out = []
-    if base is None:
+    if base is None or (r.get("accuracy_n") is not None and base.get("accuracy_n") is not None
+                        and r["accuracy_n"] != base["accuracy_n"]):
         return out
     for field, bound in TRACKED.items():
         cur, old, b = r.get(field), base.get(field), lim.get(bound)

@@ -179,7 +179,7 @@ def neutral_calibration(pipe: dict | None = None, n_ids: int = CALIB_IDS, progre
     """Neutral calibration on held-out identities with a rest offset (``calib`` sequences, test split): the
     full pipeline from the renders, and the blendshape model alone on the true landmarks (the calibration
     itself, without the landmark model's error). Default filter on, calibrated on the first 30 frames."""
-    from harness.filters import calibrate_streams
+    from harness.filters import calibrate_streams, eye_ceiling
     from harness.temporal import filtered
     pipe = pipe or pipelines_for(None)[0]
     make = tracker_factory(pipe, detector=detector)
@@ -190,7 +190,8 @@ def neutral_calibration(pipe: dict | None = None, n_ids: int = CALIB_IDS, progre
         frames = sequence_frames(seq)
         s = run_streams(make, seq, frames)
         unc = filtered(s, DEFAULTS)[1]
-        per["full_pipeline"].append(calib_metrics(seq, unc, calibrate_streams(np.nan_to_num(unc), CALIB_FRAMES)[0]))
+        per["full_pipeline"].append(calib_metrics(seq, unc, calibrate_streams(np.nan_to_num(unc), CALIB_FRAMES,
+                                                                               ceiling=eye_ceiling())[0]))
         truth_raw = bs(seq)
         from harness.filters import filter_streams
         unc_t = filter_streams(DEFAULTS, seq.landmarks478, truth_raw, np.ones(len(seq)), seq.fps)[1]
@@ -201,6 +202,32 @@ def neutral_calibration(pipe: dict | None = None, n_ids: int = CALIB_IDS, progre
     for k, rows in per.items():
         out[k] = {m: float(np.mean([r[m] for r in rows])) for m in rows[0] if m != "seq"} | {"per_id": rows}
     return out
+
+
+EYE_SET = (("blink", 0), ("blink", 1), ("blink", 2))
+
+
+def measure_eye_ceiling(pipe: dict | None = None, progress=None, detector: str = "auto") -> dict:
+    """The pipeline's eyeBlink reading on a closed eye (validation blink sequences, default filter): per eye
+    the median over blinks of the filtered peak, what ``NeutralCalibration`` maps to 1
+    (``harness.filters.EYE_CEILING``)."""
+    from harness.temporal import filtered
+    from models.face.topology import blendshape_names
+    pipe = pipe or pipelines_for(None)[0]
+    names = blendshape_names()
+    seqs, frames = load_set(EYE_SET, "val", progress)
+    peaks: dict[str, list[float]] = {"eyeBlinkLeft": [], "eyeBlinkRight": []}
+    for s in record(pipe, seqs, frames, detector=detector):
+        sc = filtered(s, DEFAULTS)[1]
+        on = s.seq.coeffs[:, names.index("eyeBlinkLeft")] > 0
+        for a in np.flatnonzero(on & ~np.r_[False, on[:-1]]):
+            for eye in peaks:
+                seg = sc[a:a + 6, names.index(eye)]
+                if np.isfinite(seg).any():
+                    peaks[eye].append(float(np.nanmax(seg)))
+    return {"ceiling": {eye: round(float(np.median(v)), 3) for eye, v in peaks.items() if v},
+            "peaks": peaks, "pipeline": pipe["pipeline"], "filter": DEFAULTS.to_dict(),
+            "sequences": [s.name for s in seqs], "split": "val"}
 
 
 def _truth_scores_fn(pipe: dict):

@@ -33,7 +33,7 @@ def add_video_arguments(p) -> None:
 
 
 def _calibration(arg, pipe_args):
-    from harness.filters import NeutralCalibration
+    from harness.filters import NeutralCalibration, eye_ceiling
     if arg is None:
         return None
     try:
@@ -43,11 +43,11 @@ def _calibration(arg, pipe_args):
     if n is not None:
         if n < 1:
             raise BadInput(f"--calibrate-neutral {arg}: need at least one frame")
-        return NeutralCalibration(n)
+        return NeutralCalibration(n, ceiling=eye_ceiling())
     from harness.pipeline import Pipeline, load_image
     img = load_image(arg)
     res = Pipeline(*pipe_args)(img)
-    return NeutralCalibration(rest=np.array(list(res.blendshapes.values())))
+    return NeutralCalibration(rest=np.array(list(res.blendshapes.values())), ceiling=eye_ceiling())
 
 
 def run_video(args) -> int:

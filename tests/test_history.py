@@ -173,6 +173,11 @@ def test_compare_latency_accuracy_and_status():
         in fresh[0]["detail"] and c["regressions"] == 0 and "start a new baseline" in c["summary"]
     assert compare(make_run("r11", seed=11)["rows"], base, thresholds)["regressions"] == 0
     assert compare(cur, [], thresholds)["summary"] == "no baseline yet (first stored run)"
+    other_set = make_run("r14", seed=14)["rows"]                 # scored on another number of samples
+    for r in base[0]["rows"]:
+        r["accuracy_n"] = 64
+    other_set[2].update(dmne=other_set[2]["dmne"] + 0.1, accuracy_n=32)
+    assert not [f for f in compare(other_set, base, thresholds)["findings"] if f["kind"].startswith("accuracy")]
 
 
 def test_history_command(tmp_path, capsys):

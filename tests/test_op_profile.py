@@ -118,3 +118,14 @@ def test_op_profiles_are_kept_beside_the_manifest_for_a_week_per_file_and_runtim
     assert cached_op_profile(tmp_path, v, B("1.1"), 1, now=1000.0) is None         # another runtime version
     assert cached_op_profile(tmp_path, SimpleNamespace(sha256="cd" * 32, path="x.onnx"), B(), 1, now=1000.0) is None
     assert cached_op_profile(tmp_path, v, B(), 1, now=1000.0 + PROFILE_MAX_AGE_DAYS * 86400 + 1) is None
+
+
+def test_a_pass_times_one_thread_rows_two_at_a_time_on_two_cores_and_the_first_thread_count_first(monkeypatch):
+    from harness.bench_plan import pass_groups
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    todo = [({"threads": t}, f"v{i}", "b") for i in range(3) for t in (1, 2)]
+    groups = pass_groups(todo, [1, 2])
+    assert [[c[0]["threads"] for c in g] for g in groups] == [[1, 1], [1], [2], [2], [2]]
+    assert [c[1] for c in groups[0] + groups[1]] == ["v0", "v1", "v2"]
+    assert all(len(g) == 1 for g in pass_groups(todo, [1, 2], at_once=False))
+    assert [g[0][0]["threads"] for g in pass_groups(todo, [2, 1])][:3] == [2, 2, 2]

@@ -86,6 +86,17 @@ def test_neutral_calibration_maps_rest_to_zero_and_keeps_one():
         NeutralCalibration(0)
 
 
+def test_eye_ceiling_maps_the_pipelines_closed_eye_to_one_and_its_value_is_the_measured_one():
+    from harness.filters import EYE_CEILING, eye_ceiling
+    from models.paths import REPO_ROOT
+    cal = NeutralCalibration(1, untouched=(), ceiling={1: 0.45})
+    cal.observe(np.array([0.1, 0.05]))
+    assert cal(np.array([0.1, 0.45])) == pytest.approx([0.0, 1.0])
+    assert cal(np.array([1.0, 0.25]))[1] == pytest.approx(0.5)
+    measured = json.loads((REPO_ROOT / "reports" / "video" / "eye_ceiling.json").read_text())["ceiling"]
+    assert measured == EYE_CEILING and len(eye_ceiling()) == 2
+
+
 def test_lag_from_cross_correlation():
     t = np.r_[np.zeros(20), np.linspace(0, 1, 10), np.ones(20)]
     assert lag_frames(t, t) == pytest.approx(0, abs=0.05)

@@ -121,7 +121,7 @@ class OpenCLOpenCVBackend:
     # slow on PoCL's CPU device (25-230 ms per landmark inference): a time-bounded latency row and a
     # smaller accuracy set (harness.bench_plan)
     latency_protocol = {"warmup_runs": 2, "warmup_s": 0.0, "min_runs": 10, "min_s": 0.2, "max_s": 1.5, "block": 5}
-    eval_n = 32
+    eval_n = 64
     formats = ("onnx", "tflite")
     python = None
 

@@ -45,7 +45,7 @@ class OpenCLTinygradBackend:
     # slow on PoCL's CPU device (25-230 ms per landmark inference): a time-bounded latency row and a
     # smaller accuracy set (harness.bench_plan)
     latency_protocol = {"warmup_runs": 2, "warmup_s": 0.0, "min_runs": 10, "min_s": 0.2, "max_s": 1.5, "block": 5}
-    eval_n = 32
+    eval_n = 64
     # each worker imports the ONNX graph, compiles and captures the JIT again: 4-16 s before the first timed
     # run, against 13-60 ms per inference; two interleaved repeats instead of three
     max_repeats = 2

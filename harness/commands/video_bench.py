@@ -21,6 +21,9 @@ def register(sub):
     p.add_argument("--quick", action="store_true", help="5 test sequences instead of 11")
     p.add_argument("--no-calibration", action="store_true", help="leave out the calibration figures")
     p.add_argument("--sweep", action="store_true", help="filter grid on the validation sequences (torch fp32)")
+    p.add_argument("--eye-ceiling", action="store_true",
+                   help="the pipeline's eyeBlink reading on a closed eye, on the validation blink sequences (torch "
+                        "fp32, default filter): <out>/eye_ceiling.json, what the neutral calibration maps to 1")
     from harness.video import DETECTORS
     p.add_argument("--detector", choices=DETECTORS, default="auto",
                    help="face detector (default auto: the project's when its weights ship, else OpenCV's Haar cascade)")
@@ -33,6 +36,13 @@ def run(args) -> int:
     from harness.video_report import tables, trace_png
 
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.eye_ceiling:
+        from harness.video_bench import measure_eye_ceiling
+        with Steps(True, 3, "eye ceiling") as step:
+            res = measure_eye_ceiling(progress=step, detector=args.detector)
+        (args.out / "eye_ceiling.json").write_text(json.dumps(res, indent=1) + "\n")
+        print(json.dumps({k: res[k] for k in ("ceiling", "sequences")}))
+        return 0
     if args.sweep:
         with Steps(True, 8, "sweep") as step:
             res = sweep(step)
