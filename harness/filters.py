@@ -126,9 +126,12 @@ def filter_streams(cfg: FilterConfig, landmarks: np.ndarray, coeffs: np.ndarray,
 
 # the full pipeline's eyeBlink reading on a closed eye, measured on the validation blink sequences (torch
 # fp32) by `blendbench video-bench --eye-ceiling` (reports/video/eye_ceiling.json; a test pins these to it).
-# Our landmark model closes rendered eyelids only part way (eyeBlink peaks ~0.45 through the pipeline, 0.89
-# on the true landmarks): a calibration that kept 1 as the top would leave every blink at half.
-EYE_CEILING = {"eyeBlinkLeft": 0.45, "eyeBlinkRight": 0.45}
+# Our landmark model closes rendered eyelids only part way (eyeBlink peaks ~0.3-0.5 through the pipeline,
+# 0.89 on the true landmarks): a calibration that kept 1 as the top would leave every blink at a third.
+# The readings differ per identity (0.23-0.54 over the 9 validation blinks), so the calibration raises a
+# coefficient's top to EYE_ADAPT x the highest reading it has seen of this user: one full blink sets it.
+EYE_CEILING = {"eyeBlinkLeft": 0.32, "eyeBlinkRight": 0.27}
+EYE_ADAPT = 0.9
 
 
 def eye_ceiling() -> dict[int, float]:
@@ -143,7 +146,8 @@ class NeutralCalibration:
     (``n`` of them; the rest is their median), or give ``rest`` directly (from a neutral picture). Indices in
     ``untouched`` pass through (``_neutral``, output 0, is high at rest by design). ``ceiling`` {index: value}:
     for those coefficients (the eye blinks, :func:`eye_ceiling`) the pipeline's closed-eye reading is mapped
-    to 1 instead of 1 itself: (s - rest) / (ceiling - rest)."""
+    to 1 instead of 1 itself: (s - rest) / (top - rest), top = max(ceiling, EYE_ADAPT x the user's highest
+    reading so far)."""
 
     def __init__(self, n: int = 30, rest: np.ndarray | None = None, untouched: tuple[int, ...] = (0,),
                  ceiling: dict[int, float] | None = None):
@@ -151,6 +155,7 @@ class NeutralCalibration:
             raise BadInput(f"--calibrate-neutral {n}: need at least one frame")
         self.n, self.untouched = n, list(untouched)
         self.ceiling = dict(ceiling or {})
+        self.highest: dict[int, float] = {}
         self.seen: list[np.ndarray] = []
         self.rest = None if rest is None else np.clip(np.asarray(rest, np.float64), 0.0, 0.95)
 
@@ -172,7 +177,9 @@ class NeutralCalibration:
         top = np.ones_like(self.rest)
         for i, c in self.ceiling.items():
             if i < len(top):
-                top[i] = max(float(c), float(self.rest[i]) + 0.05)
+                if np.isfinite(s[i]):
+                    self.highest[i] = max(self.highest.get(i, 0.0), float(s[i]))
+                top[i] = min(1.0, max(float(c), EYE_ADAPT * self.highest.get(i, 0.0), float(self.rest[i]) + 0.05))
         out = np.clip((s - self.rest) / (top - self.rest), 0.0, 1.0)
         out[self.untouched] = s[self.untouched]
         return out

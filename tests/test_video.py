@@ -93,6 +93,8 @@ def test_eye_ceiling_maps_the_pipelines_closed_eye_to_one_and_its_value_is_the_m
     cal.observe(np.array([0.1, 0.05]))
     assert cal(np.array([0.1, 0.45])) == pytest.approx([0.0, 1.0])
     assert cal(np.array([1.0, 0.25]))[1] == pytest.approx(0.5)
+    cal(np.array([0.1, 0.65]))                                    # a fuller blink of this user raises the top
+    assert cal(np.array([0.1, 0.25]))[1] == pytest.approx(0.2 / (0.9 * 0.65 - 0.05))
     measured = json.loads((REPO_ROOT / "reports" / "video" / "eye_ceiling.json").read_text())["ceiling"]
     assert measured == EYE_CEILING and len(eye_ceiling()) == 2
 
