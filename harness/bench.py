@@ -32,13 +32,13 @@ from harness import eval_cache
 from harness.accuracy import (Artifact, Models, eval_sets, manifest_variants, measure, reference_key,
                               select_models, write_eval_npz)
 from harness.backends import BACKENDS, backends_for, resolve_backend
-from harness.bench_plan import cached_op_profile, latency_config, op_profile_job, pass_groups, store_op_profiles
+from harness.bench_plan import cached_op_profile, latency_config, op_profile_job, pass_plan, store_op_profiles
 from harness.machine import machine_info
 from harness.runner import run_worker
 from harness.progress import Steps
 from harness.worker import latency_stats
 
-# rows_at_once: rows of t threads are timed cpu_count // t at a time (harness.bench_plan.pass_groups): on 2
+# rows_at_once: rows of t threads are timed cpu_count // t at a time (harness.bench_plan.pass_plan): on 2
 # cores two 1-thread rows side by side, a 2-thread row alone; False times one row at a time
 QUICK = {"warmup_runs": 3, "warmup_s": 0.05, "min_runs": 20, "min_s": 0.1, "max_s": 10.0, "block": 10,
          "slow_runs": 5, "slow_s": 0.3, "rows_at_once": True}
@@ -287,12 +287,9 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
             for rep in range(repeats):
                 todo = [(r, v, b) for r, v, b in configs
                         if r["status"] == "ok" and rep < (getattr(b, "max_repeats", None) or repeats)]
-                for group in pass_groups(todo, threads, cfg.get("rows_at_once", True)):
-                    if len(group) == 1:
-                        measure_row(*group[0], rep)
-                        continue
-                    with ThreadPoolExecutor(len(group)) as pool:
-                        list(pool.map(lambda c: measure_row(*c, rep), group))
+                for slots, rows_t in pass_plan(todo, threads, cfg.get("rows_at_once", True)):
+                    with ThreadPoolExecutor(min(slots, len(rows_t))) as pool:
+                        list(pool.map(lambda c: measure_row(*c, rep), rows_t))
             if op_profiles:     # per-op times once per variant x backend, fewest threads, in a worker of its own
                 fresh = []
                 for row, v, b in profiled:

@@ -32,18 +32,18 @@ def latency_config(cfg: Mapping, backend, user_protocol: Mapping | None, rep: in
     return {**cfg, **own, "bare": rep == 0}
 
 
-def pass_groups(todo: list, threads, at_once: bool = True) -> list[list]:
-    """One round-robin pass as groups of rows timed together: the first thread count's rows first (another
-    thread count's row checks its outputs against them), then each other thread count's; a group holds as
-    many rows of ``t`` threads as the machine has cores for (``cpu_count // t``: 2 one-thread rows on 2 cores,
-    one 2-thread row), one row each when ``at_once`` is off. Pure but for ``os.cpu_count``."""
+def pass_plan(todo: list, threads, at_once: bool = True) -> list[tuple[int, list]]:
+    """One round-robin pass as [(slots, rows)] per thread count, the first thread count first (another thread
+    count's row checks its outputs against them): rows of ``t`` threads are timed ``cpu_count // t`` at a
+    time (2 one-thread rows on 2 cores, each taking the next row when it is done; a 2-thread row alone),
+    one at a time when ``at_once`` is off. Pure but for ``os.cpu_count``."""
     import os
     cores = os.cpu_count() or 1
-    out: list[list] = []
+    out = []
     for t in [threads[0], *[x for x in dict.fromkeys(threads) if x != threads[0]]]:
         rows = [c for c in todo if c[0]["threads"] == t]
-        n = max(1, cores // max(1, int(t))) if at_once else 1
-        out += [rows[i:i + n] for i in range(0, len(rows), n)]
+        if rows:
+            out.append((max(1, cores // max(1, int(t))) if at_once else 1, rows))
     return out
 
 

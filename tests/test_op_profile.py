@@ -121,11 +121,11 @@ def test_op_profiles_are_kept_beside_the_manifest_for_a_week_per_file_and_runtim
 
 
 def test_a_pass_times_one_thread_rows_two_at_a_time_on_two_cores_and_the_first_thread_count_first(monkeypatch):
-    from harness.bench_plan import pass_groups
+    from harness.bench_plan import pass_plan
     monkeypatch.setattr("os.cpu_count", lambda: 2)
     todo = [({"threads": t}, f"v{i}", "b") for i in range(3) for t in (1, 2)]
-    groups = pass_groups(todo, [1, 2])
-    assert [[c[0]["threads"] for c in g] for g in groups] == [[1, 1], [1], [2], [2], [2]]
-    assert [c[1] for c in groups[0] + groups[1]] == ["v0", "v1", "v2"]
-    assert all(len(g) == 1 for g in pass_groups(todo, [1, 2], at_once=False))
-    assert [g[0][0]["threads"] for g in pass_groups(todo, [2, 1])][:3] == [2, 2, 2]
+    plan = pass_plan(todo, [1, 2])
+    assert [(slots, [c[0]["threads"] for c in rows]) for slots, rows in plan] == [(2, [1, 1, 1]), (1, [2, 2, 2])]
+    assert [c[1] for c in plan[0][1]] == ["v0", "v1", "v2"]
+    assert [slots for slots, _ in pass_plan(todo, [1, 2], at_once=False)] == [1, 1]
+    assert [rows[0][0]["threads"] for _, rows in pass_plan(todo, [2, 1])] == [2, 1]
