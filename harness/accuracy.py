@@ -298,17 +298,30 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
         groups.setdefault(reference_key(v, models), []).append(v)
     step = on_step or (lambda _msg: None)
     sets_of: dict[str, tuple] = {}
+    refs: dict[tuple, tuple] = {}
     for key, vs in groups.items():
         model = vs[0].model
         spec = models.spec(model)
         if model not in sets_of:
             sets = eval_sets(spec, n, seed)
             sets_of[model] = (sets, write_eval_npz(sets, workdir, model))
-        sets, npz = sets_of[model]
         ref_v = models.reference(model, workdir, of=vs[0])
-        ref_backend = "torch" if ref_v.format == "torch" else PRIMARY[ref_v.format]
+        refs[key] = (spec, ref_v, "torch" if ref_v.format == "torch" else PRIMARY[ref_v.format])
+
+    def run_ref(key):
+        spec, ref_v, ref_backend = refs[key]
         step(f"{ref_v.name} on {ref_backend}")
-        ref_res, ref_out = _measure_reference(ref_v, BACKENDS[ref_backend](), npz, workdir, timeout, (spec, n, seed))
+        npz = sets_of[groups[key][0].model][1]
+        return _measure_reference(ref_v, BACKENDS[ref_backend](), npz, workdir, timeout, (spec, n, seed))
+
+    # accuracy is not timed: references, then every variant x runtime, each two at a time (one per core)
+    with ThreadPoolExecutor(max(1, min(PARALLEL_WORKERS, len(refs)))) as pool:
+        ref_results = dict(zip(refs, pool.map(run_ref, list(refs))))
+    todo: list[tuple[dict, Artifact, object, object, dict, dict, dict]] = []
+    for key, vs in groups.items():
+        spec, ref_v, ref_backend = refs[key]
+        sets, npz = sets_of[vs[0].model]
+        ref_res, ref_out = ref_results[key]
         label = reference_label(vs[0], models)
         if include_reference and key[1] == "task":
             row = {**ref_v.to_dict(), **ref_v.row_fields(), "backend": "torch", "backend_version": ref_res.get("version"),
@@ -318,7 +331,6 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
             else:
                 rows.append({**row, "status": "ok", "reason": "",
                              "metrics": output_metrics(spec, sets, ref_out, ref_out)})
-        todo: list[tuple[dict, Artifact, object]] = []
         for v in vs:
             for cls in runtimes_for(v.format, backend_names):
                 b = cls()
@@ -334,27 +346,26 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
                                  "reason": f"reference {ref_v.name} on {ref_backend} failed: {ref_res.get('reason')}"})
                     continue
                 rows.append(row)
-                todo.append((row, v, b))
+                todo.append((row, v, b, spec, sets, npz, ref_out))
 
-        def run(job):
-            row, v, b = job
-            step(f"{v.name} on {b.name}")
-            res, out = measure(v, b, npz, workdir, timeout)
-            if out is not None:
-                eval_cache.remember_outputs(v, b.name, 1, spec, n, seed, out)
-            return res, out
+    def run(job):
+        row, v, b, spec, _sets, npz, _ref = job
+        step(f"{v.name} on {b.name}")
+        res, out = measure(v, b, npz, workdir, timeout)
+        if out is not None:
+            eval_cache.remember_outputs(v, b.name, 1, spec, n, seed, out)
+        return res, out
 
-        # accuracy is not timed: the workers of a group run side by side, one per core
-        with ThreadPoolExecutor(max(1, min(PARALLEL_WORKERS, len(todo)))) as pool:
-            for (row, v, _b), (res, out) in zip(todo, pool.map(run, todo)):
-                if out is None:
-                    row.update(status="failed", reason=res.get("reason", ""))
-                    continue
-                try:
-                    row.update(status="ok", reason="", metrics=output_metrics(spec, sets, ref_out, out, v.compare_outputs),
-                               io_mapping=res.get("io_mapping"))
-                except (KeyError, ValueError) as e:
-                    row.update(status="failed", reason=f"outputs do not match the model: {e}")
+    with ThreadPoolExecutor(max(1, min(PARALLEL_WORKERS, len(todo)))) as pool:
+        for (row, v, _b, spec, sets, _npz, ref_out), (res, out) in zip(todo, pool.map(run, todo)):
+            if out is None:
+                row.update(status="failed", reason=res.get("reason", ""))
+                continue
+            try:
+                row.update(status="ok", reason="", metrics=output_metrics(spec, sets, ref_out, out, v.compare_outputs),
+                           io_mapping=res.get("io_mapping"))
+            except (KeyError, ValueError) as e:
+                row.update(status="failed", reason=f"outputs do not match the model: {e}")
     return rows
 
 

@@ -248,7 +248,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                     step(f"{v.name} {b.name} t={row['threads']} [{rep + 1}/{repeats}]")
                 job = {"artifact": v.path, "threads": row["threads"], "inputs": v.inputs,
                        "outputs": v.outputs, "adapter": v.adapter,
-                       "latency": {**latency_config(cfg, b, protocol, rep), "feed": str(feeds[v.model])}}
+                       "latency": {**latency_config(cfg, b, protocol, rep, row["threads"] == threads[0]),
+                                   "feed": str(feeds[v.model])}}
                 ref = refs_out.get((reference_key(v, registry), n_of[id(row)])) if rep == 0 else None
                 done = eval_cache.measured_outputs(v, b.name, row["threads"], registry.spec(v.model), n_of[id(row)],
                                                    seed) if ref else None

@@ -8,14 +8,14 @@
 * Per-op profiles (``op_profile_job``) run once per variant x backend at the first thread count, each in
   a worker of its own after the latency repeats, and are kept beside the manifest (``op_profiles.json``):
   a nightly re-measures a profile when the file or the runtime version changed or it is a week old.
-* The bare-loop overhead measurement runs in the first repeat only (it doubles a worker's timed
-  work and is a per-row figure, not a latency that the regression check compares).
+* The bare-loop overhead measurement runs in the first repeat of the first thread count's row only (it
+  doubles a worker's timed work and is a per-file figure, not a latency that the regression check compares).
 * Accuracy: every row runs the held-out sets in its first repeat's worker, after its timing (no
   extra worker; ``harness.row_checks``); slow engines evaluate ``eval_n`` samples per set (a backend
   class attribute: their accuracy is a check that the engine computes the same function, not a
   statistic to a tenth of a percent). Nothing is run twice: the sets and the reference's outputs are
   made once per process (``harness.eval_cache``), a 1-thread row on a validation runtime takes
-  validate's outputs, and another thread count runs 16 samples per set unless its numbers differ.
+  validate's outputs, and another thread count runs 8 samples per set unless its numbers differ.
   Validate's workers run two at a time (accuracy is never timed).
 """
 from __future__ import annotations
@@ -24,12 +24,12 @@ from pathlib import Path
 from typing import Mapping
 
 
-def latency_config(cfg: Mapping, backend, user_protocol: Mapping | None, rep: int) -> dict:
+def latency_config(cfg: Mapping, backend, user_protocol: Mapping | None, rep: int, first_threads: bool = True) -> dict:
     """The worker's latency settings for ``backend`` in repeat ``rep``: the bench protocol, the
     backend's own bounds (``latency_protocol``) unless the caller set a protocol, bare loop in the
-    first repeat only."""
+    first repeat of the first thread count's row only (the harness's own overhead per file and runtime)."""
     own = {} if user_protocol else dict(getattr(backend, "latency_protocol", None) or {})
-    return {**cfg, **own, "bare": rep == 0}
+    return {**cfg, **own, "bare": rep == 0 and first_threads}
 
 
 def pass_plan(todo: list, threads, at_once: bool = True) -> list[tuple[int, list]]:

@@ -7,6 +7,7 @@ set), a few at a time, and :func:`clear` drops them at the end of a run.
 """
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from pathlib import Path
 from typing import Callable
@@ -14,6 +15,7 @@ from typing import Callable
 MAX_ENTRIES = 12
 _SETS: OrderedDict = OrderedDict()
 _REFS: OrderedDict = OrderedDict()
+_LOCK = threading.Lock()      # validate runs two workers at once
 
 
 def _remember(store: OrderedDict, key, value) -> None:
@@ -81,10 +83,11 @@ def measured_outputs(v, backend_name: str, threads: int, spec, n: int, seed: int
 
 
 def _remember_n(store: OrderedDict, key, value, limit: int) -> None:
-    store[key] = value
-    store.move_to_end(key)
-    while len(store) > limit:
-        store.popitem(last=False)
+    with _LOCK:
+        store[key] = value
+        store.move_to_end(key)
+        while len(store) > limit:
+            store.popitem(last=False)
 
 
 def clear() -> None:

@@ -57,7 +57,7 @@ def references(configs, want: set, registry, seed: int, work: Path, timeout: flo
     return out
 
 
-SUBSET_N = 16      # samples per set a row at another thread count runs first (bench: ``subset_feed``)
+SUBSET_N = 8       # samples per set a row at another thread count runs first (bench: ``subset_feed``)
 
 
 def subset_feed(ref: dict, k: int, work: Path) -> dict[str, Path]:

@@ -50,6 +50,7 @@ def test_latency_config_bounds_slow_engines_and_bare_once():
     cfg = {"min_runs": 50, "max_s": 5.0, "min_s": 0.5}
     assert latency_config(cfg, Slow(), None, 0) == {"min_runs": 10, "max_s": 1.5, "min_s": 0.5, "bare": True}
     assert latency_config(cfg, Slow(), None, 2)["bare"] is False
+    assert latency_config(cfg, Slow(), None, 0, first_threads=False)["bare"] is False
     assert latency_config(cfg, Slow(), {"min_runs": 5}, 1)["min_runs"] == 50     # a caller's protocol wins
     assert latency_config(cfg, object(), None, 1)["min_runs"] == 50
 

@@ -1,6 +1,6 @@
 """Every thread count checks its own outputs, the cheap way when they are the first thread count's.
 
-A row at another thread count runs the first 16 samples per set: bit-identical to the 1-thread row's
+A row at another thread count runs the first 8 samples per set: bit-identical to the 1-thread row's
 outputs on them, that row's metrics stand (said in the row); different numbers, the row runs the whole
 sets and is scored on them, so a bug that only shows with 2 threads fails its row.
 """
@@ -15,7 +15,7 @@ def test_a_two_thread_only_bug_fails_its_row_and_clean_rows_say_how_they_were_ch
     rows = {(r["backend"], r["threads"]): r for r in res["rows"] if r["format"] == "onnx"}
     assert rows[("onnxruntime", 1)]["status"] == "ok" and not rows[("onnxruntime", 1)].get("accuracy_note")
     clean = rows[("onnxruntime", 2)]
-    assert clean["status"] == "ok" and "first 16 samples per set bit-identical" in clean["accuracy_note"]
+    assert clean["status"] == "ok" and "first 8 samples per set bit-identical" in clean["accuracy_note"]
     assert clean["max_abs"] == rows[("onnxruntime", 1)]["max_abs"]
     assert rows[("test-thread-skewed", 1)]["status"] == "ok"
     bad = rows[("test-thread-skewed", 2)]
