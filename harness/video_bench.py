@@ -40,7 +40,9 @@ def pipelines_for(artifacts: Path | None, variants: list[str] | None = None) -> 
     if artifacts is not None:
         from quantization.manifest import load_manifest
         m = load_manifest(Path(artifacts))
-        by = {(v["model"], f"{v['format']}.{v['precision']}"): v for v in m["variants"]}
+        # our exported variants only: an imported release (MediaPipe's files, another I/O) is not "tflite.fp16"
+        by = {(v["model"], f"{v['format']}.{v['precision']}"): v for v in m["variants"]
+              if v.get("release", "ours") == "ours" and not v.get("adapter")}
         kinds = sorted({k for (model, k) in by if model == "landmarks" and ("blendshapes", k) in by})
         for k in kinds:
             out.append({"pipeline": k, "landmarks": str(Path(artifacts) / by[("landmarks", k)]["path"]),

@@ -243,3 +243,18 @@ def test_detector_choice():
         assert "no shipped weights" in default_detector()[2]
         with pytest.raises(BadInput, match="--detector project"):
             default_detector("project")
+
+
+def test_video_pipelines_pair_our_variants_not_an_imported_release(tmp_path):
+    from harness.video_bench import pipelines_for
+    entry = lambda model, prec, **kw: {"name": f"{model}.tflite.{prec}", "model": model, "format": "tflite",  # noqa: E731
+                                       "precision": prec, "path": f"{model}/{prec}.tflite", **kw}
+    variants = [entry("landmarks", "fp16"), entry("blendshapes", "fp16"),
+                entry("landmarks", "fp16", release="mediapipe", adapter={"name": "x"}),
+                entry("blendshapes", "fp16", release="mediapipe", adapter={"name": "y"})]
+    (tmp_path / "manifest.json").write_text(json.dumps({"variants": variants}))
+    from unittest import mock
+    with mock.patch("quantization.manifest.load_manifest", lambda d: {"variants": variants}):
+        pipes = pipelines_for(tmp_path)
+    fp16 = [p for p in pipes if p["pipeline"] == "tflite.fp16"]
+    assert len(fp16) == 1 and fp16[0]["landmarks"].endswith("landmarks/fp16.tflite")
