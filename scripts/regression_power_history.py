@@ -1,7 +1,7 @@
 """Regression power measured on real nightlies: A/A false alarms and a 10 % slowdown of one row caught.
 
     python scripts/regression_power_history.py --db reports/history.sqlite [--mode full] [--factor 1.10]
-                                               [--rows-per-run 0] [--json out.json]
+                                               [--last N] [--rows-per-run 0] [--json out.json]
 
 Every stored run of the mode (same artifacts: rows of another sha256 are left out by the check itself) is
 the "current" run once, judged by the nightly's own check (``harness.regression.compare``, the nightly's
@@ -100,10 +100,11 @@ def main(argv=None) -> int:
     ap.add_argument("--k", type=int, default=DEFAULT_K)
     ap.add_argument("--alpha", type=float, default=DEFAULT_ALPHA)
     ap.add_argument("--rows-per-run", type=int, default=0)
+    ap.add_argument("--last", type=int, default=100, help="the newest N stored runs of the mode (same protocol)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     with History(a.db, create=False) as h:
-        runs = h.recent(100, mode=a.mode, device=a.device)
+        runs = h.recent(a.last, mode=a.mode, device=a.device)
     if len(runs) < 2:
         raise SystemExit(f"error: {a.db}: {len(runs)} stored {a.mode} run(s); need at least 2")
     res = measure(runs, a.k, a.factor, a.rows_per_run, a.alpha)

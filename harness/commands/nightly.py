@@ -21,9 +21,10 @@ def register(subparsers) -> None:
                     "history (SQLite or PostgreSQL, one transaction) and compare each device with the median "
                     "of its last k stored runs of the same mode. With --cluster each bench job runs on the host "
                     "that owns its device; a row of another artifact sha256 starts a new baseline. One-line summary; the "
-                    "report is written in every case. " + HELP + " With the two shipped models the "
-                    "default settings take about 30 minutes on 2 cores (the benchmark is 26 of them); "
-                    "--quick a few.",
+                    "report is written in every case. " + HELP + " With the three shipped models and "
+                    "MediaPipe's baselines the default settings take under 10 minutes on 2 cores once the "
+                    "artifacts, tinygrad's JITs and the per-op profiles are cached (the first run about 17); "
+                    "--quick about 3.",
     )
     p.add_argument("--quick", action="store_true", help="short smoke run (fewer timed runs and repeats)")
     p.add_argument("--out", default="artifacts", help="artifact folder for export (default: artifacts/)")
