@@ -24,7 +24,7 @@ def register(subparsers) -> None:
                     "report is written in every case. " + HELP + " With the three shipped models and "
                     "MediaPipe's baselines the default settings take under 10 minutes on 2 cores once the "
                     "artifacts, tinygrad's JITs and the per-op profiles are cached (the first run about 17); "
-                    "--quick about 3.",
+                    "--quick about 4.",
     )
     p.add_argument("--quick", action="store_true", help="short smoke run (fewer timed runs and repeats)")
     p.add_argument("--out", default="artifacts", help="artifact folder for export (default: artifacts/)")
