@@ -123,10 +123,12 @@ def module_from_checkpoint(ckpt: Path, build):
     return m.eval()
 
 
-def resume_checkpoint(out: Path, model, opt, rng, cfg, log=print) -> tuple[int, float, list, list]:
-    """Load a training checkpoint at ``out`` into ``model``, ``opt`` and the numpy ``rng`` (in place) and return
-    (step, wall seconds, evals, recorded stages); a fresh start when there is none. A checkpoint of another model
-    config is refused: training on would silently mix two architectures."""
+def resume_checkpoint(out: Path, model, opt, rng, cfg, log=print, rng_key: str = "rng",
+                      evals_key: str = "evals") -> tuple[int, float, list, list]:
+    """Load a training checkpoint at ``out`` into ``model``, ``opt`` and ``rng`` (a numpy or torch Generator,
+    its state under ``rng_key``), in place, and return (step, wall seconds, evals (under ``evals_key``), recorded
+    stages); a fresh start when there is none. A checkpoint of another model config is refused: training on would
+    silently mix two architectures."""
     import torch
     if not Path(out).exists():
         return 0, 0.0, [], []
@@ -136,9 +138,12 @@ def resume_checkpoint(out: Path, model, opt, rng, cfg, log=print) -> tuple[int, 
     model.load_state_dict(ck["model"])
     if ck.get("optimizer"):
         opt.load_state_dict(ck["optimizer"])
-    rng.bit_generator.state = ck["rng"]
+    if hasattr(rng, "set_state"):       # a torch.Generator (the blendshape trainer's sampler)
+        rng.set_state(ck[rng_key])
+    else:                               # a numpy Generator
+        rng.bit_generator.state = ck[rng_key]
     log(f"resumed {out} at step {ck['step']}")
-    return ck["step"], ck.get("wall_seconds", 0.0), ck.get("evals", []), ck.get("stages", [])
+    return ck["step"], ck.get("wall_seconds", 0.0), ck.get(evals_key, []), ck.get("stages", [])
 
 
 def torch_latency_ms(model, x, runs: int = 50, warmup: int = 5) -> dict[str, float]:

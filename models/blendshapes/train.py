@@ -21,7 +21,8 @@ from models.blendshapes.task import NOISE_SIGMA_IOD
 from models.face.data_engine import DataEngine, EngineConfig, shared_engine
 from models.errors import BadInput
 from models import stages
-from models.training import TrainProgress, apply_overrides, count_params, lr_at, optimizer_step, save_checkpoint
+from models.training import (TrainProgress, apply_overrides, count_params, lr_at, optimizer_step, resume_checkpoint,
+                             save_checkpoint)
 from models.blendshapes.mixer import BlendshapeMixer, MixerConfig, rotation_from_6d
 from models.face.topology import regions146
 
@@ -103,17 +104,9 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
             raise BadInput(f"{cfg.init}: weights have a different model config than this run")
         model.load_state_dict(ck["model"])
         log(f"initialised from {cfg.init} (step {ck.get('step')})")
-    if resume and out.exists():
-        ck = torch.load(out, map_location="cpu", weights_only=False)
-        if ck.get("config", {}).get("model") != cfg.model.to_dict():
-            raise BadInput(f"{out}: checkpoint has a different model config; use another --out or --no-resume")
-        model.load_state_dict(ck["model"])
-        if ck.get("optimizer"):
-            opt.load_state_dict(ck["optimizer"])
-        gen.set_state(ck["generator"])
-        step, wall, history_stages = ck["step"], ck.get("wall_seconds", 0.0), ck.get("stages", [])
-        val = ck.get("validation", [])
-        log(f"resumed {out} at step {step}")
+    if resume:
+        step, wall, val, history_stages = resume_checkpoint(out, model, opt, gen, cfg, log, rng_key="generator",
+                                                            evals_key="validation")
     log(f"model: {count_params(model):,} params; data seed {cfg.seed}; {cfg.steps} steps x batch {cfg.batch}")
     history_stages = stages.begin(history_stages, "blendshapes", cfg, step, out)
     eng = train_engine(cfg)
