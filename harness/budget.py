@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,12 +36,8 @@ class DeviceProfile:
 
 
 def load_config(path: Path = DEVICES_TOML) -> dict:
-    try:
-        cfg = tomllib.loads(Path(path).read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise BadInput(f"{path}: not valid TOML ({e})") from None
-    except OSError as e:
-        raise BadInput(f"{path}: cannot read the device profiles ({e.strerror or type(e).__name__})") from None
+    from harness.toml_files import read_toml
+    cfg = read_toml(path, "the device profiles")
     profiles = cfg.get("profiles")
     if not isinstance(profiles, dict) or not profiles:
         raise BadInput(f"{path}: no [profiles.<name>] table")

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import fnmatch
 import re
-import tomllib
 from pathlib import Path
 from typing import Mapping
 
@@ -172,12 +171,8 @@ def device_proof(row: dict, profile: dict | None) -> None:
 def load_known_limits(path: str | Path | None = None) -> list[dict]:
     """``[[limit]]`` tables: backend, version (glob), variants (globs), reason (regex), why."""
     path = Path(path or KNOWN_LIMITS)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise BadInput(f"{path}: known-limits file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise BadInput(f"{path}: not valid TOML ({e})") from None
+    from harness.toml_files import read_toml
+    data = read_toml(path, "known-limits file")
     out = []
     for i, lim in enumerate(data.get("limit", [])):
         missing = {"backend", "version", "variants", "reason", "why"} - set(lim)

@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import math
 import tempfile
-import tomllib
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -52,14 +51,8 @@ def _read_toml(path: Path) -> dict:
     overrides the precision's bounds for that model only: the landmark model's outputs are pixels)."""
     from models.registry import list_models
     from quantization.variants import PRECISIONS
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise BadInput(f"{path}: thresholds file not found") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise BadInput(f"{path}: not valid TOML ({e})") from None
-    except OSError as e:
-        raise BadInput(f"{path}: cannot read the thresholds file ({e.strerror or type(e).__name__})") from None
+    from harness.toml_files import read_toml
+    data = read_toml(path, "thresholds file")
     tables = []
     for key, table in data.items():
         if key in PRECISIONS:
