@@ -32,7 +32,8 @@ from harness import eval_cache
 from harness.accuracy import (Artifact, Models, eval_sets, manifest_variants, measure, reference_key,
                               select_models, write_eval_npz)
 from harness.backends import BACKENDS, backends_for, resolve_backend
-from harness.bench_plan import cached_op_profile, latency_config, op_profile_job, pass_plan, store_op_profiles
+from harness.bench_plan import (cached_op_profile, latency_config, load_op_profiles, op_profile_job, pass_plan,
+                                store_op_profiles)
 from harness.machine import machine_info
 from harness.runner import run_worker
 from harness.progress import Steps
@@ -292,10 +293,10 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                     with ThreadPoolExecutor(min(slots, len(rows_t))) as pool:
                         list(pool.map(lambda c: measure_row(*c, rep), rows_t))
             if op_profiles:     # per-op times once per variant x backend, fewest threads, in a worker of its own
-                fresh = []
+                fresh, kept_profiles = [], load_op_profiles(artifact_dir)
                 for row, v, b in profiled:
                     if row["status"] == "ok":
-                        kept = cached_op_profile(artifact_dir, v, b, row["threads"])
+                        kept = cached_op_profile(kept_profiles, v, b, row["threads"])
                         step(f"{v.name} {b.name} t={row['threads']} per-op profile" + (" (kept)" if kept else ""))
                         row["op_profile"] = kept or op_profile_job(b, v, row["threads"], feeds[v.model], timeout, work)
                         if not kept:

@@ -56,17 +56,22 @@ def _profile_key(v, backend, threads: int) -> str:
     return f"{v.sha256 or v.path}|{backend.name}|{version}|t{threads}"
 
 
-def cached_op_profile(artifact_dir, v, backend, threads: int, now: float | None = None) -> dict | None:
-    """The stored profile of this file x runtime version x threads if younger than ``PROFILE_MAX_AGE_DAYS``
-    (a per-op profile says where the time goes, not a figure the gate compares: a nightly re-measures it
-    when the file or the runtime changes, or once a week), else None."""
+def load_op_profiles(artifact_dir) -> dict:
+    """The profiles kept beside the manifest ({} when none or unreadable)."""
     import json
-    import time
     try:
         store = json.loads((Path(artifact_dir) / PROFILE_CACHE).read_text())
     except (OSError, ValueError):
-        return None
-    hit = store.get(_profile_key(v, backend, threads)) if isinstance(store, dict) else None
+        return {}
+    return store if isinstance(store, dict) else {}
+
+
+def cached_op_profile(store: dict, v, backend, threads: int, now: float | None = None) -> dict | None:
+    """The profile in ``store`` (:func:`load_op_profiles`) of this file x runtime version x threads if younger
+    than ``PROFILE_MAX_AGE_DAYS`` (a per-op profile says where the time goes, not a figure the gate compares: a
+    nightly re-measures it when the file or the runtime changes, or once a week), else None."""
+    import time
+    hit = store.get(_profile_key(v, backend, threads))
     now = time.time() if now is None else now
     if not isinstance(hit, dict) or now - float(hit.get("measured_unix", 0)) > PROFILE_MAX_AGE_DAYS * 86400:
         return None
@@ -79,11 +84,7 @@ def store_op_profiles(artifact_dir, profiled: list) -> None:
 
     from models.atomic import atomic_write
     path = Path(artifact_dir) / PROFILE_CACHE
-    try:
-        store = json.loads(path.read_text())
-        store = store if isinstance(store, dict) else {}
-    except (OSError, ValueError):
-        store = {}
+    store = load_op_profiles(artifact_dir)
     for v, b, t, prof in profiled:
         if prof and not prof.get("error"):
             store[_profile_key(v, b, t)] = prof

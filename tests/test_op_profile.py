@@ -100,7 +100,7 @@ def test_export_reuses_an_artifact_built_from_the_same_inputs(tmp_path):
 def test_op_profiles_are_kept_beside_the_manifest_for_a_week_per_file_and_runtime(tmp_path):
     from types import SimpleNamespace
 
-    from harness.bench_plan import PROFILE_MAX_AGE_DAYS, cached_op_profile, store_op_profiles
+    from harness.bench_plan import PROFILE_MAX_AGE_DAYS, cached_op_profile, load_op_profiles, store_op_profiles
 
     class B:
         name = "onnxruntime"
@@ -114,11 +114,12 @@ def test_op_profiles_are_kept_beside_the_manifest_for_a_week_per_file_and_runtim
     v = SimpleNamespace(sha256="ab" * 32, path="x.onnx")
     prof = {"ops": [{"name": "conv", "type": "Conv", "ms": 1.0}], "total_ms": 1.0, "measured_unix": 1000.0}
     store_op_profiles(tmp_path, [(v, B(), 1, prof), (v, B(), 2, {"error": "no profile"})])
-    assert cached_op_profile(tmp_path, v, B(), 1, now=1000.0 + 3600) == prof
-    assert cached_op_profile(tmp_path, v, B(), 2, now=1000.0) is None              # errors are not kept
-    assert cached_op_profile(tmp_path, v, B("1.1"), 1, now=1000.0) is None         # another runtime version
-    assert cached_op_profile(tmp_path, SimpleNamespace(sha256="cd" * 32, path="x.onnx"), B(), 1, now=1000.0) is None
-    assert cached_op_profile(tmp_path, v, B(), 1, now=1000.0 + PROFILE_MAX_AGE_DAYS * 86400 + 1) is None
+    kept = load_op_profiles(tmp_path)
+    assert cached_op_profile(kept, v, B(), 1, now=1000.0 + 3600) == prof
+    assert cached_op_profile(kept, v, B(), 2, now=1000.0) is None              # errors are not kept
+    assert cached_op_profile(kept, v, B("1.1"), 1, now=1000.0) is None         # another runtime version
+    assert cached_op_profile(kept, SimpleNamespace(sha256="cd" * 32, path="x.onnx"), B(), 1, now=1000.0) is None
+    assert cached_op_profile(kept, v, B(), 1, now=1000.0 + PROFILE_MAX_AGE_DAYS * 86400 + 1) is None
 
 
 def test_a_pass_times_one_thread_rows_two_at_a_time_on_two_cores_and_the_first_thread_count_first(monkeypatch):

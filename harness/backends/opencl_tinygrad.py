@@ -159,9 +159,7 @@ class OpenCLTinygradBackend:
         try:
             with open(jit_file, "rb") as f:
                 return pickle.load(f)
-        except FileNotFoundError:
-            return None
-        except Exception:      # a cache from another tinygrad build, or cut short: built again below
+        except Exception:      # none yet, from another tinygrad build, or cut short: built again below
             return None
 
     def _save_jit(self, jit_file: Path) -> None:
