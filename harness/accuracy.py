@@ -99,7 +99,8 @@ def reference_key(v: Artifact, models: "Models | None" = None) -> tuple:
     if kind == "self":
         return (v.model, "self", v.path)
     if kind == "task" and models is not None:
-        return (v.model, kind, models.source(v))
+        src = models.source(v)          # one checkpoint is one reference, wherever its path was recorded
+        return (v.model, kind, src.sha256 if src.sha256 is not None else src.path)
     return (v.model, kind, ref.get("path"))
 
 

@@ -128,6 +128,20 @@ def test_export_checkpoint_then_validate_uses_that_checkpoint_as_reference(other
     shutil.move(moved, other_checkpoint)
 
 
+def test_one_checkpoint_is_one_reference_wherever_its_path_was_recorded(other_checkpoint, tmp_path):
+    # a manifest whose variants were exported from two checkouts records two paths of one checkpoint: one
+    # reference run, not two runs of the same name racing for the same output files
+    from harness.accuracy import Artifact, Models, reference_key
+    from quantization.manifest import sha256_file
+    copy = tmp_path / "elsewhere.pt"
+    shutil.copy(other_checkpoint, copy)
+    sha = sha256_file(other_checkpoint)
+    a, b = (Artifact(name=f"{MODEL}.onnx.{p}", model=MODEL, format="onnx", precision=p, path="x.onnx",
+                     checkpoint_sha256=sha, checkpoint=str(c)) for p, c in (("fp32", other_checkpoint), ("fp16", copy)))
+    models = Models()
+    assert reference_key(a, models) == reference_key(b, models)
+
+
 def test_sensitivity_table_one_layer_in_float(capsys):
     from harness.cli import main
     from harness.sensitivity import sensitivity, sensitivity_table
