@@ -149,8 +149,9 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
         from quantization.export import export_all
 
         # an artifact built from the same weights, code, calibration and converters is kept (exports are
-        # deterministic): the step's detail says how many
-        return export_all(out_dir, args.models, checkpoint=args.checkpoint, calib_n=64 if args.quick else 256,
+        # deterministic): the step's detail says how many. --quick builds the same files as the full run
+        # (calibration is part of the artifact, not of the protocol): a quick run checks what ships
+        return export_all(out_dir, args.models, checkpoint=args.checkpoint,
                           variants=args.variants, progress=True, reuse=True)
 
     manifest = steps.run("export", export)
