@@ -26,6 +26,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Mapping, Sequence
 
+import numpy as np
+
 from models.errors import BadInput
 
 from harness import eval_cache
@@ -111,6 +113,9 @@ def _merge_latency(row: dict, reps: list[dict]) -> None:
     row["runs_per_repeat"] = n
     row["repeat_p50_ms"] = [r["latency"]["p50_ms"] for r in reps]
     row["repeat_mean_ms"] = [r["latency"]["mean_ms"] for r in reps]
+    # what the regression check compares (harness.regression.REPEAT_STAT): a run preempted by other work on the
+    # cores is slow, the fastest tenth of a repeat's runs is not (docs/regression.md)
+    row["repeat_p10_ms"] = [float(np.percentile(r["latency"]["times_ms"], 10)) for r in reps]
     row["load_ms"] = statistics.median(r["load_ms"] for r in reps)
     row["peak_rss_mb"] = max(r.get("peak_rss_mb") or 0.0 for r in reps)
     row["loadavg_before"] = reps[0]["loadavg_before"]
@@ -155,7 +160,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     [{variant, backend, threads, p50_ms, bare_p50_ms, overhead_pct}]},
     "protocol": {...}}``. A row has every key of the CONTRACTS.md row schema
     (``ROW_KEYS``; ``gflops`` is None here) plus "bytes", "sha256" (the artifact's), "reference",
-    "repeats", "runs_per_repeat", "repeat_p50_ms", "repeat_mean_ms", "bare_p50_ms", "overhead_pct",
+    "repeats", "runs_per_repeat", "repeat_p50_ms", "repeat_mean_ms", "repeat_p10_ms", "bare_p50_ms", "overhead_pct",
     "backend_version", "bench_s" (wall seconds of its latency workers), "op_profile" (where the runtime
     gives one), the accuracy and per-output metrics of its own outputs (``harness.row_checks``; slow
     engines, a backend class's ``eval_n``, on fewer samples per set) and "device" (OpenCL rows: the

@@ -67,15 +67,25 @@ DEFAULT_ALPHA = 0.05     # family-wise per run: split over the latency rows comp
 DEFAULT_BOOT = 2000
 NOISE_WINDOW = 10
 MIN_REPEATS = 3          # fewer repeats than this and < 3 stored runs: no latency verdict
-CM_NOTE = " divided by the common-mode factor of their round-robin pass"
+CM_NOTE = " divided by the common-mode factor of their round-robin pass and runtime x threads"
 PER_REPEAT = True        # normalize each repeat by its own pass's common-mode factor
 MIN_COMMON_ROWS = 4      # rows a run shares with the others before its common-mode factor is estimated
-def repeat_medians(row: dict) -> list[float]:
-    """The row's per-repeat medians in ms (``repeat_p50_ms``); the row's p50 alone if it has none."""
-    reps = row.get("repeat_p50_ms")
+MIN_NOISE_DOF = 6        # pooled degrees of freedom of a class's noise before the t test replaces the bootstrap
+MIN_CLASS_ROWS = 4       # rows of one backend x thread count before they get a common-mode factor of their own
+def repeat_medians(row: dict, stat: str = "p50") -> list[float]:
+    """The row's per-repeat statistic in ms: ``repeat_<stat>_ms`` (p50: the medians; p10: the fastest tenth
+    of each repeat's runs); for p50 the row's p50 alone if it has no repeats."""
+    reps = row.get(f"repeat_{stat}_ms")
     if reps:
         return [float(x) for x in reps if x is not None and x > 0]
-    return [float(row["p50_ms"])] if row.get("p50_ms") else []
+    return [float(row["p50_ms"])] if stat == "p50" and row.get("p50_ms") else []
+
+
+def repeat_stat(rows_of_runs: list[list[dict]]) -> str:
+    """What the latency test compares: each repeat's p10 when every ok row of every run compared has it
+    (rows stored since session 9), else each repeat's p50 (older history: one statistic for all runs)."""
+    ok = [r for rows in rows_of_runs for r in rows if r.get("status") == "ok"]
+    return "p10" if ok and all(r.get("repeat_p10_ms") for r in ok) else "p50"
 
 
 def _levels_and_ref(runs: list[dict]) -> tuple[list[dict], dict]:
@@ -133,6 +143,48 @@ def normalize_runs(runs: list[dict], per_repeat: bool = PER_REPEAT) -> tuple[lis
     return out, factors
 
 
+def noise_class(key: tuple) -> tuple:
+    """Rows whose noise is pooled and whose common mode is shared: one backend at one thread count."""
+    return key[2], key[3]
+
+
+def normalize_by_class(runs: list[dict]) -> tuple[list[dict], dict]:
+    """:func:`normalize_runs` per noise class of >= ``MIN_CLASS_ROWS`` rows (a runtime's level moves
+    from run to run on its own: measured, ONNX Runtime's 1-thread rows +4-7 % together in one quiet
+    nightly), the other rows by the all-rows factors. Returns (normalized runs, {class: per run the
+    class's per-repeat common-mode factors}). Pure."""
+    normed, _ = normalize_runs(runs)
+    by: dict = {}
+    for k in set().union(*runs):
+        by.setdefault(noise_class(k), []).append(k)
+    per_class = {}
+    for c, keys in sorted(by.items()):
+        if len(keys) < MIN_CLASS_ROWS:
+            continue
+        sub = [{k: run[k] for k in keys if k in run} for run in runs]
+        for out, part in zip(normed, normalize_runs(sub)[0]):
+            out.update(part)
+        per_class[c] = common_mode_repeats(sub)
+    return normed, per_class
+
+
+def class_noise(stored: list[dict]) -> dict:
+    """{class: (V, dof)}: the variance of a run's median log latency about the row's mean over the stored
+    runs, pooled over the class's rows (``stored``: normalized runs, never the one under test). Pure."""
+    acc: dict = {}
+    for k in set().union(*stored) if stored else ():
+        meds = [float(np.median(np.log(run[k]))) for run in stored if run.get(k)]
+        if len(meds) >= 2:
+            ss, dof = acc.get(noise_class(k), (0.0, 0))
+            acc[noise_class(k)] = (ss + float(np.sum((np.asarray(meds) - np.mean(meds)) ** 2)), dof + len(meds) - 1)
+    return {c: (ss / dof, dof) for c, (ss, dof) in acc.items()}
+
+
+def _t_quantile(p: float, dof: int) -> float:
+    from scipy.stats import t
+    return float(t.ppf(p, dof))
+
+
 def _median_boot(logs: np.ndarray, rng: np.random.Generator, n_boot: int) -> np.ndarray:
     """Bootstrap replicates of the median of ``logs`` (shape (n_boot,))."""
     if logs.size == 1:
@@ -153,14 +205,14 @@ def run_noise(history: list[list[float]], rng: np.random.Generator, n_boot: int 
 
 def latency_test(current: list[float], baseline: list[list[float]], history: list[list[float]] | None = None,
                  alpha: float = DEFAULT_ALPHA, n_boot: int = DEFAULT_BOOT, seed: int = 0,
-                 method: str = "bootstrap") -> dict:
+                 noise: tuple[float, int] | None = None) -> dict:
     """Compare per-repeat medians of the current run with those of the baseline runs.
 
-    ``method="bootstrap"`` (the nightly's): medians, a hierarchical bootstrap SE plus :func:`run_noise`.
-    ``"pooled"`` (measured and rejected, docs/regression.md): means of the log repeat medians, SE
-    ``sw^2 (1/n_cur + 1/(n_rep m)) + s_run^2 (1 + 1/m)`` with ``sw`` the row's within-run SD pooled over
-    its runs; more power at 3 repeats, but its A/A rate was 13x its nominal alpha on this machine
-    (heavy-tailed repeats), so it would break the nightly's false-alarm budget.
+    ``noise`` = (V, dof): the variance of a run's median of this row's noise class (:func:`class_noise`,
+    pooled over the class's rows and stored runs) and its degrees of freedom. With dof >= ``MIN_NOISE_DOF``:
+    Student's t on ``median(current) - mean(baseline run medians)`` with SE ``sqrt(V (1 + 1/m))``, m baseline
+    runs (the nightly's). Without (too few stored runs or rows of the class): medians with a hierarchical
+    bootstrap SE plus :func:`run_noise`, what the nightly used before session 9 (provisional verdicts).
 
     Returns ``{"baseline_ms", "current_ms", "change_pct", "lower_pct", "upper_pct", "run_sd_pct",
     "verdict"}`` with verdict "regression" / "improvement" / "ok"; change and bounds are
@@ -172,15 +224,13 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
     runs = [np.log(np.asarray(b, dtype=float)) for b in baseline if len(b)]
     if c.size == 0 or not runs:
         raise ValueError("latency_test needs current samples and at least one baseline run")
-    hist = [np.log(np.asarray(h, dtype=float)) for h in (history if history is not None else baseline) if len(h)]
-    if method == "pooled":
-        lc, lb = float(np.mean(c)), float(np.mean([r.mean() for r in runs]))
-        sw, s_run = _pooled_noise(c, [*runs, *hist])
-        m = len(runs)
-        n_rep = float(np.mean([r.size for r in runs]))
-        se = math.sqrt(sw ** 2 * (1 / c.size + 1 / (n_rep * m)) + (s_run or 0.0) ** 2 * (1 + 1 / m))
+    lc = float(np.median(c))
+    if noise is not None and noise[1] >= MIN_NOISE_DOF:
+        v, dof = noise
+        lb = float(np.mean([np.median(r) for r in runs]))
+        se, s_run = math.sqrt(v * (1 + 1 / len(runs))), math.sqrt(v)
+        z = float(_t_quantile(1 - alpha, dof))
     else:
-        lc = float(np.median(c))
         lb = float(np.median([np.median(r) for r in runs]))
         med_c = _median_boot(c, rng, n_boot)
         per_run = np.stack([_median_boot(r, rng, n_boot) for r in runs])            # (m, n_boot)
@@ -189,7 +239,7 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
         s_run = run_noise(history if history is not None else baseline, rng)
         # SE of the log ratio: bootstrap (repeats, baseline runs) + run-to-run noise of the current run
         se = math.sqrt(float(np.var(med_c - med_b)) + (s_run or 0.0) ** 2)
-    z = statistics.NormalDist().inv_cdf(1 - alpha)
+        z = statistics.NormalDist().inv_cdf(1 - alpha)
     lo, hi = (lc - lb) - z * se, (lc - lb) + z * se
     verdict = "regression" if lo > 0 else "improvement" if hi < 0 else "ok"
     if s_run is None and (c.size < MIN_REPEATS or sum(r.size for r in runs) < MIN_REPEATS):
@@ -197,52 +247,38 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
     pct = lambda x: round(100.0 * math.expm1(x), 3)  # noqa: E731
     return {"baseline_ms": round(math.exp(lb), 5), "current_ms": round(math.exp(lc), 5),
             "change_pct": pct(lc - lb), "lower_pct": pct(lo), "upper_pct": pct(hi),
-            "run_sd_pct": None if s_run is None else pct(s_run), "verdict": verdict}
+            "run_sd_pct": None if s_run is None else pct(s_run), "verdict": verdict,
+            "dof": noise[1] if noise is not None and noise[1] >= MIN_NOISE_DOF else None}
 
 
-def _pooled_noise(current: np.ndarray, stored: list[np.ndarray]) -> tuple[float, float | None]:
-    """(within-run SD pooled over the current and stored runs with >= 2 repeats, run-to-run SD of the
-    stored runs beyond it; None: < 3 stored runs) of log repeat medians. A stored run given twice (the
-    baseline is part of the history) counts once; the current run's level never enters the run-to-run SD."""
-    seen, uniq = set(), []
-    for r in stored:
-        key = r.tobytes()
-        if key not in seen:
-            seen.add(key)
-            uniq.append(r)
-    every = [current, *uniq]
-    df = sum(r.size - 1 for r in every if r.size > 1)
-    sw = math.sqrt(sum(float(((r - r.mean()) ** 2).sum()) for r in every if r.size > 1) / df) if df else 0.0
-    if len(uniq) < 3:
-        return sw, None
-    means = np.array([r.mean() for r in uniq])
-    n_rep = float(np.mean([r.size for r in uniq]))
-    return sw, math.sqrt(max(0.0, float(np.var(means, ddof=1)) - sw ** 2 / n_rep))
-
-
-def _repeat_maps(current_rows: list[dict], runs: list[dict], common_mode: bool):
+def _repeat_maps(current_rows: list[dict], runs: list[dict], common_mode: bool, stat: str | None = None):
     """{key: repeat medians} of the current run and of each stored run (by run_id), normalized by
-    each run's common-mode factor when asked; the factors {"current": f, run_id: f}; and each run's
-    per-repeat common-mode factors (:func:`common_mode_repeats`; {} when not normalizing)."""
-    maps = {"current": {row_key(r): repeat_medians(r) for r in current_rows if r.get("status") == "ok"}}
+    common mode when asked (:func:`normalize_by_class`); the all-rows factors {"current": f, run_id: f};
+    each run's per-repeat all-rows factors (:func:`common_mode_repeats`); per class, each run's per-repeat
+    class factors ({} when not normalizing)."""
+    stat = stat or repeat_stat([current_rows, *[run["rows"] for run in runs]])
+    maps = {"current": {row_key(r): repeat_medians(r, stat) for r in current_rows if r.get("status") == "ok"}}
     for run in runs:
-        maps.setdefault(run["run_id"], {row_key(r): repeat_medians(r) for r in run["rows"]
+        maps.setdefault(run["run_id"], {row_key(r): repeat_medians(r, stat) for r in run["rows"]
                                         if r.get("status") == "ok"})
     ids = list(maps)
     if not common_mode:
-        return maps, dict.fromkeys(ids, 1.0), {}
-    normed, factors = normalize_runs([maps[i] for i in ids])
-    return dict(zip(ids, normed)), dict(zip(ids, factors)), dict(zip(ids, common_mode_repeats([maps[i] for i in ids])))
+        return stat, maps, dict.fromkeys(ids, 1.0), {}, {}
+    raw = [maps[i] for i in ids]
+    normed, per_class = normalize_by_class(raw)
+    return (stat, dict(zip(ids, normed)), dict(zip(ids, common_mode_factors(raw))),
+            dict(zip(ids, common_mode_repeats(raw))), {c: dict(zip(ids, f)) for c, f in per_class.items()})
 
 
 def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dict | None = None,
             alpha: float = DEFAULT_ALPHA, n_boot: int = DEFAULT_BOOT, noise_runs: list[dict] | None = None,
-            common_mode: bool = True) -> dict:
+            common_mode: bool = True, stat: str | None = None) -> dict:
     """Findings for one run; ``thresholds`` as from ``harness.validate.load_thresholds()``.
 
     ``baseline_runs``: ``[{"run_id", "rows": [...]}]`` newest first (the last k);
     ``noise_runs``: the longer window used for run-to-run noise (defaults to the baseline);
-    ``common_mode``: divide each run's latencies by its common-mode factor first (module docstring).
+    ``common_mode``: divide each run's latencies by its common-mode factor first (module docstring);
+    ``stat``: the per-repeat statistic compared, "p10" or "p50" (default :func:`repeat_stat`).
     """
     from harness.accuracy import bounds_for
     thresholds = thresholds or {}
@@ -250,9 +286,11 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
     baseline_runs, changed = drop_changed(current_rows, baseline_runs)
     noise_runs, _ = drop_changed(current_rows, noise_runs if noise_runs is not None else baseline_runs)
     findings, latency = status_findings(current_rows, newest), []
-    reps, factors, cm_reps = _repeat_maps(current_rows, list(baseline_runs) + list(noise_runs), common_mode)
+    stat, reps, factors, cm_reps, class_reps = _repeat_maps(
+        current_rows, list(baseline_runs) + list(noise_runs), common_mode, stat)
     base_reps = [reps[run["run_id"]] for run in baseline_runs]
     noise_reps = [reps[run["run_id"]] for run in noise_runs]
+    noise = class_noise([m for i, m in reps.items() if i != "current"])
     for r in sorted(current_rows, key=row_key):
         key = row_key(r)
         where = dict(zip(("model", "variant", "backend", "threads"), key))
@@ -276,16 +314,19 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
             continue
         hist = [h[key] for h in noise_reps if h.get(key)]
         latency.append((key, where, cur, base, hist))
-    # the whole-run shift that normalization divides out is tested on its own, as one more "row"
-    cm_base = [cm_reps[run["run_id"]] for run in baseline_runs if cm_reps.get(run["run_id"])]
-    if cm_reps.get("current") and cm_base:
-        cm_hist = [cm_reps[run["run_id"]] for run in noise_runs if cm_reps.get(run["run_id"])]
-        latency.append((("*", "* (common mode of all rows)", "*", 0),
-                        {"model": "*", "variant": "* (common mode of all rows)", "backend": "*", "threads": 0},
-                        cm_reps["current"], cm_base, cm_hist))
     per_row_alpha = alpha / max(1, len(latency))
+    # the shifts that normalization divides out (all rows; each class's) are tested on their own, as more "rows"
+    for (backend, threads), fr in [(("*", 0), cm_reps), *class_reps.items()]:
+        cm_base = [fr[run["run_id"]] for run in baseline_runs if fr.get(run["run_id"])]
+        if fr.get("current") and cm_base:
+            what = "all rows" if backend == "*" else f"{backend} t={threads}"
+            latency.append((("*", f"* (common mode of {what})", backend, threads),
+                            {"model": "*", "variant": f"* (common mode of {what})", "backend": backend,
+                             "threads": threads},
+                            fr["current"], cm_base, [fr[run["run_id"]] for run in noise_runs if fr.get(run["run_id"])]))
     for key, where, cur, base, hist in latency:
-        t = latency_test(cur, base, hist, alpha=per_row_alpha, n_boot=n_boot, seed=zlib.crc32(repr(key).encode()))
+        t = latency_test(cur, base, hist, alpha=per_row_alpha, n_boot=n_boot, seed=zlib.crc32(repr(key).encode()),
+                         noise=None if key[0] == "*" else noise.get(noise_class(key)))
         kind, verdict = "latency", t["verdict"]
         if key[0] == "*":     # the whole-run shift: reported, never a regression (module docstring)
             kind = "latency:common-mode"
@@ -294,17 +335,24 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
                          "change": f"{t['change_pct']:+.1f}%", "bound": f"[{t['lower_pct']:+.1f}%, "
                          f"{t['upper_pct']:+.1f}%]", "verdict": verdict,
                          "detail": f"{len(base)} baseline runs, {len(cur)} repeats, run-to-run noise "
-                                   + ("unknown" if t["run_sd_pct"] is None else f"{t['run_sd_pct']:.1f}%"),
+                                   + ("unknown" if t["run_sd_pct"] is None else f"{t['run_sd_pct']:.1f}%")
+                                   + (f" (a run's median, pooled over {key[2]} t={key[3]} rows, {t['dof']} dof)"
+                                      if t.get("dof") else ""),
                          "stats": t})
     regressions = [f for f in findings if f["verdict"] == "regression"]
-    shift = next((f for f in findings if f["kind"] == "latency:common-mode" and f["verdict"].startswith("shift")),
-                 None)
+    shift = next((f for f in findings if f["kind"] == "latency:common-mode" and f["backend"] == "*"
+                  and f["verdict"].startswith("shift")), None)
+    moved = [f for f in findings if f["kind"] == "latency:common-mode" and f["backend"] != "*"
+             and f["verdict"].startswith("shift")]
     cm = {"applied": common_mode, "current_pct": round(100.0 * (factors["current"] - 1.0), 3),
           "runs_pct": {i: round(100.0 * (f - 1.0), 3) for i, f in factors.items() if i != "current"},
           "shift": shift and {"verdict": shift["verdict"], "change": shift["change"], "bound": shift["bound"]}}
     summary = summarize(regressions, baseline_runs)
     if shift:
         summary += f"; every row moved together ({shift['verdict']}, {shift['change']}, not a verdict)"
+    if moved:
+        summary += "; rows of one runtime moved together, not a verdict: " + ", ".join(
+            f"{f['backend']} t={f['threads']} {f['change']}" for f in moved[:4])
     fresh = sum(f["verdict"] == "new baseline" for f in findings)
     if fresh:
         summary += f"; {fresh} row(s) start a new baseline (artifact sha256 changed)"
@@ -315,10 +363,11 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
                                                             if known else "")
     return {"k": len(baseline_runs), "alpha": alpha, "baseline_runs": [b["run_id"] for b in baseline_runs],
             "findings": findings, "regressions": len(regressions), "summary": summary,
-            "per_row_alpha": per_row_alpha, "common_mode": cm,
+            "per_row_alpha": per_row_alpha, "common_mode": cm, "statistic": f"{stat} per repeat",
             "method": f"latency: one-sided bound (alpha {alpha:g} per run, {per_row_alpha:.2g} per row) on per-repeat "
-                      f"medians{CM_NOTE if common_mode else ''} vs the median of the last {len(baseline_runs)} runs, "
-                      f"bootstrap SE plus measured run-to-run noise, rows of another artifact sha256 excluded (new baseline); "
+                      f"{stat}{CM_NOTE if common_mode else ''} vs the mean of the last {len(baseline_runs)} runs' medians, "
+                      f"Student t on the variance of a run's median pooled per runtime x threads (bootstrap "
+                      f"while fewer than 2 runs are stored), rows of another artifact sha256 excluded (new baseline); "
                       f"accuracy: worse than the newest baseline by > {ACCURACY_SLACK:g} x the bound; "
                       f"status: ok -> failed/skipped/fallback/unsupported/missing"}
 

@@ -45,21 +45,24 @@ def slowed(rows: list[dict], i: int, factor: float) -> list[dict]:
     out = copy.deepcopy(rows)
     r = out[i]
     r["repeat_p50_ms"] = [x * factor for x in r.get("repeat_p50_ms") or [r["p50_ms"]]]
+    if r.get("repeat_p10_ms"):
+        r["repeat_p10_ms"] = [x * factor for x in r["repeat_p10_ms"]]
     r["p50_ms"] = r["p50_ms"] * factor
     return out
 
 
-def measure(runs: list[dict], k: int, factor: float, rows_per_run: int, alpha: float, seed: int = 0) -> dict:
+def measure(runs: list[dict], k: int, factor: float, rows_per_run: int, alpha: float, seed: int = 0,
+            stat: str | None = None) -> dict:
     from harness.regression import compare, row_key
     from harness.validate import load_thresholds
     thresholds = load_thresholds()
     rng = np.random.default_rng(seed)
     aa_runs = aa_rows = aa_tests = 0
     caught = tried = 0
-    per_run = []
+    per_run, by_class = [], {}
     for j, cur in enumerate(runs):
         base = [r for i, r in enumerate(runs) if i != j][:k]
-        res = compare(cur["rows"], base, thresholds, alpha=alpha)
+        res = compare(cur["rows"], base, thresholds, alpha=alpha, stat=stat)
         lat = [f for f in res["findings"] if f["kind"] == "latency" and "stats" in f]
         alarms = [f for f in lat if f["verdict"] == "regression"]
         aa_runs += bool(alarms)
@@ -71,11 +74,15 @@ def measure(runs: list[dict], k: int, factor: float, rows_per_run: int, alpha: f
             idx = sorted(rng.choice(idx, rows_per_run, replace=False).tolist())
         hit = 0
         for i in idx:
-            res_s = compare(slowed(cur["rows"], i, factor), base, thresholds, alpha=alpha)
+            res_s = compare(slowed(cur["rows"], i, factor), base, thresholds, alpha=alpha, stat=stat)
             key = row_key(cur["rows"][i])
             f = next(f for f in res_s["findings"] if f["kind"] == "latency" and
                      (f["model"], f["variant"], f["backend"], f["threads"]) == key)
             hit += f["verdict"] == "regression"
+            c = f"{key[2]} t={key[3]}"
+            by_class.setdefault(c, [0, 0])
+            by_class[c][0] += f["verdict"] == "regression"
+            by_class[c][1] += 1
         caught += hit
         tried += len(idx)
         per_run.append({"run_id": cur["run_id"], "baseline": [b["run_id"] for b in base], "latency_rows": len(lat),
@@ -83,10 +90,10 @@ def measure(runs: list[dict], k: int, factor: float, rows_per_run: int, alpha: f
                         "slowed_rows": len(idx), "caught": hit, "per_row_alpha": res["per_row_alpha"]})
         print(f"{cur['run_id']}: {len(lat)} latency rows, A/A alarms {len(alarms)}, "
               f"x{factor:g} caught {hit}/{len(idx)}", flush=True)
-    return {"factor": factor, "k": k, "alpha": alpha, "runs": len(runs),
+    return {"factor": factor, "k": k, "stat": stat or "nightly default", "alpha": alpha, "runs": len(runs),
             "aa_nightlies": [aa_runs, len(runs), wilson(aa_runs, len(runs))],
             "aa_rows": [aa_rows, aa_tests, wilson(aa_rows, aa_tests)],
-            "caught": [caught, tried, wilson(caught, tried)], "per_run": per_run}
+            "caught": [caught, tried, wilson(caught, tried)], "caught_by_class": by_class, "per_run": per_run}
 
 
 def main(argv=None) -> int:
@@ -101,19 +108,23 @@ def main(argv=None) -> int:
     ap.add_argument("--alpha", type=float, default=DEFAULT_ALPHA)
     ap.add_argument("--rows-per-run", type=int, default=0)
     ap.add_argument("--last", type=int, default=100, help="the newest N stored runs of the mode (same protocol)")
+    ap.add_argument("--stat", choices=("p10", "p50"), default=None,
+                    help="per-repeat statistic compared (default: the nightly's, p10 where every run has it)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     with History(a.db, create=False) as h:
         runs = h.recent(a.last, mode=a.mode, device=a.device)
     if len(runs) < 2:
         raise SystemExit(f"error: {a.db}: {len(runs)} stored {a.mode} run(s); need at least 2")
-    res = measure(runs, a.k, a.factor, a.rows_per_run, a.alpha)
+    res = measure(runs, a.k, a.factor, a.rows_per_run, a.alpha, stat=a.stat)
     n, t, (lo, hi) = res["aa_nightlies"]
     print(f"A/A: {n}/{t} nightlies with a false alarm (95 % CI {100 * lo:.0f}-{100 * hi:.0f} %)")
     n, t, (lo, hi) = res["aa_rows"]
     print(f"A/A per row: {n}/{t} (95 % CI {100 * lo:.2f}-{100 * hi:.2f} %)")
     n, t, (lo, hi) = res["caught"]
     print(f"one row x{a.factor:g} caught: {n}/{t} = {100 * n / max(1, t):.1f} % (95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)")
+    for c, (k, t) in sorted(res["caught_by_class"].items()):
+        print(f"  {c}: {k}/{t}")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
     return 0
