@@ -31,8 +31,8 @@ import numpy as np
 from models.errors import BadInput
 
 from harness import eval_cache
-from harness.accuracy import (Artifact, Models, eval_sets, manifest_variants, measure, reference_key,
-                              select_models, write_eval_npz)
+from harness.accuracy import (PARALLEL_WORKERS, Artifact, Models, eval_sets, manifest_variants, measure,
+                              reference_key, select_models, write_eval_npz)
 from harness.backends import BACKENDS, backends_for, resolve_backend
 from harness.bench_plan import (cached_op_profile, latency_config, load_op_profiles, op_profile_job, pass_plan,
                                 store_op_profiles)
@@ -243,11 +243,37 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
         first_of = {(v.name, b.name): id(r) for r, v, b in configs if r["threads"] == threads[0]}
         n_lat = sum(min(repeats, getattr(b, "max_repeats", None) or repeats) for _r, _v, b in configs)
         profiled = [(r, v, b) for r, v, b in configs if r["threads"] == threads[0] and callable(getattr(b, "op_profile", None))]
-        with Steps(progress, len(want) + n_lat + (len(profiled) if op_profiles else 0), "bench") as step:
+        firsts = [(r, v, b) for r, v, b in configs if r["threads"] == threads[0]] if accuracy else []
+        with Steps(progress, len(want) + len(firsts) + n_lat + (len(profiled) if op_profiles else 0), "bench") as step:
             t_acc = time.perf_counter()
             refs_out = references(configs, want, registry, seed, work, timeout, step)
-            accuracy_s = time.perf_counter() - t_acc
             lock = threading.Lock()
+
+            def own_outputs(row, v, b):
+                """A first-thread-count row's outputs: validate's (same file, runtime, threads, samples), else
+                a worker of their own, before any row is timed, so no timed row shares the cores with an
+                accuracy job (a slow engine's held-out sets take seconds)."""
+                ref = refs_out.get((reference_key(v, registry), n_of[id(row)]))
+                if ref is None:
+                    return
+                done = eval_cache.measured_outputs(v, b.name, row["threads"], registry.spec(v.model),
+                                                   n_of[id(row)], seed)
+                if done is not None:
+                    outputs[id(row)] = done
+                    from_validate.add(id(row))
+                    return
+                with lock:
+                    step(f"{v.name} {b.name} t={row['threads']} outputs")
+                res, out = measure(v, b, ref["npz"], work, timeout, row["threads"])
+                if res.get("unsupported"):
+                    row.update(status="skipped", reason=f"skipped: {res['unsupported']}")
+                elif out is None:
+                    row.update(status="failed", reason=res.get("reason", "failed"))
+                outputs[id(row)] = out
+
+            with ThreadPoolExecutor(PARALLEL_WORKERS) as pool:
+                list(pool.map(lambda c: own_outputs(*c), firsts))
+            accuracy_s = time.perf_counter() - t_acc
 
             def measure_row(row, v, b, rep):
                 with lock:
@@ -256,13 +282,11 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                        "outputs": v.outputs, "adapter": v.adapter,
                        "latency": {**latency_config(cfg, b, protocol, rep, row["threads"] == threads[0]),
                                    "feed": str(feeds[v.model])}}
-                ref = refs_out.get((reference_key(v, registry), n_of[id(row)])) if rep == 0 else None
-                done = eval_cache.measured_outputs(v, b.name, row["threads"], registry.spec(v.model), n_of[id(row)],
-                                                   seed) if ref else None
-                if done is not None:    # validate's worker ran this file on this runtime and thread count
-                    outputs[id(row)], ref = done, None
-                    from_validate.add(id(row))
-                base = outputs.get(first_of.get((v.name, b.name))) if ref and row["threads"] != threads[0] else None
+                # first-thread-count rows have their outputs already (own_outputs); the others check theirs
+                # in the first repeat's worker after its timing (they are timed alone)
+                ref = refs_out.get((reference_key(v, registry), n_of[id(row)])) \
+                    if rep == 0 and row["threads"] != threads[0] else None
+                base = outputs.get(first_of.get((v.name, b.name))) if ref else None
                 k = SUBSET_N if base is not None and SUBSET_N < n_of[id(row)] else None
                 if ref:     # the row's own outputs, from the first repeat's worker after its timing
                     with lock:

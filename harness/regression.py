@@ -70,7 +70,8 @@ MIN_REPEATS = 3          # fewer repeats than this and < 3 stored runs: no laten
 CM_NOTE = " divided by the common-mode factor of their round-robin pass and runtime x threads"
 PER_REPEAT = True        # normalize each repeat by its own pass's common-mode factor
 MIN_COMMON_ROWS = 4      # rows a run shares with the others before its common-mode factor is estimated
-MIN_NOISE_DOF = 6        # pooled degrees of freedom of a class's noise before the t test replaces the bootstrap
+PRIOR_DOF = 4            # what a row's class-pooled noise weighs against its own stored runs (row_noise)
+MIN_NOISE_DOF = 8        # pooled degrees of freedom of a class's noise before the t test replaces the bootstrap
 MIN_CLASS_ROWS = 4       # rows of one backend x thread count before they get a common-mode factor of their own
 def repeat_medians(row: dict, stat: str = "p50") -> list[float]:
     """The row's per-repeat statistic in ms: ``repeat_<stat>_ms`` (p50: the medians; p10: the fastest tenth
@@ -168,16 +169,36 @@ def normalize_by_class(runs: list[dict]) -> tuple[list[dict], dict]:
     return normed, per_class
 
 
+def _run_medians(stored: list[dict], k) -> list[float]:
+    return [float(np.median(np.log(run[k]))) for run in stored if run.get(k)]
+
+
 def class_noise(stored: list[dict]) -> dict:
     """{class: (V, dof)}: the variance of a run's median log latency about the row's mean over the stored
     runs, pooled over the class's rows (``stored``: normalized runs, never the one under test). Pure."""
     acc: dict = {}
     for k in set().union(*stored) if stored else ():
-        meds = [float(np.median(np.log(run[k]))) for run in stored if run.get(k)]
+        meds = _run_medians(stored, k)
         if len(meds) >= 2:
             ss, dof = acc.get(noise_class(k), (0.0, 0))
             acc[noise_class(k)] = (ss + float(np.sum((np.asarray(meds) - np.mean(meds)) ** 2)), dof + len(meds) - 1)
     return {c: (ss / dof, dof) for c, (ss, dof) in acc.items()}
+
+
+def row_noise(stored: list[dict], key, pooled: dict) -> tuple[float, int] | None:
+    """(V, dof) of one row: its class's pooled variance as a prior worth ``PRIOR_DOF`` degrees of freedom,
+    moderated by the row's own spread over the stored runs (rows of one runtime differ: a 0.2 ms file is
+    noisier in relative terms than a 2 ms one); None while the class has fewer than ``MIN_NOISE_DOF``. Pure."""
+    if pooled.get(noise_class(key), (0, 0))[1] < MIN_NOISE_DOF:
+        return None
+    v, dof = pooled[noise_class(key)]
+    prior = min(PRIOR_DOF, dof)
+    meds = _run_medians(stored, key)
+    own = len(meds) - 1
+    if own < 1:
+        return v, prior
+    s2 = float(np.var(meds, ddof=1))
+    return (prior * v + own * s2) / (prior + own), prior + own
 
 
 def _t_quantile(p: float, dof: int) -> float:
@@ -206,13 +227,13 @@ def run_noise(history: list[list[float]], rng: np.random.Generator, n_boot: int 
 def latency_test(current: list[float], baseline: list[list[float]], history: list[list[float]] | None = None,
                  alpha: float = DEFAULT_ALPHA, n_boot: int = DEFAULT_BOOT, seed: int = 0,
                  noise: tuple[float, int] | None = None) -> dict:
-    """Compare per-repeat medians of the current run with those of the baseline runs.
+    """Compare the per-repeat statistic (p10 or p50) of the current run with that of the baseline runs.
 
-    ``noise`` = (V, dof): the variance of a run's median of this row's noise class (:func:`class_noise`,
-    pooled over the class's rows and stored runs) and its degrees of freedom. With dof >= ``MIN_NOISE_DOF``:
-    Student's t on ``median(current) - mean(baseline run medians)`` with SE ``sqrt(V (1 + 1/m))``, m baseline
-    runs (the nightly's). Without (too few stored runs or rows of the class): medians with a hierarchical
-    bootstrap SE plus :func:`run_noise`, what the nightly used before session 9 (provisional verdicts).
+    ``noise`` = (V, dof) of the row (:func:`row_noise`: the variance of a run's median, its class's pooled
+    estimate moderated by the row's own stored runs): Student's t on ``median(current) - mean(baseline run
+    medians)`` with SE ``sqrt(V (1 + 1/m))``, m baseline runs (the nightly's). Without (``None``: too few stored
+    runs or rows of the class): medians with a hierarchical bootstrap SE plus :func:`run_noise`, what the nightly
+    used before session 9 (provisional verdicts).
 
     Returns ``{"baseline_ms", "current_ms", "change_pct", "lower_pct", "upper_pct", "run_sd_pct",
     "verdict"}`` with verdict "regression" / "improvement" / "ok"; change and bounds are
@@ -225,7 +246,7 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
     if c.size == 0 or not runs:
         raise ValueError("latency_test needs current samples and at least one baseline run")
     lc = float(np.median(c))
-    if noise is not None and noise[1] >= MIN_NOISE_DOF:
+    if noise is not None:
         v, dof = noise
         lb = float(np.mean([np.median(r) for r in runs]))
         se, s_run = math.sqrt(v * (1 + 1 / len(runs))), math.sqrt(v)
@@ -248,7 +269,7 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
     return {"baseline_ms": round(math.exp(lb), 5), "current_ms": round(math.exp(lc), 5),
             "change_pct": pct(lc - lb), "lower_pct": pct(lo), "upper_pct": pct(hi),
             "run_sd_pct": None if s_run is None else pct(s_run), "verdict": verdict,
-            "dof": noise[1] if noise is not None and noise[1] >= MIN_NOISE_DOF else None}
+            "dof": noise[1] if noise is not None else None}
 
 
 def _repeat_maps(current_rows: list[dict], runs: list[dict], common_mode: bool, stat: str | None = None):
@@ -290,7 +311,8 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
         current_rows, list(baseline_runs) + list(noise_runs), common_mode, stat)
     base_reps = [reps[run["run_id"]] for run in baseline_runs]
     noise_reps = [reps[run["run_id"]] for run in noise_runs]
-    noise = class_noise([m for i, m in reps.items() if i != "current"])
+    stored = [m for i, m in reps.items() if i != "current"]
+    pooled = class_noise(stored)
     for r in sorted(current_rows, key=row_key):
         key = row_key(r)
         where = dict(zip(("model", "variant", "backend", "threads"), key))
@@ -326,7 +348,7 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
                             fr["current"], cm_base, [fr[run["run_id"]] for run in noise_runs if fr.get(run["run_id"])]))
     for key, where, cur, base, hist in latency:
         t = latency_test(cur, base, hist, alpha=per_row_alpha, n_boot=n_boot, seed=zlib.crc32(repr(key).encode()),
-                         noise=None if key[0] == "*" else noise.get(noise_class(key)))
+                         noise=None if key[0] == "*" else row_noise(stored, key, pooled))
         kind, verdict = "latency", t["verdict"]
         if key[0] == "*":     # the whole-run shift: reported, never a regression (module docstring)
             kind = "latency:common-mode"
