@@ -42,7 +42,7 @@ class NightlyOptions:
     reports: str = "reports"
     models: list[str] = dataclasses.field(default_factory=lambda: list(DEFAULT_MODELS))
     backends: list[str] | None = None
-    threads: list[int] = dataclasses.field(default_factory=lambda: [1, 2])
+    threads: list[int] | None = None  # None: 1 and 2; 1 with --quick (a smoke run: every backend, one thread count)
     repeats: int | None = None
     device: str | None = None
     baseline_runs: int = DEFAULT_K
@@ -266,6 +266,7 @@ def run_nightly(opts: NightlyOptions, console) -> dict:
     """The whole nightly under its lock: ``{"run_dir", "report", "validation", "comparison",
     "failed_steps", "cleaned", "seconds"}``."""
     t0 = time.perf_counter()
+    opts = dataclasses.replace(opts, threads=opts.threads or ([1] if opts.quick else [1, 2]))
     with contextlib.ExitStack() as stack:
         if opts.cluster:
             from harness.cluster import connect, disconnect, pick_devices

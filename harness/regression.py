@@ -327,8 +327,7 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
             continue
         if not base:
             if key in changed:
-                old_sha, new_sha = changed[key]
-                detail = f"artifact changed (sha256 {old_sha[:12]} -> {new_sha[:12]}): a new baseline starts"
+                detail = f"{changed[key]}: a new baseline starts"
             else:
                 detail = "no ok row for this key in the baseline runs"
             findings.append({"kind": "latency", **where, "current": r.get("p50_ms"),
@@ -377,7 +376,7 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
             f"{f['backend']} t={f['threads']} {f['change']}" for f in moved[:4])
     fresh = sum(f["verdict"] == "new baseline" for f in findings)
     if fresh:
-        summary += f"; {fresh} row(s) start a new baseline (artifact sha256 changed)"
+        summary += f"; {fresh} row(s) start a new baseline (artifact sha256 or timing protocol changed)"
     fixed = [f for f in findings if f["verdict"] == "fixed"]
     if fixed:
         known = sum(f["kind"] == "known-limit" for f in fixed)

@@ -19,7 +19,8 @@ def same_artifact(a: dict, b: dict) -> bool:
 
 
 def drop_changed(current_rows: list[dict], runs: list[dict]) -> tuple[list[dict], dict]:
-    """The stored runs without the rows whose artifact is not the current one; {key: (old, new) sha256}."""
+    """The stored runs without the rows that are not the current one's baseline: another artifact (sha256), or
+    timed by another protocol (``timing_protocol``, 1 before it was recorded); {key: why}."""
     cur = {row_key(r): r for r in current_rows}
     changed, out = {}, []
     for run in runs:
@@ -27,7 +28,11 @@ def drop_changed(current_rows: list[dict], runs: list[dict]) -> tuple[list[dict]
         for r in run["rows"]:
             c = cur.get(row_key(r))
             if c is not None and not same_artifact(c, r):
-                changed.setdefault(row_key(r), (r["sha256"], c["sha256"]))
+                changed.setdefault(row_key(r), f"artifact changed (sha256 {r['sha256'][:12]} -> {c['sha256'][:12]})")
+                continue
+            if c is not None and r.get("timing_protocol", 1) != c.get("timing_protocol", 1):
+                changed.setdefault(row_key(r), f"timing protocol changed ({r.get('timing_protocol', 1)} -> "
+                                               f"{c.get('timing_protocol', 1)})")
                 continue
             keep.append(r)
         out.append({**run, "rows": keep})

@@ -1,7 +1,8 @@
 """Regression power measured on real nightlies: A/A false alarms and a 10 % slowdown of one row caught.
 
     python scripts/regression_power_history.py --db reports/history.sqlite [--mode full] [--factor 1.10]
-                                               [--last N] [--rows-per-run 0] [--json out.json]
+                                               [--last N | --runs A,B,C] [--rows-per-run 0] [--stat p10|p50]
+                                               [--json out.json]
 
 Every stored run of the mode (same artifacts: rows of another sha256 are left out by the check itself) is
 the "current" run once, judged by the nightly's own check (``harness.regression.compare``, the nightly's
@@ -108,12 +109,18 @@ def main(argv=None) -> int:
     ap.add_argument("--alpha", type=float, default=DEFAULT_ALPHA)
     ap.add_argument("--rows-per-run", type=int, default=0)
     ap.add_argument("--last", type=int, default=100, help="the newest N stored runs of the mode (same protocol)")
+    ap.add_argument("--runs", default=None, help="comma-separated run ids instead of --last (runs of one protocol)")
     ap.add_argument("--stat", choices=("p10", "p50"), default=None,
                     help="per-repeat statistic compared (default: the nightly's, p10 where every run has it)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     with History(a.db, create=False) as h:
-        runs = h.recent(a.last, mode=a.mode, device=a.device)
+        runs = h.recent(a.last if not a.runs else 1000, mode=a.mode, device=a.device)
+    if a.runs:
+        want = a.runs.split(",")
+        runs = [r for r in runs if r["run_id"] in want]
+        if len(runs) != len(want):
+            raise SystemExit(f"error: {a.db}: not stored: {sorted(set(want) - {r['run_id'] for r in runs})}")
     if len(runs) < 2:
         raise SystemExit(f"error: {a.db}: {len(runs)} stored {a.mode} run(s); need at least 2")
     res = measure(runs, a.k, a.factor, a.rows_per_run, a.alpha, stat=a.stat)

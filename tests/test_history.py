@@ -270,3 +270,56 @@ def test_a_whole_run_shift_is_reported_not_failed():
     assert shift["verdict"] == "shift: slower" and "every row moved together (shift: slower" in c["summary"]
     raw = compare(cur, base, {}, common_mode=False)
     assert raw["common_mode"]["current_pct"] == 0.0 and raw["regressions"] == 4
+
+
+def test_rows_timed_by_another_protocol_start_a_new_baseline():
+    base = [{"run_id": f"r0{i}", "rows": make_run(f"r0{i}", seed=i)["rows"]} for i in range(3)]
+    cur = make_run("r10", seed=10)["rows"]
+    for r in cur:
+        r["timing_protocol"] = 2                    # the stored rows have none: protocol 1
+        r["repeat_p50_ms"] = [x * 1.3 for x in r["repeat_p50_ms"]]
+    c = compare(cur, base, {})
+    fresh = [f for f in c["findings"] if f["verdict"] == "new baseline"]
+    assert len(fresh) == 4 and "timing protocol changed (1 -> 2): a new baseline starts" in fresh[0]["detail"]
+    assert c["regressions"] == 0
+
+
+def test_the_latency_test_compares_p10_once_every_run_has_it():
+    from harness.regression import repeat_stat
+    base = [{"run_id": f"r0{i}", "rows": make_run(f"r0{i}", seed=i)["rows"]} for i in range(3)]
+    cur = make_run("r10", seed=10)["rows"]
+    for run in [cur, *[b["rows"] for b in base]]:
+        for r in run:
+            r["repeat_p10_ms"] = [x * 0.9 for x in r["repeat_p50_ms"]]
+    assert repeat_stat([cur, *[b["rows"] for b in base]]) == "p10"
+    cur[0]["repeat_p10_ms"] = [x * 1.3 for x in cur[0]["repeat_p10_ms"]]      # p10 30 % slower, p50 as before
+    c = compare(cur, base, {})
+    assert c["statistic"] == "p10 per repeat" and c["regressions"] == 1
+    del base[0]["rows"][0]["repeat_p10_ms"]                                    # one stored row without: p50 for all
+    assert compare(cur, base, {})["statistic"] == "p50 per repeat"
+
+
+def test_class_pooled_test_holds_alpha_and_catches_a_10pct_slowdown_of_one_row():
+    # 12 rows of one runtime x threads, 3 repeats, within-run 2 %, run-to-run 0.5 % per row, 1 % per runtime
+    rng = np.random.default_rng(7)
+    levels = np.exp(rng.normal(0, 1, 12))
+
+    def run(run_id, slow=None):
+        shift = rng.normal(0, 0.01)
+        rows = []
+        for i, lv in enumerate(levels):
+            reps = lv * np.exp(shift + rng.normal(0, 0.005) + rng.normal(0, 0.02, 3)) * (1.10 if i == slow else 1)
+            rows.append({"model": "m", "variant": f"m.v{i}", "format": "onnx", "precision": "fp32",
+                         "backend": "onnxruntime", "threads": 1, "status": "ok", "p50_ms": float(np.median(reps)),
+                         "repeat_p50_ms": list(reps), "repeat_p10_ms": list(reps * 0.95)})
+        return {"run_id": run_id, "rows": rows}
+    false_alarms = caught = 0
+    trials = 40
+    for t in range(trials):
+        base = [run(f"b{t}-{i}") for i in range(5)]
+        aa = compare(run(f"c{t}")["rows"], base, {})
+        false_alarms += aa["regressions"] > 0
+        slow = compare(run(f"s{t}", slow=t % 12)["rows"], base, {})
+        caught += any(f["verdict"] == "regression" and f["variant"] == f"m.v{t % 12}" for f in slow["findings"])
+        assert all(f["stats"]["dof"] for f in aa["findings"] if f["kind"] == "latency")     # the t test decided
+    assert false_alarms / trials <= 0.1 and caught / trials >= 0.9

@@ -26,7 +26,9 @@ def register(subparsers) -> None:
                     "artifacts, tinygrad's JITs and the per-op profiles are cached (the first run about 17); "
                     "--quick about 4.",
     )
-    p.add_argument("--quick", action="store_true", help="short smoke run (fewer timed runs and repeats)")
+    p.add_argument("--quick", action="store_true",
+                   help="short smoke run: every variant x backend at 1 thread (unless --threads), 1 repeat, fewer "
+                        "timed runs, 64 held-out samples, 5 video sequences; the same artifacts as the full run")
     p.add_argument("--out", default="artifacts", help="artifact folder for export (default: artifacts/)")
     p.add_argument("--db", default=str(DEFAULT_DB),
                    help=f"history database: a SQLite path or sqlite:///path, or postgresql://user@host/db "
@@ -34,7 +36,9 @@ def register(subparsers) -> None:
     p.add_argument("--reports", default="reports", help="reports folder (default: reports/)")
     p.add_argument("--models", action=ListArg, nargs="+", default=list(DEFAULT_MODELS), metavar="A,B",
                    help=f"registered models to export and bench (default: {','.join(DEFAULT_MODELS)})")
-    add_list_options(p, models=False, threads_default=[1, 2], spaces=True, backends_help="backends to bench (default: all registered)",
+    add_list_options(p, models=False, threads_default=None, spaces=True,
+                     backends_help="backends to bench (default: all registered)",
+                     threads_help="comma-separated thread counts (default: 1,2; with --quick 1)",
                      config_help="thresholds TOML for validate, bench and the regression check (default: "
                                  "harness/thresholds.toml)")
     p.add_argument("--json", action="store_true",

@@ -30,7 +30,7 @@ class ListArg(argparse.Action):
 
 def add_list_options(p: argparse.ArgumentParser, *, backends: bool = True, threads: bool = True,
                      models: bool = True, config: bool = True, threads_default=None, spaces: bool = False,
-                     backends_help: str = "comma-separated backends (default: all)",
+                     backends_help: str = "comma-separated backends (default: all)", threads_help: str | None = None,
                      config_help: str = "thresholds TOML overriding harness/thresholds.toml key by key") -> None:
     nargs = "+" if spaces else None
     if backends:
@@ -38,7 +38,8 @@ def add_list_options(p: argparse.ArgumentParser, *, backends: bool = True, threa
                        help=backends_help)
     if threads:
         p.add_argument("--threads", action=ListArg, nargs=nargs, type_=int, metavar="1,2", default=threads_default,
-                       help=f"comma-separated thread counts (default: {','.join(map(str, threads_default or [1, 2]))})")
+                       help=threads_help or
+                       f"comma-separated thread counts (default: {','.join(map(str, threads_default or [1, 2]))})")
     if models:
         p.add_argument("--models", action=ListArg, nargs=nargs, metavar="A,B",
                        help="only the variants of these models (names or globs, comma-separated)")
