@@ -177,3 +177,16 @@ def test_mediapipe_boxes_reencoded_in_our_convention(tmp_path):
     from models.errors import BadInput
     with pytest.raises(BadInput, match="fetch-baselines"):
         detector_path(tmp_path)
+
+
+def test_mediapipe_fallback_detector_loads_from_the_fetched_bundle_and_finds_the_astronaut():
+    # `blendbench run --detector mediapipe`: the file comes out of the wheel setup-runtimes fetched (sha256 checked)
+    from skimage import data
+
+    from harness.baselines import detector_path
+    from harness.pipeline.detect import DetectorStage
+    assert detector_path().is_file()
+    faces = DetectorStage("mediapipe", "litert")(data.astronaut(), max_faces=3)
+    assert faces and faces[0].score > 0.5
+    x0, y0, x1, y1 = faces[0].box                       # her face: about x 160-260, y 60-190 of 512 x 512
+    assert 120 < (x0 + x1) / 2 < 300 and 40 < (y0 + y1) / 2 < 220
