@@ -13,6 +13,10 @@ from harness.pipeline.stage import Stage
 
 MP_BOX_SCALE = 1.2
 MP_BOX_RAISE = 0.05
+# MediaPipe's score threshold: the lowest at which precision is >= 0.95 on the validation group photos with the
+# fine tile levels (scripts/detector_photos.py --split val: 0.75 -> recall 0.878, precision 0.973), the rule the
+# project detector's card threshold follows on its own validation pool
+MP_THRESHOLD = 0.75
 
 
 class DetectorStage:
@@ -34,10 +38,12 @@ class DetectorStage:
         cls = np.concatenate([np.asarray(o[1]).reshape(1, 896, 1) for o in outs])
         return (mediapipe_to_offsets(reg) if self.mediapipe else reg), cls
 
-    def __call__(self, img: np.ndarray, max_faces: int = 1, threshold: float | None = None):
-        from models.detector.detect import detect_faces
+    def __call__(self, img: np.ndarray, max_faces: int = 1, threshold: float | None = None, levels=None):
+        from models.detector.detect import FINE, detect_faces
         from models.detector.task import THRESHOLD
-        return detect_faces(img, max_faces, self.run, THRESHOLD if threshold is None else threshold)
+        default = MP_THRESHOLD if self.mediapipe else THRESHOLD
+        return detect_faces(img, max_faces, self.run, default if threshold is None else threshold,
+                            levels=levels or FINE)
 
 
 def mediapipe_to_offsets(reg: np.ndarray) -> np.ndarray:
@@ -49,3 +55,4 @@ def mediapipe_to_offsets(reg: np.ndarray) -> np.ndarray:
     wh = np.maximum(reg[..., 2:4] / SIZE, 1e-4) * MP_BOX_SCALE
     c = c - np.stack([np.zeros_like(wh[..., 1]), MP_BOX_RAISE * wh[..., 1] / MP_BOX_SCALE], -1)
     return (np.concatenate([(c - a[:, :2]) / a[:, 2:], np.log(wh / a[:, 2:])], -1) * VARIANCE).astype(np.float32)
+

@@ -20,7 +20,10 @@ from models.detector.anchors import SIZE, nms, weighted_boxes
 from models.detector.task import THRESHOLD, detections
 
 TILE_FROM = 320          # px: pictures whose longer side is at least this are also tiled
-TILE_GRID = 3            # tiles per side (each tile covers half the longer side; stride a quarter)
+# tile levels (tiles per side, tile side = longer side / k): 3 x 3 of a half; FINE adds 7 x 7 of a quarter, for
+# pictures whose faces are a few percent of their width (a group photo: faces ~100-170 px of 1280)
+LEVELS = ((3, 2),)
+FINE = ((3, 2), (7, 4))
 NMS_IOU = 0.3
 
 
@@ -48,18 +51,19 @@ def _torch_run():
     return run
 
 
-def views(h: int, w: int) -> list[tuple[int, int, int]]:
-    """Square views (x0, y0, side) of an h x w picture: the whole (letterboxed), then the tiles."""
+def views(h: int, w: int, levels=LEVELS) -> list[tuple[int, int, int]]:
+    """Square views (x0, y0, side) of an h x w picture: the whole (letterboxed), then the tiles of each level."""
     side = max(h, w)
     out = [(0, 0, side)]
     if side >= TILE_FROM:
-        t = side // 2
-        step = (side - t) / (TILE_GRID - 1)
-        for i in range(TILE_GRID):
-            for j in range(TILE_GRID):
-                x0, y0 = int(round(j * step)), int(round(i * step))
-                if x0 < w and y0 < h:
-                    out.append((x0, y0, t))
+        for grid, k in levels:
+            t = side // k
+            step = (side - t) / (grid - 1)
+            for i in range(grid):
+                for j in range(grid):
+                    x0, y0 = int(round(j * step)), int(round(i * step))
+                    if x0 < w and y0 < h:
+                        out.append((x0, y0, t))
     return out
 
 
@@ -74,12 +78,13 @@ def view_input(img: np.ndarray, view: tuple[int, int, int]) -> np.ndarray:
 
 
 def detect_faces(image: np.ndarray, max_faces: int = 1, run=None, threshold: float = THRESHOLD,
-                 tiles: bool = True) -> list[Detection]:
-    """Up to ``max_faces`` faces of an (H, W, 3) uint8 RGB picture, best first (score >= ``threshold``)."""
+                 tiles: bool = True, levels=LEVELS) -> list[Detection]:
+    """Up to ``max_faces`` faces of an (H, W, 3) uint8 RGB picture, best first (score >= ``threshold``);
+    ``levels``: the tile levels (:data:`LEVELS`, :data:`FINE`)."""
     img = np.ascontiguousarray(np.asarray(image)[..., :3])
     h, w = img.shape[:2]
     run = run or _torch_run()
-    vs = views(h, w) if tiles else views(h, w)[:1]
+    vs = views(h, w, levels) if tiles else views(h, w)[:1]
     x = np.stack([view_input(img, v) for v in vs])
     reg, cls = run(x)
     boxes, scores = [], []
