@@ -298,31 +298,33 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
     for v in variants:
         groups.setdefault(reference_key(v, models), []).append(v)
     step = on_step or (lambda _msg: None)
-    sets_of: dict[str, tuple] = {}
+    n_for = lambda cls: min(n, int(getattr(cls, "eval_n", None) or n))  # noqa: E731 (a slow engine's fewer samples)
+    sets_of: dict[tuple, tuple] = {}
     refs: dict[tuple, tuple] = {}
     for key, vs in groups.items():
         model = vs[0].model
         spec = models.spec(model)
-        if model not in sets_of:
-            sets = eval_sets(spec, n, seed)
-            sets_of[model] = (sets, write_eval_npz(sets, workdir, model))
         ref_v = models.reference(model, workdir, of=vs[0])
-        refs[key] = (spec, ref_v, "torch" if ref_v.format == "torch" else PRIMARY[ref_v.format])
+        for m in {n, *(n_for(cls) for v in vs for cls in runtimes_for(v.format, backend_names))}:
+            if (model, m) not in sets_of:
+                sets = eval_sets(spec, m, seed)
+                sets_of[(model, m)] = (sets, write_eval_npz(sets, workdir, model if m == n else f"{model}-n{m}"))
+            refs[(key, m)] = (spec, ref_v, "torch" if ref_v.format == "torch" else PRIMARY[ref_v.format])
 
-    def run_ref(key):
-        spec, ref_v, ref_backend = refs[key]
-        step(f"{ref_v.name} on {ref_backend}")
-        npz = sets_of[groups[key][0].model][1]
-        return _measure_reference(ref_v, BACKENDS[ref_backend](), npz, workdir, timeout, (spec, n, seed))
+    def run_ref(key_m):
+        (key, m), (spec, ref_v, ref_backend) = key_m, refs[key_m]
+        step(f"{ref_v.name} on {ref_backend}" + ("" if m == n else f" ({m} samples)"))
+        npz = sets_of[(groups[key][0].model, m)][1]
+        return _measure_reference(ref_v, BACKENDS[ref_backend](), npz, workdir, timeout, (spec, m, seed))
 
     # accuracy is not timed: references, then every variant x runtime, each two at a time (one per core)
     with ThreadPoolExecutor(max(1, min(PARALLEL_WORKERS, len(refs)))) as pool:
         ref_results = dict(zip(refs, pool.map(run_ref, list(refs))))
-    todo: list[tuple[dict, Artifact, object, object, dict, dict, dict]] = []
+    todo: list[tuple[dict, Artifact, object, object, dict, dict, dict, int]] = []
     for key, vs in groups.items():
-        spec, ref_v, ref_backend = refs[key]
-        sets, npz = sets_of[vs[0].model]
-        ref_res, ref_out = ref_results[key]
+        spec, ref_v, ref_backend = refs[(key, n)]
+        sets, _npz = sets_of[(vs[0].model, n)]
+        ref_res, ref_out = ref_results[(key, n)]
         label = reference_label(vs[0], models)
         if include_reference and key[1] == "task":
             row = {**ref_v.to_dict(), **ref_v.row_fields(), "backend": "torch", "backend_version": ref_res.get("version"),
@@ -335,7 +337,12 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
         for v in vs:
             for cls in runtimes_for(v.format, backend_names):
                 b = cls()
+                m = n_for(cls)
+                sets, npz = sets_of[(v.model, m)]
+                ref_res, ref_out = ref_results[(key, m)]
                 row = {**v.to_dict(), **v.row_fields(), "backend": b.name, "metrics": None, "reference": label}
+                if m != n:
+                    row["n"] = m
                 ok, why = b.available()
                 if not ok:
                     rows.append({**row, "status": "skipped", "reason": f"skipped: {why}", "backend_version": None})
@@ -347,18 +354,18 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
                                  "reason": f"reference {ref_v.name} on {ref_backend} failed: {ref_res.get('reason')}"})
                     continue
                 rows.append(row)
-                todo.append((row, v, b, spec, sets, npz, ref_out))
+                todo.append((row, v, b, spec, sets, npz, ref_out, m))
 
     def run(job):
-        row, v, b, spec, _sets, npz, _ref = job
+        row, v, b, spec, _sets, npz, _ref, m = job
         step(f"{v.name} on {b.name}")
         res, out = measure(v, b, npz, workdir, timeout)
         if out is not None:
-            eval_cache.remember_outputs(v, b.name, 1, spec, n, seed, out)
+            eval_cache.remember_outputs(v, b.name, 1, spec, m, seed, out)
         return res, out
 
     with ThreadPoolExecutor(max(1, min(PARALLEL_WORKERS, len(todo)))) as pool:
-        for (row, v, _b, spec, sets, _npz, ref_out), (res, out) in zip(todo, pool.map(run, todo)):
+        for (row, v, _b, spec, sets, _npz, ref_out, _m), (res, out) in zip(todo, pool.map(run, todo)):
             if out is None:
                 row.update(status="failed", reason=res.get("reason", ""))
                 continue

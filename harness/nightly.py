@@ -30,6 +30,9 @@ from harness.per_device import bench_step, compare_step
 from harness.regression import DEFAULT_ALPHA, DEFAULT_K
 
 DEFAULT_MODELS = ("landmarks", "blendshapes", "detector")
+# held-out samples per set of validate and of every bench row (a slow engine's rows take min(this, its eval_n));
+# --quick is a smoke run: 16 catch a broken file or runtime, the full run's 256 measure it
+FULL_N, QUICK_N = 256, 16
 SCRATCH = ".nightly-tmp"
 
 
@@ -177,7 +180,7 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
     def validate():
         from harness.validate import validate_dir
 
-        return validate_dir(out_dir, n=64 if args.quick else 256, backends=args.backends, progress=True,
+        return validate_dir(out_dir, n=QUICK_N if args.quick else FULL_N, backends=args.backends, progress=True,
                             config=args.config, checkpoint=args.checkpoint)
 
     validation = steps.run("validate", validate, skip_reason=no_artifacts)

@@ -162,7 +162,8 @@ def _check_entry(row: dict, thresholds: dict, outputs_spec=()) -> dict:
          "per_output": m.get("per_output"), "task": m.get("task"), "checks": [], "limiting": None,
          **{k: m.get(k) for k in METRICS if k in m},
          "release": row.get("release", "ours"), "reference": row.get("reference"),
-         "compared_outputs": row.get("compared_outputs"), "adapter": row.get("adapter")}
+         "compared_outputs": row.get("compared_outputs"), "adapter": row.get("adapter"),
+         "n": row.get("n")}     # a slow engine's fewer held-out samples per set (its eval_n); None: validate's n
     if row["status"] == "ok":
         bounds = bounds_for(thresholds, row["model"], row["precision"])
         if bounds is None:

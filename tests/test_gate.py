@@ -158,3 +158,18 @@ def test_float_layers_config_keeps_the_first_convolutions_float():
     from quantization.float_layers import float_first
     assert float_first("blendshapes", "int8-static") == 6 and float_first("blendshapes", "int8-dynamic") == 2
     assert float_first("landmarks", "int8-static") == 0 and float_first(MODEL, "int8-dynamic") == 0
+
+
+def test_a_slow_engine_validates_on_its_own_fewer_samples_and_bench_reuses_them(tmp_path, monkeypatch):
+    from harness.backends.onnxruntime_backend import OnnxRuntimeBackend
+    from harness.bench import run_bench
+    from quantization.export import export_all
+    art = tmp_path / "art"
+    export_all(art, [MODEL], variants="onnx.fp32", progress=False)
+    monkeypatch.setattr(OnnxRuntimeBackend, "eval_n", 4, raising=False)
+    res = validate_dir(art, n=8, backends=["onnxruntime"])
+    (e,) = res["variants"]
+    assert res["passed"] and e["n"] == 4
+    rows = run_bench(art, backends=["onnxruntime"], threads=(1,), quick=True, progress=False, n_eval=8)["rows"]
+    (row,) = [r for r in rows if r["variant"].endswith("onnx.fp32")]
+    assert row["status"] == "ok" and row["accuracy_note"].startswith("outputs from validate's worker")

@@ -28,7 +28,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--quick", action="store_true",
                    help="short smoke run: every variant x backend at 1 thread (unless --threads), 1 repeat, fewer "
-                        "timed runs, 64 held-out samples, 5 video sequences; the same artifacts as the full run")
+                        "timed runs, 16 held-out samples per set, 5 video sequences; the same artifacts as the full run")
     p.add_argument("--out", default="artifacts", help="artifact folder for export (default: artifacts/)")
     p.add_argument("--db", default=str(DEFAULT_DB),
                    help=f"history database: a SQLite path or sqlite:///path, or postgresql://user@host/db "
