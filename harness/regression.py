@@ -72,6 +72,8 @@ PER_REPEAT = True        # normalize each repeat by its own pass's common-mode f
 MIN_COMMON_ROWS = 4      # rows a run shares with the others before its common-mode factor is estimated
 PRIOR_DOF = 4            # what a row's class-pooled noise weighs against its own stored runs (row_noise)
 MIN_NOISE_DOF = 8        # pooled degrees of freedom of a class's noise before the t test replaces the bootstrap
+SPREAD_TOLERANCE = 1.5   # a run's repeats may spread this much more than the stored runs' before it counts
+DISTURBED = 4.0          # run_inflation above which a stored run is left out of the latency baseline
 MIN_CLASS_ROWS = 4       # rows of one backend x thread count before they get a common-mode factor of their own
 def repeat_medians(row: dict, stat: str = "p50") -> list[float]:
     """The row's per-repeat statistic in ms: ``repeat_<stat>_ms`` (p50: the medians; p10: the fastest tenth
@@ -201,6 +203,31 @@ def row_noise(stored: list[dict], key, pooled: dict) -> tuple[float, int] | None
     return (prior * v + own * s2) / (prior + own), prior + own
 
 
+def _spread(run: dict, keys) -> float | None:
+    """Median over ``keys`` of each row's median absolute deviation of its log repeats (rows with >= 2)."""
+    d = [float(np.median(np.abs(x - np.median(x)))) for k in keys if len(run.get(k) or []) > 1
+         for x in [np.log(np.asarray(run[k], dtype=float))]]
+    return float(np.median(d)) if d else None
+
+
+def run_inflation(current: dict, stored: list[dict], keys) -> float:
+    """How much more a run's repeats disagree than the stored runs' did, as a variance factor: (its spread /
+    the stored runs' median spread)^2 when that ratio is above ``SPREAD_TOLERANCE``, else 1 (:func:`_spread`
+    over ``keys``, ~120 rows). Something else on the cores while a run ran shows across many rows at once:
+    measured, a nightly whose passes 2-3 ran during such a spell had a spread of 2.65 % where the quiet runs had
+    0.58-0.67 % (p10). Pure."""
+    cur = _spread(current, keys)
+    hist = [x for x in (_spread(r, keys) for r in stored) if x]
+    if not cur or not hist or not np.median(hist):
+        return 1.0
+    ratio = cur / float(np.median(hist))
+    return ratio ** 2 if ratio > SPREAD_TOLERANCE else 1.0
+
+
+def _with_inflation(noise, k: float):
+    return None if noise is None else (*noise, k)
+
+
 def _t_quantile(p: float, dof: int) -> float:
     from scipy.stats import t
     return float(t.ppf(p, dof))
@@ -231,7 +258,8 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
 
     ``noise`` = (V, dof) of the row (:func:`row_noise`: the variance of a run's median, its class's pooled
     estimate moderated by the row's own stored runs): Student's t on ``median(current) - mean(baseline run
-    medians)`` with SE ``sqrt(V (1 + 1/m))``, m baseline runs (the nightly's). Without (``None``: too few stored
+    medians)`` with SE ``sqrt(V / m + V k)``, m baseline runs, k = ``noise[2]`` (default 1) how much more its
+    repeats spread than the stored runs' did (:func:`run_inflation`: a disturbed run widens its own bound). Without (``None``: too few stored
     runs or rows of the class): medians with a hierarchical bootstrap SE plus :func:`run_noise`, what the nightly
     used before session 9 (provisional verdicts).
 
@@ -247,9 +275,10 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
         raise ValueError("latency_test needs current samples and at least one baseline run")
     lc = float(np.median(c))
     if noise is not None:
-        v, dof = noise
+        v, dof, inflate = (*noise, 1.0)[:3]
         lb = float(np.mean([np.median(r) for r in runs]))
-        se, s_run = math.sqrt(v * (1 + 1 / len(runs))), math.sqrt(v)
+        # a run disturbed while it ran (``inflate``, :func:`run_inflation`) widens its own bound
+        se, s_run = math.sqrt(v / len(runs) + v * inflate), math.sqrt(v)
         z = float(_t_quantile(1 - alpha, dof))
     else:
         lb = float(np.median([np.median(r) for r in runs]))
@@ -309,10 +338,17 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
     findings, latency = status_findings(current_rows, newest), []
     stat, reps, factors, cm_reps, class_reps = _repeat_maps(
         current_rows, list(baseline_runs) + list(noise_runs), common_mode, stat)
-    base_reps = [reps[run["run_id"]] for run in baseline_runs]
-    noise_reps = [reps[run["run_id"]] for run in noise_runs]
-    stored = [m for i, m in reps.items() if i != "current"]
+    # a stored run disturbed while it ran (its repeats spread > DISTURBED x the others') is neither a latency
+    # baseline nor a noise reference: its medians lean slow and its spread would blind the test for k nights
+    ids = [i for i in reps if i != "current"]
+    every = set().union(*(reps[i] for i in ids)) if ids else set()
+    disturbed = {i for i in ids if len(ids) >= 3 and
+                 run_inflation(reps[i], [reps[j] for j in ids if j != i], every) > DISTURBED}
+    base_reps = [reps[run["run_id"]] for run in baseline_runs if run["run_id"] not in disturbed]
+    noise_reps = [reps[run["run_id"]] for run in noise_runs if run["run_id"] not in disturbed]
+    stored = [reps[i] for i in ids if i not in disturbed]
     pooled = class_noise(stored)
+    inflate = run_inflation(reps["current"], stored, set(reps["current"]))
     for r in sorted(current_rows, key=row_key):
         key = row_key(r)
         where = dict(zip(("model", "variant", "backend", "threads"), key))
@@ -347,7 +383,7 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
                             fr["current"], cm_base, [fr[run["run_id"]] for run in noise_runs if fr.get(run["run_id"])]))
     for key, where, cur, base, hist in latency:
         t = latency_test(cur, base, hist, alpha=per_row_alpha, n_boot=n_boot, seed=zlib.crc32(repr(key).encode()),
-                         noise=None if key[0] == "*" else row_noise(stored, key, pooled))
+                         noise=None if key[0] == "*" else _with_inflation(row_noise(stored, key, pooled), inflate))
         kind, verdict = "latency", t["verdict"]
         if key[0] == "*":     # the whole-run shift: reported, never a regression (module docstring)
             kind = "latency:common-mode"
@@ -385,6 +421,7 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
     return {"k": len(baseline_runs), "alpha": alpha, "baseline_runs": [b["run_id"] for b in baseline_runs],
             "findings": findings, "regressions": len(regressions), "summary": summary,
             "per_row_alpha": per_row_alpha, "common_mode": cm, "statistic": f"{stat} per repeat",
+            "disturbed_runs": sorted(disturbed),
             "method": f"latency: one-sided bound (alpha {alpha:g} per run, {per_row_alpha:.2g} per row) on per-repeat "
                       f"{stat}{CM_NOTE if common_mode else ''} vs the mean of the last {len(baseline_runs)} runs' medians, "
                       f"Student t on the variance of a run's median pooled per runtime x threads (bootstrap "

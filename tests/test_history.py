@@ -300,9 +300,9 @@ def test_the_latency_test_compares_p10_once_every_run_has_it():
 
 
 def test_class_pooled_test_holds_alpha_and_catches_a_10pct_slowdown_of_one_row():
-    # 12 rows of one runtime x threads, 3 repeats, within-run 2 %, run-to-run 0.5 % per row, 1 % per runtime
+    # 24 rows of one runtime x threads, 3 repeats, within-run 2 %, run-to-run 0.5 % per row, 1 % per runtime
     rng = np.random.default_rng(7)
-    levels = np.exp(rng.normal(0, 1, 12))
+    levels = np.exp(rng.normal(0, 1, 24))
 
     def run(run_id, slow=None):
         shift = rng.normal(0, 0.01)
@@ -319,7 +319,7 @@ def test_class_pooled_test_holds_alpha_and_catches_a_10pct_slowdown_of_one_row()
         base = [run(f"b{t}-{i}") for i in range(5)]
         aa = compare(run(f"c{t}")["rows"], base, {})
         false_alarms += aa["regressions"] > 0
-        slow = compare(run(f"s{t}", slow=t % 12)["rows"], base, {})
-        caught += any(f["verdict"] == "regression" and f["variant"] == f"m.v{t % 12}" for f in slow["findings"])
+        slow = compare(run(f"s{t}", slow=t % 24)["rows"], base, {})
+        caught += any(f["verdict"] == "regression" and f["variant"] == f"m.v{t % 24}" for f in slow["findings"])
         assert all(f["stats"]["dof"] for f in aa["findings"] if f["kind"] == "latency")     # the t test decided
     assert false_alarms / trials <= 0.1 and caught / trials >= 0.9
