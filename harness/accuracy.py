@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -207,7 +208,8 @@ def measure(variant: Artifact, backend, eval_npz: dict[str, Path], workdir: Path
     """Run ``variant`` on ``backend`` (instance) over the stored eval inputs.
     Returns (worker result, {set: {output: (N, ...)}}) — outputs None on failure."""
     workdir = Path(workdir)
-    dsts = {s: workdir / f"out-{variant.name}-{backend.name}-{s}.npz" for s in eval_npz}
+    tag = uuid.uuid4().hex[:8]      # two measurements of one file on one runtime may run at once (other n)
+    dsts = {s: workdir / f"out-{variant.name}-{backend.name}-{s}-{tag}.npz" for s in eval_npz}
     job = {"artifact": variant.path, "threads": threads, "inputs": variant.inputs, "outputs": variant.outputs,
            "adapter": variant.adapter, "run": [[str(eval_npz[s]), str(dsts[s])] for s in eval_npz]}
     res = run_worker(backend, job, timeout=timeout, workdir=workdir)

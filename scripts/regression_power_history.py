@@ -97,6 +97,29 @@ def measure(runs: list[dict], k: int, factor: float, rows_per_run: int, alpha: f
             "caught": [caught, tried, wilson(caught, tried)], "caught_by_class": by_class, "per_run": per_run}
 
 
+def noise_table(runs: list[dict], alpha_row: float, k: int, factor: float) -> dict:
+    """Per runtime x threads: the median over its rows of the SD of a run's median (normalized log p10 or p50,
+    as the check compares) over these runs, and the SD a row may have for a one-row slowdown by ``factor`` to
+    be caught 95 % of the time at ``alpha_row`` against k baseline runs (z_alpha + z_0.95 = log(factor) / SE)."""
+    import statistics as st
+
+    from harness.regression import normalize_by_class, repeat_medians, repeat_stat, row_key
+    stat = repeat_stat([r["rows"] for r in runs])
+    maps = [{row_key(x): repeat_medians(x, stat) for x in r["rows"] if x.get("status") == "ok"} for r in runs]
+    normed, _ = normalize_by_class(maps)
+    need = math.log(factor) / ((st.NormalDist().inv_cdf(1 - alpha_row) + st.NormalDist().inv_cdf(0.95))
+                               * math.sqrt(1 + 1 / k))
+    by: dict = {}
+    for key in set.intersection(*[set(m) for m in normed]):
+        sd = float(np.std([np.median(np.log(m[key])) for m in normed], ddof=1))
+        by.setdefault(f"{key[2]} t={key[3]}", []).append(sd)
+    rows = {c: {"rows": len(v), "median_sd_pct": round(100 * float(np.median(v)), 2),
+                "rows_within_need": int(sum(x <= need for x in v))} for c, v in sorted(by.items())}
+    return {"statistic": stat, "need_sd_pct": round(100 * need, 2), "classes": rows,
+            "rows_within_need": sum(r["rows_within_need"] for r in rows.values()),
+            "rows": sum(r["rows"] for r in rows.values())}
+
+
 def main(argv=None) -> int:
     from harness.history import History
     from harness.regression import DEFAULT_ALPHA, DEFAULT_K
@@ -112,6 +135,9 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", default=None, help="comma-separated run ids instead of --last (runs of one protocol)")
     ap.add_argument("--stat", choices=("p10", "p50"), default=None,
                     help="per-repeat statistic compared (default: the nightly's, p10 where every run has it)")
+    ap.add_argument("--protocol-from-p10", action="store_true",
+                    help="rows with repeat_p10_ms but no timing_protocol are protocol 2 (runs timed by it before "
+                         "rows recorded the field)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     with History(a.db, create=False) as h:
@@ -123,6 +149,11 @@ def main(argv=None) -> int:
             raise SystemExit(f"error: {a.db}: not stored: {sorted(set(want) - {r['run_id'] for r in runs})}")
     if len(runs) < 2:
         raise SystemExit(f"error: {a.db}: {len(runs)} stored {a.mode} run(s); need at least 2")
+    if a.protocol_from_p10:
+        for run in runs:
+            for r in run["rows"]:
+                if r.get("repeat_p10_ms") and "timing_protocol" not in r:
+                    r["timing_protocol"] = 2
     res = measure(runs, a.k, a.factor, a.rows_per_run, a.alpha, stat=a.stat)
     n, t, (lo, hi) = res["aa_nightlies"]
     print(f"A/A: {n}/{t} nightlies with a false alarm (95 % CI {100 * lo:.0f}-{100 * hi:.0f} %)")
@@ -132,6 +163,13 @@ def main(argv=None) -> int:
     print(f"one row x{a.factor:g} caught: {n}/{t} = {100 * n / max(1, t):.1f} % (95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)")
     for c, (k, t) in sorted(res["caught_by_class"].items()):
         print(f"  {c}: {k}/{t}")
+    alpha_row = res["per_run"][0]["per_row_alpha"]
+    res["noise"] = noise_table(runs, alpha_row, min(a.k, len(runs) - 1), a.factor)
+    nz = res["noise"]
+    print(f"a run's median, SD over these runs ({nz['statistic']}); a row needs <= {nz['need_sd_pct']} % for "
+          f"x{a.factor:g} to be caught 95 % of the time: {nz['rows_within_need']} of {nz['rows']} rows do")
+    for c, r in nz["classes"].items():
+        print(f"  {c}: median {r['median_sd_pct']} % ({r['rows_within_need']} of {r['rows']} rows within)")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
     return 0

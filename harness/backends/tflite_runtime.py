@@ -17,9 +17,6 @@ from ._tflite import TFLiteInterpreterBackend
 class TFLiteRuntimeBackend(TFLiteInterpreterBackend):
     name = "tflite-runtime"
     warm_imports = ("numpy", "tflite_runtime.interpreter")    # harness.worker_server, in the venv's interpreter
-    # a slow engine's held-out sets (validate and bench): its int8 kernels run the landmark model in ~44 ms
-    # (LiteRT ~2), so 256 per set took 14 s of a validate; the same files are checked on LiteRT at 256
-    eval_n = 64
 
     def __init__(self):
         super().__init__()
