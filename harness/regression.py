@@ -67,9 +67,14 @@ DEFAULT_ALPHA = 0.05     # family-wise per run: split over the latency rows comp
 DEFAULT_BOOT = 2000
 NOISE_WINDOW = 10
 MIN_REPEATS = 3          # fewer repeats than this and < 3 stored runs: no latency verdict
-CM_NOTE = " divided by the common-mode factor of their round-robin pass and runtime x threads"
+CM_NOTE = " divided by the common-mode factor of their round-robin pass"
 PER_REPEAT = True        # normalize each repeat by its own pass's common-mode factor
 MIN_COMMON_ROWS = 4      # rows a run shares with the others before its common-mode factor is estimated
+# Measured on five nightlies of timing protocol 2 (docs/regression.md, session 9): the bootstrap of the medians with
+# the all-rows common mode caught 37 % of one-row 10 % slowdowns, the class-pooled t test 16 %, the class common
+# mode 28 %; both kept off, for the measurement (scripts/regression_power_history.py --pooled-t --class-common-mode)
+POOLED_T = False
+CLASS_COMMON_MODE = False
 PRIOR_DOF = 4            # what a row's class-pooled noise weighs against its own stored runs (row_noise)
 MIN_NOISE_DOF = 8        # pooled degrees of freedom of a class's noise before the t test replaces the bootstrap
 SPREAD_TOLERANCE = 1.5   # a run's repeats may spread this much more than the stored runs' before it counts
@@ -315,7 +320,7 @@ def _repeat_maps(current_rows: list[dict], runs: list[dict], common_mode: bool, 
     if not common_mode:
         return stat, maps, dict.fromkeys(ids, 1.0), {}, {}
     raw = [maps[i] for i in ids]
-    normed, per_class = normalize_by_class(raw)
+    normed, per_class = normalize_by_class(raw) if CLASS_COMMON_MODE else (normalize_runs(raw)[0], {})
     return (stat, dict(zip(ids, normed)), dict(zip(ids, common_mode_factors(raw))),
             dict(zip(ids, common_mode_repeats(raw))), {c: dict(zip(ids, f)) for c, f in per_class.items()})
 
@@ -383,7 +388,8 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
                             fr["current"], cm_base, [fr[run["run_id"]] for run in noise_runs if fr.get(run["run_id"])]))
     for key, where, cur, base, hist in latency:
         t = latency_test(cur, base, hist, alpha=per_row_alpha, n_boot=n_boot, seed=zlib.crc32(repr(key).encode()),
-                         noise=None if key[0] == "*" else _with_inflation(row_noise(stored, key, pooled), inflate))
+                         noise=None if key[0] == "*" or not POOLED_T else _with_inflation(
+                             row_noise(stored, key, pooled), inflate))
         kind, verdict = "latency", t["verdict"]
         if key[0] == "*":     # the whole-run shift: reported, never a regression (module docstring)
             kind = "latency:common-mode"
@@ -423,9 +429,9 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
             "per_row_alpha": per_row_alpha, "common_mode": cm, "statistic": f"{stat} per repeat",
             "disturbed_runs": sorted(disturbed),
             "method": f"latency: one-sided bound (alpha {alpha:g} per run, {per_row_alpha:.2g} per row) on per-repeat "
-                      f"{stat}{CM_NOTE if common_mode else ''} vs the mean of the last {len(baseline_runs)} runs' medians, "
-                      f"Student t on the variance of a run's median pooled per runtime x threads (bootstrap "
-                      f"while fewer than 2 runs are stored), rows of another artifact sha256 excluded (new baseline); "
+                      f"{stat}{CM_NOTE if common_mode else ''} vs the last {len(baseline_runs)} runs "
+                      f"({'Student t on the class-pooled variance of a run median' if POOLED_T else 'bootstrap SE plus measured run-to-run noise'}), "
+                      f"disturbed stored runs left out, rows of another artifact sha256 or timing protocol excluded (new baseline); "
                       f"accuracy: worse than the newest baseline by > {ACCURACY_SLACK:g} x the bound; "
                       f"status: ok -> failed/skipped/fallback/unsupported/missing"}
 

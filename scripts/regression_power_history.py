@@ -135,6 +135,8 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", default=None, help="comma-separated run ids instead of --last (runs of one protocol)")
     ap.add_argument("--stat", choices=("p10", "p50"), default=None,
                     help="per-repeat statistic compared (default: the nightly's, p10 where every run has it)")
+    ap.add_argument("--pooled-t", action="store_true", help="the class-pooled t test instead of the bootstrap")
+    ap.add_argument("--class-common-mode", action="store_true", help="common mode per runtime x threads")
     ap.add_argument("--protocol-from-p10", action="store_true",
                     help="rows with repeat_p10_ms but no timing_protocol are protocol 2 (runs timed by it before "
                          "rows recorded the field)")
@@ -149,6 +151,8 @@ def main(argv=None) -> int:
             raise SystemExit(f"error: {a.db}: not stored: {sorted(set(want) - {r['run_id'] for r in runs})}")
     if len(runs) < 2:
         raise SystemExit(f"error: {a.db}: {len(runs)} stored {a.mode} run(s); need at least 2")
+    import harness.regression as regression
+    regression.POOLED_T, regression.CLASS_COMMON_MODE = a.pooled_t, a.class_common_mode
     if a.protocol_from_p10:
         for run in runs:
             for r in run["rows"]:

@@ -299,7 +299,9 @@ def test_the_latency_test_compares_p10_once_every_run_has_it():
     assert compare(cur, base, {})["statistic"] == "p50 per repeat"
 
 
-def test_class_pooled_test_holds_alpha_and_catches_a_10pct_slowdown_of_one_row():
+def test_class_pooled_test_holds_alpha_and_catches_a_10pct_slowdown_of_one_row(monkeypatch):
+    import harness.regression as regression
+    monkeypatch.setattr(regression, "POOLED_T", True)                          # measured, not the default
     # 24 rows of one runtime x threads, 3 repeats, within-run 2 %, run-to-run 0.5 % per row, 1 % per runtime
     rng = np.random.default_rng(7)
     levels = np.exp(rng.normal(0, 1, 24))
