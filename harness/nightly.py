@@ -31,8 +31,8 @@ from harness.regression import DEFAULT_ALPHA, DEFAULT_K
 
 DEFAULT_MODELS = ("landmarks", "blendshapes", "detector")
 # held-out samples per set of validate and of every bench row (a slow engine's rows take min(this, its eval_n));
-# --quick is a smoke run: 16 catch a broken file or runtime, the full run's 256 measure it
-FULL_N, QUICK_N = 256, 16
+# --quick 64: with 16 the int8 files missed their p99 bounds (coef p99 0.054-0.084 > 0.05), bounds set for 256
+FULL_N, QUICK_N = 256, 64
 SCRATCH = ".nightly-tmp"
 
 
