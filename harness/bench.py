@@ -41,11 +41,11 @@ from harness.runner import run_worker
 from harness.progress import Steps
 from harness.worker import latency_stats
 
-# rows_at_once: rows of t threads are timed cpu_count // t at a time (harness.bench_plan.pass_plan): on 2
-# cores two 1-thread rows side by side, a 2-thread row alone; False times one row at a time
 # what a repeat measures; bumped when that changes, so stored rows of the old protocol are no latency baseline
 # (harness.regression_findings.drop_changed). 2: outputs of first-thread-count rows before any timing, p10 recorded
 TIMING_PROTOCOL = 2
+# rows_at_once: rows of t threads are timed cpu_count // t at a time (harness.bench_plan.pass_plan): on 2
+# cores two 1-thread rows side by side, a 2-thread row alone; False times one row at a time
 QUICK = {"warmup_runs": 3, "warmup_s": 0.05, "min_runs": 20, "min_s": 0.1, "max_s": 10.0, "block": 10,
          "slow_runs": 5, "slow_s": 0.3, "rows_at_once": True}
 FULL = {"warmup_runs": 10, "warmup_s": 0.2, "min_runs": 50, "min_s": 0.3, "max_s": 5.0, "block": 20,
@@ -116,7 +116,7 @@ def _merge_latency(row: dict, reps: list[dict]) -> None:
     row["runs_per_repeat"] = n
     row["repeat_p50_ms"] = [r["latency"]["p50_ms"] for r in reps]
     row["repeat_mean_ms"] = [r["latency"]["mean_ms"] for r in reps]
-    # what the regression check compares (harness.regression.REPEAT_STAT): a run preempted by other work on the
+    # what the regression check compares (harness.regression.repeat_stat): a run preempted by other work on the
     # cores is slow, the fastest tenth of a repeat's runs is not (docs/regression.md)
     row["repeat_p10_ms"] = [float(np.percentile(r["latency"]["times_ms"], 10)) for r in reps]
     row["timing_protocol"] = TIMING_PROTOCOL
@@ -164,7 +164,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     [{variant, backend, threads, p50_ms, bare_p50_ms, overhead_pct}]},
     "protocol": {...}}``. A row has every key of the CONTRACTS.md row schema
     (``ROW_KEYS``; ``gflops`` is None here) plus "bytes", "sha256" (the artifact's), "reference",
-    "repeats", "runs_per_repeat", "repeat_p50_ms", "repeat_mean_ms", "repeat_p10_ms", "timing_protocol", "bare_p50_ms", "overhead_pct",
+    "repeats", "runs_per_repeat", "repeat_p50_ms", "repeat_mean_ms", "repeat_p10_ms", "timing_protocol",
+    "bare_p50_ms", "overhead_pct",
     "backend_version", "bench_s" (wall seconds of its latency workers), "op_profile" (where the runtime
     gives one), the accuracy and per-output metrics of its own outputs (``harness.row_checks``; slow
     engines, a backend class's ``eval_n``, on fewer samples per set) and "device" (OpenCL rows: the

@@ -24,7 +24,7 @@ def register(subparsers) -> None:
                     "report is written in every case. " + HELP + " With the three shipped models and "
                     "MediaPipe's baselines the default settings take under 10 minutes on 2 cores once the "
                     "artifacts, tinygrad's JITs and the per-op profiles are cached (the first run about 17); "
-                    "--quick about 4.",
+                    "--quick about 3.",
     )
     p.add_argument("--quick", action="store_true",
                    help="short smoke run: every variant x backend at 1 thread (unless --threads), 1 repeat, fewer "
