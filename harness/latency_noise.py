@@ -133,18 +133,31 @@ def _spread(run: dict, keys) -> float | None:
     return float(np.median(d)) if d else None
 
 
+def _inflation(cur: float | None, hist: list) -> float:
+    hist = [x for x in hist if x]
+    if not cur or not hist or not np.median(hist):
+        return 1.0
+    ratio = cur / float(np.median(hist))
+    return ratio ** 2 if ratio > SPREAD_TOLERANCE else 1.0
+
+
 def run_inflation(current: dict, stored: list[dict], keys) -> float:
     """How much more a run's repeats disagree than the stored runs' did, as a variance factor: (its spread /
     the stored runs' median spread)^2 when that ratio is above ``SPREAD_TOLERANCE``, else 1 (:func:`_spread`
     over ``keys``, ~120 rows). Something else on the cores while a run ran shows across many rows at once:
     measured, a nightly whose passes 2-3 ran during such a spell had a spread of 2.65 % where the quiet runs had
     0.58-0.67 % (p10). Pure."""
-    cur = _spread(current, keys)
-    hist = [x for x in (_spread(r, keys) for r in stored) if x]
-    if not cur or not hist or not np.median(hist):
-        return 1.0
-    ratio = cur / float(np.median(hist))
-    return ratio ** 2 if ratio > SPREAD_TOLERANCE else 1.0
+    return _inflation(_spread(current, keys), [_spread(r, keys) for r in stored])
+
+
+def disturbed_runs(runs: dict) -> set:
+    """The ids of ``runs`` ({id: run}, >= 3 of them) whose :func:`run_inflation` against the others is above
+    ``DISTURBED``; each run's spread computed once, over the rows of all of them. Pure."""
+    if len(runs) < 3:
+        return set()
+    every = set().union(*runs.values())
+    spread = {i: _spread(r, every) for i, r in runs.items()}
+    return {i for i in runs if _inflation(spread[i], [spread[j] for j in runs if j != i]) > DISTURBED}
 
 
 def t_quantile(p: float, dof: int) -> float:

@@ -59,7 +59,7 @@ import zlib
 
 import numpy as np
 
-from harness.latency_noise import (DISTURBED, class_noise, common_mode_factors, common_mode_repeats,  # noqa: F401
+from harness.latency_noise import (class_noise, common_mode_factors, common_mode_repeats, disturbed_runs,
                                    normalize_by_class, normalize_runs, row_noise, run_inflation)
 from harness.regression_findings import (ACCURACY_SLACK, accuracy_findings, drop_changed, row_key,
                                          status_findings)
@@ -203,15 +203,13 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
         current_rows, list(baseline_runs) + list(noise_runs), common_mode, stat)
     # a stored run disturbed while it ran (its repeats spread > DISTURBED x the others') is neither a latency
     # baseline nor a noise reference: its medians lean slow and its spread would blind the test for k nights
-    ids = [i for i in reps if i != "current"]
-    every = set().union(*(reps[i] for i in ids)) if ids else set()
-    disturbed = {i for i in ids if len(ids) >= 3 and
-                 run_inflation(reps[i], [reps[j] for j in ids if j != i], every) > DISTURBED}
+    disturbed = disturbed_runs({i: m for i, m in reps.items() if i != "current"})
     base_reps = [reps[run["run_id"]] for run in baseline_runs if run["run_id"] not in disturbed]
     noise_reps = [reps[run["run_id"]] for run in noise_runs if run["run_id"] not in disturbed]
-    stored = [reps[i] for i in ids if i not in disturbed]
-    pooled = class_noise(stored)
-    inflate = run_inflation(reps["current"], stored, set(reps["current"]))
+    stored = [m for i, m in reps.items() if i != "current" and i not in disturbed]
+    # the measured-and-off t test's inputs only when it is on
+    pooled = class_noise(stored) if POOLED_T else {}
+    inflate = run_inflation(reps["current"], stored, set(reps["current"])) if POOLED_T else 1.0
     for r in sorted(current_rows, key=row_key):
         key = row_key(r)
         where = dict(zip(("model", "variant", "backend", "threads"), key))
