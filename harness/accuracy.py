@@ -293,6 +293,7 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
     format (default ``harness.backends.backends_for``)."""
     from harness import eval_cache
     from harness.backends import PRIMARY, backends_for
+    from harness.backends.base import samples_for
     runtimes_for = runtimes_for or backends_for
     workdir = Path(workdir)
     rows: list[dict] = []
@@ -300,31 +301,32 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
     for v in variants:
         groups.setdefault(reference_key(v, models), []).append(v)
     step = on_step or (lambda _msg: None)
-    n_for = lambda cls: min(n, int(getattr(cls, "eval_n", None) or n))  # noqa: E731 (a slow engine's fewer samples)
     sets_of: dict[tuple, tuple] = {}
     refs: dict[tuple, tuple] = {}
+    ref_runs: list[tuple] = []          # (reference key, samples per set): one reference run each
     for key, vs in groups.items():
         model = vs[0].model
         spec = models.spec(model)
         ref_v = models.reference(model, workdir, of=vs[0])
-        for m in {n, *(n_for(cls) for v in vs for cls in runtimes_for(v.format, backend_names))}:
+        refs[key] = (spec, ref_v, "torch" if ref_v.format == "torch" else PRIMARY[ref_v.format])
+        for m in {n, *(samples_for(cls, n) for v in vs for cls in runtimes_for(v.format, backend_names))}:
             if (model, m) not in sets_of:
                 sets = eval_sets(spec, m, seed)
                 sets_of[(model, m)] = (sets, write_eval_npz(sets, workdir, model if m == n else f"{model}-n{m}"))
-            refs[(key, m)] = (spec, ref_v, "torch" if ref_v.format == "torch" else PRIMARY[ref_v.format])
+            ref_runs.append((key, m))
 
     def run_ref(key_m):
-        (key, m), (spec, ref_v, ref_backend) = key_m, refs[key_m]
+        (key, m), (spec, ref_v, ref_backend) = key_m, refs[key_m[0]]
         step(f"{ref_v.name} on {ref_backend}" + ("" if m == n else f" ({m} samples)"))
         npz = sets_of[(groups[key][0].model, m)][1]
         return _measure_reference(ref_v, BACKENDS[ref_backend](), npz, workdir, timeout, (spec, m, seed))
 
     # accuracy is not timed: references, then every variant x runtime, each two at a time (one per core)
-    with ThreadPoolExecutor(max(1, min(PARALLEL_WORKERS, len(refs)))) as pool:
-        ref_results = dict(zip(refs, pool.map(run_ref, list(refs))))
+    with ThreadPoolExecutor(max(1, min(PARALLEL_WORKERS, len(ref_runs)))) as pool:
+        ref_results = dict(zip(ref_runs, pool.map(run_ref, ref_runs)))
     todo: list[tuple[dict, Artifact, object, object, dict, dict, dict, int]] = []
     for key, vs in groups.items():
-        spec, ref_v, ref_backend = refs[(key, n)]
+        spec, ref_v, ref_backend = refs[key]
         sets, _npz = sets_of[(vs[0].model, n)]
         ref_res, ref_out = ref_results[(key, n)]
         label = reference_label(vs[0], models)
@@ -339,7 +341,7 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
         for v in vs:
             for cls in runtimes_for(v.format, backend_names):
                 b = cls()
-                m = n_for(cls)
+                m = samples_for(cls, n)
                 sets, npz = sets_of[(v.model, m)]
                 ref_res, ref_out = ref_results[(key, m)]
                 row = {**v.to_dict(), **v.row_fields(), "backend": b.name, "metrics": None, "reference": label}

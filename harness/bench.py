@@ -34,6 +34,7 @@ from harness import eval_cache
 from harness.accuracy import (PARALLEL_WORKERS, Artifact, Models, eval_sets, manifest_variants, measure,
                               reference_key, select_models, write_eval_npz)
 from harness.backends import BACKENDS, backends_for, resolve_backend
+from harness.backends.base import samples_for
 from harness.bench_plan import (cached_op_profile, latency_config, load_op_profiles, op_profile_job, pass_plan,
                                 store_op_profiles)
 from harness.machine import machine_info
@@ -239,7 +240,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
             sets = eval_sets(registry.spec(model), 1, seed)
             feeds[model] = write_eval_npz({"clean": sets["clean"]}, work, f"{model}-latency")["clean"]
         ok_variants = [v for v in variants if v.name not in problems]
-        n_of = {id(row): min(n_eval, int(getattr(b, "eval_n", None) or n_eval)) for row, _, b in configs}
+        n_of = {id(row): samples_for(b, n_eval) for row, _, b in configs}
         want = {(reference_key(v, registry), n_of[id(row)]) for row, v, _ in configs} if accuracy else set()
         results: dict[int, list[dict]] = {id(r): [] for r, _, _ in configs}
         outputs: dict[int, dict | None] = {}

@@ -28,3 +28,8 @@ class Backend(Protocol):
     def run(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
 
     def profile(self) -> dict | None: ...
+
+
+def samples_for(backend, n: int) -> int:
+    """Held-out samples per set a backend (class or instance) is checked on: n, or a slow engine's ``eval_n``."""
+    return min(n, int(getattr(backend, "eval_n", None) or n))
