@@ -103,10 +103,11 @@ def noise_table(runs: list[dict], alpha_row: float, k: int, factor: float) -> di
     be caught 95 % of the time at ``alpha_row`` against k baseline runs (z_alpha + z_0.95 = log(factor) / SE)."""
     import statistics as st
 
-    from harness.regression import normalize_by_class, repeat_medians, repeat_stat, row_key
+    from harness import regression
+    from harness.regression import normalize_by_class, normalize_runs, repeat_medians, repeat_stat, row_key
     stat = repeat_stat([r["rows"] for r in runs])
     maps = [{row_key(x): repeat_medians(x, stat) for x in r["rows"] if x.get("status") == "ok"} for r in runs]
-    normed, _ = normalize_by_class(maps)
+    normed = (normalize_by_class(maps) if regression.CLASS_COMMON_MODE else normalize_runs(maps))[0]  # as the check
     need = math.log(factor) / ((st.NormalDist().inv_cdf(1 - alpha_row) + st.NormalDist().inv_cdf(0.95))
                                * math.sqrt(1 + 1 / k))
     by: dict = {}
