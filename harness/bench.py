@@ -30,11 +30,12 @@ import numpy as np
 
 from models.errors import BadInput
 
-from harness import eval_cache
+from harness import eval_cache, kept_outputs
 from harness.accuracy import (PARALLEL_WORKERS, Artifact, Models, eval_sets, manifest_variants, measure,
                               reference_key, select_models, write_eval_npz)
 from harness.backends import BACKENDS, backends_for, resolve_backend
 from harness.backends.base import samples_for
+from harness.backends.xnnpack_amx import int8_kernels
 from harness.bench_plan import (cached_op_profile, latency_config, load_op_profiles, op_profile_job, pass_plan,
                                 store_op_profiles)
 from harness.machine import machine_info
@@ -43,8 +44,9 @@ from harness.progress import Steps
 from harness.worker import latency_stats
 
 # what a repeat measures; bumped when that changes, so stored rows of the old protocol are no latency baseline
-# (harness.regression_findings.drop_changed). 2: outputs of first-thread-count rows before any timing, p10 recorded
-TIMING_PROTOCOL = 2
+# (harness.regression_findings.drop_changed). 2: outputs of first-thread-count rows before any timing, p10 recorded;
+# 3: LiteRT's int8 GEMMs on XNNPACK's VNNI kernels, AMX denied (harness.backends.xnnpack_amx)
+TIMING_PROTOCOL = 3
 # rows_at_once: rows of t threads are timed cpu_count // t at a time (harness.bench_plan.pass_plan): on 2
 # cores two 1-thread rows side by side, a 2-thread row alone; False times one row at a time
 QUICK = {"warmup_runs": 3, "warmup_s": 0.05, "min_runs": 20, "min_s": 0.1, "max_s": 10.0, "block": 10,
@@ -245,6 +247,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
         results: dict[int, list[dict]] = {id(r): [] for r, _, _ in configs}
         outputs: dict[int, dict | None] = {}
         from_validate: set[int] = set()
+        kept_rows: dict[int, float] = {}        # a slow engine's outputs kept from an earlier run: when
         subset_same: set[int] = set()
         first_of = {(v.name, b.name): id(r) for r, v, b in configs if r["threads"] == threads[0]}
         n_lat = sum(min(repeats, getattr(b, "max_repeats", None) or repeats) for _r, _v, b in configs)
@@ -256,9 +259,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
             lock = threading.Lock()
 
             def own_outputs(row, v, b):
-                """A first-thread-count row's outputs: validate's (same file, runtime, threads, samples), else
-                a worker of their own, before any row is timed, so no timed row shares the cores with an
-                accuracy job (a slow engine's held-out sets take seconds)."""
+                """A first-thread-count row's outputs: validate's (same file, runtime, threads, samples), kept
+                ones (slow engines), else a worker's, before any row is timed (no timed row beside accuracy jobs)."""
                 ref = refs_out.get((reference_key(v, registry), n_of[id(row)]))
                 if ref is None:
                     return
@@ -268,6 +270,10 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                     outputs[id(row)] = done
                     from_validate.add(id(row))
                     return
+                keep = kept_outputs.Keep(artifact_dir, v, b, versions.get(b.name), row["threads"], ref, lock)
+                if (kept := keep.reuse(work, timeout, step)) is not None:
+                    outputs[id(row)], kept_rows[id(row)] = kept
+                    return
                 with lock:
                     step(f"{v.name} {b.name} t={row['threads']} outputs")
                 res, out = measure(v, b, ref["npz"], work, timeout, row["threads"])
@@ -275,6 +281,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                     row.update(status="skipped", reason=f"skipped: {res['unsupported']}")
                 elif out is None:
                     row.update(status="failed", reason=res.get("reason", "failed"))
+                else:
+                    keep.store(out)
                 outputs[id(row)] = out
 
             with ThreadPoolExecutor(PARALLEL_WORKERS) as pool:
@@ -351,8 +359,9 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
         check_rows(configs, refs_out, outputs, n_of, registry, load_thresholds(config))
         for row, _v, _b in configs:
             if id(row) in from_validate:
-                row["accuracy_note"] = ("outputs from validate's worker (same file, runtime, thread count and "
-                                        "samples)")
+                row["accuracy_note"] = "outputs from validate's worker (same file, runtime, thread count and samples)"
+            elif id(row) in kept_rows:
+                row["accuracy_note"] = kept_outputs.note(kept_rows[id(row)])
             elif id(row) in subset_same:
                 row["accuracy_note"] = (f"outputs on the first {SUBSET_N} samples per set bit-identical to the "
                                         f"{threads[0]}-thread row's: its metrics reused")
@@ -366,7 +375,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                          "rows": ovh},
             "protocol": {**cfg, "repeats": repeats, "threads": threads, "n_eval": n_eval, "seed": seed,
                          "timeout_s": timeout, "latency_pooling": "equal runs per repeat (the first n of each)",
-                         "timing_protocol": TIMING_PROTOCOL, "regression_statistic": "p10 per repeat"},
+                         "timing_protocol": TIMING_PROTOCOL, "regression_statistic": "p10 per repeat",
+                         "litert_int8_kernels": int8_kernels()},
             "timing": {"accuracy_s": round(accuracy_s, 2)}}
 
 

@@ -69,6 +69,11 @@ DEFAULT_ALPHA = 0.05     # family-wise per run: split over the latency rows comp
 DEFAULT_BOOT = 2000
 NOISE_WINDOW = 10
 MIN_REPEATS = 3          # fewer repeats than this and < 3 stored runs: no latency verdict
+# Run-to-run SD of a run's median assumed while fewer than 3 stored runs measure it (the first runs after a new
+# baseline): the median row's night-to-night SD on five nightlies (docs/regression.md, session 9: LiteRT 2.1 % at
+# 1 thread, 3.4 % at 2, tinygrad 6.3 %). Without it the repeats alone bounded the change and +2.5-3.4 % moves of
+# quiet nights were regressions (the first full nightly after protocol 2 flagged 5 rows so).
+PRIOR_RUN_SD_PCT = 3.0
 CM_NOTE = " divided by the common-mode factor of their round-robin pass"
 # Measured on five nightlies of timing protocol 2 (docs/regression.md, session 9): the bootstrap of the medians with
 # the all-rows common mode caught 37 % of one-row 10 % slowdowns, the class-pooled t test 16 %, the class common
@@ -150,8 +155,10 @@ def latency_test(current: list[float], baseline: list[list[float]], history: lis
         pick = rng.integers(0, len(runs), size=(n_boot, len(runs)))
         med_b = np.median(per_run[pick, np.arange(n_boot)[:, None]], axis=1)
         s_run = run_noise(history if history is not None else baseline, rng)
-        # SE of the log ratio: bootstrap (repeats, baseline runs) + run-to-run noise of the current run
-        se = math.sqrt(float(np.var(med_c - med_b)) + (s_run or 0.0) ** 2)
+        # SE of the log ratio: bootstrap (repeats, baseline runs) + run-to-run noise of the current run (its
+        # prior while < 3 stored runs, when the run has its repeats)
+        prior = math.log1p(PRIOR_RUN_SD_PCT / 100.0) if s_run is None and c.size >= MIN_REPEATS else 0.0
+        se = math.sqrt(float(np.var(med_c - med_b)) + (s_run or prior) ** 2)
         z = statistics.NormalDist().inv_cdf(1 - alpha)
     lo, hi = (lc - lb) - z * se, (lc - lb) + z * se
     verdict = "regression" if lo > 0 else "improvement" if hi < 0 else "ok"
@@ -254,7 +261,7 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
                          "change": f"{t['change_pct']:+.1f}%", "bound": f"[{t['lower_pct']:+.1f}%, "
                          f"{t['upper_pct']:+.1f}%]", "verdict": verdict,
                          "detail": f"{len(base)} baseline runs, {len(cur)} repeats, run-to-run noise "
-                                   + ("unknown" if t["run_sd_pct"] is None else f"{t['run_sd_pct']:.1f}%")
+                                   + (f"unknown (taken as {PRIOR_RUN_SD_PCT:g}%)" if t["run_sd_pct"] is None else f"{t['run_sd_pct']:.1f}%")
                                    + (f" (a run's median, pooled over {key[2]} t={key[3]} rows, {t['dof']} dof)"
                                       if t.get("dof") else ""),
                          "stats": t})
@@ -310,5 +317,5 @@ def summarize(regressions: list[dict], baseline_runs: list[dict]) -> str:
     more = f" and {len(regressions) - 4} more" if len(regressions) > 4 else ""
     unsure = sum(1 for f in regressions if f["kind"] == "latency" and (f.get("stats") or {}).get("run_sd_pct") is None)
     note = (f" ({unsure} latency verdict(s) provisional: run-to-run noise is unknown until 3 stored runs, "
-            f"so only the repeats within a run bound them)") if unsure else ""
+            f"taken as {PRIOR_RUN_SD_PCT:g} % meanwhile)") if unsure else ""
     return f"{len(regressions)} regression(s): " + "; ".join(parts) + more + note

@@ -228,6 +228,8 @@ def execute(job: dict) -> dict:
     try:
         backend = _load_backend(job)
         res["version"] = backend.version()
+        if callable(getattr(backend, "worker_setup", None)):
+            res["setup"] = backend.worker_setup()    # process-wide settings before the engine loads a file
     except Exception as e:
         return {**res, "status": "failed", "reason": f"backend unusable: {type(e).__name__}: {e}"}
     artifact = job["artifact"]

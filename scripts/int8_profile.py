@@ -17,10 +17,8 @@ on this CPU), to tell what the kernels cost from what the graph costs. Linux x86
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
-import struct
 import sys
 import time
 from pathlib import Path
@@ -28,26 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-
-def deny_amx() -> None:
-    """seccomp: arch_prctl(ARCH_REQ_XCOMP_PERM, ...) fails with EPERM; every other syscall is allowed."""
-    libc = ctypes.CDLL(None, use_errno=True)
-
-    def insn(code, k, jt=0, jf=0):
-        return struct.pack("HBBI", code, jt, jf, k)
-    ld, jeq, ret = 0x20, 0x15, 0x06                          # BPF_LD|W|ABS, BPF_JMP|JEQ|K, BPF_RET|K
-    prog = b"".join([insn(ld, 0), insn(jeq, 158, 0, 3),       # nr == SYS_arch_prctl
-                     insn(ld, 16), insn(jeq, 0x1023, 0, 1),   # args[0] == ARCH_REQ_XCOMP_PERM
-                     insn(ret, 0x00050000 | 1),               # SECCOMP_RET_ERRNO | EPERM
-                     insn(ret, 0x7FFF0000)])                  # SECCOMP_RET_ALLOW
-    buf = ctypes.create_string_buffer(prog)
-
-    class Fprog(ctypes.Structure):
-        _fields_ = [("len", ctypes.c_ushort), ("filter", ctypes.c_void_p)]
-    fprog = Fprog(len(prog) // 8, ctypes.addressof(buf))
-    if libc.prctl(38, 1, 0, 0, 0) != 0 or libc.prctl(22, 2, ctypes.byref(fprog), 0, 0) != 0:   # NO_NEW_PRIVS, SECCOMP
-        raise SystemExit(f"error: cannot install the seccomp filter (errno {ctypes.get_errno()})")
+from harness.backends.xnnpack_amx import deny_amx  # noqa: E402
 
 
 def _interpreter(path: str, threads: int):
@@ -105,8 +84,9 @@ def main(argv=None) -> int:
         if not Path(f).is_file():
             print(f"error: {f}: file not found", file=sys.stderr)
             return 2
-    if a.no_amx:
-        deny_amx()
+    if a.no_amx and not deny_amx():
+        print("error: cannot install the seccomp filter that denies AMX", file=sys.stderr)
+        return 2
     res = {"threads": a.threads, "no_amx": a.no_amx, "ab": ab(a.files, a.threads, a.rounds, a.inner)}
     res["loadavg"] = list(os.getloadavg())
     print(f"{'file':44} {'wall p50':>9} {'ratio':>6} {'min round':>9} {'ratio':>6} {'CPU p50':>8} {'ratio':>6}")

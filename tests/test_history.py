@@ -325,3 +325,15 @@ def test_class_pooled_test_holds_alpha_and_catches_a_10pct_slowdown_of_one_row(m
         caught += any(f["verdict"] == "regression" and f["variant"] == f"m.v{t % 24}" for f in slow["findings"])
         assert all(f["stats"]["dof"] for f in aa["findings"] if f["kind"] == "latency")     # the t test decided
     assert false_alarms / trials <= 0.1 and caught / trials >= 0.9
+
+
+def test_fewer_than_3_stored_runs_take_a_prior_run_to_run_noise():
+    base = [{"run_id": f"r0{i}", "rows": make_run(f"r0{i}", seed=i, sd=0.005)["rows"]} for i in range(2)]
+    cur = make_run("r10", seed=10, sd=0.005)["rows"]
+    cur[0]["repeat_p50_ms"] = [x * 1.04 for x in cur[0]["repeat_p50_ms"]]       # fp32 1t: 4 % slower
+    cur[2]["repeat_p50_ms"] = [x * 1.3 for x in cur[2]["repeat_p50_ms"]]        # int8 1t: 30 % slower
+    c = compare(cur, base, {})
+    regs = {(f["variant"], f["threads"]) for f in c["findings"] if f["verdict"] == "regression"}
+    assert regs == {("blendshapes.onnx.int8-dynamic", 1)} and "provisional" in c["summary"]
+    f = next(f for f in c["findings"] if f["variant"] == "blendshapes.onnx.fp32" and f["threads"] == 1)
+    assert f["verdict"] == "ok" and "unknown (taken as 3%)" in f["detail"]

@@ -1,4 +1,8 @@
-"""LiteRT (``ai-edge-litert``): the TFLite interpreter with its default XNNPACK delegate."""
+"""LiteRT (``ai-edge-litert``): the TFLite interpreter with its default XNNPACK delegate.
+
+Its workers run XNNPACK's AVX512-VNNI int8 kernels, not the AMX ones (``harness.backends.xnnpack_amx``:
+AMX loses to fp32 on this model's narrow layers, and no phone has it); ``BLENDBENCH_XNNPACK_AMX=1`` keeps AMX.
+"""
 from __future__ import annotations
 
 import importlib.metadata
@@ -11,6 +15,12 @@ class LiteRTBackend(TFLiteInterpreterBackend):
     name = "litert"
     python = None
     warm_imports = ("numpy", "ai_edge_litert.interpreter")    # harness.worker_server
+
+    def worker_setup(self) -> str:
+        from harness.backends.xnnpack_amx import amx_allowed, deny_amx
+        if amx_allowed():
+            return "AMX allowed"
+        return "AMX denied" if deny_amx() else "AMX not deniable here: XNNPACK's default int8 kernels"
 
     def version(self) -> str:
         return importlib.metadata.version("ai-edge-litert")

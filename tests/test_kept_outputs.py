@@ -1,0 +1,78 @@
+"""A slow engine's held-out outputs kept between benches (harness.kept_outputs)."""
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+from harness import eval_cache, kept_outputs
+
+MODEL = "blendshapes-tiny"
+
+
+def test_kept_outputs_round_trip_and_key(tmp_path):
+    npz = tmp_path / "clean.npz"
+    np.savez(npz, x=np.arange(6, dtype=np.float32))
+    sha_in = kept_outputs.inputs_sha256({"clean": npz})
+    out = {"clean": {"coef": np.ones((2, 3), np.float32)}, "noisy": {"coef": np.zeros((2, 3), np.float32)}}
+    kept_outputs.write_entry(tmp_path, "abc", "opencl-x", "1.0", 1, sha_in, out)
+    got, when = kept_outputs.read_entry(tmp_path, "abc", "opencl-x", "1.0", 1, sha_in)
+    assert set(got) == {"clean", "noisy"} and np.array_equal(got["clean"]["coef"], out["clean"]["coef"])
+    assert abs(when - time.time()) < 60
+    for other in (("abd", "1.0", 1, sha_in), ("abc", "1.1", 1, sha_in), ("abc", "1.0", 2, sha_in),
+                  ("abc", "1.0", 1, "other-inputs")):
+        f, ver, t, s = other
+        assert kept_outputs.read_entry(tmp_path, f, "opencl-x", ver, t, s) is None
+    assert kept_outputs.read_entry(tmp_path, None, "opencl-x", "1.0", 1, sha_in) is None      # no sha256: never kept
+    (p,) = (tmp_path / kept_outputs.DIRNAME).glob("*.npz")
+    old = time.time() - (kept_outputs.KEEP_DAYS + 1) * 86400
+    os.utime(p, (old, old))
+    assert kept_outputs.read_entry(tmp_path, "abc", "opencl-x", "1.0", 1, sha_in) is None and not p.exists()
+
+
+def test_a_slow_engine_reuses_its_kept_outputs_only_when_its_first_samples_match(tmp_path, monkeypatch):
+    from harness.backends.onnxruntime_backend import OnnxRuntimeBackend
+    from harness.bench import run_bench
+    from quantization.export import export_all
+    art = tmp_path / "art"
+    export_all(art, [MODEL], variants="onnx.fp32", progress=False)
+    monkeypatch.setattr(OnnxRuntimeBackend, "eval_n", 12, raising=False)     # a slow engine, as OpenCL's
+
+    def bench():
+        eval_cache.clear()          # as in a new nightly: nothing from this process's validate
+        rows = run_bench(art, backends=["onnxruntime"], threads=(1,), quick=True, progress=False, n_eval=16)["rows"]
+        (row,) = [r for r in rows if r["variant"].endswith("onnx.fp32")]
+        return row
+
+    first = bench()
+    assert first["status"] == "ok" and "kept" not in (first.get("accuracy_note") or "")
+    (kept,) = (art / kept_outputs.DIRNAME).glob("*.npz")
+    second = bench()
+    assert second["status"] == "ok" and second["accuracy_note"].startswith("outputs kept from")
+    assert second["dmne"] == first["dmne"] and second["max_abs"] == first["max_abs"]
+    # the kept numbers no longer what the engine gives on its first samples: the whole sets run again
+    with np.load(kept) as z:
+        wrong = {k: z[k] + np.float32(0.5) for k in z.files}
+    np.savez(kept, **wrong)
+    third = bench()
+    assert third["status"] == "ok" and "kept" not in (third.get("accuracy_note") or "")
+    assert third["max_abs"] == first["max_abs"]
+
+
+def test_litert_workers_deny_amx_so_xnnpack_takes_its_vnni_int8_kernels():
+    import platform
+    import subprocess
+    import sys
+
+    import pytest
+    if platform.system() != "Linux" or platform.machine() != "x86_64":
+        pytest.skip("seccomp filter for x86-64 Linux only")
+    code = ("import ctypes; from harness.backends.litert import LiteRTBackend; print(LiteRTBackend().worker_setup()); "
+            "libc = ctypes.CDLL(None, use_errno=True); r = libc.syscall(158, 0x1023, 18); print(r, ctypes.get_errno())")
+    env = {**os.environ, "BLENDBENCH_XNNPACK_AMX": ""}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
+    assert out.split("\n")[:2] == ["AMX denied", "-1 1"]       # arch_prctl(ARCH_REQ_XCOMP_PERM): EPERM
+    env["BLENDBENCH_XNNPACK_AMX"] = "1"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
+    assert out.split("\n")[0] == "AMX allowed"
