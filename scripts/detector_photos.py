@@ -3,7 +3,7 @@
     python scripts/detector_photos.py [--split val|test] [--n 12] [--detectors detector,mediapipe]
                                       [--json reports/detector_photos_val.json]
 
-A photo is ``scripts/group_photo.py``'s composition (1280 x 860, a q85 JPEG round trip) with 4-6 held-out heads
+A photo is ``models/detector/photos.py``'s composition (1280 x 860, a q85 JPEG round trip) with 4-6 held-out heads
 (realism look) at inter-ocular distances drawn from 30-80 px on a scikit-image picture without people. The
 splits differ in seeds and in backgrounds: ``val`` (seeds 9_200_000 + i; motorcycle_right, coffee, rocket)
 is where the tile levels and the threshold are chosen; ``test`` (seeds 9_300_000 + i; chelsea, hubble_deep_field,
@@ -18,41 +18,10 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from models.detector.photos import SPLITS, photos, scores_at  # noqa: E402
 
-SPLITS = {"val": (9_200_000, ("motorcycle_right.png", "coffee.png", "rocket.jpg")),
-          "test": (9_300_000, ("chelsea.png", "hubble_deep_field.jpg", "gravel.png", "brick.png"))}
 THRESHOLDS = (0.5, 0.55, 0.6, 0.625, 0.65, 0.7, 0.75, 0.8)
-
-
-def photos(split: str, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    from group_photo import compose
-    base, backgrounds = SPLITS[split]
-    out = []
-    for i in range(n):
-        rng = np.random.default_rng(base + i)
-        iods = tuple(float(x) for x in rng.uniform(30, 80, int(rng.integers(4, 7))))
-        pic, truth = compose(rng, seed=base + i, iods=iods, background=backgrounds[i % len(backgrounds)])
-        out.append((pic, np.array([t["box"] for t in truth], np.float32)))
-    return out
-
-
-def match(det: list, gt: np.ndarray, thr: float) -> tuple[int, int, int]:
-    """(true positives, false positives, missed faces) of the detections scoring >= thr."""
-    from models.detector.anchors import iou
-    d = [x for x in det if x.score >= thr]
-    if not d:
-        return 0, 0, len(gt)
-    ov = iou(np.array([x.box for x in d], np.float32), gt)
-    used, tp = set(), 0
-    for i in range(len(d)):
-        j = next((j for j in np.argsort(-ov[i]) if ov[i, j] >= 0.5 and j not in used), None)
-        if j is not None:
-            used.add(j)
-            tp += 1
-    return tp, len(d) - tp, len(gt) - tp
 
 
 def main() -> int:
@@ -75,12 +44,10 @@ def main() -> int:
         for label, levels in (("3x3 halves", LEVELS), ("+ 7x7 quarters", FINE)):
             dets = [stage(pic, 12, threshold=min(THRESHOLDS), levels=levels) for pic, _ in shots]
             for thr in THRESHOLDS:
-                tp, fp, fn = map(sum, zip(*(match(d, g, thr) for d, (_, g) in zip(dets, shots))))
-                row = {"detector": name, "tiles": label, "threshold": thr, "tp": tp, "fp": fp, "missed": fn,
-                       "recall": round(tp / n_faces, 3), "precision": round(tp / max(1, tp + fp), 3)}
+                row = {"detector": name, "tiles": label, **scores_at(dets, shots, thr)}
                 res.append(row)
                 print(f"{name:10s} {label:15s} thr {thr:.2f}: recall {row['recall']:.3f} precision "
-                      f"{row['precision']:.3f} (tp {tp}, fp {fp}, missed {fn})", flush=True)
+                      f"{row['precision']:.3f} (tp {row['tp']}, fp {row['fp']}, missed {row['missed']})", flush=True)
     doc = {"split": a.split, "photos": a.n, "faces": n_faces, "rows": res}
     if a.json:
         a.json.write_text(json.dumps(doc, indent=1))

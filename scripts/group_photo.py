@@ -16,46 +16,15 @@ import argparse
 import json
 from pathlib import Path
 
-import cv2
+import sys
+
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from models.detector.photos import PICTURE, group_photo  # noqa: E402
 
 SEED = 9_100_003
 IODS = (40.0, 46.0, 52.0, 58.0, 64.0, 70.0)
-SIZE = (1280, 860)
-
-
-def compose(rng: np.random.Generator, seed: int = SEED, iods=IODS, background: str = "motorcycle_left.png"):
-    """(picture, truth) of len(iods) heads rendered for ``seed`` on scikit-image's ``background``."""
-    import skimage.data
-    import torch
-
-    from models.detector.data import face_box
-    from models.face.data_engine import shared_engine
-    from models.landmarks.appearance import LookConfig, render_samples
-    from models.landmarks.task import default_renderer
-    w, h = SIZE
-    bg = cv2.resize(np.asarray(cv2.imread(str(Path(skimage.data.__file__).parent / background))[..., :3][..., ::-1]),
-                    (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
-    batch = shared_engine().sample(len(iods), torch.Generator().manual_seed(seed), full=True)
-    look = LookConfig.preset("real", "texture,light")
-    imgs, lms, alphas = render_samples(default_renderer(), batch, np.random.default_rng(seed), look, augment=False, alpha=True)
-    order = rng.permutation(len(iods))
-    slots = [(w * (i % 3 + 0.5) / 3 + rng.uniform(-60, 60), h * (0.3 + 0.42 * (i // 3)) + rng.uniform(-30, 30))
-             for i in range(len(iods))]
-    truth = []
-    for k, (img, a, lm) in enumerate(zip(imgs, alphas, lms)):
-        iod = float(np.linalg.norm(lm[263, :2] - lm[33, :2]))
-        f = iods[order[k]] / iod
-        c = lm[:, :2].mean(0)
-        m = np.array([[f, 0, slots[k][0] - f * c[0]], [0, f, slots[k][1] - f * c[1]]])
-        al = cv2.warpAffine(a, m, (w, h), flags=cv2.INTER_LINEAR).astype(np.float32)[..., None] / 255
-        bg = bg * (1 - al) + cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR).astype(np.float32) * al
-        p = lm.copy()
-        p[:, :2] = lm[:, :2] * f + m[:, 2]
-        truth.append({"iod_px": iods[order[k]], "box": face_box(p).tolist(), "landmarks": p})
-    pic = np.clip(bg + 0.5, 0, 255).astype(np.uint8)
-    ok, enc = cv2.imencode(".jpg", pic[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 85])
-    return np.ascontiguousarray(cv2.imdecode(enc, cv2.IMREAD_COLOR)[..., ::-1]), truth
 
 
 def main() -> None:
@@ -70,7 +39,7 @@ def main() -> None:
     from models.detector.anchors import iou
     from models.face.topology import subset146
     torch.set_num_threads(1)
-    pic, truth = compose(np.random.default_rng(SEED))
+    pic, truth = group_photo(np.random.default_rng(SEED), SEED, IODS)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     save_png(a.out.with_suffix(".png"), pic)
     faces = Pipeline(detector=a.detector).faces(pic, a.max_faces)
@@ -90,7 +59,7 @@ def main() -> None:
             row.update(score=faces[i].score, mne146=float(d.mean() / t["iod_px"] * 100))
         rows.append(row)
     extra = [{"box": list(faces[i].box), "score": faces[i].score} for i in range(len(faces)) if i not in used]
-    doc = {"picture": str(a.out.with_suffix(".png")), "size": SIZE, "seed": SEED, "detector": a.detector,
+    doc = {"picture": str(a.out.with_suffix(".png")), "size": PICTURE, "seed": SEED, "detector": a.detector,
            "max_faces": a.max_faces, "faces": rows, "extra_detections": extra,
            "found": sum(r["found"] for r in rows), "true_faces": len(rows)}
     a.out.with_suffix(".json").write_text(json.dumps(doc, indent=1))

@@ -108,6 +108,9 @@ def test_detect_faces_maps_tiles_back_to_the_picture():
     x0, y0, x1, y1 = faces[0].box
     assert abs(x0 - 500) < 4 and abs(y0 - 400) < 4 and abs(x1 - 530) < 4 and abs(y1 - 430) < 4
     assert detect_faces(np.zeros((100, 100, 3), np.uint8), run=run) == []
+    # the mirrored views map back anchor by anchor: averaged with them, the box stays where it was
+    (alone,) = detect_faces(img, max_faces=3, run=run, flip=False)
+    assert np.allclose(alone.box, faces[0].box, atol=1.0)
 
 
 def test_detector_loss_falls_on_a_fixed_batch():

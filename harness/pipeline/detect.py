@@ -40,8 +40,8 @@ class DetectorStage:
 
     def __call__(self, img: np.ndarray, max_faces: int = 1, threshold: float | None = None, levels=None):
         from models.detector.detect import FINE, detect_faces
-        from models.detector.task import THRESHOLD
-        default = MP_THRESHOLD if self.mediapipe else THRESHOLD
+        from models.detector.task import PICTURE_THRESHOLD
+        default = MP_THRESHOLD if self.mediapipe else PICTURE_THRESHOLD
         return detect_faces(img, max_faces, self.run, default if threshold is None else threshold,
                             levels=levels or FINE)
 

@@ -2,8 +2,9 @@
 
 The picture is letterboxed (padded black to a square, then resized) to the detector's 128x128 input; a
 picture larger than ``TILE_FROM`` px is also cut into overlapping square tiles (each letterboxed the same
-way) so faces a few percent of the picture wide still cover enough input pixels. Detections of all
-views go back to picture pixels; boxes touching a tile's inner border are dropped (the face is cut: an
+way) so faces a few percent of the picture wide still cover enough input pixels. Each view also runs
+mirrored (``FLIP``): the two passes' logits and offsets are averaged anchor by anchor (the anchor grid is
+symmetric). Detections of all views go back to picture pixels; boxes touching a tile's inner border are dropped (the face is cut: an
 overlapping tile holds it whole), then one weighted non-maximum suppression over everything, best first.
 ``run`` is the model: (N, 128, 128, 3) float32 in [0, 1] -> (regressors (N, 896, 4), classificators
 (N, 896, 1)), e.g. a harness pipeline stage; default the shipped torch weights.
@@ -16,8 +17,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from models.detector.anchors import SIZE, nms, weighted_boxes
-from models.detector.task import THRESHOLD, detections
+from models.detector.anchors import GRIDS, SIZE, nms, weighted_boxes
+from models.detector.task import PICTURE_THRESHOLD, detections
 
 TILE_FROM = 320          # px: pictures whose longer side is at least this are also tiled
 # tile levels (tiles per side, tile side = longer side / k): 3 x 3 of a half; FINE adds 7 x 7 of a quarter, for
@@ -25,6 +26,9 @@ TILE_FROM = 320          # px: pictures whose longer side is at least this are a
 LEVELS = ((3, 2),)
 FINE = ((3, 2), (7, 4))
 NMS_IOU = 0.3
+# mirrored views: on the validation group photos (step-6000 weights, fine tiles) recall / precision 0.943 / 0.928 at
+# 0.6 without, 0.951 / 0.944 with (0.927 / 0.983 at 0.625); twice the detector calls per picture
+FLIP = True
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,29 @@ def _torch_run():
         out = predict(model, x)
         return out["regressors"], out["classificators"]
     return run
+
+
+@lru_cache(maxsize=1)
+def _mirror() -> np.ndarray:
+    """(896,) index: the anchor at the mirrored position of each anchor (same grid, same side)."""
+    perm, off = [], 0
+    for n, sides in GRIDS:
+        k = len(sides)
+        perm += [off + ((i * n + (n - 1 - j)) * k + a) for i in range(n) for j in range(n) for a in range(k)]
+        off += n * n * k
+    return np.asarray(perm)
+
+
+def mirrored(run):
+    """``run`` on the views and on their mirror images, averaged per anchor (x offsets of the mirror negated)."""
+    def both(x):
+        r1, c1 = run(x)
+        r2, c2 = run(np.ascontiguousarray(x[:, :, ::-1]))
+        n, m = len(x), _mirror()
+        r2 = np.asarray(r2).reshape(n, 896, 4)[:, m] * np.array([-1, 1, 1, 1], np.float32)
+        c2 = np.asarray(c2).reshape(n, 896, 1)[:, m]
+        return (np.asarray(r1).reshape(n, 896, 4) + r2) / 2, (np.asarray(c1).reshape(n, 896, 1) + c2) / 2
+    return both
 
 
 def views(h: int, w: int, levels=LEVELS) -> list[tuple[int, int, int]]:
@@ -77,13 +104,14 @@ def view_input(img: np.ndarray, view: tuple[int, int, int]) -> np.ndarray:
     return cv2.resize(sq, (SIZE, SIZE), interpolation=interp).astype(np.float32) / 255.0
 
 
-def detect_faces(image: np.ndarray, max_faces: int = 1, run=None, threshold: float = THRESHOLD,
-                 tiles: bool = True, levels=LEVELS) -> list[Detection]:
+def detect_faces(image: np.ndarray, max_faces: int = 1, run=None, threshold: float = PICTURE_THRESHOLD,
+                 tiles: bool = True, levels=LEVELS, flip: bool = FLIP) -> list[Detection]:
     """Up to ``max_faces`` faces of an (H, W, 3) uint8 RGB picture, best first (score >= ``threshold``);
-    ``levels``: the tile levels (:data:`LEVELS`, :data:`FINE`)."""
+    ``levels``: the tile levels (:data:`LEVELS`, :data:`FINE`); ``flip``: mirrored views too."""
     img = np.ascontiguousarray(np.asarray(image)[..., :3])
     h, w = img.shape[:2]
     run = run or _torch_run()
+    run = mirrored(run) if flip else run
     vs = views(h, w, levels) if tiles else views(h, w)[:1]
     x = np.stack([view_input(img, v) for v in vs])
     reg, cls = run(x)

@@ -22,6 +22,26 @@ from models.training import count_params, export_weights, module_from_checkpoint
 N_EVAL, SEED = 300, 0
 
 
+N_PHOTOS = 24
+
+
+def picture_metrics(model, n: int = N_PHOTOS) -> dict:
+    """Recall / precision of ``detect_faces`` with ``model`` on the composed group photos: threshold chosen on the
+    validation photos, then the test photos scored with it."""
+    from models.detector.detect import FINE, detect_faces
+    from models.detector.photos import GRID, photos, picture_threshold, scores_at
+
+    def run(x):
+        out = predict(model, x)
+        return out["regressors"], out["classificators"]
+    got = {}
+    for split in ("val", "test"):
+        shots = photos(split, n)
+        got[split] = (shots, [detect_faces(pic, 12, run, threshold=min(GRID), levels=FINE) for pic, _ in shots])
+    thr = picture_threshold(got["val"][1], got["val"][0])
+    return {"n": n, "threshold": thr, **{k: scores_at(d, shots, thr) for k, (shots, d) in got.items()}}
+
+
 def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, seed: int = SEED,
          threads: int = 2, log=print) -> dict:
     """Write ``out_dir``/detector.{pt,json,md} from the training checkpoint ``ckpt``; returns the card."""
@@ -39,6 +59,7 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
     for noisy in (False, True):
         es = make_eval_set(N_EVAL, SEED, noisy)
         sets["b" if noisy else "a"] = score(predict(model, es.inputs["image"]), es, threshold)
+    pictures = picture_metrics(model)
     x = torch.from_numpy(make_eval_set(1, SEED, False).inputs["image"])
     latency = torch_latency_ms(model, x)
     cfg = meta["config"]
@@ -50,9 +71,12 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
                       "config": cfg, "evals": meta.get("evals", [])},
             "eval": {"n_images": N_EVAL, "seed": SEED, "seconds": round(time.time() - t0, 1)},
             "threshold": threshold, "metrics": {"test_a": sets["a"], "test_b": sets["b"]},
+            "picture_threshold": pictures["threshold"], "pictures": pictures,
             "torch_ms_1_thread": latency}
     atomic_write(out_dir / "detector.json", json.dumps(card, indent=1))
     bar = all(s["recall"] >= 0.95 and s["precision"] >= 0.95 for s in sets.values())
+    pt = pictures["test"]
+    bar_pictures = pt["recall"] >= 0.95 and pt["precision"] >= 0.95
     f = lambda s: (f"{s['ap']:.3f} | {s['recall']:.3f} | {s['precision']:.3f} | {s['recall_at_p95']:.3f} | "  # noqa: E731
                    f"{s['recall_large']:.3f} | {s['n_faces']} ({s['n_small']} < {SMALL_PX} px)")
     curve = ", ".join(f"{e['step']} {e['ap']:.3f}" for e in card["train"]["evals"])
@@ -87,7 +111,18 @@ counts when its IoU with a true box is >= 0.5.
 | test composition A | {f(sets['a'])} |
 | test composition B | {f(sets['b'])} |
 
-Bar of issue 19 (recall >= 95 % at precision >= 95 % on held-out renders): **{'met' if bar else 'not met'}**.
+**Pictures** (`detect_faces`: the whole picture, 3x3 half and 7x7 quarter tiles, mirrored views, one NMS; composed
+group photos of `models/detector/photos.py`, {pictures['n']} per split, 4-6 held-out heads each at IOD 30-80 px):
+threshold {pictures['threshold']:g} chosen on the validation photos (the lowest with precision >= 0.95), stored
+as `picture_threshold` and used by `detect_faces` by default.
+
+| photos | faces | recall | precision | detected / extra / missed |
+|---|---|---|---|---|
+{chr(10).join(f"| {k} | {v['tp'] + v['missed']} | {v['recall']:.3f} | {v['precision']:.3f} | {v['tp']} / {v['fp']} / {v['missed']} |" for k, v in (("validation", pictures['val']), ("test", pt)))}
+
+Bar of issue 19 (recall >= 95 % at precision >= 95 % on held-out renders): per 128x128 view (faces of 7-110 px
+box side, a third of them under {SMALL_PX} px) **{'met' if bar else 'not met'}**; on the test group photos
+**{'met' if bar_pictures else 'not met'}**.
 
 Training curve (validation pool, its own seeds; AP by step): {curve}.
 

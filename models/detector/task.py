@@ -27,16 +27,19 @@ OUTPUTS = (TensorSpec("regressors", (1, 896, 4)), TensorSpec("classificators", (
 TEST_SEED_OFFSET = 6 * HELDOUT_SEED_OFFSET
 VAL_SEED_OFFSET = 7 * HELDOUT_SEED_OFFSET
 CALIB_SEED_OFFSET = 8 * HELDOUT_SEED_OFFSET
-def _shipped_threshold(default: float = 0.5) -> float:
-    """The operating threshold chosen on the validation pool when the weights were shipped (``ship.py``)."""
+def _shipped_threshold(key: str = "threshold", default: float = 0.5) -> float:
+    """An operating threshold chosen on validation data when the weights were shipped (``ship.py``)."""
     import json
     try:
-        return float(json.loads((WEIGHTS_DIR / "detector.json").read_text())["threshold"])
+        return float(json.loads((WEIGHTS_DIR / "detector.json").read_text())[key])
     except (OSError, KeyError, ValueError):
         return default
 
 
-THRESHOLD = _shipped_threshold()   # score of a reported face (detect_faces' default)
+THRESHOLD = _shipped_threshold()   # score of a detection in one 128x128 view (the card's per-view figures)
+# score of a reported face in a picture (detect_faces' default: tiles, mirrored views, one NMS), chosen on the
+# validation group photos (models.detector.photos); the per-view one where the card has none
+PICTURE_THRESHOLD = _shipped_threshold("picture_threshold", THRESHOLD)
 IOU_MATCH = 0.5
 SMALL_PX = 12            # faces smaller than this (box side, input px) are reported apart too
 
