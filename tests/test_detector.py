@@ -193,3 +193,17 @@ def test_mediapipe_fallback_detector_loads_from_the_fetched_bundle_and_finds_the
     assert faces and faces[0].score > 0.5
     x0, y0, x1, y1 = faces[0].box                       # her face: about x 160-260, y 60-190 of 512 x 512
     assert 120 < (x0 + x1) / 2 < 300 and 40 < (y0 + y1) / 2 < 220
+
+
+def test_picture_scores_and_threshold_on_fake_detections():
+    from models.detector.detect import Detection
+    from models.detector.photos import count_matches, picture_threshold, scores_at
+    gt = np.array([[0, 0, 10, 10], [20, 20, 30, 30]], np.float32)
+    dets = [Detection((0, 0, 10, 10), 0.9), Detection((0.5, 0, 10, 10), 0.8),       # one face found twice
+            Detection((20, 20, 30, 31), 0.55), Detection((50, 50, 60, 60), 0.5)]     # the other, and a false one
+    assert count_matches(dets, gt, 0.85) == (1, 0, 1)
+    assert count_matches(dets, gt, 0.5) == (2, 2, 0)
+    shots = [(None, gt)]
+    s = scores_at([dets], shots, 0.55)
+    assert (s["tp"], s["fp"], s["missed"], s["recall"], s["precision"]) == (2, 1, 0, 1.0, 0.667)
+    assert picture_threshold([dets], shots) == 0.825          # first grid step above the duplicate's 0.8
