@@ -53,7 +53,9 @@ PROFILE_MAX_AGE_DAYS = 7.0
 
 def _profile_key(v, backend, threads: int) -> str:
     version = backend.version() if callable(getattr(backend, "version", None)) else "?"
-    return f"{v.sha256 or v.path}|{backend.name}|{version}|t{threads}"
+    # a runtime setting that changes which kernels run (LiteRT's int8: VNNI or AMX) makes another profile
+    kernels = backend.kernels() if callable(getattr(backend, "kernels", None)) else ""
+    return f"{v.sha256 or v.path}|{backend.name}|{version}{'|' + kernels if kernels else ''}|t{threads}"
 
 
 def load_op_profiles(artifact_dir) -> dict:

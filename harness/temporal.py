@@ -34,7 +34,8 @@ CACHE = Path(__file__).resolve().parent.parent / ".cache" / "video"
 RENDER_VERSION = 1
 TEST_SET = (("still", 0), ("still", 1), ("still", 2), ("smooth", 0), ("smooth", 1), ("blink", 0), ("blink", 1),
             ("mouth_step", 0), ("mouth_step", 1), ("turn_step", 0), ("turn_step", 1))
-QUICK_SET = (("still", 0), ("smooth", 0), ("blink", 0), ("mouth_step", 0), ("turn_step", 0))
+# --quick (a smoke run, ~2 min in all): jitter at rest, a blink, a mouth step and a head turn; no slow drift
+QUICK_SET = (("still", 0), ("blink", 0), ("mouth_step", 0), ("turn_step", 0))
 
 
 @dataclass

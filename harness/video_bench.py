@@ -283,7 +283,8 @@ def skip_reason(manifest: dict | None) -> str | None:
 
 
 def nightly_step(artifacts: Path, quick: bool = False) -> dict:
-    """The nightly's video section: every pipeline on the test sequences (5 with --quick), the calibration."""
+    """The nightly's video section: every pipeline on the test sequences (4 with --quick), the calibration
+    (1 identity with --quick)."""
     video = measure_video(pipelines_for(artifacts), quick=quick)
-    video["calibration"] = neutral_calibration(n_ids=2 if quick else CALIB_IDS)
+    video["calibration"] = neutral_calibration(n_ids=1 if quick else CALIB_IDS)
     return video

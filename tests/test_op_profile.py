@@ -121,6 +121,11 @@ def test_op_profiles_are_kept_beside_the_manifest_for_a_week_per_file_and_runtim
     assert cached_op_profile(kept, SimpleNamespace(sha256="cd" * 32, path="x.onnx"), B(), 1, now=1000.0) is None
     assert cached_op_profile(kept, v, B(), 1, now=1000.0 + PROFILE_MAX_AGE_DAYS * 86400 + 1) is None
 
+    class K(B):                     # the same runtime version running other kernels (LiteRT: AMX denied or not)
+        def kernels(self):
+            return "xnnpack-vnni"
+    assert cached_op_profile(kept, v, K(), 1, now=1000.0) is None
+
 
 def test_a_pass_times_one_thread_rows_two_at_a_time_on_two_cores_and_the_first_thread_count_first(monkeypatch):
     from harness.bench_plan import pass_plan

@@ -22,6 +22,11 @@ class LiteRTBackend(TFLiteInterpreterBackend):
             return "AMX allowed"
         return "AMX denied" if deny_amx() else "AMX not deniable here: XNNPACK's default int8 kernels"
 
+    def kernels(self) -> str:
+        """Which int8 kernels its workers run (part of the per-op profile cache key)."""
+        from harness.backends.xnnpack_amx import amx_allowed
+        return "xnnpack-amx" if amx_allowed() else "xnnpack-vnni"
+
     def version(self) -> str:
         return importlib.metadata.version("ai-edge-litert")
 
