@@ -247,7 +247,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
         results: dict[int, list[dict]] = {id(r): [] for r, _, _ in configs}
         outputs: dict[int, dict | None] = {}
         from_validate: set[int] = set()
-        kept_rows: dict[int, float] = {}        # a slow engine's outputs kept from an earlier run: when
+        kept_rows: dict[int, float] = {}        # rows whose outputs were kept from an earlier run: stored when
         subset_same: set[int] = set()
         first_of = {(v.name, b.name): id(r) for r, v, b in configs if r["threads"] == threads[0]}
         n_lat = sum(min(repeats, getattr(b, "max_repeats", None) or repeats) for _r, _v, b in configs)
