@@ -44,16 +44,16 @@ def _path(artifact_dir: Path, key: str) -> Path:
 
 
 def read_entry(artifact_dir: Path, file_sha: str | None, backend: str, version: str | None, threads: int,
-         inputs_sha: str) -> tuple[dict, float] | None:
+               inputs_sha: str) -> tuple[dict, float] | None:
     """({set: {output: array}}, when it was stored) or None (no entry, too old, unreadable, no sha256)."""
     if not file_sha or not version:
         return None
     p = _path(artifact_dir, _key(file_sha, backend, version, threads, inputs_sha))
     try:
-        age_days = (time.time() - p.stat().st_mtime) / 86400.0
+        stored = p.stat().st_mtime
     except OSError:
         return None
-    if age_days > KEEP_DAYS:
+    if (time.time() - stored) / 86400.0 > KEEP_DAYS:
         p.unlink(missing_ok=True)
         return None
     try:
@@ -62,13 +62,13 @@ def read_entry(artifact_dir: Path, file_sha: str | None, backend: str, version: 
             for name in z.files:
                 s, k = name.split("/", 1)
                 out.setdefault(s, {})[k] = z[name]
-        return out, p.stat().st_mtime
+        return out, stored
     except (OSError, ValueError, KeyError):
         return None
 
 
 def write_entry(artifact_dir: Path, file_sha: str | None, backend: str, version: str | None, threads: int,
-          inputs_sha: str, outputs: dict) -> None:
+                inputs_sha: str, outputs: dict) -> None:
     """Keep ``outputs`` ({set: {output: array}}); a file without sha256 or a backend without version is not
     kept. Written to a temporary name and renamed, so a killed run leaves no half file."""
     if not file_sha or not version or not outputs:

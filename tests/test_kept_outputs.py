@@ -67,7 +67,7 @@ def test_litert_workers_deny_amx_so_xnnpack_takes_its_vnni_int8_kernels():
 
     import pytest
     if platform.system() != "Linux" or platform.machine() != "x86_64":
-        pytest.skip("seccomp filter for x86-64 Linux only")
+        pytest.skip("AMX tile permission (arch_prctl) and its seccomp filter exist on x86-64 Linux only")
     code = ("import ctypes; from harness.backends.litert import LiteRTBackend; print(LiteRTBackend().worker_setup()); "
             "libc = ctypes.CDLL(None, use_errno=True); r = libc.syscall(158, 0x1023, 18); print(r, ctypes.get_errno())")
     env = {**os.environ, "BLENDBENCH_XNNPACK_AMX": ""}

@@ -24,8 +24,8 @@ class LiteRTBackend(TFLiteInterpreterBackend):
 
     def kernels(self) -> str:
         """Which int8 kernels its workers run (part of the per-op profile cache key)."""
-        from harness.backends.xnnpack_amx import amx_allowed
-        return "xnnpack-amx" if amx_allowed() else "xnnpack-vnni"
+        from harness.backends.xnnpack_amx import int8_kernels
+        return int8_kernels()
 
     def version(self) -> str:
         return importlib.metadata.version("ai-edge-litert")

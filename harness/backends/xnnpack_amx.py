@@ -25,10 +25,10 @@ def amx_allowed() -> bool:
 
 
 def int8_kernels() -> str:
-    """What the LiteRT rows' int8 GEMMs run on, for the bench protocol and the report."""
-    if amx_allowed():
-        return "XNNPACK default (AMX where the CPU has it; BLENDBENCH_XNNPACK_AMX=1)"
-    return "XNNPACK AVX512-VNNI (AMX tile permission denied to the worker)"
+    """Which int8 kernels the LiteRT workers run: "xnnpack-vnni" (AMX denied; the default) or "xnnpack-amx"
+    (``BLENDBENCH_XNNPACK_AMX=1``: XNNPACK's own choice, AMX where the CPU has it). In the bench protocol and
+    the per-op profile cache key."""
+    return "xnnpack-amx" if amx_allowed() else "xnnpack-vnni"
 
 
 def deny_amx() -> bool:

@@ -40,19 +40,24 @@ class Detection:
         return {"box": [round(v, 2) for v in self.box], "score": round(self.score, 4)}
 
 
-@lru_cache(maxsize=1)
-def _torch_run():
-    import torch
-
+def model_run(model):
+    """A torch detector as ``detect_faces``' ``run``: views -> (regressors, classificators)."""
     from models.detector.task import predict
-    from models.registry import load_model
-    model = load_model("detector")
-    torch.set_num_threads(max(1, min(torch.get_num_threads(), 2)))
 
     def run(x):
         out = predict(model, x)
         return out["regressors"], out["classificators"]
     return run
+
+
+@lru_cache(maxsize=1)
+def _torch_run():
+    import torch
+
+    from models.registry import load_model
+    model = load_model("detector")
+    torch.set_num_threads(max(1, min(torch.get_num_threads(), 2)))
+    return model_run(model)
 
 
 @lru_cache(maxsize=1)

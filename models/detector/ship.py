@@ -20,20 +20,15 @@ from models.stages import lines as stage_lines
 from models.training import count_params, export_weights, module_from_checkpoint, torch_latency_ms
 
 N_EVAL, SEED = 300, 0
-
-
-N_PHOTOS = 24
+N_PHOTOS = 24          # composed group photos per split (models.detector.photos)
 
 
 def picture_metrics(model, n: int = N_PHOTOS) -> dict:
     """Recall / precision of ``detect_faces`` with ``model`` on the composed group photos: threshold chosen on the
     validation photos, then the test photos scored with it."""
-    from models.detector.detect import FINE, detect_faces
+    from models.detector.detect import FINE, detect_faces, model_run
     from models.detector.photos import GRID, photos, picture_threshold, scores_at
-
-    def run(x):
-        out = predict(model, x)
-        return out["regressors"], out["classificators"]
+    run = model_run(model)
     got = {}
     for split in ("val", "test"):
         shots = photos(split, n)
