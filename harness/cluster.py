@@ -42,6 +42,8 @@ from quantization.manifest import sha256_file
 RESOURCE_PREFIX = "device:"
 CACHE_ENV = "BLENDBENCH_ARTIFACT_CACHE"
 POLL_S = 1.0
+CONNECT_ATTEMPTS = 3
+CONNECT_BACKOFF_S = 3.0
 
 
 def device_resource(device: str) -> str:
@@ -57,11 +59,30 @@ def connect(address: str) -> None:
         raise BadInput("--cluster needs the ray package (pip install 'ray[client]')") from None
     if ray.is_initialized():
         return
-    try:
-        ray.init(address=address, namespace="blendbench", log_to_driver=False, logging_level="ERROR")
-    except Exception as e:  # ray raises ConnectionError, RuntimeError, grpc errors ...
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
-        raise BadInput(f"--cluster {address}: cannot connect to the Ray cluster ({first})") from None
+    for attempt in range(1, CONNECT_ATTEMPTS + 1):
+        try:
+            ray.init(address=address, namespace="blendbench", log_to_driver=False, logging_level="ERROR")
+            return
+        except ConnectionAbortedError as e:
+            # the head's Ray Client proxy could not start this driver's server process in time (a loaded head):
+            # the client disconnected cleanly, so asking again is safe
+            why = _reason(e)
+            if attempt < CONNECT_ATTEMPTS:
+                print(f"cluster: {address}: the head did not start a client server ({why}); retrying", flush=True)
+                time.sleep(CONNECT_BACKOFF_S * attempt)
+        except Exception as e:  # ray raises ConnectionError, RuntimeError, grpc errors ...
+            why = _reason(e)
+            break
+    raise BadInput(f"--cluster {address}: cannot connect to the Ray cluster ({why})") from None
+
+
+def _reason(e: BaseException) -> str:
+    """The informative line of a Ray connection error: Ray Client puts the server's whole traceback after a
+    headline ("Initialization failure from server:"), whose last line says what failed."""
+    lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
+    if not lines:
+        return type(e).__name__
+    return (lines[0] if len(lines) == 1 else f"{lines[0].rstrip(':')}: {lines[-1]}")[:300]
 
 
 def disconnect() -> None:

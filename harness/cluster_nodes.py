@@ -29,6 +29,9 @@ DEFAULT_OBJECT_STORE_MB = 100     # artifacts are a few MB; Ray's minimum is ~75
 # a host that stops answering is declared dead after about period x threshold
 HEALTH_ENV = {"RAY_health_check_period_ms": "1000", "RAY_health_check_timeout_ms": "1000",
               "RAY_health_check_failure_threshold": "5"}
+# the head's Ray Client proxy waits this long for a driver's own server process to answer (Ray's default, 30 s,
+# is short for a 2-core head that is also importing torch for a nightly)
+CLIENT_SERVER_TIMEOUT_ENV = {"RAY_CLIENT_SERVER_CHECK_CHANNEL_TIMEOUT_S": "120"}
 
 
 def token_env(token: str | None = None) -> dict:
@@ -70,6 +73,9 @@ def _main() -> None:
         # every process of a loopback head (GCS, Ray Client servers) resolves addresses as a one-machine
         # Ray does; read by ray at import, inherited by the processes the head starts
         os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    if "--head" in sys.argv:
+        for k, v in CLIENT_SERVER_TIMEOUT_ENV.items():
+            os.environ.setdefault(k, v)
     import ray._private.services as services
 
     if loopback:

@@ -91,6 +91,11 @@ class LocalCluster:
         return subprocess.Popen(argv, env=self.env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True, **popen)
 
+    def client_server_logs(self) -> str:
+        """The tails of the head's Ray Client server logs (why a driver could not connect)."""
+        logs = sorted((self.root / "ray").glob("session_*/logs/ray_client_server*.err"))
+        return "".join(f"\n--- {p.name}:\n{p.read_text(errors='replace')[-1500:]}" for p in logs[-3:])
+
     def stop(self) -> None:
         for name in [n for n in self.procs if n != "head"] + ["head"]:
             if name in self.procs:
@@ -122,7 +127,7 @@ def _finish(p, timeout=600):
 def test_one_cluster_nightly_writes_both_devices_into_one_postgres_history(cluster, pg_url, tmp_path):
     for i in range(2):            # the second run is compared per device with the first
         rc, out, err = _finish(cluster.nightly(pg_url, tmp_path))
-        assert rc == 0, out + err[-3000:]
+        assert rc == 0, out + err[-3000:] + cluster.client_server_logs()
     rep = json.loads((tmp_path / "rep" / "latest" / "report.json").read_text())
     assert sorted(rep["devices"]) == list(DEVICES) and rep["cluster"]["artifacts_shipped"] == 1
     assert {r["device"] for r in rep["rows"]} == set(DEVICES) and all(r["status"] == "ok" for r in rep["rows"])
@@ -154,7 +159,7 @@ def test_a_device_host_killed_mid_run_leaves_its_rows_lost(cluster, pg_url, tmp_
         time.sleep(0.05)
     cluster.kill(victim)
     rc, out, err = _finish(p)
-    assert rc == 3 and "failed steps: bench" in out, out + err[-3000:]     # lost rows: a gate failure
+    assert rc == 3 and "failed steps: bench" in out, out + err[-3000:] + cluster.client_server_logs()     # lost rows: a gate failure
     rep = json.loads((tmp_path / "rep" / "latest" / "report.json").read_text())
     by = {r["device"]: r for r in rep["rows"]}
     assert by["lab-x86-a"]["status"] == "ok" and by["lab-x86-a"]["p50_ms"] > 0
@@ -192,3 +197,35 @@ def test_two_nightlies_at_once_against_one_postgres_history(cluster, pg_url, tmp
             assert rows[0]["repeat_p50_ms"] == pytest.approx(rep["rows"][0]["repeat_p50_ms"])
         first, second = sorted((r for r in stored if r["device"] == "lab-x86-a"), key=lambda r: r["created"])
         assert second["created"] > first["stored"]          # the same device: one after the other
+
+
+def test_connect_asks_again_when_the_head_cannot_start_a_client_server(monkeypatch, capsys):
+    """Ray Client's "Initialization failure from server" (the head's proxy did not get this driver's server
+    process up in time) is retried; other errors are not; the message carries the traceback's last line."""
+    import ray
+    from harness import cluster as cl
+    from models.errors import BadInput
+
+    calls = []
+
+    def init(**kw):
+        calls.append(kw["address"])
+        if len(calls) == 1:
+            raise ConnectionAbortedError("Initialization failure from server:\nTraceback ...\n"
+                                         "RuntimeError: Starting Ray client server failed.")
+
+    monkeypatch.setattr(cl, "CONNECT_BACKOFF_S", 0.0)
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", init)
+    cl.connect("ray://h:1")
+    assert calls == ["ray://h:1"] * 2 and "Starting Ray client server failed" in capsys.readouterr().out
+
+    def refused(**kw):
+        calls.append(kw["address"])
+        raise ConnectionError("ray client connection timeout")
+
+    calls.clear()
+    monkeypatch.setattr(ray, "init", refused)
+    with pytest.raises(BadInput, match=r"cannot connect to the Ray cluster \(ray client connection timeout\)"):
+        cl.connect("ray://h:1")
+    assert len(calls) == 1

@@ -77,6 +77,10 @@ class LandmarkTrainConfig:
     init: str = ""                 # weights to start from at step 0 (e.g. the shipped models/landmarks/weights/landmarks.pt)
     live_shards: bool = False      # train on the shards already in data_dir (another process renders the rest) and
                                    # take in new ones at every checkpoint, up to ``shards``
+    p_plain: float = 0.0           # with look=real: share of each batch drawn from plain-look shards (plain_dir), so
+                                   # a realism fine-tune keeps seeing the render domain it was trained on
+    plain_dir: str = "runs/landmark_shards"
+    plain_shards: int = 4          # plain shards 0..n-1 (rendered if missing; seed (seed, k) as the original run's)
 
     def look_config(self) -> LookConfig:
         return LookConfig.preset(self.look, self.factors)
@@ -150,6 +154,29 @@ def ensure_shards(cfg: LandmarkTrainConfig, log=print) -> list[Path]:
                 render_shard(paths[k], k, cfg.shard_size, cfg.seed, r, look, cfg.wide_poses and k % 2 == 1)
                 log(f"  shard {k}: {cfg.shard_size} renders in {time.time() - t0:.0f} s")
     return paths
+
+
+def plain_cache(cfg: LandmarkTrainConfig, log=print) -> "ShardCache | None":
+    """The plain-look shards a look=real run mixes in (``p_plain`` > 0), else None."""
+    if cfg.p_plain <= 0:
+        return None
+    if cfg.look == "plain":
+        raise BadInput("p_plain: only with look=real (the shards are plain already)")
+    plain = LandmarkTrainConfig(data_dir=cfg.plain_dir, shards=cfg.plain_shards, shard_size=cfg.shard_size,
+                                seed=cfg.seed)
+    return ShardCache(ensure_shards(plain, log))
+
+
+def mixed_batch(cache: "ShardCache", plain: "ShardCache | None", cfg: LandmarkTrainConfig, rng: np.random.Generator,
+                look: LookConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """A batch of ``cfg.batch``: a binomial share ``p_plain`` from the plain shards (plain artefacts), the rest
+    from ``cache`` (``look``'s artefacts); without plain shards exactly ``cache.batch`` (same random stream)."""
+    if plain is None:
+        return cache.batch(cfg.batch, rng, look, cfg.p_tracked)
+    n_plain = int(rng.binomial(cfg.batch, cfg.p_plain))
+    parts = [c.batch(n, rng, lk, cfg.p_tracked) for c, n, lk in
+             ((cache, cfg.batch - n_plain, look), (plain, n_plain, LookConfig())) if n]
+    return torch.cat([x for x, _ in parts]), torch.cat([y for _, y in parts])
 
 
 def existing_shards(cfg: LandmarkTrainConfig) -> list[Path]:
@@ -246,6 +273,9 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
         log(f"live shards: {len(cache.paths)} of {cfg.shards} in {cfg.data_dir}")
     else:
         cache = ShardCache(ensure_shards(cfg, log))
+    plain = plain_cache(cfg, log)
+    if plain is not None:
+        log(f"mixing in plain renders: {len(plain)} from {cfg.plain_dir}, {100 * cfg.p_plain:.0f} % of each batch")
     if step == 0 and cfg.init:
         from models.registry import load_checkpoint_module
         try:
@@ -266,13 +296,13 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
     t0 = time.time() - wall
     history = []
     pool = ThreadPoolExecutor(1)      # the next batch is decoded/augmented (cv2 frees the GIL) while torch trains
-    nxt = pool.submit(cache.batch, cfg.batch, rng, look, cfg.p_tracked)
+    nxt = pool.submit(mixed_batch, cache, plain, cfg, rng, look)
     with TrainProgress(progress, cfg.steps, step) as bar:
         while step < cfg.steps:
             lr = lr_at(step, cfg, time.time() - t0)
             x, y = nxt.result()
             rng_state = rng.bit_generator.state        # sampler state before the batch after this one
-            nxt = pool.submit(cache.batch, cfg.batch, rng, look, cfg.p_tracked)
+            nxt = pool.submit(mixed_batch, cache, plain, cfg, rng, look)
             (pred,) = model(x)
             rec = optimizer_step(opt, model, landmark_loss(pred, y, cfg.w_z), lr, max_norm=5.0)
             step += 1
