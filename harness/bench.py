@@ -175,7 +175,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     proof of device). Statuses: "ok"; "failed" (crash, hang, load error, or ``accuracy (<metric>
     <value> > <bound>)``, its latency kept); "skipped" (backend missing, or the engine says
     "unsupported: ..."); "fallback" (an OpenCL engine ran the net on its CPU target); "unsupported"
-    (a known engine limit, ``harness/known_limits.toml``). The run goes on.
+    (a known engine limit, ``harness/known_limits.toml``; with ``quick`` such a row is not run at all).
+    The run goes on.
     """
     artifact_dir = Path(artifact_dir)
     cfg = {**(QUICK if quick else FULL), **(protocol or {})}
@@ -187,7 +188,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     if not threads or any(t < 1 for t in threads):
         raise BadInput(f"--threads {threads}: thread counts must be positive integers")
     from harness import labelled
-    from harness.row_checks import apply_known_limits, check_rows, device_proof, load_known_limits, references
+    from harness.row_checks import (apply_known_limits, check_rows, device_proof, known_limit, load_known_limits,
+                                    references)
     from harness.row_checks import SUBSET_N, first_k, identical, read_outputs, subset_feed
     limits = load_known_limits(known_limits)
     registry = Models(models, checkpoint)
@@ -233,6 +235,12 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                         rows.append(empty_row(v, b.name, t, "failed", problems[v.name]))
                     elif not ok:
                         rows.append(empty_row(v, b.name, t, "skipped", f"skipped: {why}"))
+                    elif quick and (lim := known_limit(limits, {"backend": b.name, "variant": v.name},
+                                                       versions[b.name])):
+                        # a smoke run does not spend workers on what this engine version is known not to run;
+                        # the full nightly still runs it (and flags a limit that no longer holds)
+                        rows.append(empty_row(v, b.name, t, "unsupported",
+                                              f"unsupported (known: {lim['why']}; not run by --quick)"))
                     else:
                         row = empty_row(v, b.name, t)
                         rows.append(row)
@@ -248,6 +256,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
         outputs: dict[int, dict | None] = {}
         from_validate: set[int] = set()
         kept_rows: dict[int, float] = {}        # rows whose outputs were kept from an earlier run: stored when
+        pending: dict[int, tuple] = {}          # rows with kept outputs to check: (Keep, (outputs, stored when))
         subset_same: set[int] = set()
         first_of = {(v.name, b.name): id(r) for r, v, b in configs if r["threads"] == threads[0]}
         n_lat = sum(min(repeats, getattr(b, "max_repeats", None) or repeats) for _r, _v, b in configs)
@@ -271,8 +280,12 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                     from_validate.add(id(row))
                     return
                 keep = kept_outputs.Keep(artifact_dir, v, b, versions.get(b.name), row["threads"], ref, lock)
-                if (kept := keep.reuse(work, timeout, step)) is not None:
-                    outputs[id(row)], kept_rows[id(row)] = kept
+                if (kept := keep.lookup()) is not None:
+                    # checked in the row's first timing worker, after its timing: no worker of its own
+                    pending[id(row)] = (keep, kept)
+                    with lock:
+                        step(f"{v.name} {b.name} t={row['threads']} outputs kept (first {SUBSET_N} rerun after "
+                             "its timing)")
                     return
                 with lock:
                     step(f"{v.name} {b.name} t={row['threads']} outputs")
@@ -296,11 +309,13 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                        "outputs": v.outputs, "adapter": v.adapter,
                        "latency": {**latency_config(cfg, b, protocol, rep, row["threads"] == threads[0]),
                                    "feed": str(feeds[v.model])}}
-                # first-thread-count rows have their outputs already (own_outputs); the others check theirs
-                # in the first repeat's worker after its timing (they are timed alone)
+                # first-thread-count rows have their outputs already (own_outputs) or kept ones to check; the
+                # others check theirs against the first-thread row's: both in the first repeat's worker after its
+                # timing (a pass times every first-thread-count row before any other)
+                verify = pending.get(id(row)) if rep == 0 else None
                 ref = refs_out.get((reference_key(v, registry), n_of[id(row)])) \
-                    if rep == 0 and row["threads"] != threads[0] else None
-                base = outputs.get(first_of.get((v.name, b.name))) if ref else None
+                    if rep == 0 and (row["threads"] != threads[0] or verify) else None
+                base = (verify[1][0] if verify else outputs.get(first_of.get((v.name, b.name)))) if ref else None
                 k = SUBSET_N if base is not None and SUBSET_N < n_of[id(row)] else None
                 if ref:     # the row's own outputs, from the first repeat's worker after its timing
                     with lock:
@@ -321,7 +336,16 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                 if rep == 0:
                     device_proof(row, res.get("profile"))
                     got = read_outputs(dsts) if ref else None
-                    if ref and k and got is not None and identical(first_k(base, k), got):
+                    if verify:
+                        keep, (_kept, when) = verify
+                        if k and got is not None and identical(first_k(base, k), got):
+                            outputs[id(row)], kept_rows[id(row)] = base, when
+                        else:   # other bits than kept (or sets too small to cut): the whole sets, kept anew
+                            out = measure(v, b, ref["npz"], work, timeout, row["threads"])[1] if k else got
+                            outputs[id(row)] = out
+                            if out is not None:
+                                keep.store(out)
+                    elif ref and k and got is not None and identical(first_k(base, k), got):
                         outputs[id(row)] = base
                         subset_same.add(id(row))
                     elif ref and k:     # other numbers at this thread count: the whole sets, to be scored

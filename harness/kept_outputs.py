@@ -4,7 +4,8 @@ An OpenCL engine on PoCL takes 25-140 ms a sample: its two 64-sample sets cost 8
 (both OpenCL engines, all their files), for outputs that are the same bits night after night as long as the
 file, the engine and the inputs are. The bench keeps them here, keyed by the file's sha256, the backend and
 its version, the thread count and the sha256 of the input arrays; the next run reruns only the first
-``SUBSET_N`` samples of each set and takes the kept outputs when those come out bit-identical (a changed
+``SUBSET_N`` samples of each set (in the row's first timing worker, after its timing) and takes the kept
+outputs when those come out bit-identical (a changed
 driver, device or kernel cache shows there), else it runs the whole sets again. Entries older than
 ``KEEP_DAYS`` are not used (and removed), so every file's sets are run in full at least weekly.
 """
@@ -90,8 +91,9 @@ def note(when: float) -> str:
 
 class Keep:
     """One bench row's kept outputs, for a slow engine only (a backend with ``eval_n``; the others are
-    fast enough to run their sets every time): ``reuse`` reruns the first ``SUBSET_N`` samples per set and returns
-    (kept outputs, when stored) when they come out bit-identical, else None; ``store`` keeps a full run's."""
+    fast enough to run their sets every time): ``lookup`` gives (kept outputs, when stored) or None; the bench
+    reruns the first ``SUBSET_N`` samples per set in the row's first timing worker and takes them when those
+    come out bit-identical; ``store`` keeps a full run's."""
 
     def __init__(self, artifact_dir: Path, variant, backend, version: str | None, threads: int, ref: dict, lock):
         self.dir, self.v, self.b, self.ref, self.lock = Path(artifact_dir), variant, backend, ref, lock
@@ -104,19 +106,8 @@ class Keep:
                 self.ref["inputs_sha"] = inputs_sha256(self.ref["npz"])
             return self.ref["inputs_sha"]
 
-    def reuse(self, work: Path, timeout: float, step) -> tuple[dict, float] | None:
-        from harness.accuracy import measure
-        from harness.row_checks import SUBSET_N, first_k, identical, subset_feed
-        if not self.slow:
-            return None
-        kept = read_entry(self.dir, *self.key, self._inputs())
-        if kept is None:
-            return None
-        with self.lock:
-            step(f"{self.v.name} {self.b.name} t={self.key[3]} outputs (kept; first {SUBSET_N} rerun)")
-            feed = subset_feed(self.ref, SUBSET_N, work)
-        _res, got = measure(self.v, self.b, feed, work, timeout, self.key[3])
-        return kept if got is not None and identical(first_k(kept[0], SUBSET_N), got) else None
+    def lookup(self) -> tuple[dict, float] | None:
+        return read_entry(self.dir, *self.key, self._inputs()) if self.slow else None
 
     def store(self, outputs: dict) -> None:
         if self.slow:

@@ -191,6 +191,11 @@ def _matches(lim: dict, row: dict, version: str | None) -> bool:
             and any(fnmatch.fnmatch(row.get("variant") or "", v) for v in lim["variants"]))
 
 
+def known_limit(limits: list[dict], row: dict, version: str | None) -> dict | None:
+    """The first limit naming ``row``'s backend, engine version and variant (whatever the reason), else None."""
+    return next((lim for lim in limits if _matches(lim, row, version)), None)
+
+
 def apply_known_limits(rows: list[dict], limits: list[dict], versions: Mapping) -> None:
     """Known engine limits (module docstring); ``versions`` {backend: engine version}."""
     for row in rows:

@@ -84,6 +84,22 @@ def test_known_engine_limits_are_unsupported_known_and_a_fixed_one_is_flagged(tm
         load_known_limits(bad)
 
 
+def test_quick_does_not_run_a_known_engine_limit_and_the_full_run_flags_it_fixed(tmp_path):
+    from harness.bench import run_bench
+    from quantization.export import export_all
+    art = tmp_path / "art"
+    export_all(art, [MODEL], variants="onnx.fp32", progress=False)
+    lim = tmp_path / "limits.toml"
+    lim.write_text('[[limit]]\nbackend = "onnxruntime"\nversion = "*"\nvariants = ["*.onnx.fp32"]\n'
+                   'reason = "never"\nwhy = "a limit this engine no longer has"\n')
+    kw = dict(backends=["onnxruntime"], threads=(1,), progress=False, n_eval=8, known_limits=lim)
+    (quick,) = run_bench(art, quick=True, **kw)["rows"]
+    assert quick["status"] == "unsupported" and quick["p50_ms"] is None
+    assert quick["reason"] == "unsupported (known: a limit this engine no longer has; not run by --quick)"
+    (full,) = run_bench(art, quick=False, repeats=1, op_profiles=False, **kw)["rows"]
+    assert full["status"] == "ok" and full["known_limit_fixed"] == "a limit this engine no longer has"
+
+
 def test_every_repeat_gives_the_same_number_of_timed_runs():
     from harness.bench import _merge_latency
     fast = {"latency": {"times_ms": [1.0] * 90, "p50_ms": 1.0, "mean_ms": 1.0}, "load_ms": 1, "loadavg_before": 0,

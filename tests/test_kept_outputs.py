@@ -39,8 +39,14 @@ def test_a_slow_engine_reuses_its_kept_outputs_only_when_its_first_samples_match
     export_all(art, [MODEL], variants="onnx.fp32", progress=False)
     monkeypatch.setattr(OnnxRuntimeBackend, "eval_n", 12, raising=False)     # a slow engine, as OpenCL's
 
+    import harness.bench as bench_mod
+    spawned = []                    # accuracy workers of their own (the kept check runs in the timing worker)
+    real_measure = bench_mod.measure
+    monkeypatch.setattr(bench_mod, "measure", lambda *a, **k: spawned.append(1) or real_measure(*a, **k))
+
     def bench():
         eval_cache.clear()          # as in a new nightly: nothing from this process's validate
+        spawned.clear()
         rows = run_bench(art, backends=["onnxruntime"], threads=(1,), quick=True, progress=False, n_eval=16)["rows"]
         (row,) = [r for r in rows if r["variant"].endswith("onnx.fp32")]
         return row
@@ -49,7 +55,7 @@ def test_a_slow_engine_reuses_its_kept_outputs_only_when_its_first_samples_match
     assert first["status"] == "ok" and "kept" not in (first.get("accuracy_note") or "")
     (kept,) = (art / kept_outputs.DIRNAME).glob("*.npz")
     second = bench()
-    assert second["status"] == "ok" and second["accuracy_note"].startswith("outputs kept from")
+    assert second["status"] == "ok" and second["accuracy_note"].startswith("outputs kept from") and not spawned
     assert second["dmne"] == first["dmne"] and second["max_abs"] == first["max_abs"]
     # the kept numbers no longer what the engine gives on its first samples: the whole sets run again
     with np.load(kept) as z:
@@ -57,7 +63,7 @@ def test_a_slow_engine_reuses_its_kept_outputs_only_when_its_first_samples_match
     np.savez(kept, **wrong)
     third = bench()
     assert third["status"] == "ok" and "kept" not in (third.get("accuracy_note") or "")
-    assert third["max_abs"] == first["max_abs"]
+    assert third["max_abs"] == first["max_abs"] and len(spawned) == 1
 
 
 def test_litert_workers_deny_amx_so_xnnpack_takes_its_vnni_int8_kernels():
