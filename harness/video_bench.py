@@ -282,9 +282,15 @@ def skip_reason(manifest: dict | None) -> str | None:
         else None
 
 
+QUICK_FORMATS = ("tflite",)     # --quick's pipelines: torch's and the mobile files' (the full run: every format)
+
+
 def nightly_step(artifacts: Path, quick: bool = False) -> dict:
-    """The nightly's video section: every pipeline on the test sequences (4 with --quick), the calibration
-    (1 identity with --quick)."""
-    video = measure_video(pipelines_for(artifacts), quick=quick)
+    """The nightly's video section: every pipeline on the test sequences, the calibration; with --quick
+    torch's and the TFLite pipelines on 4 sequences, the calibration on 1 identity."""
+    pipes = pipelines_for(artifacts)
+    if quick:
+        pipes = [p for p in pipes if p["pipeline"] == "torch.fp32" or p["pipeline"].split(".")[0] in QUICK_FORMATS]
+    video = measure_video(pipes, quick=quick)
     video["calibration"] = neutral_calibration(n_ids=1 if quick else CALIB_IDS)
     return video

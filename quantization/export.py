@@ -142,12 +142,8 @@ def _manifest_entry(spec: ModelSpec, v: Variant, data: bytes, ckpt_sha: str | No
 
 def _code_sha() -> str:
     """sha256 over the source of quantization/ and models/ (what the exported bytes are built by)."""
-    import hashlib
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
-    for f in sorted([*root.joinpath("quantization").rglob("*.py"), *root.joinpath("models").rglob("*.py")]):
-        h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
-    return h.hexdigest()
+    from models.provenance import source_sha
+    return source_sha("quantization", "models")
 
 
 def build_key(v: Variant, ckpt_sha: str | None, calib: CalibrationConfig, code_sha: str | None) -> str:

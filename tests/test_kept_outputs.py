@@ -82,3 +82,31 @@ def test_litert_workers_deny_amx_so_xnnpack_takes_its_vnni_int8_kernels():
     env["BLENDBENCH_XNNPACK_AMX"] = "1"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
     assert out.split("\n")[0] == "AMX allowed"
+
+
+def test_a_registered_models_heldout_sets_are_kept_on_disk_and_rebuilt_when_the_source_differs(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from models.registry import get_model
+    monkeypatch.setattr(eval_cache, "DISK", tmp_path)
+    monkeypatch.delenv(eval_cache.DISK_ENV, raising=False)
+    spec, made = get_model(MODEL), []
+
+    def make():
+        made.append(1)
+        return {s: spec.eval_set(4, 3, s == "noisy") for s in ("clean", "noisy")}
+
+    first = eval_cache.sets(spec, 4, 3, make)
+    (kept,) = tmp_path.glob(f"{MODEL}-n4-s3-*.pkl")
+    eval_cache.clear()                          # a new process
+    again = eval_cache.sets(spec, 4, 3, make)
+    assert made == [1] and np.array_equal(again["noisy"].inputs["landmarks"], first["noisy"].inputs["landmarks"])
+    eval_cache.clear()
+    monkeypatch.setattr(eval_cache, "_provenance", lambda: "other source")
+    eval_cache.sets(spec, 4, 3, make)
+    assert made == [1, 1] and not kept.exists() and len(list(tmp_path.glob("*.pkl"))) == 1   # the old one removed
+    eval_cache.clear()
+    outside = replace(spec, eval_set=lambda n, seed, noisy: spec.eval_set(n, seed, noisy))   # not the project's code
+    assert eval_cache.disk_path(outside, 4, 3) is None
+    monkeypatch.setenv(eval_cache.DISK_ENV, "0")
+    assert eval_cache.disk_path(spec, 4, 3) is None
