@@ -335,6 +335,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                 results[id(row)].append(res)
                 if rep == 0:
                     device_proof(row, res.get("profile"))
+                    if res.get("setup"):        # what the worker set before loading (LiteRT: "AMX denied")
+                        row["worker_setup"] = res["setup"]
                     got = read_outputs(dsts) if ref else None
                     if verify:
                         keep, (_kept, when) = verify

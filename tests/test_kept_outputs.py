@@ -66,7 +66,7 @@ def test_a_slow_engine_reuses_its_kept_outputs_only_when_its_first_samples_match
     assert third["max_abs"] == first["max_abs"] and len(spawned) == 1
 
 
-def test_litert_workers_deny_amx_so_xnnpack_takes_its_vnni_int8_kernels():
+def test_litert_workers_deny_amx_so_xnnpack_takes_its_vnni_int8_kernels(tmp_path):
     import platform
     import subprocess
     import sys
@@ -79,6 +79,12 @@ def test_litert_workers_deny_amx_so_xnnpack_takes_its_vnni_int8_kernels():
     env = {**os.environ, "BLENDBENCH_XNNPACK_AMX": ""}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
     assert out.split("\n")[:2] == ["AMX denied", "-1 1"]       # arch_prctl(ARCH_REQ_XCOMP_PERM): EPERM
+    from harness.bench import run_bench
+    from quantization.export import export_all
+    export_all(tmp_path, [MODEL], variants="tflite.fp32", progress=False)
+    (row,) = [r for r in run_bench(tmp_path, backends=["litert"], threads=(1,), quick=True, accuracy=False,
+                                   progress=False, protocol={"min_runs": 5, "min_s": 0.01})["rows"]]
+    assert row["status"] == "ok" and row["worker_setup"] == "AMX denied"       # the row says what its worker did
     env["BLENDBENCH_XNNPACK_AMX"] = "1"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
     assert out.split("\n")[0] == "AMX allowed"
