@@ -1,6 +1,6 @@
 """`blendbench run` on an mp4 it wrote from a synthetic sequence in which the face leaves and re-enters the frame.
 
-    python scripts/video_demo.py [--out reports/video]
+    python scripts/video_demo.py [--out reports/video] [--detector auto|project|haar]
 
 Runs ``blendbench video-data --kinds leave`` into a scratch folder, then ``blendbench run <mp4> --json`` (one
 line per frame) and ``blendbench run <mp4> --overlay``; writes ``run_leave.txt`` (the text run's output),
@@ -33,15 +33,18 @@ def blendbench(*args) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "video")
+    ap.add_argument("--detector", default="auto", help="blendbench run's --detector (default auto)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         blendbench("video-data", "--kinds", "leave", "--seeds", "0", "--out", tmp)
         mp4 = str(Path(tmp) / "leave-test0.mp4")
-        lines = blendbench("run", mp4, "--json").strip().splitlines()
+        det = ["--detector", args.detector]
+        lines = blendbench("run", mp4, "--json", *det).strip().splitlines()
         overlay = str(Path(tmp) / "overlay.mp4")
-        text = blendbench("run", mp4, "--overlay", overlay)
-        (args.out / "run_leave.txt").write_text(f"$ blendbench run leave-test0.mp4 --overlay overlay.mp4\n{text}")
+        text = blendbench("run", mp4, "--overlay", overlay, *det)
+        (args.out / "run_leave.txt").write_text(f"$ blendbench run leave-test0.mp4 --overlay overlay.mp4 "
+                                                f"--detector {args.detector}\n{text}")
         rows = ["frame\tface\tsource\tlost\ttrack\tjawOpen\teyeBlinkLeft"]
         for line in lines:
             d = json.loads(line)

@@ -239,6 +239,8 @@ def test_detector_choice():
     with pytest.raises(BadInput, match="--detector"):
         default_detector("bogus")
     from harness.video import project_detector
+    if project_detector() is not None:                 # shipped weights whose card meets the picture bar
+        assert default_detector()[2] == "blendbench detector"
     if project_detector() is None:                     # task detector without shipped weights
         assert "no shipped weights" in default_detector()[2]
         with pytest.raises(BadInput, match="--detector project"):
