@@ -219,7 +219,7 @@ def skipped_rows(tasks, backends, threads, reason: str) -> list[dict]:
     """The rows MediaPipe's files would have had, skipped with ``reason``."""
     from harness.accuracy import Artifact
     from harness.backends import backends_for
-    from harness.bench import empty_row
+    from harness.bench_rows import empty_row
     rows = []
     for t in (t for t in tasks if t in NAMES):
         v = Artifact(name=NAMES[t], model=t, format="tflite", precision="fp16", path="", release=RELEASE,

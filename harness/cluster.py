@@ -172,7 +172,7 @@ def run_job(job: dict, blobs: dict) -> dict:
 
 # ------------------------------------------------------------------ driver side
 def lost_row(job: dict, reason: str) -> dict:
-    from harness.bench import ROW_KEYS
+    from harness.bench_rows import ROW_KEYS
     r = dict.fromkeys(ROW_KEYS)
     e = job["entry"]
     r.update(model=e["model"], variant=job["variant"], format="torch" if job["backend_name"] == "torch" else e["format"],

@@ -18,7 +18,8 @@ import pytest
 from harness.accuracy import Models, evaluate_variants, manifest_variants
 from harness.backends import BACKENDS, backends_for, resolve_backend
 from harness.backends._tflite import _Tensor
-from harness.bench import ROW_KEYS, run_bench
+from harness.bench import run_bench
+from harness.bench_rows import ROW_KEYS
 from harness.runner import run_worker
 from harness.worker import latency_stats
 

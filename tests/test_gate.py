@@ -101,13 +101,13 @@ def test_quick_does_not_run_a_known_engine_limit_and_the_full_run_flags_it_fixed
 
 
 def test_every_repeat_gives_the_same_number_of_timed_runs():
-    from harness.bench import _merge_latency
+    from harness.bench_rows import merge_latency
     fast = {"latency": {"times_ms": [1.0] * 90, "p50_ms": 1.0, "mean_ms": 1.0}, "load_ms": 1, "loadavg_before": 0,
             "loadavg_after": 0}
     slow = {"latency": {"times_ms": [3.0] * 30, "p50_ms": 3.0, "mean_ms": 3.0}, "load_ms": 1, "loadavg_before": 0,
             "loadavg_after": 0}
     row: dict = {}
-    _merge_latency(row, [fast, slow, fast])
+    merge_latency(row, [fast, slow, fast])
     assert row["runs_per_repeat"] == 30 and row["n_runs"] == 90
     assert row["mean_ms"] == pytest.approx(5.0 / 3)                # pooled all: (180 + 90) / 210 = 1.29
 

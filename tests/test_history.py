@@ -208,8 +208,6 @@ def test_nightly_records_failures_and_still_writes_the_report(tmp_path, monkeypa
         rows = make_run("x", seed=seed)["rows"]
         rows[0]["repeat_p50_ms"] = [x * level["x"] for x in rows[0]["repeat_p50_ms"]]
         return rows
-    from harness.bench import empty_row
-    fake["harness.bench"].empty_row = empty_row         # the baselines' skipped rows are built with it
     fake["harness.bench"].run_bench = lambda d, **kw: {
         "rows": one_row_slower(next(counter)), "machine": {"cpu": "test"}, "versions": {}}
     for name, mod in fake.items():

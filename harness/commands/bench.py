@@ -5,7 +5,8 @@ import argparse
 import json
 from pathlib import Path
 
-from harness.bench import format_rows, run_bench
+from harness.bench import run_bench
+from harness.bench_rows import format_rows
 from harness.commands.options import add_labelled_options, add_list_options
 from harness.history import DEFAULT_DB
 from models.atomic import atomic_write
