@@ -26,7 +26,6 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Mapping, Sequence
 
-
 from models.errors import BadInput
 
 from harness import eval_cache, kept_outputs
@@ -37,10 +36,10 @@ from harness.backends.base import samples_for
 from harness.backends.xnnpack_amx import int8_kernels
 from harness.bench_plan import (cached_op_profile, latency_config, load_op_profiles, op_profile_job, pass_plan,
                                 store_op_profiles)
+from harness.bench_rows import TIMING_PROTOCOL, empty_row, merge_latency
 from harness.machine import machine_info
 from harness.runner import run_worker
 from harness.progress import Steps
-from harness.bench_rows import TIMING_PROTOCOL, empty_row, merge_latency
 
 # rows_at_once: rows of t threads are timed cpu_count // t at a time (harness.bench_plan.pass_plan): on 2
 # cores two 1-thread rows side by side, a 2-thread row alone; False times one row at a time
@@ -48,6 +47,8 @@ QUICK = {"warmup_runs": 3, "warmup_s": 0.05, "min_runs": 20, "min_s": 0.1, "max_
          "slow_runs": 5, "slow_s": 0.3, "rows_at_once": True}
 FULL = {"warmup_runs": 10, "warmup_s": 0.2, "min_runs": 50, "min_s": 0.3, "max_s": 5.0, "block": 20,
         "slow_runs": 10, "slow_s": 1.0, "rows_at_once": True}
+
+
 def _entry_problem(root: Path, e: dict) -> str | None:
     """Why one manifest entry cannot be benchmarked (None if it can)."""
     from quantization.manifest import check_artifact_bytes, sha256_file
