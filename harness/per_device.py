@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from harness.history import History
-from harness.regression import NOISE_WINDOW, compare
+from harness.regression import NOISE_WINDOW, QUICK_FLOOR_PCT, compare
 
 
 def bench_step(args, out_dir: Path, devices: list[str], validation: dict | None) -> dict:
@@ -45,7 +45,7 @@ def compare_step(args, run_id: str, mode: str, rows: list[dict], devices: list[s
             base = h.recent(args.baseline_runs, mode=mode, exclude=run_id, device=d)
             noise = h.recent(max(NOISE_WINDOW, args.baseline_runs), mode=mode, exclude=run_id, device=d)
             per[d] = compare([r for r in rows if r.get("device") == d], base, load_thresholds(args.config),
-                             alpha=args.alpha, noise_runs=noise)
+                             alpha=args.alpha, noise_runs=noise, floor_pct=QUICK_FLOOR_PCT if mode == "quick" else 0.0)
             for f in per[d]["findings"]:
                 f["device"] = d
         if len(per) == 1:

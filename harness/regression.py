@@ -190,15 +190,24 @@ def _repeat_maps(current_rows: list[dict], runs: list[dict], common_mode: bool, 
             dict(zip(ids, common_mode_repeats(raw))), {c: dict(zip(ids, f)) for c, f in per_class.items()})
 
 
+# A --quick run times one repeat per row: its own spread says nothing, and run-to-run noise of one-repeat runs on
+# this machine is past the stored runs' estimate (three quick runs in a row, session 11: the torch rows +15-19 %,
+# lower bounds +0.7 ... +7.1 %; a tinygrad row +2.5 %, bound +0.5 %). A quick run fails on a slowdown only when
+# its lower bound passes this floor (a 1.5x slowdown does); smaller ones are reported as "slower (under the floor)".
+QUICK_FLOOR_PCT = 20.0
+
+
 def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dict | None = None,
             alpha: float = DEFAULT_ALPHA, n_boot: int = DEFAULT_BOOT, noise_runs: list[dict] | None = None,
-            common_mode: bool = True, stat: str | None = None) -> dict:
+            common_mode: bool = True, stat: str | None = None, floor_pct: float = 0.0) -> dict:
     """Findings for one run; ``thresholds`` as from ``harness.validate.load_thresholds()``.
 
     ``baseline_runs``: ``[{"run_id", "rows": [...]}]`` newest first (the last k);
     ``noise_runs``: the longer window used for run-to-run noise (defaults to the baseline);
     ``common_mode``: divide each run's latencies by its common-mode factor first (module docstring);
-    ``stat``: the per-repeat statistic compared, "p10" or "p50" (default :func:`repeat_stat`).
+    ``stat``: the per-repeat statistic compared, "p10" or "p50" (default :func:`repeat_stat`);
+    ``floor_pct``: a latency regression needs its lower bound above this slowdown (``QUICK_FLOOR_PCT`` for quick
+    runs; 0 = any bound past zero).
     """
     from harness.accuracy import bounds_for
     thresholds = thresholds or {}
@@ -254,6 +263,8 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
                          noise=None if key[0] == "*" or not POOLED_T else _with_inflation(
                              row_noise(stored, key, pooled), inflate))
         kind, verdict = "latency", t["verdict"]
+        if key[0] != "*" and verdict == "regression" and t["lower_pct"] < floor_pct:
+            verdict = f"slower (under the {floor_pct:g} % floor)"
         if key[0] == "*":     # the whole-run shift: reported, never a regression (module docstring)
             kind = "latency:common-mode"
             verdict = {"regression": "shift: slower", "improvement": "shift: faster"}.get(verdict, verdict)

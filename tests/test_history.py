@@ -145,6 +145,21 @@ def test_run_to_run_noise_widens_the_margin():
     assert t["verdict"] == "ok" and t["run_sd_pct"] > 2                  # measured run-to-run noise: not
 
 
+def test_a_quick_run_fails_only_on_slowdowns_past_its_floor():
+    from harness.regression import QUICK_FLOOR_PCT
+    base = [{"run_id": f"r0{i}", "rows": make_run(f"r0{i}", seed=i, n_rep=1)["rows"]} for i in range(3)]
+    cur = make_run("r10", seed=10, n_rep=1)["rows"]
+    cur[0]["repeat_p50_ms"] = [x * 1.15 for x in cur[0]["repeat_p50_ms"]]      # 15 %: past zero, under the floor
+    cur[1]["repeat_p50_ms"] = [x * 1.6 for x in cur[1]["repeat_p50_ms"]]       # 60 %: past the floor
+    full = compare(cur, base, common_mode=False)
+    quick = compare(cur, base, common_mode=False, floor_pct=QUICK_FLOOR_PCT)
+    verdicts = {r: {(f["variant"], f["threads"]): f["verdict"] for f in c["findings"]} for r, c in
+                (("full", full), ("quick", quick))}
+    assert verdicts["full"][("blendshapes.onnx.fp32", 1)] == verdicts["full"][("blendshapes.onnx.fp32", 2)] == "regression"
+    assert verdicts["quick"][("blendshapes.onnx.fp32", 1)] == "slower (under the 20 % floor)"
+    assert verdicts["quick"][("blendshapes.onnx.fp32", 2)] == "regression" and quick["regressions"] == 1
+
+
 def test_compare_latency_accuracy_and_status():
     base = [{"run_id": f"r0{i}", "rows": make_run(f"r0{i}", seed=i)["rows"]} for i in range(3)]
     cur = make_run("r10", seed=10)["rows"]
