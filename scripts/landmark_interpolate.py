@@ -43,6 +43,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=64, help="validation renders per set")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--save", nargs=2, metavar=("ALPHA", "OUT"))
+    ap.add_argument("--rule", default="", help="how ALPHA was chosen (recorded in the checkpoint and the card)")
     a = ap.parse_args()
     import torch
 
@@ -56,7 +57,8 @@ def main() -> None:
         alpha, out = float(a.save[0]), Path(a.save[1])
         ck = {k: v for k, v in tuned.items() if k not in ("optimizer", "opt")}
         ck["model"] = blend(base["model"], tuned["model"], alpha)
-        ck["interpolation"] = {"alpha": alpha, "base": str(a.base), "tuned": str(a.tuned), "tuned_step": tuned.get("step")}
+        ck["interpolation"] = {"alpha": alpha, "base": str(a.base), "tuned": str(a.tuned), "tuned_step": tuned.get("step"),
+                               "rule": a.rule}
         torch.save(ck, out)
         print(f"wrote {out}: alpha {alpha:g} between {a.base} and {a.tuned} (step {tuned.get('step')})")
         return

@@ -91,3 +91,21 @@ def test_ship_command_refuses_what_is_not_a_training_checkpoint(tmp_path):
         err = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(err) == 1 and err[0].startswith("error: "), (args, r.stderr[-800:])
     assert not (tmp_path / "o" / "landmarks.json").exists()
+
+
+def test_interpolated_landmark_weights_are_blended_and_said_on_the_card():
+    import importlib.util
+
+    import torch
+
+    from models.landmarks.ship import interpolation_text
+    spec = importlib.util.spec_from_file_location("landmark_interpolate", REPO / "scripts" / "landmark_interpolate.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    base = {"w": torch.zeros(3), "bn.num_batches_tracked": torch.tensor(5)}
+    tuned = {"w": torch.ones(3), "bn.num_batches_tracked": torch.tensor(9)}
+    mixed = mod.blend(base, tuned, 0.25)
+    assert torch.allclose(mixed["w"], torch.full((3,), 0.25)) and int(mixed["bn.num_batches_tracked"]) == 9
+    assert interpolation_text(None) == ""
+    line = interpolation_text({"alpha": 0.5, "base": "a.pt", "tuned": "b.ckpt", "tuned_step": 7, "rule": "r"})
+    assert "0.5 x `a.pt` + 0.5 x the fine-tune" in line and "step 7" in line and "(r)" in line

@@ -48,6 +48,17 @@ STAGES = [
 ]
 
 
+def interpolation_text(interp: dict | None) -> str:
+    """The card's line for weights blended between the shipped ones and a fine-tune (scripts/landmark_interpolate.py)."""
+    if not interp:
+        return ""
+    a = interp["alpha"]
+    return (f"\nShipped weights = {1 - a:g} x `{interp['base']}` + {a:g} x the fine-tune above (`{interp['tuned']}`, "
+            f"step {interp.get('tuned_step')}), every parameter and BatchNorm statistic (`python "
+            f"scripts/landmark_interpolate.py --save {a:g} …`); alpha chosen on the validation split "
+            f"({interp.get('rule', 'see the README')}).\n")
+
+
 def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, seed: int = SEED,
          threads: int = 2, log=print) -> dict:
     """Write ``out_dir``/landmarks.{pt,json,md} from the training checkpoint ``ckpt``; returns the card.
@@ -77,7 +88,7 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
         "sha256": hashlib.sha256(dst.read_bytes()).hexdigest(),
         "params": count_params(net), "flops": flops(net),
         "train": {"steps": meta["step"], "wall_minutes": round((meta.get("wall_seconds") or 0) / 60, 1),
-                  "config": cfg, "evals": meta.get("evals", [])},
+                  "config": cfg, "evals": meta.get("evals", []), "interpolation": meta.get("interpolation")},
         "eval": {"n": n, "n_end_to_end": n_e2e, "seed": seed, "seconds": round(time.time() - t0, 1)},
         "metrics": {"mne_clean": sets["clean"], "mne_noisy": sets["noisy"],
                     **{f"mne_{k}": v for k, v in sets.items() if k.startswith("box_")},
@@ -116,7 +127,7 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
 Stages (steps: command):
 
 {stages}
-
+{interpolation_text(meta.get("interpolation"))}
 ## Measured (`blendbench ship landmarks`; held-out renders, seed {seed}; 146-subset MNE in %)
 
 | set | lips | eyes | avg |

@@ -333,4 +333,4 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
             "first": history[0] if history else None, "evals": evals}
 
 
-SHIPPED_FIELDS = ("wall_seconds", "evals", "stages")   # provenance kept in the shipped weights
+SHIPPED_FIELDS = ("wall_seconds", "evals", "stages", "interpolation")   # provenance kept in the shipped weights
