@@ -57,8 +57,9 @@ def main() -> None:
         alpha, out = float(a.save[0]), Path(a.save[1])
         ck = {k: v for k, v in tuned.items() if k not in ("optimizer", "opt")}
         ck["model"] = blend(base["model"], tuned["model"], alpha)
+        import hashlib
         ck["interpolation"] = {"alpha": alpha, "base": str(a.base), "tuned": str(a.tuned), "tuned_step": tuned.get("step"),
-                               "rule": a.rule}
+                               "base_sha256": hashlib.sha256(a.base.read_bytes()).hexdigest(), "rule": a.rule}
         torch.save(ck, out)
         print(f"wrote {out}: alpha {alpha:g} between {a.base} and {a.tuned} (step {tuned.get('step')})")
         return

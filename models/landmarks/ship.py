@@ -53,7 +53,8 @@ def interpolation_text(interp: dict | None) -> str:
     if not interp:
         return ""
     a = interp["alpha"]
-    return (f"\nShipped weights = {1 - a:g} x `{interp['base']}` + {a:g} x the fine-tune above (`{interp['tuned']}`, "
+    base = f"`{interp['base']}`" + (f" (sha256 {interp['base_sha256'][:12]}…)" if interp.get("base_sha256") else "")
+    return (f"\nShipped weights = {1 - a:g} x {base} + {a:g} x the fine-tune above (`{interp['tuned']}`, "
             f"step {interp.get('tuned_step')}), every parameter and BatchNorm statistic (`python "
             f"scripts/landmark_interpolate.py --save {a:g} …`); alpha chosen on the validation split "
             f"({interp.get('rule', 'see the README')}).\n")
