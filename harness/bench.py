@@ -291,22 +291,17 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                     if res.get("setup"):        # what the worker set before loading (LiteRT: "AMX denied")
                         row["worker_setup"] = res["setup"]
                     got = read_outputs(dsts) if ref else None
-                    if verify:
-                        keep, (_kept, when) = verify
-                        if k and got is not None and identical(first_k(base, k), got):
-                            outputs[id(row)], kept_rows[id(row)] = base, when
-                        else:   # other bits than kept (or sets too small to cut): the whole sets, kept anew
-                            out = measure(v, b, ref["npz"], work, timeout, row["threads"])[1] if k else got
-                            outputs[id(row)] = out
-                            if out is not None:
-                                keep.store(out)
-                    elif ref and k and got is not None and identical(first_k(base, k), got):
-                        outputs[id(row)] = base
-                        subset_same.add(id(row))
-                    elif ref and k:     # other numbers at this thread count: the whole sets, to be scored
-                        outputs[id(row)] = measure(v, b, ref["npz"], work, timeout, row["threads"])[1]
-                    elif ref:
-                        outputs[id(row)] = got
+                    if ref and k and got is not None and identical(first_k(base, k), got):
+                        outputs[id(row)] = base         # the kept outputs, or the first-thread row's
+                        if verify:
+                            kept_rows[id(row)] = verify[1][1]
+                        else:
+                            subset_same.add(id(row))
+                    elif ref:   # other numbers (or sets too small to cut): the whole sets, to be scored (and kept)
+                        outputs[id(row)] = out = measure(v, b, ref["npz"], work, timeout, row["threads"])[1] \
+                            if k else got
+                        if verify and out is not None:
+                            verify[0].store(out)
 
             for rep in range(repeats):
                 todo = [(r, v, b) for r, v, b in configs

@@ -96,7 +96,7 @@ class Keep:
     come out bit-identical; ``store`` keeps a full run's."""
 
     def __init__(self, artifact_dir: Path, variant, backend, version: str | None, threads: int, ref: dict, lock):
-        self.dir, self.v, self.b, self.ref, self.lock = Path(artifact_dir), variant, backend, ref, lock
+        self.dir, self.ref, self.lock = Path(artifact_dir), ref, lock
         self.key = (variant.sha256, backend.name, version, int(threads))
         self.slow = bool(getattr(backend, "eval_n", None))
 

@@ -24,11 +24,10 @@ def blend(base: dict, tuned: dict, alpha: float) -> dict:
 
 
 def val_sets(n: int) -> dict:
-    from models.face.data_engine import DataEngine, EngineConfig, PoseConfig, shared_engine
     from models.landmarks.appearance import LookConfig
     from models.landmarks.task import VAL_SEED_OFFSET, render_set
-    from models.landmarks.train import WIDE_POSE
-    wide = DataEngine(EngineConfig(pose=PoseConfig(**WIDE_POSE)), shared_engine().face)
+    from models.landmarks.train import wide_engine
+    wide = wide_engine()
     kinds = {"plain, clean": dict(augment=False),
              "all realism factors": dict(augment=True, look=LookConfig.preset("real")),
              "wide poses": dict(augment=True, engine=wide)}

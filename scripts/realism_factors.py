@@ -28,17 +28,16 @@ def main() -> None:
     a = ap.parse_args()
     import torch
 
-    from models.face.data_engine import DataEngine, EngineConfig, PoseConfig, shared_engine
     from models.landmarks.appearance import LookConfig
     from models.landmarks.task import EVAL_SEED_OFFSET, predict, render_set, score
-    from models.landmarks.train import WIDE_POSE
+    from models.landmarks.train import wide_engine
     from models.registry import EvalSet, load_model
     torch.set_num_threads(1)
     weights = a.weights or [None]
     labels = a.label or [Path(w).stem if w else "shipped" for w in weights]
     models = {lab: load_model("landmarks", w) for lab, w in zip(labels, weights)}
     seed = EVAL_SEED_OFFSET
-    wide = DataEngine(EngineConfig(pose=PoseConfig(**WIDE_POSE)), shared_engine().face)
+    wide = wide_engine()
     rows = [("plain", dict(tracked=True)), *[(f, dict(tracked=True, look=LookConfig.preset("real", f)))
                                              for f in LookConfig.FACTORS if f != "crop_out"],
             ("all factors", dict(tracked=True, look=LookConfig.preset("real"))),

@@ -101,14 +101,20 @@ def shard_path(data_dir: Path, index: int) -> Path:
     return Path(data_dir) / f"shard_{index:04d}.npz"
 
 
+def wide_engine():
+    """The data engine at WIDE_POSE (yaw +-75, pitch and roll +-45 deg), on the shared face model."""
+    from models.face.data_engine import DataEngine, EngineConfig, PoseConfig, shared_engine
+    return DataEngine(EngineConfig(pose=PoseConfig(**WIDE_POSE)), shared_engine().face)
+
+
 def render_shard(path: Path, index: int, size: int, seed: int, renderer=None, look: LookConfig | None = None,
                  wide: bool = False) -> Path:
     """Render ``size`` clean samples of seed ``(seed, index)`` into one shard file (atomic); ``wide``: at WIDE_POSE."""
-    from models.face.data_engine import DataEngine, EngineConfig, PoseConfig, shared_engine
+    from models.face.data_engine import shared_engine
     from models.landmarks.renderer import Renderer
     g = torch.Generator().manual_seed(seed * SHARD_SEED_STRIDE + index)
     rng = np.random.default_rng([seed, index])
-    engine = DataEngine(EngineConfig(pose=PoseConfig(**WIDE_POSE)), shared_engine().face) if wide else shared_engine()
+    engine = wide_engine() if wide else shared_engine()
     batch = engine.sample(size, g, full=True)
     own = renderer is None
     renderer = renderer or Renderer()
