@@ -64,6 +64,37 @@ def test_glasses_and_occluders_stay_on_the_face():
     assert (o != img).any()
 
 
+def test_hair_and_hats_cover_the_head_not_the_face():
+    from models.face.data_engine import shared_engine
+    import torch
+    from models.landmarks.hair import FACE_OVAL, draw_hair, draw_hat
+    lm = shared_engine().sample(1, torch.Generator().manual_seed(3), full=True).landmarks478[0].numpy()
+    img = np.full((256, 256, 3), 128, np.uint8)
+    nose = np.round(lm[[1], :2]).astype(int)
+    for seed in range(6):
+        for draw in (draw_hair, draw_hat):
+            out = draw(img, lm, np.random.default_rng(seed))
+            changed = (out != img).any(-1)
+            assert changed.sum() > 300                                   # something was drawn
+            assert not changed[nose[0, 1], nose[0, 0]]                   # never over the nose tip
+    hats = [(draw_hat(img, lm, np.random.default_rng(s)) != img).any(-1) for s in range(6)]
+    above = np.round(lm[10, :2] + (lm[10, :2] - lm[152, :2]) * 0.15).astype(int)   # above the forehead
+    assert all(h[above[1], above[0]] for h in hats)
+    assert len(set(FACE_OVAL)) == 36
+
+
+def test_look_check_counts_only_what_rendering_depends_on():
+    from models.landmarks.appearance import LookConfig
+    from models.landmarks.train import stored_render_key
+    plain = LookConfig().render_key()
+    for f in ("hair", "occluders", "camera", "crop_out"):         # drawn per batch: plain shards serve them
+        assert stored_render_key(repr(LookConfig.preset("real", f))) == plain
+    assert stored_render_key(repr(LookConfig.preset("real", "texture"))) != plain
+    old = "LookConfig(p_image_background=0.45, p_gradient=0.25, blur_p=0.4)"    # a shard's look before a field existed
+    assert stored_render_key(old) == plain
+    assert LookConfig.preset("real", "hair").overlays and not LookConfig.preset("real", "texture").overlays
+
+
 def test_camera_factors():
     from models.landmarks.appearance import LookConfig, degrade, jitter_matrix
     rng = np.random.default_rng(0)

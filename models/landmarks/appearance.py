@@ -23,8 +23,9 @@ and the old shards are unchanged; ``LookConfig.preset("real")`` turns them all o
 light), ``side_light_p`` (hard side light: the key light from the side, little ambient),
 ``extra_backgrounds`` (matplotlib's and more of scikit-image's non-face pictures) and ``clutter_p``
 (shapes and text over the background), ``glasses_p`` / ``occluder_p`` (``models.landmarks.occluders``,
-drawn on the fly in training), ``lowres_p`` (down to an IOD of 30-60 px and back), ``motion_blur_p``,
-``gray_p``, ``crop_out_p`` (box crops shifted so part of the face leaves the crop).
+drawn on the fly in training), ``hair_p`` / ``hat_p`` (``models.landmarks.hair``, on the fly too),
+``lowres_p`` (down to an IOD of 30-60 px and back), ``motion_blur_p``, ``gray_p``, ``crop_out_p`` (box
+crops shifted so part of the face leaves the crop).
 """
 from __future__ import annotations
 
@@ -80,12 +81,26 @@ class LookConfig:
     clutter_p: float = 0.0
     glasses_p: float = 0.0
     occluder_p: float = 0.0
+    hair_p: float = 0.0
+    hat_p: float = 0.0
     lowres_p: float = 0.0
     lowres_iod: tuple[float, float] = (30.0, 60.0)
     motion_blur_p: float = 0.0
     crop_out_p: float = 0.0
 
-    FACTORS = ("texture", "light", "background", "occluders", "camera", "crop_out")
+    FACTORS = ("texture", "light", "background", "occluders", "hair", "camera", "crop_out")
+    # the fields the renderer's random stream depends on (the rest are drawn per training batch): shards
+    # rendered with equal values of these are the same shards whatever the other fields say
+    RENDER_FIELDS = ("p_image_background", "p_gradient", "p_noise_background", "texture_p", "fill_light_p",
+                     "side_light_p", "extra_backgrounds", "clutter_p")
+
+    @property
+    def overlays(self) -> bool:
+        """Whether hair, hats, glasses or occluders are drawn over the renders (after rendering)."""
+        return max(self.glasses_p, self.occluder_p, self.hair_p, self.hat_p) > 0
+
+    def render_key(self) -> dict[str, str]:
+        return {k: repr(getattr(self, k)) for k in self.RENDER_FIELDS}
 
     @classmethod
     def preset(cls, name: str, factors: str = "all") -> "LookConfig":
@@ -109,6 +124,8 @@ class LookConfig:
             c.extra_backgrounds, c.clutter_p, c.p_image_background = True, 0.35, 0.6
         if "occluders" in on:
             c.glasses_p, c.occluder_p = 0.2, 0.2
+        if "hair" in on:
+            c.hair_p, c.hat_p = 0.35, 0.12
         if "camera" in on:
             c.lowres_p, c.motion_blur_p, c.gray_p, c.blur_p = 0.3, 0.15, 0.15, 0.5
         if "crop_out" in on:

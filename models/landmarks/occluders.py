@@ -11,15 +11,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from models.landmarks.hair import blend, cover_head
+
 LEFT_EYE = (263, 249, 390, 373, 374, 380, 381, 382, 362, 398, 384, 385, 386, 387, 388, 466)
 RIGHT_EYE = (33, 7, 163, 144, 145, 153, 154, 155, 133, 173, 157, 158, 159, 160, 161, 246)
 TARGETS = (13, 14, 205, 425, 159, 386, 152, 1)     # mouth, cheeks, eyes, chin, nose tip
 SKIN_TONES = np.array([[235, 200, 170], [200, 150, 120], [150, 100, 70], [90, 60, 40]], np.float32)
-
-
-def _blend(img: np.ndarray, layer: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    a = alpha[..., None]
-    return (img.astype(np.float32) * (1 - a) + layer.astype(np.float32) * a).clip(0, 255).astype(np.uint8)
 
 
 def draw_glasses(img: np.ndarray, lm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -57,7 +54,7 @@ def draw_glasses(img: np.ndarray, lm: np.ndarray, rng: np.random.Generator) -> n
         cv2.line(frame, tuple(int(v) for v in outer), tuple(int(v) for v in ear), 255, thick, cv2.LINE_AA)
     out = img
     tint = rng.uniform(0, 255, 3) if rng.uniform() < 0.3 else np.full(3, rng.uniform(150, 255))
-    out = _blend(out, np.broadcast_to(tint, img.shape), lens.astype(np.float32) / 255 * rng.uniform(0.05, 0.5))
+    out = blend(out, np.broadcast_to(tint, img.shape), lens.astype(np.float32) / 255 * rng.uniform(0.05, 0.5))
     # reflection: a bright slanted streak clipped to the lenses
     streak = np.zeros(img.shape[:2], np.uint8)
     c = p[list(LEFT_EYE) + list(RIGHT_EYE)].mean(0) + rng.uniform(-0.3, 0.3, 2) * iod
@@ -65,8 +62,8 @@ def draw_glasses(img: np.ndarray, lm: np.ndarray, rng: np.random.Generator) -> n
     cv2.line(streak, tuple(int(v) for v in c - d), tuple(int(v) for v in c + d), 255,
              max(1, int(iod * rng.uniform(0.05, 0.2))), cv2.LINE_AA)
     streak = cv2.GaussianBlur(streak, (0, 0), max(0.5, iod * 0.02)).astype(np.float32) / 255 * (lens > 0)
-    out = _blend(out, np.full(img.shape, 255, np.uint8), streak * rng.uniform(0.2, 0.8))
-    return _blend(out, np.broadcast_to(np.array(frame_col, np.uint8), img.shape), frame.astype(np.float32) / 255)
+    out = blend(out, np.full(img.shape, 255, np.uint8), streak * rng.uniform(0.2, 0.8))
+    return blend(out, np.broadcast_to(np.array(frame_col, np.uint8), img.shape), frame.astype(np.float32) / 255)
 
 
 def draw_occluder(img: np.ndarray, lm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -104,11 +101,13 @@ def draw_occluder(img: np.ndarray, lm: np.ndarray, rng: np.random.Generator) -> 
         cv2.fillPoly(mask, [np.round(pts).astype(np.int32)], 255, cv2.LINE_AA)
     layer = np.broadcast_to(np.clip(col, 0, 255).astype(np.uint8), img.shape).astype(np.float32)
     shade = cv2.GaussianBlur(rng.normal(1, 0.08, img.shape[:2]).astype(np.float32), (0, 0), 3)[..., None]
-    return _blend(img, layer * shade, cv2.GaussianBlur(mask, (0, 0), 0.7).astype(np.float32) / 255)
+    return blend(img, layer * shade, cv2.GaussianBlur(mask, (0, 0), 0.7).astype(np.float32) / 255)
 
 
 def occlude(img: np.ndarray, lm: np.ndarray, rng: np.random.Generator, cfg) -> np.ndarray:
-    """Glasses with probability ``cfg.glasses_p``, an occluder with ``cfg.occluder_p`` (no draws when both are 0)."""
+    """Hair and a hat (``models.landmarks.hair``, under the rest), glasses with probability ``cfg.glasses_p``,
+    an occluder with ``cfg.occluder_p`` (no draws for a switch at 0)."""
+    img = cover_head(img, lm, rng, cfg)
     if cfg.glasses_p > 0 and rng.uniform() < cfg.glasses_p:
         img = draw_glasses(img, lm, rng)
     if cfg.occluder_p > 0 and rng.uniform() < cfg.occluder_p:

@@ -49,7 +49,7 @@ def render_set(n: int, seed: int, augment: bool, tracked: bool = False, renderer
     artefacts and the crop jitter of training. Tracked crops: each render warped to the crop a first
     pass would give (``models.landmarks.tracking``, true landmarks perturbed by ``EVAL_TRACK_JITTER``), then the
     artefacts if ``augment``. ``renderer``: default :func:`default_renderer`. ``look`` (a ``LookConfig``; default
-    the plain look of the card's sets) also brings its glasses / occluders onto the renders
+    the plain look of the card's sets) also brings its overlays (hair, hats, glasses, occluders) onto the renders
     (``scripts/realism_factors.py`` scores each factor so); ``engine`` another DataEngine (e.g. wider poses)."""
     from models.landmarks.appearance import degrade, render_samples
     from models.landmarks.tracking import warp
@@ -57,7 +57,7 @@ def render_set(n: int, seed: int, augment: bool, tracked: bool = False, renderer
     batch = (engine or shared_engine()).sample(n, g, full=True)
     imgs, lms = render_samples(renderer or default_renderer(), batch, np.random.default_rng(seed), look,
                                augment=augment and not tracked)
-    if look is not None and (look.glasses_p > 0 or look.occluder_p > 0):
+    if look is not None and look.overlays:
         from models.landmarks.occluders import occlude
         occ = np.random.default_rng([seed, TRACK_STREAM + 1])
         imgs = np.stack([occlude(im, lm, occ, look) for im, lm in zip(imgs, lms)]) if len(imgs) else imgs

@@ -6,7 +6,7 @@ JPEG q95 images, 478 true landmarks), each shard drawn from its own seed
 batch from the cache and applies the random artefacts and crop jitter of
 :mod:`models.landmarks.appearance` on the fly, so one render is seen under many
 cameras. ``look=real`` renders the shards with the realism factors of
-``LookConfig.preset("real", factors)`` and draws glasses / occluders on the fly;
+``LookConfig.preset("real", factors)`` and draws hair, hats, glasses and occluders on the fly;
 ``wide_poses`` renders every other shard at yaw +-75, pitch and roll +-45 deg.
 The training curve is scored every ``eval_every`` steps on the VALIDATION split
 (``models.landmarks.task.make_eval_set(..., split="val")``: its own seeds, apart
@@ -27,6 +27,7 @@ config, so ``train`` resumes where it stopped.
 """
 from __future__ import annotations
 
+import re
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -135,14 +136,24 @@ def render_shard(path: Path, index: int, size: int, seed: int, renderer=None, lo
     return Path(path)
 
 
+def stored_render_key(look_repr: str) -> dict[str, str]:
+    """``LookConfig.render_key()`` of the look a shard stored as its repr (fields it predates: the default's)."""
+    default = LookConfig().render_key()
+    found = {k: m.group(1) for k in LookConfig.RENDER_FIELDS if (m := re.search(rf"\b{k}=([^,)]+)", look_repr))}
+    return {**default, **found}
+
+
 def ensure_look(paths: list[Path], cfg: LandmarkTrainConfig) -> None:
-    """Refuse shards rendered with another look than ``cfg``'s."""
-    want = repr(cfg.look_config())
+    """Refuse shards rendered with another look than ``cfg``'s. Only the fields rendering depends on count:
+    the artefacts and overlays are drawn per batch, so e.g. plain shards serve a hair-only or camera-only run."""
+    want = cfg.look_config().render_key()
     for p in paths:
         with np.load(p) as z:
-            got = str(z["look"]) if "look" in z else repr(LookConfig())
-        if got != want:
-            raise BadInput(f"{p}: rendered with another look ({got}); use another data_dir for look={cfg.look}")
+            got = stored_render_key(str(z["look"])) if "look" in z else LookConfig().render_key()
+        diff = {k: (got[k], want[k]) for k in want if got[k] != want[k]}
+        if diff:
+            what = ", ".join(f"{k} {a} (wanted {b})" for k, (a, b) in diff.items())
+            raise BadInput(f"{p}: rendered with another look: {what}; use another data_dir for look={cfg.look}")
 
 
 def ensure_shards(cfg: LandmarkTrainConfig, log=print) -> list[Path]:
