@@ -1,0 +1,116 @@
+"""What each realism factor buys: one short fine-tune per factor, on renders and on the unlabelled photos.
+
+    python scripts/factor_ablation.py train [--runs runs/ablation] [--steps 500]    # ~50 min on 2 cores
+    python scripts/factor_ablation.py table [--runs runs/ablation] [--out reports/factor_ablation]
+
+``train``: from the shipped landmark weights, one fine-tune per factor of the same budget (``--steps`` x batch
+32, lr 5e-4, 70 % tracked crops, half of each batch plain renders, as the shipped fine-tune), whose other half
+has only that factor on, plus a ``control`` whose other half is plain too; two at a time, one thread each. A
+factor drawn per batch (overlays, camera artefacts, crops) trains on the plain shards; one that changes the
+render (texture, light, backgrounds) or the pose on its own shards (rendered by the first run that needs them).
+
+``table``: scores every run, the control and the starting weights on the VALIDATION split's renders
+(``scripts/realism_factors.py --split val``: plain, and each factor alone) and on the unlabelled photos
+(``scripts/photo_agreement.py``: distance to MediaPipe's 146 points, % IOD; the camera-man left out of the
+summary, as MediaPipe's own mesh there is a guess), and writes what each run did against the control.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+PLAIN = "runs/landmark_shards_plain"
+# run -> (the --set overrides of its half of each batch, the realism_factors.py rows that show the factor)
+RUNS = {
+    "control": (["factors=", f"data_dir={PLAIN}"], ["plain"]),
+    "texture": (["factors=texture", "data_dir={runs}/shards_texture"], ["texture"]),
+    "light": (["factors=light", "data_dir={runs}/shards_light"], ["light"]),
+    "background": (["factors=background", "data_dir={runs}/shards_background"], ["background"]),
+    "occluders": (["factors=occluders", f"data_dir={PLAIN}"], ["occluders"]),
+    "hair": (["factors=hair", f"data_dir={PLAIN}"], ["hair"]),
+    "camera": (["factors=camera", f"data_dir={PLAIN}"], ["camera"]),
+    "poses": (["factors=crop_out", "wide_poses=true", "data_dir={runs}/shards_wide"], ["wide poses", "crop_out, box crop"]),
+}
+START = "models/landmarks/weights/landmarks.pt"
+
+
+def train_command(run: str, runs: Path, steps: int, plain: str) -> list[str]:
+    sets = [s.format(runs=runs).replace(PLAIN, plain) for s in RUNS[run][0]]
+    sets += [f"steps={steps}", "look=real", f"init={START}", "threads=1", "lr=5e-4", "p_tracked=0.7", "p_plain=0.5",
+             f"plain_dir={plain}", "plain_shards=12", "eval_every=250", "ckpt_every=100", "shards=5"]
+    return [sys.executable, "-m", "harness.cli", "train", "--model", "landmarks", "--out", str(runs / f"{run}.ckpt"),
+            *[x for s in sets for x in ("--set", s)]]
+
+
+def train(a) -> None:
+    a.runs.mkdir(parents=True, exist_ok=True)
+    names = list(RUNS)
+    lanes = [names[0::2], names[1::2]]
+
+    def lane(runs: list[str]) -> None:
+        for r in runs:
+            with open(a.runs / f"{r}.log", "w") as log:
+                rc = subprocess.call(train_command(r, a.runs, a.steps, a.plain), stdout=log, stderr=subprocess.STDOUT)
+            log_path = a.runs / f"{r}.log"
+            print(f"{r}: done" if rc == 0 else f"{r}: failed (exit {rc}), see {log_path}", flush=True)
+
+    with ThreadPoolExecutor(2) as pool:
+        list(pool.map(lane, lanes))
+
+
+def table(a) -> None:
+    weights = [("start", START)] + [(r, str(a.runs / f"{r}.ckpt")) for r in RUNS if (a.runs / f"{r}.ckpt").is_file()]
+    args = [x for lab, w in weights for x in ("--weights", w, "--label", lab)]
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    renders, photos = a.out.with_name(a.out.name + "_renders"), a.out.with_name(a.out.name + "_photos")
+    subprocess.check_call([sys.executable, "scripts/realism_factors.py", *args, "--split", "val", "--n", str(a.n),
+                           "--out", str(renders), *(["--cache", str(a.cache)] if a.cache else [])])
+    subprocess.check_call([sys.executable, "scripts/photo_agreement.py", *args, "--out", str(photos),
+                           *(["--mp-detector", str(a.mp_detector)] if a.mp_detector else [])])
+    rows = {r["factor"]: r for r in json.loads(renders.with_suffix(".json").read_text())["rows"]}
+    ph = json.loads(photos.with_suffix(".json").read_text())
+
+    def photo(lab: str, who: str | None = None) -> float:
+        import numpy as np
+        d = [r[lab]["d146"] for r in ph["rows"] if lab in r and r["photo"] != "camera" and who in (None, r["photo"])]
+        return float(np.median(d))
+
+    out, lines = [], ["| run | plain renders, val MNE % (vs control) | renders with its factor, val MNE %: control → run "
+                      "| photos, median % IOD to MediaPipe (vs control) | grace_hopper | astronaut |", "|---|---|---|---|---|---|"]
+    ctl = "control"
+    for lab, _ in weights:
+        own = RUNS.get(lab, ([], []))[1] if lab not in ("start", ctl) else []
+        rec = {"run": lab, "plain": rows["plain"][lab], "photos": photo(lab), "grace_hopper": photo(lab, "grace_hopper"),
+               "astronaut": photo(lab, "astronaut"), "own": {f: {"control": rows[f][ctl], "run": rows[f][lab]} for f in own}}
+        out.append(rec)
+        dp = f" ({rec['plain'] - rows['plain'][ctl]:+.2f})" if lab != ctl else ""
+        dq = f" ({rec['photos'] - photo(ctl):+.2f})" if lab != ctl else ""
+        own_txt = "; ".join(f"{f}: {v['control']:.2f} → {v['run']:.2f} ({v['run'] - v['control']:+.2f})"
+                            for f, v in rec["own"].items()) or "—"
+        lines.append(f"| {lab} | {rec['plain']:.2f}{dp} | {own_txt} | {rec['photos']:.2f}{dq} | "
+                     f"{rec['grace_hopper']:.2f} | {rec['astronaut']:.2f} |")
+    a.out.with_suffix(".json").write_text(json.dumps({"n": a.n, "split": "val", "runs": out}, indent=1))
+    a.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("what", choices=("train", "table"))
+    ap.add_argument("--runs", type=Path, default=Path("runs/ablation"))
+    ap.add_argument("--plain", default=PLAIN, help="the plain shards (the original run's seeds; rendered if missing)")
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--n", type=int, default=64, help="validation renders per row")
+    ap.add_argument("--cache", type=Path, help="keep the rendered validation sets here")
+    ap.add_argument("--mp-detector", type=Path, help="MediaPipe face_detector.tflite (default: from the fetched bundle)")
+    ap.add_argument("--out", type=Path, default=Path("reports/factor_ablation"))
+    a = ap.parse_args()
+    train(a) if a.what == "train" else table(a)
+
+
+if __name__ == "__main__":
+    main()
