@@ -2,6 +2,7 @@
 
     python scripts/factor_ablation.py train [--runs runs/ablation] [--steps 500]    # ~50 min on 2 cores
     python scripts/factor_ablation.py table [--runs runs/ablation] [--out reports/factor_ablation]
+    python scripts/factor_ablation.py soup [--runs runs/ablation] [--members control,texture,...] --save SOUP.ckpt
 
 ``train``: from the shipped landmark weights, one fine-tune per factor of the same budget (``--steps`` x batch
 32, lr 5e-4, 70 % tracked crops, half of each batch plain renders, as the shipped fine-tune), whose other half
@@ -13,6 +14,10 @@ render (texture, light, backgrounds) or the pose on its own shards (rendered by 
 (``scripts/realism_factors.py --split val``: plain, and each factor alone) and on the unlabelled photos
 (``scripts/photo_agreement.py``: distance to MediaPipe's 146 points, % IOD; the camera-man left out of the
 summary, as MediaPipe's own mesh there is a guess), and writes what each run did against the control.
+
+``soup``: the mean of the runs' weights (every parameter and BatchNorm statistic; all start from the same
+weights, so they stay in one basin: Wortsman et al., "Model soups", ICML 2022), saved as a checkpoint that
+``scripts/landmark_interpolate.py --tuned`` blends with the shipped weights.
 """
 from __future__ import annotations
 
@@ -98,9 +103,24 @@ def table(a) -> None:
     print("\n".join(lines))
 
 
+def soup(a) -> None:
+    import torch
+    names = a.members.split(",") if a.members else [r for r in RUNS if (a.runs / f"{r}.ckpt").is_file()]
+    cks = [torch.load(a.runs / f"{r}.ckpt", map_location="cpu", weights_only=False) for r in names]
+    first = cks[0]["model"]
+    mean = {k: (sum(c["model"][k] for c in cks) / len(cks) if t.is_floating_point() else t) for k, t in first.items()}
+    out = {k: v for k, v in cks[0].items() if k not in ("optimizer", "opt")}
+    out.update(model=mean, evals=[], wall_seconds=sum(c.get("wall_seconds", 0.0) for c in cks),
+               soup={"members": [str(a.runs / f"{r}.ckpt") for r in names], "steps": [c.get("step") for c in cks],
+                     "how": "uniform mean of the members' weights (scripts/factor_ablation.py soup)"})
+    a.save.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(out, a.save)
+    print(f"wrote {a.save}: the mean of {len(cks)} runs ({', '.join(names)})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=("train", "table"))
+    ap.add_argument("what", choices=("train", "table", "soup"))
     ap.add_argument("--runs", type=Path, default=Path("runs/ablation"))
     ap.add_argument("--plain", default=PLAIN, help="the plain shards (the original run's seeds; rendered if missing)")
     ap.add_argument("--steps", type=int, default=500)
@@ -108,8 +128,10 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, help="keep the rendered validation sets here")
     ap.add_argument("--mp-detector", type=Path, help="MediaPipe face_detector.tflite (default: from the fetched bundle)")
     ap.add_argument("--out", type=Path, default=Path("reports/factor_ablation"))
+    ap.add_argument("--members", default="", help="soup: comma-separated runs (default: every run there)")
+    ap.add_argument("--save", type=Path, default=Path("runs/ablation/soup.ckpt"), help="soup: where to write it")
     a = ap.parse_args()
-    train(a) if a.what == "train" else table(a)
+    {"train": train, "table": table, "soup": soup}[a.what](a)
 
 
 if __name__ == "__main__":
