@@ -84,13 +84,14 @@ def save_checkpoint(path: Path, model, opt, step: int, cfg, state: dict) -> None
 SHIPPED_DEFAULTS = {"wall_seconds": None, "evals": [], "stages": []}
 
 
-def export_weights(ckpt: Path, dst: Path, keep: tuple[str, ...] = ("wall_seconds", "stages")) -> dict:
-    """The shipped form of a training checkpoint: weights, config, step and the ``keep`` provenance fields
-    (no optimizer state), written atomically. Returns the shipped fields but the weights, as JSON values."""
+def export_weights(ckpt: Path, dst: Path, keep: tuple[str, ...] = ("wall_seconds", "stages"),
+                   extra: dict | None = None) -> dict:
+    """The shipped form of a training checkpoint: weights, config, step, the ``keep`` provenance fields and
+    ``extra`` ones (no optimizer state), written atomically. Returns the shipped fields but the weights, as JSON values."""
     import torch
     ck = torch.load(ckpt, map_location="cpu", weights_only=False)
     slim = {"model": ck["model"], "config": ck["config"], "step": ck["step"],
-            **{k: ck.get(k, SHIPPED_DEFAULTS.get(k)) for k in keep}}
+            **{k: ck.get(k, SHIPPED_DEFAULTS.get(k)) for k in keep}, **(extra or {})}
     with atomic_open(dst) as f:
         torch.save(slim, f)
     return json.loads(json.dumps({k: v for k, v in slim.items() if k != "model"}, default=json_default))

@@ -109,3 +109,23 @@ def test_interpolated_landmark_weights_are_blended_and_said_on_the_card():
     assert interpolation_text(None) == ""
     line = interpolation_text({"alpha": 0.5, "base": "a.pt", "tuned": "b.ckpt", "tuned_step": 7, "rule": "r"})
     assert "0.5 x `a.pt` + 0.5 x the fine-tune" in line and "step 7" in line and "(r)" in line
+
+
+def test_a_fine_tune_of_a_fine_tune_keeps_the_chain_on_the_card(tmp_path):
+    """The weights a fine-tune starts from may be a blended fine-tune themselves: the card lists that history,
+    and shipping the same checkpoint again (its init now the file it wrote) does not take itself for its past."""
+    from models.landmarks.ship import history_lines, init_provenance, prior_text
+    stage = {"from_step": 0, "to_step": 40, "minutes": 1.5, "command": "blendbench train --model landmarks --set x=1"}
+    older = tmp_path / "older.pt"
+    torch.save({"model": {}, "config": {"init": "first.pt"}, "step": 40, "wall_seconds": 90.0, "stages": [stage],
+                "interpolation": {"alpha": 0.5, "base": "first.pt", "tuned": "t.ckpt", "tuned_step": 40}}, older)
+    prior = init_provenance(older)
+    assert prior["step"] == 40 and prior["interpolation"]["alpha"] == 0.5 and prior["init"] == "first.pt"
+    lines = "\n".join(history_lines(prior))
+    assert "0 -> 40" in lines and "0.5 x `first.pt`" in lines and prior["sha256"][:12] in lines
+    assert "a 40-step fine-tune (1.5 min) blended 0.5" in prior_text(prior)
+    origin = {"checkpoint": "/x/new.ckpt", "step": 7}
+    torch.save({"model": {}, "config": {"init": str(older)}, "step": 7, "stages": [stage], "prior": prior,
+                "shipped_from": origin}, older)                     # what a ship of new.ckpt wrote over it
+    assert init_provenance(older, origin) == prior
+    assert init_provenance(tmp_path / "missing.pt") is None

@@ -5,9 +5,10 @@ out of the skull's outline, falls over the forehead and down the sides of the fa
 band sits on the forehead. Both are drawn here in the face's own frame (``up`` from the chin to the
 forehead, ``right`` across it, so they roll and scale with the head):
 
-- hair: a volume around the upper face oval (scaled out 1.05-1.35x), short, or long down past the chin;
-  a fringe whose edge (strand by strand) comes down to between the top of the forehead and the brows;
-  with long hair, curtains over the sides of the cheeks. Strands are anisotropic noise along ``up``.
+- hair: a volume around the upper face oval (scaled out 1.05-1.35x), short, or long locks past the chin
+  (behind the face: the landmarks' hull stays visible); a fringe whose wavy, slanted edge comes down to
+  between the top of the forehead and the brows; with long hair, curtains over the cheeks' outer band
+  (never the nose). Strands are anisotropic noise along ``up``. Flat 2D layers: no shadows, no depth.
 - hats: a dome over the top of the head down to a band on the forehead, and for caps a brim.
 
 The landmarks stay the labels of the face under the hair, as MediaPipe's are.

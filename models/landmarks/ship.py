@@ -25,7 +25,16 @@ from models.landmarks.train import SHIPPED_FIELDS
 from models.training import count_params, export_weights, module_from_checkpoint, torch_latency_ms
 
 N_EVAL, N_E2E, SEED = 200, 100, 0
-PRIOR = " (a fine-tune: the weights it started from had 22,389 steps, 355 min, the first 7 stages)"
+FIRST_STEPS, FIRST_MINUTES = 22_389, 355      # the original training (STAGES)
+
+
+def prior_text(prior: dict | None) -> str:
+    """The card's note on how much training the weights a fine-tune started from had."""
+    chain = _chain(prior)
+    more = "".join(f", then a {p['step']:,}-step fine-tune ({(p.get('wall_seconds') or 0) / 60:.1f} min)"
+                   + (f" blended {p['interpolation']['alpha']:g} with the weights before it" if p.get("interpolation") else "")
+                   for p in chain)
+    return f" (a fine-tune: the weights it started from had {FIRST_STEPS:,} steps, {FIRST_MINUTES} min, the first 7 stages{more})"
 
 # How the shipped weights were trained (steps, command, note), for checkpoints from before the trainer recorded its
 # stages (models/stages.py; newer checkpoints carry them and the card lists those). Each stage resumed the same
@@ -56,8 +65,44 @@ def interpolation_text(interp: dict | None) -> str:
     base = f"`{interp['base']}`" + (f" (sha256 {interp['base_sha256'][:12]}…)" if interp.get("base_sha256") else "")
     return (f"\nShipped weights = {1 - a:g} x {base} + {a:g} x the fine-tune above (`{interp['tuned']}`, "
             f"step {interp.get('tuned_step')}), every parameter and BatchNorm statistic (`python "
-            f"scripts/landmark_interpolate.py --save {a:g} …`); alpha chosen on the validation split "
+            f"scripts/landmark_interpolate.py --save {a:g} …`); alpha chosen on held-out data, never the test split "
             f"({interp.get('rule', 'see the README')}).\n")
+
+
+def init_provenance(init: str | Path | None, shipped_from: dict | None = None) -> dict | None:
+    """What the weights a fine-tune started from (``init``) say of their own making: steps, wall time, stages,
+    blend and their own ``prior`` (a chain). Read before shipping, which may replace that very file; when
+    ``init`` already holds a ship of this checkpoint (``shipped_from`` matches), its recorded ``prior`` is it."""
+    if not init or not Path(init).is_file():
+        return None
+    try:
+        w = torch.load(init, map_location="cpu", weights_only=False)
+    except Exception:                          # an unreadable init: the card says less, shipping goes on
+        return None
+    if isinstance(w, dict) and shipped_from and w.get("shipped_from") == shipped_from:
+        return w.get("prior")                 # shipping the same checkpoint again
+    if not isinstance(w, dict) or not w.get("stages"):
+        return None                           # the original weights: their stages are STAGES above
+    return json.loads(json.dumps({"sha256": hashlib.sha256(Path(init).read_bytes()).hexdigest(), "step": w.get("step"),
+                                  "wall_seconds": w.get("wall_seconds"), "stages": w.get("stages"),
+                                  "interpolation": w.get("interpolation"), "prior": w.get("prior"),
+                                  "init": (w.get("config") or {}).get("init")}))
+
+
+def history_lines(prior: dict | None) -> list[str]:
+    """The card's stage lines of the fine-tunes (and blends) before this one, oldest first."""
+    if not prior:
+        return []
+    blend = interpolation_text(prior.get("interpolation")).strip()
+    return (history_lines(prior.get("prior"))
+            + [f"- then from those weights (`init={prior.get('init')}`, steps counted anew):"]
+            + ["  " + line for line in stage_lines(prior["stages"])]
+            + ([f"  - {blend}"] if blend else [])
+            + [f"  - (the result, sha256 {prior['sha256'][:12]}…, is what the next fine-tune started from)"])
+
+
+def _chain(prior: dict | None) -> list[dict]:
+    return [] if not prior else _chain(prior.get("prior")) + [prior]
 
 
 def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, seed: int = SEED,
@@ -68,7 +113,11 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
     out_dir = Path(out_dir)
     dst = out_dir / "landmarks.pt"
     model = module_from_checkpoint(ckpt, lambda c: LandmarkNet(LandmarkConfig.from_dict(c)))    # before writing anything
-    meta = export_weights(ckpt, dst, keep=SHIPPED_FIELDS)
+    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    origin = {"checkpoint": str(Path(ckpt).resolve()), "step": ck.get("step")}
+    prior = init_provenance((ck.get("config") or {}).get("init"), origin)
+    del ck
+    meta = export_weights(ckpt, dst, keep=SHIPPED_FIELDS, extra={"prior": prior, "shipped_from": origin})
     cfg = meta["config"]
     net = LandmarkNet(LandmarkConfig.from_dict(cfg["model"]))
     n_e2e = min(N_E2E, n)
@@ -102,9 +151,10 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
     recorded = meta.get("stages") or []
     old = [f"- {steps}: `{cmd}`{note}" for steps, cmd, note in STAGES]
     if recorded and cfg.get("init"):      # a fine-tune of the shipped weights: their history, then this run's
-        stages = "\n".join(old + [f"- then from those weights (`init={cfg['init']}`, steps counted anew):"]
+        stages = "\n".join(old + history_lines(prior)
+                           + [f"- then from those weights (`init={cfg['init']}`, steps counted anew):"]
                            + ["  " + line for line in stage_lines(recorded)])
-        n_stages = len(STAGES) + len(recorded)
+        n_stages = len(STAGES) + len(recorded) + sum(len(p["stages"]) for p in _chain(prior))
     else:
         stages = "\n".join(stage_lines(recorded) if recorded else old)
         n_stages = len(recorded or STAGES)
@@ -122,7 +172,7 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
 | data | {cfg['shards']} cached shards x {cfg['shard_size']} renders (`{cfg['data_dir']}`, shard k drawn with seed (data seed, k)), data seed {cfg['seed']}, look `{cfg.get('look', 'plain')}` (realism factors `{cfg.get('factors', 'all') if cfg.get('look') == 'real' else 'none'}`, `models/landmarks/appearance.py`), wide poses on odd shards: {cfg.get('wide_poses', False)}; camera artefacts on the fly; each sample on a box crop (crop jitter) or, with probability `p_tracked` = {cfg.get('p_tracked', 0.0)}, on a tracked crop (`models/landmarks/tracking.py`: eyes level, landmark RMS radius {TRACK_RADIUS:g} px, perturbed) |
 | loss | mean 2D point distance / true IOD (146-subset points counted twice) + {cfg['w_z']} x L1 depth / IOD (why: `models/landmarks/train.py`) |
 | optimizer | AdamW lr {cfg['lr']} -> {cfg['lr_min']}, warm-up {cfg['warmup']}, wall-time cosine (budget {cfg['max_minutes']} min), batch {cfg['batch']}, weight decay {cfg['weight_decay']} |
-| steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores{PRIOR if cfg.get('init') else ''}, in {n_stages} stages (below) |
+| steps / wall time | {meta['step']:,} steps, {card['train']['wall_minutes']} min on shared CPU cores{prior_text(prior) if cfg.get('init') else ''}, in {n_stages} stages (below) |
 | command | the stages below, then `blendbench ship landmarks runs/landmarks.ckpt` |
 
 Stages (steps: command):
