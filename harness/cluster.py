@@ -42,7 +42,7 @@ from quantization.manifest import sha256_file
 RESOURCE_PREFIX = "device:"
 CACHE_ENV = "BLENDBENCH_ARTIFACT_CACHE"
 POLL_S = 1.0
-CONNECT_ATTEMPTS = 3
+CONNECT_ATTEMPTS = 4
 CONNECT_BACKOFF_S = 3.0
 
 
@@ -64,8 +64,9 @@ def connect(address: str) -> None:
             ray.init(address=address, namespace="blendbench", log_to_driver=False, logging_level="ERROR")
             return
         except ConnectionAbortedError as e:
-            # the head's Ray Client proxy could not start this driver's server process in time (a loaded head):
-            # the client disconnected cleanly, so asking again is safe
+            # the head's Ray Client proxy could not start this driver's server process in time: a loaded head, or
+            # a start that hangs (seen on a quiet 2-core host: the server's log stays empty, and the next start
+            # answers in a second); the client disconnected cleanly, so asking again is safe
             why = _reason(e)
             if attempt < CONNECT_ATTEMPTS:
                 print(f"cluster: {address}: the head did not start a client server ({why}); retrying", flush=True)

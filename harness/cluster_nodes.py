@@ -30,8 +30,9 @@ DEFAULT_OBJECT_STORE_MB = 100     # artifacts are a few MB; Ray's minimum is ~75
 HEALTH_ENV = {"RAY_health_check_period_ms": "1000", "RAY_health_check_timeout_ms": "1000",
               "RAY_health_check_failure_threshold": "5"}
 # the head's Ray Client proxy waits this long for a driver's own server process to answer (Ray's default, 30 s,
-# is short for a 2-core head that is also importing torch for a nightly)
-CLIENT_SERVER_TIMEOUT_ENV = {"RAY_CLIENT_SERVER_CHECK_CHANNEL_TIMEOUT_S": "120"}
+# is short for a 2-core head that is also importing torch for a nightly); a start that hangs costs this much
+# before the driver asks again (harness.cluster.CONNECT_ATTEMPTS), so not more
+CLIENT_SERVER_TIMEOUT_ENV = {"RAY_CLIENT_SERVER_CHECK_CHANNEL_TIMEOUT_S": "45"}
 
 
 def token_env(token: str | None = None) -> dict:

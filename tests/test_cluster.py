@@ -74,10 +74,10 @@ class LocalCluster:
 
     def devices(self) -> set[str]:
         p = subprocess.run([sys.executable, "-m", "harness.cli", "cluster", "status", self.address], env=self.env,
-                           capture_output=True, text=True, timeout=60, cwd=REPO)
+                           capture_output=True, text=True, timeout=240, cwd=REPO)   # connect() may ask 4 times
         return {ln.split(":")[0] for ln in p.stdout.splitlines() if ": " in ln} if p.returncode == 0 else set()
 
-    def wait_for(self, devices, timeout: float = 120.0) -> None:
+    def wait_for(self, devices, timeout: float = 300.0) -> None:
         deadline = time.monotonic() + timeout
         while not set(devices) <= self.devices():
             dead = [n for n, p in self.procs.items() if p.poll() is not None]
