@@ -97,6 +97,18 @@ def export_weights(ckpt: Path, dst: Path, keep: tuple[str, ...] = ("wall_seconds
     return json.loads(json.dumps({k: v for k, v in slim.items() if k != "model"}, default=json_default))
 
 
+def average_weights(states: list[dict], weights: list[float] | None = None, ints_from: int = -1) -> dict:
+    """Weight-space average of state dicts of one architecture (fine-tunes of the same weights stay in one basin:
+    Wortsman et al., 2022): ``sum(w_i x state_i)`` per floating tensor, the plain mean when ``weights`` is None;
+    integer tensors (BatchNorm's batch counter) are taken from ``states[ints_from]``."""
+    ref = states[ints_from]
+    def mix(k: str):
+        if weights is None:
+            return sum(s[k] for s in states) / len(states)
+        return sum(w * s[k] for w, s in zip(weights, states))
+    return {k: (mix(k) if t.is_floating_point() else t) for k, t in ref.items()}
+
+
 def optimizer_step(opt, model, losses: dict, lr: float, max_norm: float) -> dict[str, float]:
     """One optimizer step at learning rate ``lr`` on ``losses["loss"]``, the gradient norm clipped to
     ``max_norm``; returns the losses as floats (the step's record)."""

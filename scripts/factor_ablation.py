@@ -77,12 +77,10 @@ def table(a) -> None:
     subprocess.check_call([sys.executable, "scripts/photo_agreement.py", *args, "--out", str(photos),
                            *(["--mp-detector", str(a.mp_detector)] if a.mp_detector else [])])
     rows = {r["factor"]: r for r in json.loads(renders.with_suffix(".json").read_text())["rows"]}
-    ph = json.loads(photos.with_suffix(".json").read_text())
+    ph = json.loads(photos.with_suffix(".json").read_text())["summary"]
 
     def photo(lab: str, who: str | None = None) -> float:
-        import numpy as np
-        d = [r[lab]["d146"] for r in ph["rows"] if lab in r and r["photo"] != "camera" and who in (None, r["photo"])]
-        return float(np.median(d))
+        return ph[lab]["median_d146_by_photo"][who] if who else ph[lab]["median_d146_astronaut_hopper"]
 
     out, lines = [], ["| run | plain renders, val MNE % (vs control) | renders with its factor, val MNE %: control → run "
                       "| photos, median % IOD to MediaPipe (vs control) | grace_hopper | astronaut |", "|---|---|---|---|---|---|"]
@@ -107,8 +105,8 @@ def soup(a) -> None:
     import torch
     names = a.members.split(",") if a.members else [r for r in RUNS if (a.runs / f"{r}.ckpt").is_file()]
     cks = [torch.load(a.runs / f"{r}.ckpt", map_location="cpu", weights_only=False) for r in names]
-    first = cks[0]["model"]
-    mean = {k: (sum(c["model"][k] for c in cks) / len(cks) if t.is_floating_point() else t) for k, t in first.items()}
+    from models.training import average_weights
+    mean = average_weights([c["model"] for c in cks], ints_from=0)
     out = {k: v for k, v in cks[0].items() if k not in ("optimizer", "opt")}
     out.update(model=mean, evals=[], wall_seconds=sum(c.get("wall_seconds", 0.0) for c in cks),
                soup={"members": [str(a.runs / f"{r}.ckpt") for r in names], "steps": [c.get("step") for c in cks],

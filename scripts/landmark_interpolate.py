@@ -20,7 +20,8 @@ from pathlib import Path
 
 def blend(base: dict, tuned: dict, alpha: float) -> dict:
     """(1 - alpha) x base + alpha x tuned per tensor; integer tensors (BatchNorm's batch counter) from tuned."""
-    return {k: (t if not t.is_floating_point() else (1.0 - alpha) * base[k] + alpha * t) for k, t in tuned.items()}
+    from models.training import average_weights
+    return average_weights([base, tuned], [1.0 - alpha, alpha])
 
 
 def val_sets(n: int) -> dict:

@@ -169,8 +169,12 @@ def main() -> None:
     summary = {}
     for lab in models:
         d = [r[lab]["d146"] for r in clean if lab in r]
+        # the camera-man is left out of the people's figure: MediaPipe's own mesh on his profile is a guess
         people = [r[lab]["d146"] for r in clean if lab in r and r["photo"] != "camera"]
-        summary[lab] = {"median_d146": float(np.median(d)), "median_d146_astronaut_hopper": float(np.median(people)), "mean_d146": float(np.mean(d)), "max_d146": float(np.max(d)),
+        by_photo = {p: float(np.median([r[lab]["d146"] for r in clean if lab in r and r["photo"] == p]))
+                    for p in dict.fromkeys(r["photo"] for r in clean if lab in r)}
+        summary[lab] = {"median_d146": float(np.median(d)), "median_d146_astronaut_hopper": float(np.median(people)),
+                        "median_d146_by_photo": by_photo, "mean_d146": float(np.mean(d)), "max_d146": float(np.max(d)),
                         "median_d478": float(np.median([r[lab]["d478"] for r in clean if lab in r])), "views": len(d)}
     doc = {"box_margin": BOX_MARGIN, "views": VIEWS, "rows": clean, "summary": summary}
     a.out.with_suffix(".json").write_text(json.dumps(doc, indent=1))

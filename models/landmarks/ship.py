@@ -91,14 +91,14 @@ def init_provenance(init: str | Path | None, shipped_from: dict | None = None) -
 
 def history_lines(prior: dict | None) -> list[str]:
     """The card's stage lines of the fine-tunes (and blends) before this one, oldest first."""
-    if not prior:
-        return []
-    blend = interpolation_text(prior.get("interpolation")).strip()
-    return (history_lines(prior.get("prior"))
-            + [f"- then from those weights (`init={prior.get('init')}`, steps counted anew):"]
-            + ["  " + line for line in stage_lines(prior["stages"])]
-            + ([f"  - {blend}"] if blend else [])
-            + [f"  - (the result, sha256 {prior['sha256'][:12]}…, is what the next fine-tune started from)"])
+    out = []
+    for p in _chain(prior):
+        blend = interpolation_text(p.get("interpolation")).strip()
+        out += ([f"- then from those weights (`init={p.get('init')}`, steps counted anew):"]
+                + ["  " + line for line in stage_lines(p["stages"])]
+                + ([f"  - {blend}"] if blend else [])
+                + [f"  - (the result, sha256 {p['sha256'][:12]}…, is what the next fine-tune started from)"])
+    return out
 
 
 def _chain(prior: dict | None) -> list[dict]:
