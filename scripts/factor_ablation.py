@@ -1,6 +1,6 @@
 """What each realism factor buys: one short fine-tune per factor, on renders and on the unlabelled photos.
 
-    python scripts/factor_ablation.py train [--runs runs/ablation] [--steps 500]    # ~50 min on 2 cores
+    python scripts/factor_ablation.py train [--runs runs/ablation] [--steps 500] [--only shadows,control]   # ~55 min on 2 cores
     python scripts/factor_ablation.py table [--runs runs/ablation] [--out reports/factor_ablation]
     python scripts/factor_ablation.py soup [--runs runs/ablation] [--members control,texture,...] --save SOUP.ckpt
 
@@ -8,7 +8,7 @@
 32, lr 5e-4, 70 % tracked crops, half of each batch plain renders, as the shipped fine-tune), whose other half
 has only that factor on, plus a ``control`` whose other half is plain too; two at a time, one thread each. A
 factor drawn per batch (overlays, camera artefacts, crops) trains on the plain shards; one that changes the
-render (texture, light, backgrounds) or the pose on its own shards (rendered by the first run that needs them).
+render (texture, light, backgrounds, shadows, lashes) or the pose on its own shards (rendered by the first run that needs them).
 
 ``table``: scores every run, the control and the starting weights on the VALIDATION split's renders
 (``scripts/realism_factors.py --split val``: plain, and each factor alone) and on the unlabelled photos
@@ -39,13 +39,15 @@ RUNS = {
     "hair": (["factors=hair", f"data_dir={PLAIN}"], ["hair"]),
     "camera": (["factors=camera", f"data_dir={PLAIN}"], ["camera"]),
     "poses": (["factors=crop_out", "wide_poses=true", "data_dir={runs}/shards_wide"], ["wide poses", "crop_out, box crop"]),
+    "shadows": (["factors=shadows", "data_dir={runs}/shards_shadows"], ["shadows"]),
+    "lashes": (["factors=lashes", "data_dir={runs}/shards_lashes"], ["lashes"]),
 }
 START = "models/landmarks/weights/landmarks.pt"
 
 
-def train_command(run: str, runs: Path, steps: int, plain: str) -> list[str]:
+def train_command(run: str, runs: Path, steps: int, plain: str, start: str = START) -> list[str]:
     sets = [s.format(runs=runs).replace(PLAIN, plain) for s in RUNS[run][0]]
-    sets += [f"steps={steps}", "look=real", f"init={START}", "threads=1", "lr=5e-4", "p_tracked=0.7", "p_plain=0.5",
+    sets += [f"steps={steps}", "look=real", f"init={start}", "threads=1", "lr=5e-4", "p_tracked=0.7", "p_plain=0.5",
              f"plain_dir={plain}", "plain_shards=12", "eval_every=250", "ckpt_every=100", "shards=5"]
     return [sys.executable, "-m", "harness.cli", "train", "--model", "landmarks", "--out", str(runs / f"{run}.ckpt"),
             *[x for s in sets for x in ("--set", s)]]
@@ -53,13 +55,16 @@ def train_command(run: str, runs: Path, steps: int, plain: str) -> list[str]:
 
 def train(a) -> None:
     a.runs.mkdir(parents=True, exist_ok=True)
-    names = list(RUNS)
+    names = a.only.split(",") if a.only else list(RUNS)
+    unknown = sorted(set(names) - set(RUNS))
+    if unknown:
+        raise SystemExit(f"--only: unknown runs {unknown}; known {', '.join(RUNS)}")
     lanes = [names[0::2], names[1::2]]
 
     def lane(runs: list[str]) -> None:
         for r in runs:
             with open(a.runs / f"{r}.log", "w") as log:
-                rc = subprocess.call(train_command(r, a.runs, a.steps, a.plain), stdout=log, stderr=subprocess.STDOUT)
+                rc = subprocess.call(train_command(r, a.runs, a.steps, a.plain, a.start), stdout=log, stderr=subprocess.STDOUT)
             log_path = a.runs / f"{r}.log"
             print(f"{r}: done" if rc == 0 else f"{r}: failed (exit {rc}), see {log_path}", flush=True)
 
@@ -68,7 +73,7 @@ def train(a) -> None:
 
 
 def table(a) -> None:
-    weights = [("start", START)] + [(r, str(a.runs / f"{r}.ckpt")) for r in RUNS if (a.runs / f"{r}.ckpt").is_file()]
+    weights = [("start", a.start)] + [(r, str(a.runs / f"{r}.ckpt")) for r in RUNS if (a.runs / f"{r}.ckpt").is_file()]
     args = [x for lab, w in weights for x in ("--weights", w, "--label", lab)]
     a.out.parent.mkdir(parents=True, exist_ok=True)
     renders, photos = a.out.with_name(a.out.name + "_renders"), a.out.with_name(a.out.name + "_photos")
@@ -83,19 +88,22 @@ def table(a) -> None:
         return ph[lab]["median_d146_by_photo"][who] if who else ph[lab]["median_d146_astronaut_hopper"]
 
     out, lines = [], ["| run | plain renders, val MNE % (vs control) | renders with its factor, val MNE %: control → run "
-                      "| photos, median % IOD to MediaPipe (vs control) | grace_hopper | astronaut |", "|---|---|---|---|---|---|"]
+                      "| photos, median % IOD to MediaPipe (vs control) | grace_hopper | astronaut | photos: lips / eyes |",
+                      "|---|---|---|---|---|---|---|"]
     ctl = "control"
     for lab, _ in weights:
         own = RUNS.get(lab, ([], []))[1] if lab not in ("start", ctl) else []
         rec = {"run": lab, "plain": rows["plain"][lab], "photos": photo(lab), "grace_hopper": photo(lab, "grace_hopper"),
-               "astronaut": photo(lab, "astronaut"), "own": {f: {"control": rows[f][ctl], "run": rows[f][lab]} for f in own}}
+               "astronaut": photo(lab, "astronaut"),
+               **{f"photos_{g}": ph[lab][f"median_d146_{g}_astronaut_hopper"] for g in ("lips", "eyes")},
+               "own": {f: {"control": rows[f][ctl], "run": rows[f][lab]} for f in own}}
         out.append(rec)
         dp = f" ({rec['plain'] - rows['plain'][ctl]:+.2f})" if lab != ctl else ""
         dq = f" ({rec['photos'] - photo(ctl):+.2f})" if lab != ctl else ""
         own_txt = "; ".join(f"{f}: {v['control']:.2f} → {v['run']:.2f} ({v['run'] - v['control']:+.2f})"
                             for f, v in rec["own"].items()) or "—"
         lines.append(f"| {lab} | {rec['plain']:.2f}{dp} | {own_txt} | {rec['photos']:.2f}{dq} | "
-                     f"{rec['grace_hopper']:.2f} | {rec['astronaut']:.2f} |")
+                     f"{rec['grace_hopper']:.2f} | {rec['astronaut']:.2f} | {rec['photos_lips']:.2f} / {rec['photos_eyes']:.2f} |")
     a.out.with_suffix(".json").write_text(json.dumps({"n": a.n, "split": "val", "runs": out}, indent=1))
     a.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
@@ -122,6 +130,8 @@ def main() -> None:
     ap.add_argument("--runs", type=Path, default=Path("runs/ablation"))
     ap.add_argument("--plain", default=PLAIN, help="the plain shards (the original run's seeds; rendered if missing)")
     ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--start", default=START, help="the weights every run starts from (the table's 'start' row)")
+    ap.add_argument("--only", default="", help="train: comma-separated runs (default: all)")
     ap.add_argument("--n", type=int, default=64, help="validation renders per row")
     ap.add_argument("--cache", type=Path, help="keep the rendered validation sets here")
     ap.add_argument("--mp-detector", type=Path, help="MediaPipe face_detector.tflite (default: from the fetched bundle)")

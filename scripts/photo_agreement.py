@@ -102,10 +102,12 @@ def two_passes(predict, img: np.ndarray, box) -> np.ndarray:
 
 
 def agreement(ours: np.ndarray, mp: np.ndarray) -> dict[str, float]:
-    from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
+    from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, regions146, subset146
     iod = float(np.linalg.norm(mp[LEFT_EYE_OUTER, :2] - mp[RIGHT_EYE_OUTER, :2]))
     d = np.linalg.norm(ours[:, :2] - mp[:, :2], axis=1) / iod * 100
-    return {"d146": float(d[subset146()].mean()), "d478": float(d.mean()), "iod_px": iod}
+    d146, reg = d[subset146()], regions146()
+    return {"d146": float(d146.mean()), "d478": float(d.mean()), "iod_px": iod,
+            "d146_lips": float(d146[reg.lips].mean()), "d146_eyes": float(d146[reg.eyes].mean())}
 
 
 def main() -> None:
@@ -173,7 +175,11 @@ def main() -> None:
         people = [r[lab]["d146"] for r in clean if lab in r and r["photo"] != "camera"]
         by_photo = {p: float(np.median([r[lab]["d146"] for r in clean if lab in r and r["photo"] == p]))
                     for p in dict.fromkeys(r["photo"] for r in clean if lab in r)}
+        region = {f"median_d146_{g}_astronaut_hopper": float(np.median([r[lab][f"d146_{g}"] for r in clean
+                                                                         if lab in r and r["photo"] != "camera"]))
+                  for g in ("lips", "eyes")}
         summary[lab] = {"median_d146": float(np.median(d)), "median_d146_astronaut_hopper": float(np.median(people)),
+                        **region,
                         "median_d146_by_photo": by_photo, "mean_d146": float(np.mean(d)), "max_d146": float(np.max(d)),
                         "median_d478": float(np.median([r[lab]["d478"] for r in clean if lab in r])), "views": len(d)}
     doc = {"box_margin": BOX_MARGIN, "views": VIEWS, "rows": clean, "summary": summary}

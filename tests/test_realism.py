@@ -18,6 +18,7 @@ def test_presets_and_factor_switches():
     assert only.texture_p > 0 and only.glasses_p == 0 and only.lowres_p == 0 and not only.extra_backgrounds
     with pytest.raises(BadInput):
         LookConfig.preset("real", "texture,hats")
+    assert LookConfig.preset("real", "shadows").shadow_p > 0 and LookConfig().shadow_p == 0
     with pytest.raises(BadInput):
         LookConfig.preset("photoreal")
 
@@ -178,3 +179,57 @@ def test_live_shards_and_init_from_weights(tmp_path):
     res = train(cfg, tmp_path / "c.ckpt", progress=False, log=log)
     assert res["step"] == 4 and any("started from the weights" in m for m in logs)
     assert any("step 2: +1 shard(s), 2 in all" in m for m in logs), logs
+
+
+def _one_head():
+    """A data-engine sample (its 478 landmarks sit on its render) and the renderer's pose arguments for it."""
+    import torch
+    from models.face.data_engine import shared_engine
+    b = shared_engine().sample(1, torch.Generator().manual_seed(0), full=True)
+    return b, (b.identity[0], b.coeffs[0], b.rotation[0], b.translation[0])
+
+
+@needs_egl
+def test_shadows_only_darken_and_fall_where_the_head_hides_the_light():
+    from models.landmarks.renderer import Renderer, plain_appearance
+    b, args = _one_head()
+    with Renderer() as r:
+        look = plain_appearance(r.mesh)
+        assert not look.shadowed
+        look.light_dir = np.array([0.3, 1.2, 0.6]) / np.linalg.norm([0.3, 1.2, 0.6])   # from above: nose, chin cast
+        base = r.render_rgba(*args, look).astype(int)
+        look.shadow = 1.0
+        cast = r.render_rgba(*args, look).astype(int)
+        look.shadow, look.occlusion = 0.0, 1.0
+        occl = r.render_rgba(*args, look).astype(int)
+        pc = r.camera_vertices(*args)
+        ao = r.vertex_occlusion(pc, r.normals(pc))
+    assert (cast[..., 3] == base[..., 3]).all() and (occl[..., 3] == base[..., 3]).all()
+    for img in (cast, occl):
+        d = img[..., :3].sum(-1) - base[..., :3].sum(-1)
+        # darker in places; brighter nowhere but a few pixels where lips and the mouth's inside are at equal
+        # depth (a second shader may resolve that tie the other way)
+        assert (d > 3).mean() < 0.001 and (d < -30).mean() > 0.005
+    assert 0 <= ao.min() and ao.max() <= 1
+    from models.landmarks.renderer import SOCKET
+    assert ao[r.mesh.labels == SOCKET].mean() < ao[:11248].mean()   # the eye sockets see less of the sky
+
+
+@needs_egl
+def test_eyelashes_darken_the_lid_margins_only():
+    from models.landmarks.appearance import LookConfig, sample_appearance
+    from models.landmarks.renderer import Renderer, plain_appearance
+    b, args = _one_head()
+    with Renderer() as r:
+        look = plain_appearance(r.mesh)
+        base = r.render_rgba(*args, look).astype(int)
+        look.lashes = np.array([0.03, 0.02, 0.02])
+        lash = r.render_rgba(*args, look).astype(int)
+        assert sample_appearance(r.mesh, np.random.default_rng(1), cfg=LookConfig.preset("real", "lashes")).lashes is not None
+    d = lash[..., :3].sum(-1) - base[..., :3].sum(-1)
+    ys, xs = np.nonzero(d < -30)
+    eyes = b.landmarks478[0, [33, 133, 362, 263, 159, 145, 386, 374], :2].numpy()
+    near = np.min(np.hypot(xs[:, None] - eyes[None, :, 0], ys[:, None] - eyes[None, :, 1]), 1)
+    iod = float(np.linalg.norm(eyes[0] - eyes[3]))
+    assert len(ys) > 30 and (near < 0.25 * iod).mean() > 0.95      # darker at the eyes, nowhere else
+    assert (lash[..., 3] >= base[..., 3]).all()

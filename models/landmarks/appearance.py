@@ -25,7 +25,9 @@ light), ``side_light_p`` (hard side light: the key light from the side, little a
 (shapes and text over the background), ``glasses_p`` / ``occluder_p`` (``models.landmarks.occluders``,
 drawn on the fly in training), ``hair_p`` / ``hat_p`` (``models.landmarks.hair``, on the fly too),
 ``lowres_p`` (down to an IOD of 30-60 px and back), ``motion_blur_p``, ``gray_p``, ``crop_out_p`` (box
-crops shifted so part of the face leaves the crop).
+crops shifted so part of the face leaves the crop), ``shadow_p`` (the key light casts shadows and an
+environment light is occluded, ``models.landmarks.renderer``; 40 % of those with the key light from above),
+``lash_p`` (ICT's eyelash strips, semi-transparent, fading to the tips).
 """
 from __future__ import annotations
 
@@ -87,12 +89,14 @@ class LookConfig:
     lowres_iod: tuple[float, float] = (30.0, 60.0)
     motion_blur_p: float = 0.0
     crop_out_p: float = 0.0
+    shadow_p: float = 0.0                    # cast shadows + environment occlusion (renderer), often a top light
+    lash_p: float = 0.0                      # eyelashes (ICT's lash strips, semi-transparent)
 
-    FACTORS = ("texture", "light", "background", "occluders", "hair", "camera", "crop_out")
+    FACTORS = ("texture", "light", "background", "occluders", "hair", "camera", "crop_out", "shadows", "lashes")
     # the fields the renderer's random stream depends on (the rest are drawn per training batch): shards
     # rendered with equal values of these are the same shards whatever the other fields say
     RENDER_FIELDS = ("p_image_background", "p_gradient", "p_noise_background", "texture_p", "fill_light_p",
-                     "side_light_p", "extra_backgrounds", "clutter_p")
+                     "side_light_p", "extra_backgrounds", "clutter_p", "shadow_p", "lash_p")
 
     @property
     def overlays(self) -> bool:
@@ -130,6 +134,10 @@ class LookConfig:
             c.lowres_p, c.motion_blur_p, c.gray_p, c.blur_p = 0.3, 0.15, 0.15, 0.5
         if "crop_out" in on:
             c.crop_out_p = 0.1
+        if "shadows" in on:
+            c.shadow_p = 0.7
+        if "lashes" in on:
+            c.lash_p = 0.8
         return c
 
 
@@ -301,6 +309,16 @@ def sample_appearance(mesh: HeadMesh, rng: np.random.Generator, size: int = 256,
         from models.landmarks.texture import sample_texture
         hair = HAIR_PALETTE[rng.integers(len(HAIR_PALETTE))] * rng.uniform(0.8, 1.2)
         look.texture = sample_texture(rng, hair)
+    if cfg.shadow_p > 0 and rng.uniform() < cfg.shadow_p:     # drawn last: the other draws stay as they were
+        if rng.uniform() < 0.4:                                # a top light (ceiling, sun): brows and nose cast
+            top = np.array([rng.uniform(-0.5, 0.5), rng.uniform(0.8, 1.6), rng.uniform(0.3, 1.0)])
+            look.light_dir = top / np.linalg.norm(top)
+        look.shadow = float(rng.uniform(0.6, 1.0))
+        look.shadow_soft = float(np.exp(rng.uniform(0.0, np.log(8.0))))   # hard edge .. wide penumbra
+        look.occlusion = float(rng.uniform(0.4, 1.0))
+    if cfg.lash_p > 0 and rng.uniform() < cfg.lash_p:
+        look.lashes = HAIR_PALETTE[rng.integers(len(HAIR_PALETTE))] * rng.uniform(0.15, 0.5)   # darker than hair
+        look.lash_alpha = float(rng.uniform(0.35, 0.95))
     return look
 
 
