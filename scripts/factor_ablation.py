@@ -3,6 +3,7 @@
     python scripts/factor_ablation.py train [--runs runs/ablation] [--steps 500] [--only shadows,control]   # ~55 min on 2 cores
     python scripts/factor_ablation.py table [--runs runs/ablation] [--out reports/factor_ablation]
     python scripts/factor_ablation.py soup [--runs runs/ablation] [--members control,texture,...] --save SOUP.ckpt
+    python scripts/factor_ablation.py graft --onto BLEND.ckpt --member lashes --lam 0.5 --save OUT.ckpt
 
 ``train``: from the shipped landmark weights, one fine-tune per factor of the same budget (``--steps`` x batch
 32, lr 5e-4, 70 % tracked crops, half of each batch plain renders, as the shipped fine-tune), whose other half
@@ -18,6 +19,11 @@ summary, as MediaPipe's own mesh there is a guess), and writes what each run did
 ``soup``: the mean of the runs' weights (every parameter and BatchNorm statistic; all start from the same
 weights, so they stay in one basin: Wortsman et al., "Model soups", ICML 2022), saved as a checkpoint that
 ``scripts/landmark_interpolate.py --tuned`` blends with the shipped weights.
+
+``graft``: ``onto`` + lam x (run - control), every parameter and BatchNorm statistic: what a factor's run learned
+beyond the same recipe without it (its "task vector", Ilharco et al., "Editing models with task arithmetic", ICLR
+2023), added to other weights of the same lineage, e.g. a factor a fine-tune's shards lack. Recorded in the
+checkpoint's ``interpolation`` (the card says it), for ``blendbench ship landmarks OUT.ckpt``.
 """
 from __future__ import annotations
 
@@ -124,9 +130,31 @@ def soup(a) -> None:
     print(f"wrote {a.save}: the mean of {len(cks)} runs ({', '.join(names)})")
 
 
+def graft(a) -> None:
+    import hashlib
+
+    import torch
+
+    from models.training import average_weights
+    onto = torch.load(a.onto, map_location="cpu", weights_only=False)
+    run, ctl = (torch.load(a.runs / f"{r}.ckpt", map_location="cpu", weights_only=False) for r in (a.member, "control"))
+    out = {k: v for k, v in onto.items() if k not in ("optimizer", "opt")}
+    out["model"] = average_weights([onto["model"], run["model"], ctl["model"]], [1.0, a.lam, -a.lam], ints_from=0)
+    var = [k for k in out["model"] if k.endswith("running_var")]
+    bad = [k for k in var if (out["model"][k] <= 0).any()]
+    if bad:
+        raise SystemExit(f"graft: lam {a.lam:g} makes BatchNorm variances non-positive ({bad[0]}, ...); use a smaller lam")
+    rec = {"lambda": a.lam, "run": str(a.runs / f"{a.member}.ckpt"), "control": str(a.runs / "control.ckpt"),
+           "run_sha256": hashlib.sha256((a.runs / f"{a.member}.ckpt").read_bytes()).hexdigest(), "member": a.member}
+    out["interpolation"] = {**(onto.get("interpolation") or {}), "graft": rec}
+    a.save.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(out, a.save)
+    print(f"wrote {a.save}: {a.onto} + {a.lam:g} x ({a.member} - control)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=("train", "table", "soup"))
+    ap.add_argument("what", choices=("train", "table", "soup", "graft"))
     ap.add_argument("--runs", type=Path, default=Path("runs/ablation"))
     ap.add_argument("--plain", default=PLAIN, help="the plain shards (the original run's seeds; rendered if missing)")
     ap.add_argument("--steps", type=int, default=500)
@@ -137,9 +165,12 @@ def main() -> None:
     ap.add_argument("--mp-detector", type=Path, help="MediaPipe face_detector.tflite (default: from the fetched bundle)")
     ap.add_argument("--out", type=Path, default=Path("reports/factor_ablation"))
     ap.add_argument("--members", default="", help="soup: comma-separated runs (default: every run there)")
-    ap.add_argument("--save", type=Path, default=Path("runs/ablation/soup.ckpt"), help="soup: where to write it")
+    ap.add_argument("--save", type=Path, default=Path("runs/ablation/soup.ckpt"), help="soup, graft: where to write it")
+    ap.add_argument("--onto", type=Path, help="graft: the weights the run's difference from the control is added to")
+    ap.add_argument("--member", default="lashes", help="graft: the run")
+    ap.add_argument("--lam", type=float, default=1.0, help="graft: the share of (run - control) added")
     a = ap.parse_args()
-    {"train": train, "table": table, "soup": soup}[a.what](a)
+    {"train": train, "table": table, "soup": soup, "graft": graft}[a.what](a)
 
 
 if __name__ == "__main__":

@@ -81,7 +81,7 @@ def mp_detect(det: TFLite, img: np.ndarray):
     x = cv2.resize(sq, (128, 128), interpolation=cv2.INTER_AREA).astype(np.float32) / 127.5 - 1.0
     reg, cls = det(x[None])
     a = anchors()                                       # same 896-anchor layout and order as MediaPipe's
-    score = 1 / (1 + np.exp(-np.clip(cls[0, :, 0], -100, 100)))
+    score = 1 / (1 + np.exp(-np.clip(cls[0, :, 0].astype(np.float64), -100, 100)))
     c = a[:, :2] + reg[0, :, :2] / 128.0
     wh = reg[0, :, 2:4] / 128.0
     boxes = np.concatenate([c - wh / 2, c + wh / 2], 1) * s

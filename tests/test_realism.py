@@ -203,7 +203,8 @@ def test_shadows_only_darken_and_fall_where_the_head_hides_the_light():
         look.shadow, look.occlusion = 0.0, 1.0
         occl = r.render_rgba(*args, look).astype(int)
         pc = r.camera_vertices(*args)
-        ao = r.vertex_occlusion(pc, r.normals(pc))
+        from models.landmarks.shadows import Shadows
+        ao = Shadows(r).vertex_occlusion(pc, r.normals(pc))
     assert (cast[..., 3] == base[..., 3]).all() and (occl[..., 3] == base[..., 3]).all()
     for img in (cast, occl):
         d = img[..., :3].sum(-1) - base[..., :3].sum(-1)

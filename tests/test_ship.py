@@ -129,3 +129,32 @@ def test_a_fine_tune_of_a_fine_tune_keeps_the_chain_on_the_card(tmp_path):
                 "shipped_from": origin}, older)                     # what a ship of new.ckpt wrote over it
     assert init_provenance(older, origin) == prior
     assert init_provenance(tmp_path / "missing.pt") is None
+
+
+def test_a_factor_graft_adds_the_run_minus_its_control_and_the_card_says_so(tmp_path):
+    import importlib.util
+    import types
+
+    import torch
+
+    from models.landmarks.ship import interpolation_text
+    spec = importlib.util.spec_from_file_location("factor_ablation", REPO / "scripts" / "factor_ablation.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    state = lambda w, var: {"w": torch.full((2,), w), "bn.running_var": torch.full((2,), var)}  # noqa: E731
+    torch.save({"model": state(1.0, 1.0), "interpolation": {"alpha": 0.5, "base": "a.pt", "tuned": "b.ckpt"}},
+               tmp_path / "onto.ckpt")
+    torch.save({"model": state(3.0, 1.5)}, tmp_path / "lashes.ckpt")
+    torch.save({"model": state(2.0, 1.0)}, tmp_path / "control.ckpt")
+    args = types.SimpleNamespace(onto=tmp_path / "onto.ckpt", runs=tmp_path, member="lashes", lam=0.5,
+                                 save=tmp_path / "out.ckpt")
+    mod.graft(args)
+    out = torch.load(tmp_path / "out.ckpt", weights_only=False)
+    assert torch.allclose(out["model"]["w"], torch.full((2,), 1.5))
+    assert out["interpolation"]["alpha"] == 0.5 and out["interpolation"]["graft"]["lambda"] == 0.5
+    assert "+ 0.5 x (`" in interpolation_text(out["interpolation"])
+    import pytest
+    args.lam = 3.0                                 # variance 1 + 3 x (0.5 - 1) < 0: refused
+    torch.save({"model": state(3.0, 0.5)}, tmp_path / "lashes.ckpt")
+    with pytest.raises(SystemExit):
+        mod.graft(args)

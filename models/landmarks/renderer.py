@@ -24,16 +24,9 @@ the face composited over the appearance's background. With no fill light and no
 texture the arithmetic is exactly that of the one-light shader (same bytes).
 
 Shadows (``Appearance.shadow`` / ``occlusion`` > 0; a second shader, so looks without them keep
-their bytes): the key light casts shadows through a shadow map (an orthographic depth pass from
-the light, looked up per pixel with percentage-closer filtering over ``shadow_soft`` texels: 1
-is a hard edge, larger a penumbra), and an environment light is occluded per vertex (depth passes
-from ``OCCLUSION_DIRS`` directions over the camera's hemisphere, the fraction of them, weighted by
-the cosine, that see the vertex darkens the ambient and fill terms: eye sockets, the sides of the
-nose, under the chin, the mouth's inside).
-
-Eyelashes (``Appearance.lashes``, an RGB colour; None draws none): ICT's lash strips, which follow the
-blinks, blended over the head after it (depth-tested, not written), their opacity fading from the root
-to the tip; the lower lids' at a quarter of the upper ones'.
+their bytes): a key-light shadow map and per-vertex environment occlusion, ``models.landmarks.shadows``.
+Eyelashes (``Appearance.lashes``): ICT's lash strips blended over the head, ``models.landmarks.lashes``.
+GLSL sources: ``models.landmarks.shaders``.
 """
 from __future__ import annotations
 
@@ -48,6 +41,9 @@ from models.face import ict
 from models.face.data_engine import CameraConfig
 from models.errors import BadInput
 from models.face.face_model import _fit_sphere_centre, face_model
+from models.landmarks import shaders
+from models.landmarks.lashes import Lashes
+from models.landmarks.shadows import Shadows
 
 # vertex ranges (ICT README, inclusive ends + 1)
 SKIN_VERTS = range(0, 11248)
@@ -56,8 +52,6 @@ SOCKET_VERTS = range(13294, 14062)
 GUMS_VERTS = range(14062, 17039)
 TEETH_VERTS = range(17039, 21451)
 N_RENDER_VERTS = 24591            # everything up to the eyeballs; the lashes are drawn apart (Appearance.lashes)
-LASH_VERTS = range(25351, 26719)  # 12 strips of 114 vertices, 3 per lid (upper first, per eye); they follow blinks
-LASH_ROOT_CM = 0.35               # a lash vertex this close to the eyelid's skin is at its root
 # polygon ranges
 SKIN_POLYS = range(0, 11144)
 MOUTH_POLYS = range(11144, 13226)
@@ -113,9 +107,6 @@ class HeadMesh:
     basis: torch.Tensor            # (154, V * 3): [neutral; identity; ICT expression] rows
     neutral: np.ndarray            # (V, 3) neutral vertices (cm), for appearance fields
     uv: np.ndarray                 # (V, 2) ICT texture coordinates (one corner's where a seam splits a vertex)
-    lash_triangles: np.ndarray     # (L_T, 3) int32 into the lash vertices
-    lash_basis: torch.Tensor       # (154, L * 3) the lash vertices' rows of ``basis``'s modes
-    lash_weight: np.ndarray        # (L,) opacity factor: 1 at a lash's root, 0 at its tip; lower lids x 0.25
 
 
 def _eye_angles(neutral: np.ndarray) -> np.ndarray:
@@ -154,31 +145,8 @@ def head_mesh(mouth: bool = True) -> HeadMesh:
     t = len(tri)
     nm = sp.csr_matrix((np.ones(3 * t, np.float32), (tri.T.reshape(-1), np.tile(np.arange(t), 3))), shape=(v, t))
     basis = np.concatenate([neutral[None], d["identity_modes"][:, :v], d["expression_modes"][:, :v]])
-    lash_tri, lash_basis, lash_weight = _lashes(d, neutral)
     return HeadMesh(tri, labels, ang, nm, torch.from_numpy(basis.reshape(len(basis), -1).astype(np.float32)),
-                    neutral.astype(np.float32), vertex_uv()[:v], lash_tri, lash_basis, lash_weight)
-
-
-def _lashes(d: dict, neutral: np.ndarray) -> tuple[np.ndarray, torch.Tensor, np.ndarray]:
-    """ICT's eyelash strips: triangles, modes and the root-to-tip opacity factor of each vertex."""
-    from scipy.spatial import cKDTree
-    lo, hi = LASH_VERTS.start, LASH_VERTS.stop
-    faces = d["faces"]
-    tris = []
-    for q in faces[((faces >= lo) | (faces < 0)).all(1) & (faces[:, 0] >= lo)]:
-        q = q[q >= 0] - lo
-        tris += [(q[0], q[i], q[i + 1]) for i in range(1, len(q) - 1)]
-    lash = d["neutral"][lo:hi].astype(np.float64)
-    dist = cKDTree(neutral[SKIN_VERTS.start:SKIN_VERTS.stop]).query(lash)[0]
-    strip = np.arange(hi - lo) // 114
-    weight = np.zeros(hi - lo, np.float32)
-    for k in range(strip.max() + 1):
-        m = strip == k
-        t = np.clip((dist[m] - LASH_ROOT_CM) / max(dist[m].max() - LASH_ROOT_CM, 1e-6), 0, 1)
-        upper = (k % 6) < 3
-        weight[m] = (1 - t) ** 0.7 * (1.0 if upper else 0.25)
-    modes = np.concatenate([d["neutral"][None, lo:hi], d["identity_modes"][:, lo:hi], d["expression_modes"][:, lo:hi]])
-    return (np.array(tris, np.int32), torch.from_numpy(modes.reshape(len(modes), -1).astype(np.float32)), weight)
+                    neutral.astype(np.float32), vertex_uv()[:v])
 
 
 @lru_cache(maxsize=1)
@@ -207,14 +175,6 @@ def head_vertices(identity: torch.Tensor, coeffs: torch.Tensor, mesh: HeadMesh |
         c = piv[:, e:e + 1]
         x[:, sl] = (x[:, sl] - c) @ rot[:, e].transpose(1, 2) + c
     return x
-
-
-def lash_vertices(identity: torch.Tensor, coeffs: torch.Tensor, mesh: HeadMesh | None = None) -> torch.Tensor:
-    """(B, L, 3) posed-expression eyelash vertices (head coordinates, cm)."""
-    mesh = mesh or head_mesh()
-    w = face_model().weights(torch.as_tensor(identity, dtype=torch.float32).reshape(-1, 100),
-                             torch.as_tensor(coeffs, dtype=torch.float32).reshape(-1, 52))
-    return (w @ mesh.lash_basis).reshape(len(w), -1, 3)
 
 
 PART_COLORS = {MOUTH: (0.30, 0.08, 0.08), SOCKET: (0.55, 0.32, 0.30), GUMS: (0.62, 0.25, 0.25),
@@ -247,145 +207,6 @@ def plain_appearance(mesh: HeadMesh | None = None) -> Appearance:
     return Appearance(base_albedo(mesh, skin, (0.35, 0.22, 0.12)), spec)
 
 
-_VERT = """
-#version 330
-uniform float fx;
-uniform float fy;
-uniform float near;
-uniform float far;
-in vec3 in_pos;
-in vec3 in_nrm;
-in vec3 in_col;
-in float in_spec;
-in vec3 in_tex;
-out vec3 v_pos;
-out vec3 v_nrm;
-out vec3 v_col;
-out float v_spec;
-out vec3 v_tex;
-void main() {
-    v_pos = in_pos; v_nrm = in_nrm; v_col = in_col; v_spec = in_spec; v_tex = in_tex;
-    float w = -in_pos.z;
-    float zc = (far + near) / (far - near) * w - 2.0 * far * near / (far - near);
-    gl_Position = vec4(fx * in_pos.x, fy * in_pos.y, zc, w);
-}
-"""
-
-_FRAG_IN = """in vec3 v_pos;
-in vec3 v_nrm;
-in vec3 v_col;
-in float v_spec;
-in vec3 v_tex;
-out vec4 f_color;
-"""
-_FRAG = """
-#version 330
-uniform vec3 light_dir;
-uniform vec3 light_col;
-uniform vec3 ambient;
-uniform float shininess;
-uniform vec3 inside_col;
-uniform vec3 fill_dir;
-uniform vec3 fill_col;
-uniform sampler2D detail;
-""" + _FRAG_IN + """void main() {
-    vec3 n = normalize(v_nrm);
-    vec3 view = normalize(-v_pos);
-    if (dot(n, view) < 0.0) n = -n;
-    if (!gl_FrontFacing) { f_color = vec4(inside_col * (ambient + light_col * 0.3), 1.0); return; }
-    float diff = max(dot(n, light_dir), 0.0);
-    vec3 h = normalize(light_dir + view);
-    float spec = pow(max(dot(n, h), 0.0), shininess) * v_spec;
-    vec3 col = v_col * mix(vec3(1.0), 2.0 * texture(detail, v_tex.xy).rgb, v_tex.z);
-    f_color = vec4(col * (ambient + light_col * diff + fill_col * max(dot(n, fill_dir), 0.0)) + light_col * spec, 1.0);
-}
-"""
-
-
-_FRAG_SHADOW = (_FRAG.replace("in vec3 v_tex;", "in vec3 v_tex;\nin vec3 v_lpos;\nin float v_ao;", 1)
-                .replace("uniform sampler2D detail;", """uniform sampler2D detail;
-uniform sampler2D shadow_map;
-uniform float shadow_strength;
-uniform float shadow_radius;
-uniform float shadow_bias;
-uniform float occlusion;""")
-                .replace("    float diff = max(dot(n, light_dir), 0.0);", """    float diff = max(dot(n, light_dir), 0.0);
-    float texel = 1.0 / float(textureSize(shadow_map, 0).x);
-    float bias = shadow_bias * (1.0 + 3.0 * (1.0 - diff));
-    float lit = 0.0;
-    for (int i = -2; i <= 2; i++) for (int j = -2; j <= 2; j++) {
-        vec2 at = v_lpos.xy + vec2(i, j) * 0.5 * shadow_radius * texel;
-        lit += (v_lpos.z - bias <= texture(shadow_map, at).r) ? 1.0 : 0.0;
-    }
-    float key = 1.0 - shadow_strength * (1.0 - lit / 25.0);
-    float env = mix(1.0, v_ao, occlusion);""")
-                .replace("col * (ambient + light_col * diff + fill_col * max(dot(n, fill_dir), 0.0)) + light_col * spec",
-                         "col * (env * ambient + key * light_col * diff + env * fill_col * max(dot(n, fill_dir), 0.0))"
-                         " + key * light_col * spec"))
-_VERT_SHADOW = (_VERT.replace("in vec3 in_tex;", "in vec3 in_tex;\nin vec3 in_lpos;\nin float in_ao;")
-                .replace("out vec3 v_tex;", "out vec3 v_tex;\nout vec3 v_lpos;\nout float v_ao;")
-                .replace("v_tex = in_tex;", "v_tex = in_tex; v_lpos = in_lpos; v_ao = in_ao;"))
-# eyelashes: lit like the skin (no specular), semi-transparent; the opacity rides in the texture-weight slot
-_FRAG_LASH = """
-#version 330
-uniform vec3 light_dir;
-uniform vec3 light_col;
-uniform vec3 ambient;
-""" + _FRAG_IN + """void main() {
-    vec3 n = normalize(v_nrm);
-    if (dot(n, normalize(-v_pos)) < 0.0) n = -n;
-    f_color = vec4(v_col * (ambient + light_col * max(dot(n, light_dir), 0.0)), v_tex.z);
-}
-"""
-_VERT_DEPTH = """
-#version 330
-in vec3 in_lpos;
-void main() { gl_Position = vec4(in_lpos * 2.0 - 1.0, 1.0); }
-"""
-_FRAG_DEPTH = """
-#version 330
-void main() { }
-"""
-SHADOW_MAP = 512          # key-light shadow map, texels a side
-OCCLUSION_MAP = 128       # per environment direction
-OCCLUSION_DIRS = 8
-SHADOW_BIAS_CM = 0.12     # depth bias of the key light's lookup (times 1 + 3 (1 - n.l))
-OCCLUSION_BIAS_CM = 0.5
-
-
-def light_frame(d: np.ndarray) -> np.ndarray:
-    """(3, 3) rows u, v, w: an orthonormal frame with w the (unit) direction toward the light."""
-    w = np.asarray(d, np.float64) / np.linalg.norm(d)
-    a = np.array([0.0, 1.0, 0.0]) if abs(w[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    u = np.cross(a, w)
-    u /= np.linalg.norm(u)
-    return np.stack([u, np.cross(w, u), w])
-
-
-def light_coords(pc: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, float]:
-    """(V, 3) orthographic light-space coordinates in [0, 1] (x, y across the map, z = depth from the light,
-    0 nearest) of camera-space vertices ``pc``, and the depth range in cm (to turn a bias in cm into z)."""
-    q = pc.astype(np.float64) @ light_frame(d).T
-    lo, hi = q.min(0), q.max(0)
-    half = 0.5 * (hi[:2] - lo[:2]).max() * 1.02 + 1e-6           # square texels, a margin
-    mid = 0.5 * (hi[:2] + lo[:2])
-    out = np.empty_like(q)
-    out[:, :2] = (q[:, :2] - mid) / (2 * half) + 0.5
-    depth = max(hi[2] - lo[2], 1e-6) * 1.02
-    out[:, 2] = (hi[2] - q[:, 2]) / depth + 0.01
-    return out.astype(np.float32), float(depth)
-
-
-def occlusion_dirs(n: int = OCCLUSION_DIRS) -> np.ndarray:
-    """(n, 3) unit directions over the camera's hemisphere (+z toward the camera), a Fibonacci spiral
-    from the view axis down to 15 degrees above the silhouette plane."""
-    k = np.arange(n) + 0.5
-    z = 1.0 - k / n * (1.0 - np.sin(np.radians(15.0)))
-    r = np.sqrt(1 - z ** 2)
-    a = k * np.pi * (3 - np.sqrt(5))
-    return np.stack([r * np.cos(a), r * np.sin(a), z], 1)
-
-
 def egl_available() -> tuple[bool, str]:
     """Whether a standalone EGL context can be made here, and why not."""
     try:
@@ -416,7 +237,7 @@ class Renderer:
                            "libgl1-mesa-dri") from None
         s = self.camera.size
         ctx = self.ctx
-        self.prog = ctx.program(vertex_shader=_VERT, fragment_shader=_FRAG)
+        self.prog = ctx.program(vertex_shader=shaders.VERT, fragment_shader=shaders.FRAG)
         self.prog["fx"].value = self.camera.focal / self.camera.centre
         self.prog["fy"].value = self.camera.focal / self.camera.centre
         self.prog["near"].value, self.prog["far"].value = near, far
@@ -424,7 +245,7 @@ class Renderer:
         # pos 3, normal 3, colour 3, specular 1, uv 2 + texture weight 1 (skin only)
         self._buf = np.zeros((N_RENDER_VERTS, 13), np.float32)
         self._buf[:, 10:12] = self.mesh.uv / np.array([2.0, 1.0], np.float32)   # the map spans u in [0, 2]
-        self._skin = (self.mesh.labels == SKIN).astype(np.float32)
+        self.skin = (self.mesh.labels == SKIN).astype(np.float32)
         self.vbo = ctx.buffer(reserve=self._buf.nbytes, dynamic=True)
         self.ibo = ctx.buffer(self.mesh.triangles.astype(np.int32).tobytes())
         self.vao = ctx.vertex_array(self.prog, [(self.vbo, "3f 3f 3f 1f 3f", "in_pos", "in_nrm", "in_col", "in_spec",
@@ -433,105 +254,8 @@ class Renderer:
         self.msaa = ctx.framebuffer(color_attachments=[ctx.renderbuffer((s, s), 4, samples=samples)],
                                     depth_attachment=ctx.depth_renderbuffer((s, s), samples=samples))
         self.resolve = ctx.framebuffer(color_attachments=[ctx.renderbuffer((s, s), 4)])
-        self._shadow = None   # programs and maps of the shadow passes, made on first use
-        self._lash = None     # the eyelashes' program and buffer, made on first use
-
-    def _draw_lashes(self, identity, coeffs, rotation, translation, appearance: Appearance) -> None:
-        """Blend the eyelashes over what is drawn (depth-tested, not written): colour over, coverage added."""
-        import moderngl
-        mesh = self.mesh
-        if self._lash is None:
-            prog = self.ctx.program(vertex_shader=_VERT, fragment_shader=_FRAG_LASH)
-            for k in ("fx", "fy", "near", "far"):
-                prog[k].value = self.prog[k].value
-            vbo = self.ctx.buffer(reserve=len(mesh.lash_weight) * 13 * 4, dynamic=True)
-            ibo = self.ctx.buffer(mesh.lash_triangles.astype(np.int32).tobytes())
-            vao = self.ctx.vertex_array(prog, [(vbo, "3f 3f 3f 4x 3f", "in_pos", "in_nrm", "in_col", "in_tex")],
-                                        index_buffer=ibo, index_element_size=4)
-            self._lash = (prog, vbo, vao)
-        prog, vbo, vao = self._lash
-        x = lash_vertices(identity, coeffs, mesh)[0]
-        r = torch.as_tensor(rotation, dtype=torch.float32).reshape(3, 3)
-        pc = (x @ r.T + torch.as_tensor(translation, dtype=torch.float32).reshape(1, 3)).numpy()
-        tri = mesh.lash_triangles
-        fn = np.cross(pc[tri[:, 1]] - pc[tri[:, 0]], pc[tri[:, 2]] - pc[tri[:, 0]])
-        vn = np.zeros_like(pc)
-        for k in range(3):
-            np.add.at(vn, tri[:, k], fn)
-        buf = np.zeros((len(pc), 13), np.float32)
-        buf[:, 0:3] = pc
-        buf[:, 3:6] = vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
-        buf[:, 6:9] = np.asarray(appearance.lashes, np.float32)
-        buf[:, 12] = np.clip(appearance.lash_alpha * mesh.lash_weight, 0, 1)
-        vbo.write(buf)
-        for k in ("light_dir", "light_col", "ambient"):
-            prog[k].value = self.prog[k].value
-        ctx = self.ctx
-        ctx.enable(moderngl.DEPTH_TEST | moderngl.BLEND)
-        ctx.disable(moderngl.CULL_FACE)
-        ctx.blend_func = moderngl.SRC_ALPHA, moderngl.ONE_MINUS_SRC_ALPHA, moderngl.ONE, moderngl.ONE_MINUS_SRC_ALPHA
-        self.msaa.depth_mask = False
-        vao.render(moderngl.TRIANGLES)
-        self.msaa.depth_mask = True
-        ctx.disable(moderngl.BLEND)
-
-    def _shadow_parts(self):
-        if self._shadow is None:
-            ctx = self.ctx
-            prog = ctx.program(vertex_shader=_VERT_SHADOW, fragment_shader=_FRAG_SHADOW)
-            for k in ("fx", "fy", "near", "far", "inside_col"):
-                prog[k].value = self.prog[k].value
-            depth = ctx.program(vertex_shader=_VERT_DEPTH, fragment_shader=_FRAG_DEPTH)
-            lbuf = ctx.buffer(reserve=N_RENDER_VERTS * 16, dynamic=True)
-            maps = {}
-            for size in (SHADOW_MAP, OCCLUSION_MAP):
-                tex = ctx.depth_texture((size, size))
-                tex.compare_func = ""
-                maps[size] = (tex, ctx.framebuffer(depth_attachment=tex))
-            self._shadow = dict(
-                prog=prog, lbuf=lbuf, maps=maps,
-                vao=ctx.vertex_array(prog, [(self.vbo, "3f 3f 3f 1f 3f", "in_pos", "in_nrm", "in_col", "in_spec",
-                                             "in_tex"), (lbuf, "3f 1f", "in_lpos", "in_ao")],
-                                     index_buffer=self.ibo, index_element_size=4),
-                depth_vao=ctx.vertex_array(depth, [(lbuf, "3f 4x", "in_lpos")], index_buffer=self.ibo,
-                                           index_element_size=4))
-        return self._shadow
-
-    def _depth_pass(self, lpos: np.ndarray, size: int, read: bool) -> np.ndarray | None:
-        import moderngl
-        parts = self._shadow_parts()
-        buf = np.zeros((N_RENDER_VERTS, 4), np.float32)
-        buf[:, :3] = lpos
-        parts["lbuf"].write(buf)
-        tex, fbo = parts["maps"][size]
-        fbo.use()
-        fbo.clear(depth=1.0)
-        self.ctx.enable(moderngl.DEPTH_TEST)
-        self.ctx.disable(moderngl.CULL_FACE)       # a shadow caster is any triangle, facing either way
-        parts["depth_vao"].render(moderngl.TRIANGLES)
-        if read:
-            return np.frombuffer(tex.read(), np.float32).reshape(size, size)
-        return None
-
-    def vertex_occlusion(self, pc: np.ndarray, nrm: np.ndarray) -> np.ndarray:
-        """(V,) environment visibility in [0, 1] per vertex: the cosine-weighted share of ``occlusion_dirs``
-        from which the vertex is not hidden by the head, smoothed once over the mesh."""
-        seen = np.zeros(len(pc), np.float64)
-        weight = np.zeros(len(pc), np.float64)
-        s = OCCLUSION_MAP
-        for d in occlusion_dirs():
-            lpos, depth = light_coords(pc, d)
-            zmap = self._depth_pass(lpos, s, read=True)              # row 0 at light-space y = 0 (GL's order)
-            ix = np.clip((lpos[:, 0] * s).astype(int), 0, s - 1)
-            iy = np.clip((lpos[:, 1] * s).astype(int), 0, s - 1)
-            w = np.clip(nrm @ d, 0, None)
-            seen += w * (lpos[:, 2] - OCCLUSION_BIAS_CM / depth <= zmap[iy, ix])
-            weight += w
-        ao = np.where(weight > 1e-6, seen / np.maximum(weight, 1e-6), 1.0)
-        tri = self.mesh.triangles
-        nm = self.mesh.normal_matrix
-        smooth = (nm @ ao[tri].mean(1)) / np.maximum(np.asarray(nm.sum(1)).ravel(), 1)
-        return smooth.astype(np.float32)
+        self._shadows = None  # the shadow passes (models.landmarks.shadows), made on first use
+        self._lashes = None   # the eyelash pass (models.landmarks.lashes), made on first use
 
     def release(self) -> None:
         self.ctx.release()
@@ -566,12 +290,14 @@ class Renderer:
         buf[:, 3:6] = self.normals(pc)
         buf[:, 6:9] = appearance.albedo
         buf[:, 9] = appearance.specular
-        buf[:, 12] = 0.0 if appearance.texture is None else self._skin
+        buf[:, 12] = 0.0 if appearance.texture is None else self.skin
         self.vbo.write(buf)
         ld = np.asarray(appearance.light_dir, np.float64)
         prog, vao = self.prog, self.vao
         if appearance.shadowed:
-            prog, vao = self._shadow_pass(pc, buf[:, 3:6], ld, appearance)
+            if self._shadows is None:
+                self._shadows = Shadows(self)
+            prog, vao = self._shadows.prepare(pc, buf[:, 3:6], ld, appearance)
         if appearance.texture is not None:
             self._bind_texture(appearance.texture, prog)
         prog["light_dir"].value = tuple(float(v) for v in ld / np.linalg.norm(ld))
@@ -587,30 +313,13 @@ class Renderer:
         self.ctx.enable(moderngl.DEPTH_TEST | moderngl.CULL_FACE if self.cull else moderngl.DEPTH_TEST)
         vao.render(moderngl.TRIANGLES)
         if appearance.lashes is not None:
-            for k in ("light_dir", "light_col", "ambient"):
-                self.prog[k].value = prog[k].value
-            self._draw_lashes(identity, coeffs, rotation, translation, appearance)
+            if self._lashes is None:
+                self._lashes = Lashes(self)
+            self._lashes.draw(identity, coeffs, rotation, translation, appearance, prog)
         self.ctx.copy_framebuffer(self.resolve, self.msaa)
         s = self.camera.size
         img = np.frombuffer(self.resolve.read(components=4, alignment=1), np.uint8).reshape(s, s, 4)
         return img[::-1].copy()
-
-    def _shadow_pass(self, pc: np.ndarray, nrm: np.ndarray, ld: np.ndarray, appearance: Appearance):
-        """Render the key light's shadow map and the per-vertex occlusion; the program and VAO that use them."""
-        parts = self._shadow_parts()
-        ao = self.vertex_occlusion(pc, nrm) if appearance.occlusion > 0 else np.ones(len(pc), np.float32)
-        lpos, depth = light_coords(pc, ld)
-        self._depth_pass(lpos, SHADOW_MAP, read=False)
-        buf = np.concatenate([lpos, ao[:, None]], 1).astype(np.float32)
-        parts["lbuf"].write(buf)
-        prog = parts["prog"]
-        parts["maps"][SHADOW_MAP][0].use(1)
-        prog["shadow_map"].value = 1
-        prog["shadow_strength"].value = float(appearance.shadow)
-        prog["shadow_radius"].value = float(appearance.shadow_soft)
-        prog["shadow_bias"].value = SHADOW_BIAS_CM / depth
-        prog["occlusion"].value = float(appearance.occlusion)
-        return prog, parts["vao"]
 
     def _bind_texture(self, tex: np.ndarray, prog=None) -> None:
         import moderngl

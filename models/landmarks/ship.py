@@ -66,7 +66,17 @@ def interpolation_text(interp: dict | None) -> str:
     return (f"\nShipped weights = {1 - a:g} x {base} + {a:g} x the fine-tune above (`{interp['tuned']}`, "
             f"step {interp.get('tuned_step')}), every parameter and BatchNorm statistic (`python "
             f"scripts/landmark_interpolate.py --save {a:g} …`); alpha chosen on held-out data, never the test split "
-            f"({interp.get('rule', 'see the README')}).\n")
+            f"({interp.get('rule', 'see the README')}).\n" + graft_text(interp.get("graft")))
+
+
+def graft_text(graft: dict | None) -> str:
+    """The card's line for a factor run's difference from its control added to the weights (factor_ablation graft)."""
+    if not graft:
+        return ""
+    return (f"\nThen + {graft['lambda']:g} x (`{graft['run']}` - `{graft['control']}`): what the `{graft['member']}` "
+            f"factor's ablation run learned beyond its control run (same recipe without the factor), every parameter "
+            f"and BatchNorm statistic (`python scripts/factor_ablation.py graft --member {graft['member']} "
+            f"--lam {graft['lambda']:g} …`).\n")
 
 
 def init_provenance(init: str | Path | None, shipped_from: dict | None = None) -> dict | None:
