@@ -54,13 +54,18 @@ class ShardFaces:
         return img, self.cache.coverage(j), lm
 
 
+# the render factors the held-out heads have always had (the realism preset before shadows and lashes joined it):
+# the detector's test, validation and calibration sets stay the same renders as the factors grow
+POOL_FACTORS = "texture,light,background"
+
+
 def render_pool(n: int, seed: int, look: LookConfig | None = None) -> FacePool:
-    """``n`` held-out heads rendered with the given look (default: the realism preset), seed ``seed``."""
+    """``n`` held-out heads rendered with the given look (default: ``POOL_FACTORS``), seed ``seed``."""
     from models.face.data_engine import shared_engine
     from models.landmarks.appearance import render_samples
     from models.landmarks.task import default_renderer
     batch = shared_engine().sample(n, torch.Generator().manual_seed(seed), full=True)
-    imgs, lms, alphas = render_samples(default_renderer(), batch, np.random.default_rng(seed), look or LookConfig.preset("real"),
+    imgs, lms, alphas = render_samples(default_renderer(), batch, np.random.default_rng(seed), look or LookConfig.preset("real", POOL_FACTORS),
                                        augment=False, alpha=True)
     return FacePool(list(imgs), list(alphas), list(lms))
 
