@@ -110,6 +110,17 @@ def agreement(ours: np.ndarray, mp: np.ndarray) -> dict[str, float]:
             "d146_lips": float(d146[reg.lips].mean()), "d146_eyes": float(d146[reg.eyes].mean())}
 
 
+def mediapipe_models(det_path: Path | None = None):
+    """MediaPipe's face detector (``det_path``, default the fetched bundle's) and its landmark model as a
+    function of a 256 x 256 crop -> (478, 3); exits with the reason when the baselines are not fetched."""
+    from harness.baselines import detector_path, locate
+    base = locate()
+    if not base.ok:
+        raise SystemExit(f"MediaPipe baselines: {base.reason} (run blendbench fetch-baselines)")
+    lm = TFLite(base.path("landmarks"))
+    return TFLite(det_path or detector_path()), lambda x: lm(x)[0].reshape(478, 3)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weights", action="append", default=[], help="landmark weights to compare (default: shipped)")
@@ -119,16 +130,10 @@ def main() -> None:
     a = ap.parse_args()
     import torch
 
-    from harness.baselines import detector_path, locate
     from models.landmarks.task import predict
     from models.registry import load_model
     torch.set_num_threads(1)
-    base = locate()
-    if not base.ok:
-        raise SystemExit(f"MediaPipe baselines: {base.reason} (run blendbench fetch-baselines)")
-    det_path = a.mp_detector or detector_path()
-    det, mp_lm = TFLite(det_path), TFLite(base.path("landmarks"))
-    mp = lambda x: mp_lm(x)[0].reshape(478, 3)  # noqa: E731
+    det, mp = mediapipe_models(a.mp_detector)
     weights = a.weights or [None]
     labels = a.label or [Path(w).stem if w else "shipped" for w in weights]
     models = {lab: load_model("landmarks", w) for lab, w in zip(labels, weights)}

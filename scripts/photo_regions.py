@@ -39,15 +39,11 @@ def main() -> None:
     import torch
 
     import photo_agreement as pa
-    from harness.baselines import detector_path, locate
     from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER
     from models.landmarks.task import predict
     from models.registry import load_model
     torch.set_num_threads(1)
-    base = locate()
-    if not base.ok:
-        raise SystemExit(f"MediaPipe baselines: {base.reason} (run blendbench fetch-baselines)")
-    det, mp_lm = pa.TFLite(detector_path()), pa.TFLite(base.path("landmarks"))
+    det, mp = pa.mediapipe_models()
     model = load_model("landmarks", a.weights)
     groups = regions()
     views = []
@@ -59,7 +55,7 @@ def main() -> None:
             found = pa.mp_detect(det, img)
             if found is None:
                 continue
-            ref = pa.two_passes(lambda x: mp_lm(x)[0].reshape(478, 3), img, found[0])
+            ref = pa.two_passes(mp, img, found[0])
             ours = pa.two_passes(lambda x: predict(model, x)[0], img, found[0])
             iod = float(np.linalg.norm(ref[LEFT_EYE_OUTER, :2] - ref[RIGHT_EYE_OUTER, :2]))
             d = np.linalg.norm(ours[:, :2] - ref[:, :2], axis=1) / iod * 100
