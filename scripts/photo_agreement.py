@@ -101,10 +101,16 @@ def two_passes(predict, img: np.ndarray, box) -> np.ndarray:
     return tracked.to_image(predict(crop_input(img, tracked)))
 
 
-def agreement(ours: np.ndarray, mp: np.ndarray) -> dict[str, float]:
-    from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, regions146, subset146
+def point_distances(ours: np.ndarray, mp: np.ndarray) -> tuple[np.ndarray, float]:
+    """(478,) 2D distance of each of our points to MediaPipe's, % of MediaPipe's IOD; and that IOD in px."""
+    from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER
     iod = float(np.linalg.norm(mp[LEFT_EYE_OUTER, :2] - mp[RIGHT_EYE_OUTER, :2]))
-    d = np.linalg.norm(ours[:, :2] - mp[:, :2], axis=1) / iod * 100
+    return np.linalg.norm(ours[:, :2] - mp[:, :2], axis=1) / iod * 100, iod
+
+
+def agreement(ours: np.ndarray, mp: np.ndarray) -> dict[str, float]:
+    from models.face.topology import regions146, subset146
+    d, iod = point_distances(ours, mp)
     d146, reg = d[subset146()], regions146()
     return {"d146": float(d146.mean()), "d478": float(d.mean()), "iod_px": iod,
             "d146_lips": float(d146[reg.lips].mean()), "d146_eyes": float(d146[reg.eyes].mean())}

@@ -4,7 +4,7 @@
 
 The astronaut's and grace_hopper's 14 views of ``scripts/photo_agreement.py`` (same MediaPipe box, both models'
 own second pass), the camera-man left out. Per region of the 146 blendshape-input points (lips, eye contours,
-irises, brows, nose, face oval): median over the views of the mean distance to MediaPipe's points, % of
+irises, brows, nose, face oval; the eye contours without the irises, unlike ``regions146().eyes``): median over the views of the mean distance to MediaPipe's points, % of
 MediaPipe's IOD. Per view: the inner lips' gap (points 13-14) and the mouth's width (61-291) by each model, %
 IOD: a mouth one model reads open and the other closed shows there, not in a mean.
 """
@@ -25,7 +25,7 @@ def regions() -> dict[str, np.ndarray]:
     c = connections()
     sub = set(map(int, subset146()))
     pick = lambda *names: sub & {i for n in names for e in c[n] for i in e}  # noqa: E731
-    out = {"lips": pick("FACEMESH_LIPS"), "eyes": pick("FACEMESH_LEFT_EYE", "FACEMESH_RIGHT_EYE"),
+    out = {"lips": pick("FACEMESH_LIPS"), "eye contours": pick("FACEMESH_LEFT_EYE", "FACEMESH_RIGHT_EYE"),
            "irises": sub & set(range(468, 478)), "brows": pick("FACEMESH_LEFT_EYEBROW", "FACEMESH_RIGHT_EYEBROW"),
            "nose": pick("FACEMESH_NOSE"), "face oval": pick("FACEMESH_FACE_OVAL")}
     return {k: np.array(sorted(v)) for k, v in out.items()}
@@ -39,7 +39,6 @@ def main() -> None:
     import torch
 
     import photo_agreement as pa
-    from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER
     from models.landmarks.task import predict
     from models.registry import load_model
     torch.set_num_threads(1)
@@ -57,8 +56,7 @@ def main() -> None:
                 continue
             ref = pa.two_passes(mp, img, found[0])
             ours = pa.two_passes(lambda x: predict(model, x)[0], img, found[0])
-            iod = float(np.linalg.norm(ref[LEFT_EYE_OUTER, :2] - ref[RIGHT_EYE_OUTER, :2]))
-            d = np.linalg.norm(ours[:, :2] - ref[:, :2], axis=1) / iod * 100
+            d, iod = pa.point_distances(ours, ref)
             span = lambda p, ij: float(np.linalg.norm(p[ij[0], :2] - p[ij[1], :2]) / iod * 100)  # noqa: E731
             views.append({"photo": name, "view": kind, **{g: float(d[i].mean()) for g, i in groups.items()},
                           "gap_ours": span(ours, GAP), "gap_mediapipe": span(ref, GAP),

@@ -78,9 +78,7 @@ class Lashes:
         """Blend the lashes into the renderer's MSAA buffer, lit as ``lit_by`` (the head's program) is."""
         import moderngl
         mesh = self.mesh
-        x = lash_vertices(mesh, identity, coeffs)[0]
-        r = torch.as_tensor(rotation, dtype=torch.float32).reshape(3, 3)
-        pc = (x @ r.T + torch.as_tensor(translation, dtype=torch.float32).reshape(1, 3)).numpy()
+        pc = self.r.to_camera(lash_vertices(mesh, identity, coeffs)[0], rotation, translation)
         tri = mesh.triangles
         fn = np.cross(pc[tri[:, 1]] - pc[tri[:, 0]], pc[tri[:, 2]] - pc[tri[:, 0]])
         vn = np.zeros_like(pc)

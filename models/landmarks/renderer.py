@@ -269,7 +269,11 @@ class Renderer:
     # ---- geometry ------------------------------------------------------------------------
     def camera_vertices(self, identity, coeffs, rotation, translation) -> np.ndarray:
         """(V, 3) camera-space vertices of one head (cm)."""
-        x = head_vertices(identity, coeffs, self.mesh)[0]
+        return self.to_camera(head_vertices(identity, coeffs, self.mesh)[0], rotation, translation)
+
+    @staticmethod
+    def to_camera(x: torch.Tensor, rotation, translation) -> np.ndarray:
+        """(V, 3) camera-space points ``R x + t`` of head-space points ``x`` (cm)."""
         r = torch.as_tensor(rotation, dtype=torch.float32).reshape(3, 3)
         t = torch.as_tensor(translation, dtype=torch.float32).reshape(1, 3)
         return (x @ r.T + t).numpy()
