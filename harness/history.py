@@ -210,9 +210,10 @@ class History:
 
     def recent(self, k: int, mode: str | None = None, exclude: str | None = None,
                device: str | None = None) -> list[dict]:
-        """The last k runs (newest first) as ``{"run_id", "created", "rows"}``; with ``device``, the last
-        k runs that measured it and only its rows."""
-        return [{"run_id": r["run_id"], "created": r["created"], "rows": self.run_rows(r["run_id"], device)}
+        """The last k runs (newest first) as ``{"run_id", "created", "machine", "rows"}``; with ``device``, the
+        last k runs that measured it and only its rows."""
+        return [{"run_id": r["run_id"], "created": r["created"], "machine": json.loads(r["machine"] or "null"),
+                 "rows": self.run_rows(r["run_id"], device)}
                 for r in self.runs(mode=mode, limit=k, exclude=exclude, device=device)]
 
     def series(self, mode: str | None = None, limit: int | None = None,

@@ -222,7 +222,8 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
 
     stored = steps.run("store", store)
 
-    comparison = steps.run("compare", lambda: compare_step(args, run_id, mode, rows, devices, bool(stored)))
+    here = None if args.cluster else report.get("machine")
+    comparison = steps.run("compare", lambda: compare_step(args, run_id, mode, rows, devices, bool(stored), here))
     report = update_report(run_dir, steps=steps.records, comparison=comparison)
     return {"run_dir": run_dir, "report": report, "validation": validation, "comparison": comparison,
             "failed_steps": steps.failed()}

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from harness.history import History
+from harness.machine import machine_line, same_machine
 from harness.regression import NOISE_WINDOW, QUICK_FLOOR_PCT, compare
 
 
@@ -34,18 +35,36 @@ def bench_step(args, out_dir: Path, devices: list[str], validation: dict | None)
     return res
 
 
-def compare_step(args, run_id: str, mode: str, rows: list[dict], devices: list[str], stored: bool) -> dict:
+def on_machine(runs: list[dict], machine: dict | None) -> tuple[list[dict], list[dict]]:
+    """(the runs measured on ``machine``'s CPU, the others); ``machine`` None: all runs count."""
+    if machine is None:
+        return runs, []
+    return ([r for r in runs if same_machine(r.get("machine"), machine)],
+            [r for r in runs if not same_machine(r.get("machine"), machine)])
+
+
+def compare_step(args, run_id: str, mode: str, rows: list[dict], devices: list[str], stored: bool,
+                 machine: dict | None = None) -> dict:
     """The regression check of each device against its own last runs, merged: findings carry their device,
-    the counts add up, the summary names each device (one device: that device's comparison as it is)."""
+    the counts add up, the summary names each device (one device: that device's comparison as it is).
+    ``machine`` (a local run's machine block): stored runs of another CPU are left out of the baseline and
+    the noise window (a device name such as "this-machine" can be a new machine each night), and the
+    summary says how many."""
     from harness.validate import load_thresholds
 
     per = {}
     with History(args.db) as h:
         for d in devices:
-            base = h.recent(args.baseline_runs, mode=mode, exclude=run_id, device=d)
-            noise = h.recent(max(NOISE_WINDOW, args.baseline_runs), mode=mode, exclude=run_id, device=d)
+            window = max(NOISE_WINDOW, args.baseline_runs)
+            runs, other = on_machine(h.recent(2 * window if machine else window, mode=mode, exclude=run_id,
+                                              device=d), machine)
+            base, noise = runs[:args.baseline_runs], runs[:window]
             per[d] = compare([r for r in rows if r.get("device") == d], base, load_thresholds(args.config),
                              alpha=args.alpha, noise_runs=noise, floor_pct=QUICK_FLOOR_PCT if mode == "quick" else 0.0)
+            if other:
+                per[d]["other_machine_runs"] = [r["run_id"] for r in other]
+                per[d]["summary"] += (f" ({len(other)} stored run(s) of another machine left out, e.g. "
+                                      f"{machine_line(other[0].get('machine'))}; this run: {machine_line(machine)})")
             for f in per[d]["findings"]:
                 f["device"] = d
         if len(per) == 1:

@@ -89,8 +89,13 @@ def int8_static(job: ExportJob, exclude: tuple[str, ...] = (), only: list[str] |
         # landmark model's last conv has the pixel scale folded in, so an int8 output is a ~1 px grid.
         heads = head_nodes(onnx.load(str(pre)))
         exclude = tuple(exclude) + _float_first(onnx.load(str(pre)), job.spec.name, "int8-static")
+        # reduce_range: 7-bit weights. On x86 without VNNI (AVX2 only, e.g. an AMD EPYC) ONNX Runtime multiplies
+        # u8 activations by s8 weights with VPMADDUBSW, whose pairwise int16 sums saturate at 8-bit weights
+        # (255 * 127 * 2 > 32767): the landmark file lost dMNE 0.142 there against 0.004 on a VNNI machine.
+        # With 7 bits the sums fit (255 * 63 * 2), so a file's accuracy no longer depends on the CPU running it.
         quantize_static(str(pre), str(out), OrtDataReader(job.samples), quant_format=QuantFormat.QDQ,
-                        per_channel=True, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+                        per_channel=True, reduce_range=True, activation_type=QuantType.QInt8,
+                        weight_type=QuantType.QInt8,
                         calibrate_method=ort_method(job.calib.method), op_types_to_quantize=["Conv", "Clip", "Relu"],
                         nodes_to_exclude=heads + list(exclude), nodes_to_quantize=only)
         model = int8_weights(onnx.load(str(out)), [h for h in heads if h not in exclude and (only is None or h in only)])

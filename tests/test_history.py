@@ -350,3 +350,27 @@ def test_fewer_than_3_stored_runs_take_a_prior_run_to_run_noise():
     assert regs == {("blendshapes.onnx.int8-dynamic", 1)} and "provisional" in c["summary"]
     f = next(f for f in c["findings"] if f["variant"] == "blendshapes.onnx.fp32" and f["threads"] == 1)
     assert f["verdict"] == "ok" and "unknown (taken as 3%)" in f["detail"]
+
+
+def test_runs_of_another_cpu_are_left_out_of_the_baseline(tmp_path):
+    """"this-machine" can be a new machine each night: a baseline measured on another CPU is not this one's."""
+    from harness.machine import machine_line, same_machine
+    from harness.per_device import compare_step
+    epyc = {"cpu": "AMD EPYC", "isa": "avx2 fma f16c", "cores_logical": 2}
+    xeon = {"cpu": "Intel Xeon", "isa": "avx2 fma f16c avx512f avx512_vnni", "cores_logical": 2}
+    assert same_machine(epyc, {**epyc, "mem_gb": 4}) and same_machine(epyc, {"cpu": "AMD EPYC"})   # older records
+    assert not same_machine(epyc, xeon) and not same_machine(epyc, {**epyc, "isa": "avx2"})
+    assert machine_line(epyc) == "AMD EPYC (avx2 fma f16c), 2 cores"
+    db = tmp_path / "h.sqlite"
+    with History(db) as h:
+        for k, m in enumerate((xeon, xeon, epyc)):
+            h.store_run({**make_run(f"r0{k}", seed=k), "machine": m})
+    cur = make_run("r09", seed=9)["rows"]
+    for r in cur:
+        r["device"] = "this-machine"
+    args = types.SimpleNamespace(db=db, baseline_runs=5, config=None, alpha=0.01)
+    c = compare_step(args, "r09", "full", cur, ["this-machine"], stored=False, machine=epyc)
+    assert c["baseline_runs"] == ["r02"] and c["other_machine_runs"] == ["r01", "r00"]
+    assert "2 stored run(s) of another machine left out, e.g. Intel Xeon" in c["summary"]
+    c = compare_step(args, "r09", "full", cur, ["this-machine"], stored=False)
+    assert c["baseline_runs"] == ["r02", "r01", "r00"] and "left out" not in c["summary"]
