@@ -3,39 +3,16 @@
     python scripts/teeth_smiles.py [--weights W.pt] [--n 64]
 
 The VALIDATION split's seeds, tracked crops, clean: the plain set as the card draws it, and the same faces with
-the prior's mouth overridden by a smile that bares the teeth (mouthSmile 0.5-1, mouthUpperUp 0.4-0.9,
-mouthLowerDown 0.3-0.8 on both sides, jawOpen 0-0.15), which the prior's random mix of 1-4 mouth shapes rarely
-draws. Prints the MNE (lips / eyes / avg) and the median inner lips' gap (points 13-14, % IOD), true and
-predicted. Why: on the astronaut photo MediaPipe reads an open smile (gap 12-16 % IOD) where ours reads the lips
+the prior's mouth overridden by a smile that bares the teeth (``BlendshapePrior.teeth_smile``), which the prior's
+random mix of 1-4 mouth shapes rarely draws (training shards get them with ``--set p_teeth=...``). Prints the
+MNE (lips / eyes / avg) and the median inner lips' gap (points 13-14, % IOD), true and predicted. Why: on the astronaut photo MediaPipe reads an open smile (gap 12-16 % IOD) where ours reads the lips
 nearly closed (1-4 %; ``scripts/photo_regions.py``).
 """
 from __future__ import annotations
 
 import argparse
-import copy
 
 import numpy as np
-
-
-class TeethSmile:
-    """A prior whose samples have their mouth replaced by a teeth-baring smile."""
-
-    def __init__(self, prior):
-        from models.face.topology import blendshape_names
-        self.prior = prior
-        self.idx = {n: i for i, n in enumerate(blendshape_names())}
-
-    def sample(self, n, g):
-        import torch
-        c = self.prior.sample(n, g)
-        u = lambda lo, hi: lo + (hi - lo) * torch.rand(n, generator=g)  # noqa: E731
-        for side in ("Left", "Right"):
-            c[:, self.idx["mouthSmile" + side]] = u(0.5, 1.0)
-            c[:, self.idx["mouthUpperUp" + side]] = u(0.4, 0.9)
-            c[:, self.idx["mouthLowerDown" + side]] = u(0.3, 0.8)
-        c[:, self.idx["jawOpen"]] = u(0.0, 0.15)
-        c[:, self.idx["mouthClose"]] = 0
-        return c
 
 
 def main() -> None:
@@ -45,12 +22,11 @@ def main() -> None:
     a = ap.parse_args()
     import torch
 
-    from models.face.data_engine import shared_engine
     from models.landmarks.task import VAL_SEED_OFFSET, predict, render_set, score
+    from models.landmarks.train import teeth_engine
     from models.registry import EvalSet, load_model
     torch.set_num_threads(2)
-    smile = copy.copy(shared_engine())
-    smile.prior = TeethSmile(smile.prior)
+    smile = teeth_engine(1.0)
     model = load_model("landmarks", a.weights)
     for name, engine in (("plain", None), ("teeth-baring smile", smile)):
         imgs, lms = render_set(a.n, VAL_SEED_OFFSET, augment=False, tracked=True, engine=engine)

@@ -81,6 +81,23 @@ def prior_samples():
     return BlendshapePrior().sample(100_000, torch.Generator().manual_seed(123))
 
 
+def test_teeth_smiles_are_training_only_and_bare_the_teeth(prior_samples):
+    """``p_teeth`` replaces the mouth of that share of samples; at 0 (the default) the draws are the prior's own."""
+    from models.face.prior import PriorConfig
+    g = lambda: torch.Generator().manual_seed(123)  # noqa: E731
+    assert torch.equal(BlendshapePrior(PriorConfig(p_teeth=0.0)).sample(100_000, g()), prior_samples)
+    p = BlendshapePrior(PriorConfig(p_teeth=0.3))
+    c = p.sample(20_000, g())
+    smile = (c[:, p.idx["mouthUpperUpLeft"]] >= 0.4) & (c[:, p.idx["mouthSmileRight"]] >= 0.5)
+    assert 0.27 < smile.float().mean() < 0.34
+    p = BlendshapePrior(PriorConfig(p_teeth=1.0))
+    c = p.sample(2_000, g())
+    for name, lo, hi in (("mouthSmileLeft", 0.5, 1), ("mouthUpperUpRight", 0.4, 0.9), ("mouthLowerDownLeft", 0.3, 0.8),
+                         ("jawOpen", 0, 0.15), ("mouthClose", 0, 0)):
+        assert ((c[:, p.idx[name]] >= lo) & (c[:, p.idx[name]] <= hi)).all(), name
+    assert torch.allclose(c[:, 0], 1 - c[:, 1:].max(1).values)
+
+
 def test_prior_rules_hold(prior_samples):
     from models.face.prior import MOUTH_BASICS
     c = prior_samples

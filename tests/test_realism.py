@@ -181,6 +181,17 @@ def test_live_shards_and_init_from_weights(tmp_path):
     assert any("step 2: +1 shard(s), 2 in all" in m for m in logs), logs
 
 
+@needs_egl
+def test_shards_record_their_teeth_smiles(tmp_path):
+    """A shard drawn with ``p_teeth`` is refused by a run that asks for another share (and the default's)."""
+    from models.errors import BadInput
+    from models.landmarks.train import LandmarkTrainConfig, ensure_look, render_shard, shard_path
+    p = render_shard(shard_path(tmp_path, 0), 0, 2, 0, p_teeth=0.5)
+    ensure_look([p], LandmarkTrainConfig(p_teeth=0.5))
+    with pytest.raises(BadInput, match="p_teeth 0.5 \\(wanted 0.0\\)"):
+        ensure_look([p], LandmarkTrainConfig())
+
+
 def _one_head():
     """A data-engine sample (its 478 landmarks sit on its render) and the renderer's pose arguments for it."""
     import torch

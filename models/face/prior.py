@@ -59,6 +59,7 @@ class PriorConfig:
     p_symmetric: float = 0.5       # L/R pair gets one value (else independent)
     p_side_active: float = 0.75    # independent pair: each side active with this probability
     p_isolated: float = 0.0        # one blendshape (or a symmetric L/R pair) alone at U(0, 1); training-only
+    p_teeth: float = 0.0           # mouth replaced by a smile that bares the teeth (``teeth_smile``); training-only
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -87,6 +88,21 @@ class BlendshapePrior:
             self._pair(c, name[:-1], on, g)
         else:
             c[:, self.idx[name]] = torch.where(on, torch.rand(on.shape[0], generator=g), c[:, self.idx[name]])
+
+    def teeth_smile(self, c: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+        """``c`` with its mouth replaced by a smile that bares the teeth (mouthSmile 0.5-1, mouthUpperUp 0.4-0.9,
+        mouthLowerDown 0.3-0.8 on both sides, jawOpen 0-0.15, mouthClose 0), the rest kept. The random mix of
+        1-4 mouth shapes rarely draws it; real photos often show it (the astronaut's smile)."""
+        c, n = c.clone(), c.shape[0]
+        u = lambda lo, hi: lo + (hi - lo) * torch.rand(n, generator=g)  # noqa: E731
+        for s in _SIDES:
+            c[:, self.idx["mouthSmile" + s]] = u(0.5, 1.0)
+            c[:, self.idx["mouthUpperUp" + s]] = u(0.4, 0.9)
+            c[:, self.idx["mouthLowerDown" + s]] = u(0.3, 0.8)
+        c[:, self.idx["jawOpen"]] = u(0.0, 0.15)
+        c[:, self.idx["mouthClose"]] = 0
+        c[:, 0] = 1.0 - c[:, 1:].max(1).values
+        return c
 
     def _isolated(self, n: int, g: torch.Generator) -> torch.Tensor:
         """One of the 51 shapes alone (half of the L/R ones with their twin at the same value): the
@@ -172,5 +188,7 @@ class BlendshapePrior:
         c = torch.where(near[:, None], c * cfg.near_neutral_max, c)
         if cfg.p_isolated:
             c = torch.where((rnd() < cfg.p_isolated)[:, None], self._isolated(n, g), c)
+        if cfg.p_teeth:
+            c = torch.where((rnd() < cfg.p_teeth)[:, None], self.teeth_smile(c, g), c)
         c[:, 0] = 1.0 - c[:, 1:].max(1).values
         return c

@@ -75,6 +75,7 @@ class LandmarkTrainConfig:
     look: str = "plain"            # LookConfig preset of the shards and the on-the-fly artefacts: plain | real
     factors: str = "all"           # with look=real: which realism factors (LookConfig.FACTORS, comma-separated)
     wide_poses: bool = False       # odd shards rendered at WIDE_POSE (the others at the data engine's poses)
+    p_teeth: float = 0.0           # share of shard faces whose mouth is a teeth-baring smile (PriorConfig.p_teeth)
     init: str = ""                 # weights to start from at step 0 (e.g. the shipped models/landmarks/weights/landmarks.pt)
     live_shards: bool = False      # train on the shards already in data_dir (another process renders the rest) and
                                    # take in new ones at every checkpoint, up to ``shards``
@@ -102,20 +103,31 @@ def shard_path(data_dir: Path, index: int) -> Path:
     return Path(data_dir) / f"shard_{index:04d}.npz"
 
 
-def wide_engine():
+def wide_engine(p_teeth: float = 0.0):
     """The data engine at WIDE_POSE (yaw +-75, pitch and roll +-45 deg), on the shared face model."""
-    from models.face.data_engine import DataEngine, EngineConfig, PoseConfig, shared_engine
-    return DataEngine(EngineConfig(pose=PoseConfig(**WIDE_POSE)), shared_engine().face)
+    from models.face.data_engine import DataEngine, EngineConfig, PoseConfig, PriorConfig, shared_engine
+    return DataEngine(EngineConfig(pose=PoseConfig(**WIDE_POSE), prior=PriorConfig(p_teeth=p_teeth)),
+                      shared_engine().face)
+
+
+def teeth_engine(p_teeth: float):
+    """The default data engine whose prior gives ``p_teeth`` of the faces a teeth-baring smile."""
+    from models.face.data_engine import DataEngine, EngineConfig, PriorConfig, shared_engine
+    return DataEngine(EngineConfig(prior=PriorConfig(p_teeth=p_teeth)), shared_engine().face)
 
 
 def render_shard(path: Path, index: int, size: int, seed: int, renderer=None, look: LookConfig | None = None,
-                 wide: bool = False) -> Path:
-    """Render ``size`` clean samples of seed ``(seed, index)`` into one shard file (atomic); ``wide``: at WIDE_POSE."""
+                 wide: bool = False, p_teeth: float = 0.0) -> Path:
+    """Render ``size`` clean samples of seed ``(seed, index)`` into one shard file (atomic); ``wide``: at WIDE_POSE;
+    ``p_teeth``: that share of the faces with a teeth-baring smile."""
     from models.face.data_engine import shared_engine
     from models.landmarks.renderer import Renderer
     g = torch.Generator().manual_seed(seed * SHARD_SEED_STRIDE + index)
     rng = np.random.default_rng([seed, index])
-    engine = wide_engine() if wide else shared_engine()
+    if wide:
+        engine = wide_engine(p_teeth)
+    else:
+        engine = teeth_engine(p_teeth) if p_teeth else shared_engine()
     batch = engine.sample(size, g, full=True)
     own = renderer is None
     renderer = renderer or Renderer()
@@ -132,7 +144,8 @@ def render_shard(path: Path, index: int, size: int, seed: int, renderer=None, lo
     with atomic_open(path) as f:
         np.savez(f, jpeg=np.concatenate(enc), offsets=offsets, landmarks=lms.astype(np.float32),
                  alpha_png=np.concatenate(enc_a), alpha_offsets=alpha_offsets,
-                 seed=np.array([seed, index]), look=np.array(repr(look or LookConfig())), wide=np.array(wide))
+                 seed=np.array([seed, index]), look=np.array(repr(look or LookConfig())), wide=np.array(wide),
+                 p_teeth=np.array(p_teeth))
     return Path(path)
 
 
@@ -146,10 +159,11 @@ def stored_render_key(look_repr: str) -> dict[str, str]:
 def ensure_look(paths: list[Path], cfg: LandmarkTrainConfig) -> None:
     """Refuse shards rendered with another look than ``cfg``'s. Only the fields rendering depends on count:
     the artefacts and overlays are drawn per batch, so e.g. plain shards serve a hair-only or camera-only run."""
-    want = cfg.look_config().render_key()
+    want = {**cfg.look_config().render_key(), "p_teeth": cfg.p_teeth}
     for p in paths:
         with np.load(p) as z:
             got = stored_render_key(str(z["look"])) if "look" in z else LookConfig().render_key()
+            got["p_teeth"] = float(z["p_teeth"]) if "p_teeth" in z else 0.0
         diff = {k: (got[k], want[k]) for k in want if got[k] != want[k]}
         if diff:
             what = ", ".join(f"{k} {a} (wanted {b})" for k, (a, b) in diff.items())
@@ -168,7 +182,8 @@ def ensure_shards(cfg: LandmarkTrainConfig, log=print) -> list[Path]:
         with Renderer() as r:
             for k in missing:
                 t0 = time.time()
-                render_shard(paths[k], k, cfg.shard_size, cfg.seed, r, look, cfg.wide_poses and k % 2 == 1)
+                render_shard(paths[k], k, cfg.shard_size, cfg.seed, r, look, cfg.wide_poses and k % 2 == 1,
+                             cfg.p_teeth)
                 log(f"  shard {k}: {cfg.shard_size} renders in {time.time() - t0:.0f} s")
     return paths
 
