@@ -23,10 +23,10 @@ def main() -> None:
     import torch
 
     from models.landmarks.task import VAL_SEED_OFFSET, predict, render_set, score
-    from models.landmarks.train import teeth_engine
+    from models.landmarks.train import shard_engine
     from models.registry import EvalSet, load_model
     torch.set_num_threads(2)
-    smile = teeth_engine(1.0)
+    smile = shard_engine(p_teeth=1.0)
     model = load_model("landmarks", a.weights)
     for name, engine in (("plain", None), ("teeth-baring smile", smile)):
         imgs, lms = render_set(a.n, VAL_SEED_OFFSET, augment=False, tracked=True, engine=engine)

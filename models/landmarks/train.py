@@ -103,32 +103,29 @@ def shard_path(data_dir: Path, index: int) -> Path:
     return Path(data_dir) / f"shard_{index:04d}.npz"
 
 
-def wide_engine(p_teeth: float = 0.0):
-    """The data engine at WIDE_POSE (yaw +-75, pitch and roll +-45 deg), on the shared face model."""
+def shard_engine(wide: bool = False, p_teeth: float = 0.0):
+    """The data engine a shard draws from: the shared one, or one at WIDE_POSE (yaw +-75, pitch and roll +-45 deg)
+    and / or with ``p_teeth`` of the faces given a teeth-baring smile, on the shared face model."""
     from models.face.data_engine import DataEngine, EngineConfig, PoseConfig, PriorConfig, shared_engine
-    return DataEngine(EngineConfig(pose=PoseConfig(**WIDE_POSE), prior=PriorConfig(p_teeth=p_teeth)),
-                      shared_engine().face)
+    if not wide and not p_teeth:
+        return shared_engine()
+    pose = PoseConfig(**WIDE_POSE) if wide else PoseConfig()
+    return DataEngine(EngineConfig(pose=pose, prior=PriorConfig(p_teeth=p_teeth)), shared_engine().face)
 
 
-def teeth_engine(p_teeth: float):
-    """The default data engine whose prior gives ``p_teeth`` of the faces a teeth-baring smile."""
-    from models.face.data_engine import DataEngine, EngineConfig, PriorConfig, shared_engine
-    return DataEngine(EngineConfig(prior=PriorConfig(p_teeth=p_teeth)), shared_engine().face)
+def wide_engine():
+    """The data engine at WIDE_POSE, on the shared face model."""
+    return shard_engine(wide=True)
 
 
 def render_shard(path: Path, index: int, size: int, seed: int, renderer=None, look: LookConfig | None = None,
                  wide: bool = False, p_teeth: float = 0.0) -> Path:
     """Render ``size`` clean samples of seed ``(seed, index)`` into one shard file (atomic); ``wide``: at WIDE_POSE;
     ``p_teeth``: that share of the faces with a teeth-baring smile."""
-    from models.face.data_engine import shared_engine
     from models.landmarks.renderer import Renderer
     g = torch.Generator().manual_seed(seed * SHARD_SEED_STRIDE + index)
     rng = np.random.default_rng([seed, index])
-    if wide:
-        engine = wide_engine(p_teeth)
-    else:
-        engine = teeth_engine(p_teeth) if p_teeth else shared_engine()
-    batch = engine.sample(size, g, full=True)
+    batch = shard_engine(wide, p_teeth).sample(size, g, full=True)
     own = renderer is None
     renderer = renderer or Renderer()
     try:
