@@ -92,7 +92,7 @@ def int8_static(job: ExportJob, exclude: tuple[str, ...] = (), only: list[str] |
         # reduce_range: 7-bit weights. On x86 without VNNI (AVX2 only, e.g. an AMD EPYC) ONNX Runtime multiplies
         # u8 activations by s8 weights with VPMADDUBSW, whose pairwise int16 sums saturate at 8-bit weights
         # (255 * 127 * 2 > 32767): the landmark file lost dMNE 0.142 there against 0.004 on a VNNI machine.
-        # With 7 bits the sums fit (255 * 63 * 2), so a file's accuracy no longer depends on the CPU running it.
+        # With 7 bits ([-64, 64]) the sums fit (255 * 64 * 2 = 32640): the accuracy no longer depends on the CPU.
         quantize_static(str(pre), str(out), OrtDataReader(job.samples), quant_format=QuantFormat.QDQ,
                         per_channel=True, reduce_range=True, activation_type=QuantType.QInt8,
                         weight_type=QuantType.QInt8,

@@ -179,3 +179,22 @@ def test_export_by_registered_name(exported, tmp_path):
     assert m["variants"][0]["sha256"] == manifest["variants"][0]["sha256"]
     with pytest.raises(BadInput, match="unknown model 'nope'"):
         export_all(tmp_path, ["nope"], progress=False)
+
+
+def test_onnx_static_weights_fit_seven_bits(exported):
+    """ONNX Runtime's u8 x s8 kernel on x86 without VNNI sums pairs of products in int16: with weights in
+    [-64, 64] those sums cannot saturate (255 x 64 x 2 = 32,640; README "Session 13"), so the file is as accurate
+    on any CPU. The output heads' int8 weights (``int8_weights``, names ``*_int8``) feed float convolutions."""
+    import onnx
+    from onnx import numpy_helper
+    out, manifest = exported
+    entry = next(e for e in manifest["variants"] if e["name"] == f"{MODEL}.onnx.int8-static")
+    model = onnx.load(str(out / entry["path"]))
+    inits = {t.name: t for t in model.graph.initializer}
+    weights = [numpy_helper.to_array(inits[n.input[0]]) for n in model.graph.node
+               if n.op_type == "DequantizeLinear" and n.input[0] in inits
+               and inits[n.input[0]].data_type == onnx.TensorProto.INT8 and inits[n.input[0]].dims
+               and not n.input[0].endswith("_int8")]
+    assert weights
+    assert all(np.abs(w.astype(int)).max() <= 64 for w in weights)
+    assert max(int(np.abs(w).max()) for w in weights) > 32          # and they use those 7 bits
