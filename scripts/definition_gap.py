@@ -9,7 +9,8 @@ crops, clean), per region of the 146 blendshape-input points (``photo_regions.re
 render's true points of MediaPipe's prediction and of ours (% IOD), and the signed radial offset (the mean of
 |p - c| - |t - c| over the region's points, c the centroid of the true 146 points, % IOD; > 0: outside the true
 points). The same radial offset of our points against MediaPipe's on the 14 photo views
-(``scripts/photo_regions.py``'s views). A region whose MediaPipe-on-renders offset mirrors ours-on-photos
+(``scripts/photo_regions.py``'s views). And the mouth's width (corners 61-291): MediaPipe's minus the truth on
+the renders, ours minus MediaPipe's on the photos. A region whose MediaPipe-on-renders offset mirrors ours-on-photos
 (opposite sign, like size) disagrees by definition there, not by domain.
 """
 from __future__ import annotations
@@ -34,6 +35,17 @@ def region_stats(pred: np.ndarray, true: np.ndarray, groups: dict) -> dict[str, 
     centre = true[subset146(), :2].mean(0)
     d = np.linalg.norm(pred[:, :2] - true[:, :2], axis=1) / iod * 100
     return {k: {"dist": float(d[idx].mean()), "radial": radial(pred, true, idx, centre, iod)} for k, idx in groups.items()}
+
+
+MOUTH = (61, 291)   # the mouth corners
+
+
+def width_diff(pred: np.ndarray, true: np.ndarray) -> float:
+    """Mouth width (corner to corner) of ``pred`` minus that of ``true``, % of true IOD."""
+    from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER
+    iod = float(np.linalg.norm(true[LEFT_EYE_OUTER, :2] - true[RIGHT_EYE_OUTER, :2]))
+    w = lambda p: float(np.linalg.norm(p[MOUTH[0], :2] - p[MOUTH[1], :2]))  # noqa: E731
+    return (w(pred) - w(true)) / iod * 100
 
 
 def mean_over(stats: list[dict]) -> dict[str, dict[str, float]]:
@@ -61,7 +73,9 @@ def main() -> None:
     theirs = np.stack([mp(imgs[i:i + 1]) for i in range(len(imgs))])
     renders = {"mediapipe vs truth": mean_over([region_stats(theirs[i], lms[i], groups) for i in range(len(imgs))]),
                "ours vs truth": mean_over([region_stats(ours[i], lms[i], groups) for i in range(len(imgs))])}
-    photo = []
+    widths = {"renders: mediapipe - truth": float(np.median([width_diff(theirs[i], lms[i]) for i in range(len(imgs))])),
+              "renders: ours - truth": float(np.median([width_diff(ours[i], lms[i]) for i in range(len(imgs))]))}
+    photo, photo_w = [], []
     for name, img0 in pa.photos().items():
         if name == "camera":
             continue
@@ -71,14 +85,20 @@ def main() -> None:
             if found is None:
                 continue
             ref = pa.two_passes(mp, img, found[0])
-            photo.append(region_stats(pa.two_passes(lambda x: predict(model, x)[0], img, found[0]), ref, groups))
-    res = {"n_renders": a.n, "n_views": len(photo), "renders": renders, "photos: ours vs mediapipe": mean_over(photo)}
+            pred = pa.two_passes(lambda x: predict(model, x)[0], img, found[0])
+            photo.append(region_stats(pred, ref, groups))
+            photo_w.append(width_diff(pred, ref))
+    widths["photos: ours - mediapipe"] = float(np.median(photo_w))
+    res = {"n_renders": a.n, "n_views": len(photo), "renders": renders, "photos: ours vs mediapipe": mean_over(photo),
+           "mouth_width_diff": widths}
     lines = ["| region | renders: MediaPipe to truth, dist / radial | renders: ours to truth, dist / radial | "
              "photos: ours to MediaPipe, dist / radial |", "|---|---:|---:|---:|"]
     for k in groups:
         cell = lambda s: f"{s[k]['dist']:.2f} / {s[k]['radial']:+.2f}"  # noqa: E731
         lines.append(f"| {k} | {cell(renders['mediapipe vs truth'])} | {cell(renders['ours vs truth'])} | "
                      f"{cell(res['photos: ours vs mediapipe'])} |")
+    lines += ["", "Mouth width (points 61-291), median difference, % IOD: " + ", ".join(
+        f"{k} {v:+.2f}" for k, v in widths.items())]
     table = "\n".join(lines)
     print(table)
     a.out.parent.mkdir(parents=True, exist_ok=True)
