@@ -10,7 +10,8 @@ render's true points of MediaPipe's prediction and of ours (% IOD), and the sign
 |p - c| - |t - c| over the region's points, c the centroid of the true 146 points, % IOD; > 0: outside the true
 points). The same radial offset of our points against MediaPipe's on the 14 photo views
 (``scripts/photo_regions.py``'s views). And the mouth's width (corners 61-291): MediaPipe's minus the truth on
-the renders, ours minus MediaPipe's on the photos. A region whose MediaPipe-on-renders offset mirrors ours-on-photos
+the renders, ours minus MediaPipe's on the photos. Last, how far our points at the 68-point map's indices sit from
+ICT's own 68 landmark vertices (the labelled photos' definition) on the neutral head. A region whose MediaPipe-on-renders offset mirrors ours-on-photos
 (opposite sign, like size) disagrees by definition there, not by domain.
 """
 from __future__ import annotations
@@ -46,6 +47,24 @@ def width_diff(pred: np.ndarray, true: np.ndarray) -> float:
     iod = float(np.linalg.norm(true[LEFT_EYE_OUTER, :2] - true[RIGHT_EYE_OUTER, :2]))
     w = lambda p: float(np.linalg.norm(p[MOUTH[0], :2] - p[MOUTH[1], :2]))  # noqa: E731
     return (w(pred) - w(true)) / iod * 100
+
+
+def map68_offset() -> float:
+    """Mean 2D (frontal) distance, % IOD, on ICT's neutral head, between our points at the 68-point map's indices
+    (``multipie68_to_mediapipe.json``) and ICT's own 68 landmark vertices, over the 51 inner points (no jaw)."""
+    import json as js
+
+    from models.face import ict
+    from models.face.registration import OUT
+    from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER
+    from models.paths import data_dir
+    z, neutral = np.load(OUT), ict.load_ict()["neutral"]
+    p478 = (neutral[z["vertices"]] * z["bary"][..., None]).sum(1)
+    m = js.loads((data_dir() / "mediapipe-face" / "multipie68_to_mediapipe.json").read_text())
+    ict68 = neutral[np.asarray(ict.vertex_indices()["idx_to_landmark_verts"])]
+    iod = np.linalg.norm(p478[LEFT_EYE_OUTER, :2] - p478[RIGHT_EYE_OUTER, :2])
+    d = np.linalg.norm(p478[np.asarray(m["mediapipe_index_of_multipie68"])][:, :2] - ict68[:, :2], axis=1)
+    return float(d[17:].mean() / iod * 100)
 
 
 def mean_over(stats: list[dict]) -> dict[str, dict[str, float]]:
@@ -89,6 +108,7 @@ def main() -> None:
             photo.append(region_stats(pred, ref, groups))
             photo_w.append(width_diff(pred, ref))
     widths["photos: ours - mediapipe"] = float(np.median(photo_w))
+    widths["map68_vs_ict68"] = map68_offset()
     res = {"n_renders": a.n, "n_views": len(photo), "renders": renders, "photos: ours vs mediapipe": mean_over(photo),
            "mouth_width_diff": widths}
     lines = ["| region | renders: MediaPipe to truth, dist / radial | renders: ours to truth, dist / radial | "
@@ -98,7 +118,9 @@ def main() -> None:
         lines.append(f"| {k} | {cell(renders['mediapipe vs truth'])} | {cell(renders['ours vs truth'])} | "
                      f"{cell(res['photos: ours vs mediapipe'])} |")
     lines += ["", "Mouth width (points 61-291), median difference, % IOD: " + ", ".join(
-        f"{k} {v:+.2f}" for k, v in widths.items())]
+        f"{k} {v:+.2f}" for k, v in widths.items() if k != "map68_vs_ict68"),
+              "", f"Our points at the 68-point map's indices vs ICT's 68 landmark vertices (neutral head, 51 inner "
+              f"points): {widths['map68_vs_ict68']:.2f} % IOD"]
     table = "\n".join(lines)
     print(table)
     a.out.parent.mkdir(parents=True, exist_ok=True)
