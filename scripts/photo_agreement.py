@@ -94,11 +94,16 @@ def mp_detect(det: TFLite, img: np.ndarray):
 
 def two_passes(predict, img: np.ndarray, box) -> np.ndarray:
     """(478, 3) image-pixel landmarks: box crop, then the tracked crop the first pass defines."""
+    return tracked_pass(predict, img, box)[0]
+
+
+def tracked_pass(predict, img: np.ndarray, box):
+    """``two_passes``' landmarks and the tracked crop they were read on."""
     from harness.pipeline import Crop, TrackedCrop, crop_input
     crop = Crop.from_box(box, BOX_MARGIN)
     first = crop.to_image(predict(crop_input(img, crop)))
     tracked = TrackedCrop.from_landmarks(first)
-    return tracked.to_image(predict(crop_input(img, tracked)))
+    return tracked.to_image(predict(crop_input(img, tracked))), tracked
 
 
 def point_distances(ours: np.ndarray, mp: np.ndarray) -> tuple[np.ndarray, float]:

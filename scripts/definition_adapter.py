@@ -1,0 +1,145 @@
+"""Our blendshape model behind MediaPipe's landmark model: how much the two landmark definitions cost, and a fix.
+
+    python scripts/definition_adapter.py [--fit 768] [--n 256] [--out reports/definition_adapter]
+
+Our blendshape model learnt our landmark definition (ICT vertices registered to MediaPipe's mesh); MediaPipe's
+landmark model places the same 146 points its own way (``scripts/definition_gap.py``). Fed MediaPipe's points, our
+blendshape model reads the offsets as expressions. On renders, where the true coefficients are known: the
+blendshape model on the true points, on our landmark model's, on MediaPipe's, and on MediaPipe's mapped into our
+definition by an adapter fitted on other renders (``--fit``, their own seeds): a per-point mean offset, or a
+ridge-regressed linear map, in a frame centred on the points' mean and scaled by their eye-corner distance. Scored
+against the true coefficients (mean absolute error over the 51 scores, Pearson r over faces x scores); VALIDATION
+split, plain looks, tracked crops. On the photos (``scripts/photo_blendshapes.py``' 14 views): agreement with
+MediaPipe's own pipeline with and without the adapter.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+FIT_SEED_OFFSET = 7 * 1_000_003     # apart from the test, validation and calibration seeds (models.landmarks.task)
+
+
+def frame(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 146, 2) -> the points centred on their mean and divided by their eye-corner distance; centre; scale."""
+    from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
+    sub = list(map(int, subset146()))
+    le, re_ = sub.index(LEFT_EYE_OUTER), sub.index(RIGHT_EYE_OUTER)
+    c = p.mean(1, keepdims=True)
+    s = np.linalg.norm(p[:, le] - p[:, re_], axis=1)[:, None, None]
+    return (p - c) / s, c, s
+
+
+class Adapter:
+    """MediaPipe's 146 points -> ours, in ``frame``: ``kind`` "offset" (mean per point) or "linear" (ridge)."""
+
+    def __init__(self, kind: str, lam: float = 1e-3):
+        self.kind, self.lam = kind, lam
+
+    def fit(self, theirs: np.ndarray, ours: np.ndarray) -> "Adapter":
+        x, c, s = frame(theirs)
+        y = (ours - c) / s
+        if self.kind == "offset":
+            self.b = (y - x).mean(0)
+        else:
+            xf, yf = x.reshape(len(x), -1), y.reshape(len(y), -1)
+            self.mx, self.my = xf.mean(0), yf.mean(0)
+            a = xf - self.mx
+            self.w = np.linalg.solve(a.T @ a + self.lam * len(a) * np.eye(a.shape[1]), a.T @ (yf - self.my))
+        return self
+
+    def __call__(self, theirs: np.ndarray) -> np.ndarray:
+        x, c, s = frame(theirs)
+        if self.kind == "offset":
+            y = x + self.b
+        else:
+            y = ((x.reshape(len(x), -1) - self.mx) @ self.w + self.my).reshape(x.shape)
+        return (y * s + c).astype(np.float32)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fit", type=int, default=768, help="renders the adapters are fitted on")
+    ap.add_argument("--n", type=int, default=256, help="validation renders scored")
+    ap.add_argument("--out", type=Path, default=Path("reports/definition_adapter"))
+    a = ap.parse_args()
+    import torch
+
+    import photo_agreement as pa
+    from harness.baselines import locate
+    from harness.pipeline import upright_points
+    from models.face.data_engine import shared_engine
+    from models.face.topology import blendshape_names, subset146
+    from models.landmarks.task import VAL_SEED_OFFSET, predict, render_set
+    from models.registry import load_model
+    torch.set_num_threads(2)
+    sub = subset146()
+    det, mp = pa.mediapipe_models()
+    mp_bs = pa.TFLite(locate().path("blendshapes"))
+    lm_model, bs_model = load_model("landmarks"), load_model("blendshapes")
+    keep = [i for i, n in enumerate(blendshape_names()) if n != "_neutral"]
+
+    def ours_bs(pts: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return np.clip(bs_model(torch.from_numpy(np.ascontiguousarray(pts, np.float32)))[0].numpy(), 0, 1)[:, keep]
+
+    def mediapipe_points(imgs):
+        return np.stack([mp(imgs[i:i + 1])[sub, :2] for i in range(len(imgs))])
+
+    imgs, lms = render_set(a.fit, FIT_SEED_OFFSET, augment=False, tracked=True)
+    fit_theirs, fit_true = mediapipe_points(imgs), lms[:, sub, :2]
+    adapters = {k: Adapter(k).fit(fit_theirs, fit_true) for k in ("offset", "linear")}
+    imgs, lms = render_set(a.n, VAL_SEED_OFFSET, augment=False, tracked=True)
+    coeffs = shared_engine().sample(a.n, torch.Generator().manual_seed(VAL_SEED_OFFSET), full=True).coeffs.numpy()
+    truth = coeffs[:, keep]
+    theirs = mediapipe_points(imgs)
+    inputs = {"true landmarks": lms[:, sub, :2], "our landmark model": predict(lm_model, imgs)[:, sub, :2],
+              "MediaPipe's landmark model": theirs,
+              "MediaPipe's, offset adapter": adapters["offset"](theirs),
+              "MediaPipe's, linear adapter": adapters["linear"](theirs)}
+    renders = {}
+    for k, pts in inputs.items():
+        pred = ours_bs(pts)
+        renders[k] = {"mae": float(np.abs(pred - truth).mean()),
+                      "pearson_r": float(np.corrcoef(pred.ravel(), truth.ravel())[0, 1])}
+    photo = {"ours": [], "mediapipe": [], "mediapipe landmarks -> our blendshapes": [],
+             "mediapipe landmarks -> offset adapter -> our blendshapes": [],
+             "mediapipe landmarks -> linear adapter -> our blendshapes": []}
+    for name, img0 in pa.photos().items():
+        if name == "camera":
+            continue
+        for kind in pa.VIEWS:
+            img = pa.view(img0, kind)
+            found = pa.mp_detect(det, img)
+            if found is None:
+                continue
+            lm_o, crop_o = pa.tracked_pass(lambda x: predict(lm_model, x)[0], img, found[0])
+            lm_m, crop_m = pa.tracked_pass(mp, img, found[0])
+            p_o, p_m = upright_points(lm_o[sub], crop_o), upright_points(lm_m[sub], crop_m)
+            photo["ours"].append(ours_bs(p_o)[0])
+            photo["mediapipe"].append(np.clip(np.asarray(mp_bs(p_m)[0]).reshape(-1), 0, 1)[keep])
+            photo["mediapipe landmarks -> our blendshapes"].append(ours_bs(p_m)[0])
+            for k in ("offset", "linear"):
+                photo[f"mediapipe landmarks -> {k} adapter -> our blendshapes"].append(ours_bs(adapters[k](p_m))[0])
+    ref = np.asarray(photo.pop("mediapipe"))
+    photos = {k: {"pearson_r": float(np.corrcoef(np.ravel(v), ref.ravel())[0, 1]),
+                  "mean_abs_diff": float(np.abs(np.asarray(v) - ref).mean())} for k, v in photo.items()}
+    res = {"fit": a.fit, "n": a.n, "views": len(ref), "renders": renders, "photos_vs_mediapipe": photos}
+    lines = [f"# Our blendshape model behind MediaPipe's landmarks (`python scripts/definition_adapter.py --fit "
+             f"{a.fit} --n {a.n}`)", "", f"Validation renders (n = {a.n}), our blendshape model's 51 scores against "
+             "the true coefficients:", "", "| landmarks fed to our blendshape model | MAE | Pearson r |", "|---|---:|---:|"]
+    lines += [f"| {k} | {v['mae']:.3f} | {v['pearson_r']:.2f} |" for k, v in renders.items()]
+    lines += ["", f"Photos ({len(ref)} views): against MediaPipe's own pipeline", "",
+              "| pipeline | Pearson r | mean abs diff |", "|---|---:|---:|"]
+    lines += [f"| {k} | {v['pearson_r']:.2f} | {v['mean_abs_diff']:.3f} |" for k, v in photos.items()]
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.with_suffix(".json").write_text(json.dumps(res, indent=1))
+    a.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
