@@ -70,7 +70,6 @@ def main() -> None:
 
     import photo_agreement as pa
     from harness.baselines import locate
-    from harness.pipeline import upright_points
     from models.face.data_engine import shared_engine
     from models.face.topology import blendshape_names, subset146
     from models.landmarks.task import VAL_SEED_OFFSET, predict, render_set
@@ -108,22 +107,14 @@ def main() -> None:
     photo = {"ours": [], "mediapipe": [], "mediapipe landmarks -> our blendshapes": [],
              "mediapipe landmarks -> offset adapter -> our blendshapes": [],
              "mediapipe landmarks -> linear adapter -> our blendshapes": []}
-    for name, img0 in pa.photos().items():
-        if name == "camera":
-            continue
-        for kind in pa.VIEWS:
-            img = pa.view(img0, kind)
-            found = pa.mp_detect(det, img)
-            if found is None:
-                continue
-            lm_o, crop_o = pa.tracked_pass(lambda x: predict(lm_model, x)[0], img, found[0])
-            lm_m, crop_m = pa.tracked_pass(mp, img, found[0])
-            p_o, p_m = upright_points(lm_o[sub], crop_o), upright_points(lm_m[sub], crop_m)
-            photo["ours"].append(ours_bs(p_o)[0])
-            photo["mediapipe"].append(np.clip(np.asarray(mp_bs(p_m)[0]).reshape(-1), 0, 1)[keep])
-            photo["mediapipe landmarks -> our blendshapes"].append(ours_bs(p_m)[0])
-            for k in ("offset", "linear"):
-                photo[f"mediapipe landmarks -> {k} adapter -> our blendshapes"].append(ours_bs(adapters[k](p_m))[0])
+    for name, kind, img, box in pa.face_views(det):
+        p_o = pa.blendshape_points(lambda x: predict(lm_model, x)[0], img, box)
+        p_m = pa.blendshape_points(mp, img, box)
+        photo["ours"].append(ours_bs(p_o)[0])
+        photo["mediapipe"].append(np.clip(np.asarray(mp_bs(p_m)[0]).reshape(-1), 0, 1)[keep])
+        photo["mediapipe landmarks -> our blendshapes"].append(ours_bs(p_m)[0])
+        for k in ("offset", "linear"):
+            photo[f"mediapipe landmarks -> {k} adapter -> our blendshapes"].append(ours_bs(adapters[k](p_m))[0])
     ref = np.asarray(photo.pop("mediapipe"))
     photos = {k: {"pearson_r": float(np.corrcoef(np.ravel(v), ref.ravel())[0, 1]),
                   "mean_abs_diff": float(np.abs(np.asarray(v) - ref).mean())} for k, v in photo.items()}

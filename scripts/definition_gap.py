@@ -95,18 +95,11 @@ def main() -> None:
     widths = {"renders: mediapipe - truth": float(np.median([width_diff(theirs[i], lms[i]) for i in range(len(imgs))])),
               "renders: ours - truth": float(np.median([width_diff(ours[i], lms[i]) for i in range(len(imgs))]))}
     photo, photo_w = [], []
-    for name, img0 in pa.photos().items():
-        if name == "camera":
-            continue
-        for kind in pa.VIEWS:
-            img = pa.view(img0, kind)
-            found = pa.mp_detect(det, img)
-            if found is None:
-                continue
-            ref = pa.two_passes(mp, img, found[0])
-            pred = pa.two_passes(lambda x: predict(model, x)[0], img, found[0])
-            photo.append(region_stats(pred, ref, groups))
-            photo_w.append(width_diff(pred, ref))
+    for name, kind, img, box in pa.face_views(det):
+        ref = pa.two_passes(mp, img, box)
+        pred = pa.two_passes(lambda x: predict(model, x)[0], img, box)
+        photo.append(region_stats(pred, ref, groups))
+        photo_w.append(width_diff(pred, ref))
     widths["photos: ours - mediapipe"] = float(np.median(photo_w))
     widths["map68_vs_ict68"] = map68_offset()
     res = {"n_renders": a.n, "n_views": len(photo), "renders": renders, "photos: ours vs mediapipe": mean_over(photo),

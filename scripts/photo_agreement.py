@@ -92,6 +92,19 @@ def mp_detect(det: TFLite, img: np.ndarray):
     return tuple(float(v) for v in boxes[ok][keep[0]]), float(score[ok][keep[0]])
 
 
+def face_views(det: TFLite, skip: tuple[str, ...] = ("camera",)):
+    """(photo, view, image, MediaPipe's face box) of every view of the photos (but ``skip``'s) a face is found in;
+    the camera-man, left out by default, is a profile both models fail on."""
+    for name, img0 in photos().items():
+        if name in skip:
+            continue
+        for kind in VIEWS:
+            img = view(img0, kind)
+            found = mp_detect(det, img)
+            if found is not None:
+                yield name, kind, img, found[0]
+
+
 def two_passes(predict, img: np.ndarray, box) -> np.ndarray:
     """(478, 3) image-pixel landmarks: box crop, then the tracked crop the first pass defines."""
     return tracked_pass(predict, img, box)[0]
@@ -104,6 +117,14 @@ def tracked_pass(predict, img: np.ndarray, box):
     first = crop.to_image(predict(crop_input(img, crop)))
     tracked = TrackedCrop.from_landmarks(first)
     return tracked.to_image(predict(crop_input(img, tracked))), tracked
+
+
+def blendshape_points(predict, img: np.ndarray, box) -> np.ndarray:
+    """The blendshape model's input from ``tracked_pass``: the 146 points, upright, in crop-sized numbers."""
+    from harness.pipeline import upright_points
+    from models.face.topology import subset146
+    lm, crop = tracked_pass(predict, img, box)
+    return upright_points(lm[subset146()], crop)
 
 
 def point_distances(ours: np.ndarray, mp: np.ndarray) -> tuple[np.ndarray, float]:

@@ -27,8 +27,8 @@ def main() -> None:
 
     import photo_agreement as pa
     from harness.baselines import locate
-    from harness.pipeline import Stage, upright_points
-    from models.face.topology import blendshape_names, subset146
+    from harness.pipeline import Stage
+    from models.face.topology import blendshape_names
     from models.landmarks.task import predict
     from models.registry import load_model
     torch.set_num_threads(1)
@@ -42,24 +42,16 @@ def main() -> None:
     kinds = {"ours": ("ours", "ours"), "mediapipe": ("mediapipe", "mediapipe"),
              "mediapipe landmarks -> our blendshapes": ("mediapipe", "ours"),
              "our landmarks -> mediapipe blendshapes": ("ours", "mediapipe")}
-    all_names, sub = blendshape_names(), subset146()
+    all_names = blendshape_names()
     keep = [i for i, n in enumerate(all_names) if n != "_neutral"]
     names = [all_names[i] for i in keep]
     scores = {k: [] for k in kinds}
     views = []
-    for name, img0 in pa.photos().items():
-        if name == "camera":
-            continue
-        for kind in pa.VIEWS:
-            img = pa.view(img0, kind)
-            found = pa.mp_detect(det, img)
-            if found is None:
-                continue
-            views.append(f"{name} {kind}")
-            pts = {k: upright_points(*(lambda lm, crop: (lm[sub], crop))(*pa.tracked_pass(f, img, found[0])))
-                   for k, f in landmarks.items()}
-            for k, (lm_k, bs_k) in kinds.items():
-                scores[k].append(np.clip(blends[bs_k](pts[lm_k]), 0, 1)[keep])
+    for name, kind, img, box in pa.face_views(det):
+        views.append(f"{name} {kind}")
+        pts = {k: pa.blendshape_points(f, img, box) for k, f in landmarks.items()}
+        for k, (lm_k, bs_k) in kinds.items():
+            scores[k].append(np.clip(blends[bs_k](pts[lm_k]), 0, 1)[keep])
     s = {k: np.asarray(v) for k, v in scores.items()}
     ref = s["mediapipe"]
     res = {"views": views, "n_scores": len(names), "pipelines": {}}

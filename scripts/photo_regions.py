@@ -46,21 +46,14 @@ def main() -> None:
     model = load_model("landmarks", a.weights)
     groups = regions()
     views = []
-    for name, img0 in pa.photos().items():
-        if name == "camera":
-            continue
-        for kind in pa.VIEWS:
-            img = pa.view(img0, kind)
-            found = pa.mp_detect(det, img)
-            if found is None:
-                continue
-            ref = pa.two_passes(mp, img, found[0])
-            ours = pa.two_passes(lambda x: predict(model, x)[0], img, found[0])
-            d, iod = pa.point_distances(ours, ref)
-            span = lambda p, ij: float(np.linalg.norm(p[ij[0], :2] - p[ij[1], :2]) / iod * 100)  # noqa: E731
-            views.append({"photo": name, "view": kind, **{g: float(d[i].mean()) for g, i in groups.items()},
-                          "gap_ours": span(ours, GAP), "gap_mediapipe": span(ref, GAP),
-                          "width_ours": span(ours, WIDTH), "width_mediapipe": span(ref, WIDTH)})
+    for name, kind, img, box in pa.face_views(det):
+        ref = pa.two_passes(mp, img, box)
+        ours = pa.two_passes(lambda x: predict(model, x)[0], img, box)
+        d, iod = pa.point_distances(ours, ref)
+        span = lambda p, ij: float(np.linalg.norm(p[ij[0], :2] - p[ij[1], :2]) / iod * 100)  # noqa: E731
+        views.append({"photo": name, "view": kind, **{g: float(d[i].mean()) for g, i in groups.items()},
+                      "gap_ours": span(ours, GAP), "gap_mediapipe": span(ref, GAP),
+                      "width_ours": span(ours, WIDTH), "width_mediapipe": span(ref, WIDTH)})
     summary = {g: float(np.median([v[g] for v in views])) for g in groups}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.with_suffix(".json").write_text(json.dumps({"weights": a.weights or "shipped", "points": {
