@@ -164,3 +164,19 @@ def test_cli_max_faces_json_is_a_list(tmp_path, photo, capsys):
     for f in doc:
         assert len(f["box"]) == 4 and 0 <= f["score"] <= 1 and len(f["blendshapes"]) == 52
     assert main(["run", str(photo), "--max-faces", "0"]) == 2
+
+
+def test_mediapipe_files_run_through_their_adapters(photo):
+    """MediaPipe's landmark file (three outputs) runs as the landmark stage through the importer's adapter, with
+    the warning that our blendshape model reads our placement; its blendshape file lacks the head rotation."""
+    from harness.baselines import locate
+    found = locate()
+    if not found.ok:
+        pytest.skip(found.reason)
+    pipe = Pipeline(str(found.path("landmarks")), TINY[1], box=(150, 40, 300, 220))
+    assert pipe.landmark_stage.adapter == "mediapipe-landmarks" and "r = 0.24" in pipe.definition_note
+    res = pipe(load_image(photo))
+    assert res.landmarks.shape == (478, 3) and np.isfinite(res.landmarks).all()
+    assert Pipeline(*TINY).definition_note is None
+    with pytest.raises(BadInput, match="no rotation6d output"):
+        Pipeline(TINY[0], str(found.path("blendshapes")))

@@ -3,6 +3,7 @@ FRAMES_DIR: the video loop (``harness.video_run``), one JSON line per frame."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 
@@ -23,7 +24,9 @@ def register(sub):
     p.add_argument("--margin", type=float, default=1.8, help="crop side = margin x the box's longer side")
     p.add_argument("--passes", type=int, default=2, choices=(1, 2),
                    help="landmark passes: 2 = box crop, then the tracked crop its landmarks define (default); 1 = box crop")
-    p.add_argument("--landmarks", default="landmarks", help="registered model name or .onnx/.tflite file")
+    p.add_argument("--landmarks", default="landmarks",
+                   help="registered model name or .onnx/.tflite file (another layout, e.g. MediaPipe's "
+                        "face_landmarks_detector.tflite, runs through the adapter `blendbench import` would record)")
     p.add_argument("--blendshapes", default="blendshapes", help="registered model name or .onnx/.tflite file")
     p.add_argument("--backend", help="backend for model files (default: onnxruntime for .onnx, litert for .tflite)")
     p.add_argument("--threads", type=int, default=1, help="engine threads")
@@ -74,6 +77,8 @@ def run(args) -> int:
     detector = None if (box is not None or args.no_detector) else image_detector(args.detector)
     pipe = Pipeline(args.landmarks, args.blendshapes, args.backend, args.threads, box, args.margin, args.passes,
                     detector=detector)
+    if pipe.definition_note:
+        print(pipe.definition_note, file=sys.stderr)
     faces = pipe.faces(img, args.max_faces)
     want_overlay = not args.no_overlay and (args.overlay is not None or not args.json)
     out_path = args.overlay or Path(f"{args.image.stem}.landmarks.png")

@@ -57,14 +57,24 @@ class Pipeline:
         if passes not in (1, 2):
             raise BadInput(f"--passes {passes}: must be 1 (box crop) or 2 (box crop, then tracked crop)")
         (lm_in, lm_out), (bs_in, bs_out) = task_io("landmarks"), task_io("blendshapes")
-        self.landmark_stage = Stage(landmarks, backend, threads, inputs=lm_in, outputs=lm_out)
-        self.blendshape_stage = Stage(blendshapes, backend, threads, inputs=bs_in, outputs=bs_out)
+        self.landmark_stage = Stage(landmarks, backend, threads, inputs=lm_in, outputs=lm_out, task="landmarks")
+        self.blendshape_stage = Stage(blendshapes, backend, threads, inputs=bs_in, outputs=bs_out, task="blendshapes")
         self.box, self.margin, self.passes = box, margin, passes
         self.sub, self.names = subset146(), blendshape_names()
         self.detector_stage = None
         if detector is not None and box is None:
             from harness.pipeline.detect import DetectorStage
             self.detector_stage = DetectorStage(detector, backend, threads)
+
+    @property
+    def definition_note(self) -> str | None:
+        """A warning when the landmark stage is another model's file (run through an adapter) and the blendshape
+        stage is ours: each landmark model places the points its own way, and ours reads our placement."""
+        if self.landmark_stage.adapter is None or self.blendshape_stage.adapter is not None:
+            return None
+        return (f"note: {self.landmark_stage.kind} places the landmarks its own way and the blendshape model reads "
+                f"ours: behind MediaPipe's landmark model it agreed with MediaPipe's pipeline at r = 0.24 on photos "
+                f"(ours -> ours 0.74; README, 'The whole pipeline on the photos')")
 
     def crop_for(self, img: np.ndarray, box=None) -> Crop:
         return crop_for(img, self.box if box is None else box, self.margin)

@@ -15,10 +15,12 @@ class Stage:
     """One model: a registered name (torch, shipped weights or ``checkpoint``) or an exported .onnx/.tflite
     file on a harness backend. ``__call__(array)`` feeds the model's one input and returns its outputs in
     ``outputs`` order (a file's own names are mapped to them by name, else by position, as the worker does;
-    default: the model's own order)."""
+    default: the model's own order). ``task``: a file whose I/O does not line up with it (MediaPipe's landmark
+    model: three outputs) runs through the adapter ``blendbench import`` would record (``harness.adapters``);
+    ``adapter`` is then its name, else None."""
 
     def __init__(self, ref: str, backend: str | None = None, threads: int = 1, checkpoint: str | None = None,
-                 inputs: list[str] | None = None, outputs: list[str] | None = None):
+                 inputs: list[str] | None = None, outputs: list[str] | None = None, task: str | None = None):
         from harness.backends import BACKENDS, TorchBackend
         from harness.worker import InputError, NameMap
         self.ref = ref
@@ -44,15 +46,31 @@ class Stage:
             except ValueError as e:                     # a checkpoint that does not fit it
                 raise BadInput(str(e)) from None
             self.kind = f"torch:{ref}"
+        self.adapter = None
         try:
             self._names = NameMap(b, inputs, outputs)
         except InputError as e:
-            raise BadInput(f"{ref}: {e}") from None
+            if task is None or suffix not in FILE_BACKENDS:
+                raise BadInput(f"{ref}: {e}") from None
+            b = self._adapted(b, ref, suffix, task, outputs)
+            self._names = NameMap(b, inputs, outputs)
         if len(self._names.inp) != 1:
             raise BadInput(f"{ref}: a pipeline stage takes one input, the model has {list(self._names.inp)}")
         (self._in,) = self._names.inp
         self._outs = list(self._names.out)
         self._backend = b
+
+    def _adapted(self, b, ref: str, suffix: str, task: str, outputs: list[str] | None):
+        """``b`` behind the adapter of its file for ``task``, or BadInput saying why the file does not fit."""
+        from harness.adapters import AdaptedBackend
+        from harness.importer import adapter_for
+        from models.registry import get_model
+        adapter = adapter_for(Path(ref), suffix[1:], get_model(task))
+        lacking = [o for o in adapter.get("missing", []) if outputs is None or o in outputs]
+        if lacking:
+            raise BadInput(f"{ref}: has no {', '.join(lacking)} output, which the pipeline's {task} stage needs")
+        self.adapter = adapter.get("name")
+        return AdaptedBackend(b, adapter)
 
     def __call__(self, x: np.ndarray) -> list[np.ndarray]:
         out = self._names.back(self._backend.run(self._names.feed({self._in: np.ascontiguousarray(x, np.float32)})))
