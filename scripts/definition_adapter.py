@@ -6,8 +6,9 @@ Our blendshape model learnt our landmark definition (ICT vertices registered to 
 landmark model places the same 146 points its own way (``scripts/definition_gap.py``). Fed MediaPipe's points, our
 blendshape model reads the offsets as expressions. On renders, where the true coefficients are known: the
 blendshape model on the true points, on our landmark model's, on MediaPipe's, and on MediaPipe's mapped into our
-definition by an adapter fitted on other renders (``--fit``, their own seeds): a per-point mean offset, or a
-ridge-regressed linear map, in a frame centred on the points' mean and scaled by their eye-corner distance. Scored
+definition by an adapter fitted on other renders (``--fit``, their own seeds; ``models.blendshapes.definition``): a
+per-point mean offset, or a ridge-regressed linear map, in a frame centred on the points' mean and scaled by their
+eye-corner distance. Scored
 against the true coefficients (mean absolute error over the 51 scores, Pearson r over faces x scores); VALIDATION
 split, plain looks, tracked crops. On the photos (``scripts/photo_blendshapes.py``' 14 views): agreement with
 MediaPipe's own pipeline with and without the adapter.
@@ -20,46 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-FIT_SEED_OFFSET = 7 * 1_000_003     # apart from the test, validation and calibration seeds (models.landmarks.task)
-
-
-def frame(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 146, 2) -> the points centred on their mean and divided by their eye-corner distance; centre; scale."""
-    from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
-    sub = list(map(int, subset146()))
-    le, re_ = sub.index(LEFT_EYE_OUTER), sub.index(RIGHT_EYE_OUTER)
-    c = p.mean(1, keepdims=True)
-    s = np.linalg.norm(p[:, le] - p[:, re_], axis=1)[:, None, None]
-    return (p - c) / s, c, s
-
-
-class Adapter:
-    """MediaPipe's 146 points -> ours, in ``frame``: ``kind`` "offset" (mean per point) or "linear" (ridge)."""
-
-    def __init__(self, kind: str, lam: float = 1e-3):
-        self.kind, self.lam = kind, lam
-
-    def fit(self, theirs: np.ndarray, ours: np.ndarray) -> "Adapter":
-        x, c, s = frame(theirs)
-        y = (ours - c) / s
-        if self.kind == "offset":
-            self.b = (y - x).mean(0)
-        else:
-            xf, yf = x.reshape(len(x), -1), y.reshape(len(y), -1)
-            self.mx, self.my = xf.mean(0), yf.mean(0)
-            a = xf - self.mx
-            self.w = np.linalg.solve(a.T @ a + self.lam * len(a) * np.eye(a.shape[1]), a.T @ (yf - self.my))
-        return self
-
-    def __call__(self, theirs: np.ndarray) -> np.ndarray:
-        x, c, s = frame(theirs)
-        if self.kind == "offset":
-            y = x + self.b
-        else:
-            y = ((x.reshape(len(x), -1) - self.mx) @ self.w + self.my).reshape(x.shape)
-        return (y * s + c).astype(np.float32)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fit", type=int, default=768, help="renders the adapters are fitted on")
@@ -70,6 +31,7 @@ def main() -> None:
 
     import photo_agreement as pa
     from harness.baselines import locate
+    from models.blendshapes.definition import FIT_SEED_OFFSET, DefinitionAdapter
     from models.face.data_engine import shared_engine
     from models.face.topology import blendshape_names, subset146
     from models.landmarks.task import VAL_SEED_OFFSET, predict, render_set
@@ -90,7 +52,7 @@ def main() -> None:
 
     imgs, lms = render_set(a.fit, FIT_SEED_OFFSET, augment=False, tracked=True)
     fit_theirs, fit_true = mediapipe_points(imgs), lms[:, sub, :2]
-    adapters = {k: Adapter(k).fit(fit_theirs, fit_true) for k in ("offset", "linear")}
+    adapters = {k: DefinitionAdapter(k).fit(fit_theirs, fit_true) for k in ("offset", "linear")}
     imgs, lms = render_set(a.n, VAL_SEED_OFFSET, augment=False, tracked=True)
     coeffs = shared_engine().sample(a.n, torch.Generator().manual_seed(VAL_SEED_OFFSET), full=True).coeffs.numpy()
     truth = coeffs[:, keep]

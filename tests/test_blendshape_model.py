@@ -201,3 +201,25 @@ def test_table1_json_cli(tmp_path):
     else:
         assert notes["landmark_rows"].startswith("skipped: ")
     assert (tmp_path / "table1.md").exists() and (tmp_path / "table1.json").exists()
+
+
+def test_definition_adapter_maps_another_placement_back(tmp_path):
+    """A placement that differs from ours by a per-point offset in the eye-corner frame (as another landmark
+    model's does) is mapped back by both adapter kinds, at any face size; it saves and loads; a bad file fails."""
+    from models.blendshapes.definition import DefinitionAdapter, frame
+    from models.errors import BadInput
+    ours = shared_engine().sample(900, torch.Generator().manual_seed(3)).landmarks146.numpy().astype(np.float64)
+    _, c, s = frame(ours)
+    offset = np.random.default_rng(0).normal(0, 0.03, (146, 2))
+    theirs = ours + offset * s
+    fit, held = slice(0, 768), slice(768, 900)           # 768 faces, as blendbench fits it
+    before = np.abs(theirs[held] - ours[held]).mean()
+    for kind in ("offset", "linear"):
+        a = DefinitionAdapter(kind).fit(theirs[fit], ours[fit])
+        after = np.abs(a(theirs[held]) - ours[held]).mean()
+        assert after < (0.05 if kind == "offset" else 0.3) * before, (kind, before, after)   # ridge shrinks a little
+        b = DefinitionAdapter.load(a.save(tmp_path / f"{kind}.npz"))
+        np.testing.assert_allclose(b(theirs[held]), a(theirs[held]), atol=1e-4)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(BadInput, match="not a definition adapter"):
+        DefinitionAdapter.load(tmp_path / "bad.npz")

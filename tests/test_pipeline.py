@@ -180,3 +180,24 @@ def test_mediapipe_files_run_through_their_adapters(photo):
     assert Pipeline(*TINY).definition_note is None
     with pytest.raises(BadInput, match="no rotation6d output"):
         Pipeline(TINY[0], str(found.path("blendshapes")))
+
+
+def test_definition_adapter_is_fitted_once_per_landmark_file(photo, tmp_path, monkeypatch):
+    """--definition-adapter auto: fitted on renders through a foreign landmark file, kept by its sha256 and
+    loaded the next time; none: no adapter (and the warning); a missing file: a clear error."""
+    from harness.baselines import locate
+    from harness.pipeline.definition import pipeline_definition as resolve
+    from models.landmarks.renderer import egl_available
+    found = locate()
+    if not found.ok or not egl_available()[0]:
+        pytest.skip(found.reason or egl_available()[1])
+    monkeypatch.setenv("BLENDBENCH_DEFINITION_DIR", str(tmp_path / "def"))
+    pipe = Pipeline(str(found.path("landmarks")), TINY[1], box=(150, 40, 300, 220))
+    assert resolve(pipe, "none") is None and pipe.definition_note
+    pipe.definition = resolve(pipe, "auto", n=8)
+    assert len(list((tmp_path / "def").glob("*.npz"))) == 1 and pipe.definition_note is None
+    assert np.isfinite(pipe(load_image(photo)).landmarks).all()
+    assert resolve(pipe, "auto").source == pipe.definition.source          # loaded, not fitted again
+    assert resolve(Pipeline(*TINY), "auto") is None
+    with pytest.raises(BadInput, match="no such file"):
+        resolve(pipe, str(tmp_path / "nope.npz"))

@@ -27,6 +27,10 @@ def register(sub):
     p.add_argument("--landmarks", default="landmarks",
                    help="registered model name or .onnx/.tflite file (another layout, e.g. MediaPipe's "
                         "face_landmarks_detector.tflite, runs through the adapter `blendbench import` would record)")
+    p.add_argument("--definition-adapter", default="auto", metavar="auto|none|FILE.npz",
+                   help="map another landmark model's placement of the 146 points into ours before our blendshape "
+                        "model (auto: fitted once on renders through --landmarks when that is another model's file, "
+                        "kept in .cache/definition)")
     p.add_argument("--blendshapes", default="blendshapes", help="registered model name or .onnx/.tflite file")
     p.add_argument("--backend", help="backend for model files (default: onnxruntime for .onnx, litert for .tflite)")
     p.add_argument("--threads", type=int, default=1, help="engine threads")
@@ -77,6 +81,8 @@ def run(args) -> int:
     detector = None if (box is not None or args.no_detector) else image_detector(args.detector)
     pipe = Pipeline(args.landmarks, args.blendshapes, args.backend, args.threads, box, args.margin, args.passes,
                     detector=detector)
+    from harness.pipeline.definition import pipeline_definition
+    pipe.definition = pipeline_definition(pipe, args.definition_adapter, log=lambda m: print(m, file=sys.stderr, flush=True))
     if pipe.definition_note:
         print(pipe.definition_note, file=sys.stderr)
     faces = pipe.faces(img, args.max_faces)

@@ -61,6 +61,7 @@ class Pipeline:
         self.blendshape_stage = Stage(blendshapes, backend, threads, inputs=bs_in, outputs=bs_out, task="blendshapes")
         self.box, self.margin, self.passes = box, margin, passes
         self.sub, self.names = subset146(), blendshape_names()
+        self.definition = None          # a models.blendshapes.definition.DefinitionAdapter (harness.pipeline.definition)
         self.detector_stage = None
         if detector is not None and box is None:
             from harness.pipeline.detect import DetectorStage
@@ -70,11 +71,11 @@ class Pipeline:
     def definition_note(self) -> str | None:
         """A warning when the landmark stage is another model's file (run through an adapter) and the blendshape
         stage is ours: each landmark model places the points its own way, and ours reads our placement."""
-        if self.landmark_stage.adapter is None or self.blendshape_stage.adapter is not None:
+        if self.landmark_stage.adapter is None or self.blendshape_stage.adapter is not None or self.definition:
             return None
         return (f"note: {self.landmark_stage.kind} places the landmarks its own way and the blendshape model reads "
                 f"ours: behind MediaPipe's landmark model it agreed with MediaPipe's pipeline at r = 0.24 on photos "
-                f"(ours -> ours 0.74; README, 'The whole pipeline on the photos')")
+                f"(ours -> ours 0.74; with --definition-adapter auto 0.64; README, 'The whole pipeline on the photos')")
 
     def crop_for(self, img: np.ndarray, box=None) -> Crop:
         return crop_for(img, self.box if box is None else box, self.margin)
@@ -119,6 +120,8 @@ class Pipeline:
         t2 = time.perf_counter()
         lm_image = crop.to_image(lm)
         pts = upright_points(lm_image[self.sub], crop)
+        if self.definition is not None:
+            pts = self.definition(pts)
         coef, r6 = self.blendshape_stage(pts)
         t3 = time.perf_counter()
         scores = np.clip(np.asarray(coef, np.float64).reshape(-1), 0.0, 1.0)

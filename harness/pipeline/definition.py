@@ -1,0 +1,48 @@
+"""Which definition adapter (``models.blendshapes.definition``) a pipeline's blendshape stage reads through.
+
+``--definition-adapter auto`` (the default): when the landmark stage is another model's file (it runs through an
+import adapter) and the blendshape stage is ours, the adapter fitted for that file: loaded from
+``$BLENDBENCH_DEFINITION_DIR`` (default ``<repo>/.cache/definition``) by the file's sha256, else fitted on renders
+through it once (about a minute) and kept there. ``none``: no adapter (the pipeline warns). A path: that adapter.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+from models.errors import BadInput
+from models.paths import REPO_ROOT
+
+
+def definition_dir() -> Path:
+    return Path(os.environ.get("BLENDBENCH_DEFINITION_DIR") or REPO_ROOT / ".cache" / "definition")
+
+
+def needs_adapter(pipe) -> bool:
+    """A landmark file of another layout (another model's placement) behind our own blendshape model."""
+    return pipe.landmark_stage.adapter is not None and pipe.blendshape_stage.adapter is None
+
+
+def pipeline_definition(pipe, how: str, log=None, n: int | None = None):
+    """The DefinitionAdapter for ``pipe`` by ``how`` (auto | none | a .npz path), or None; ``n``: renders to fit
+    on (default ``FIT_N``)."""
+    from models.blendshapes.definition import FIT_N, DefinitionAdapter, fit_through
+    if how == "none":
+        return None
+    if how != "auto":
+        if not Path(how).is_file():
+            raise BadInput(f"--definition-adapter {how}: no such file (auto, none or an adapter .npz)")
+        return DefinitionAdapter.load(how)
+    if not needs_adapter(pipe):
+        return None
+    sha = hashlib.sha256(Path(pipe.landmark_stage.ref).read_bytes()).hexdigest()
+    path = definition_dir() / f"{sha[:16]}.npz"
+    if path.is_file():
+        return DefinitionAdapter.load(path)
+    stage = pipe.landmark_stage
+    adapter = fit_through(lambda x: stage(x)[0], n or FIT_N, source=sha, log=log)
+    adapter.save(path)
+    if log:
+        log(f"definition adapter for {Path(stage.ref).name} kept in {path}")
+    return adapter
