@@ -198,6 +198,9 @@ def test_definition_adapter_is_fitted_once_per_landmark_file(photo, tmp_path, mo
     assert len(list((tmp_path / "def").glob("*.npz"))) == 1 and pipe.definition_note is None
     assert np.isfinite(pipe(load_image(photo)).landmarks).all()
     assert resolve(pipe, "auto").source == pipe.definition.source          # loaded, not fitted again
+    cached = next((tmp_path / "def").glob("*.npz"))
+    cached.write_bytes(b"damaged")
+    assert resolve(pipe, "auto", n=8).source == pipe.definition.source and cached.stat().st_size > 100   # re-fitted
     assert resolve(Pipeline(*TINY), "auto") is None
     with pytest.raises(BadInput, match="no such file"):
         resolve(pipe, str(tmp_path / "nope.npz"))

@@ -82,7 +82,8 @@ def run(args) -> int:
     pipe = Pipeline(args.landmarks, args.blendshapes, args.backend, args.threads, box, args.margin, args.passes,
                     detector=detector)
     from harness.pipeline.definition import pipeline_definition
-    pipe.definition = pipeline_definition(pipe, args.definition_adapter, log=lambda m: print(m, file=sys.stderr, flush=True))
+    pipe.definition = pipeline_definition(pipe, args.definition_adapter,
+                                          log=lambda m: print(m, file=sys.stderr, flush=True))
     if pipe.definition_note:
         print(pipe.definition_note, file=sys.stderr)
     faces = pipe.faces(img, args.max_faces)

@@ -36,10 +36,20 @@ def pipeline_definition(pipe, how: str, log=None, n: int | None = None):
         return DefinitionAdapter.load(how)
     if not needs_adapter(pipe):
         return None
+    from models.landmarks.renderer import egl_available
     sha = hashlib.sha256(Path(pipe.landmark_stage.ref).read_bytes()).hexdigest()
     path = definition_dir() / f"{sha[:16]}.npz"
     if path.is_file():
-        return DefinitionAdapter.load(path)
+        try:
+            return DefinitionAdapter.load(path)
+        except BadInput as e:               # a damaged cache entry: fitted again below
+            if log:
+                log(f"{e}; fitting it again")
+    ok, why = egl_available()
+    if not ok:                              # the renders it is fitted on need the renderer
+        if log:
+            log(f"definition adapter: cannot fit one here (EGL unavailable: {why}); running without it")
+        return None
     stage = pipe.landmark_stage
     adapter = fit_through(lambda x: stage(x)[0], n or FIT_N, source=sha, log=log)
     adapter.save(path)

@@ -77,7 +77,8 @@ class DefinitionAdapter:
                 a.w = z["w"] if z["w"].size else None
                 a.mx, a.my = z["mx"], z["my"]
         except (OSError, ValueError, KeyError) as e:
-            raise BadInput(f"{path}: not a definition adapter ({type(e).__name__}: {e})") from None
+            raise BadInput(f"{path}: not a definition adapter (an .npz of kind, lam, source, w, mx, my; "
+                           f"reading it: {type(e).__name__})") from None
         if a.my.shape != (292,) or (a.w is not None and a.w.shape != (292, 292)):
             raise BadInput(f"{path}: definition adapter of the wrong size")
         return a
