@@ -19,7 +19,8 @@ With a detector (``detector``: ``Pipeline.faces``) and no box, the faces are fou
 
 One module per job: ``image`` (decoding, fuzz hardening), ``crop`` (crop and
 warp geometry), ``stage`` (a model on a backend), ``detect`` (the detector stage), ``face`` (the pipeline),
-``overlay`` (drawing), ``timing`` (per-frame app-side cost).
+``overlay`` (drawing), ``timing`` (per-frame app-side cost), ``definition`` (which definition adapter maps another
+landmark model's points into ours before our blendshape model).
 """
 from harness.pipeline.crop import (CROP, Crop, TrackedCrop, crop_for, crop_input, parse_box, upright_points,
                                    warp_to_crop)
