@@ -30,8 +30,9 @@ def main() -> None:
     import torch
 
     import photo_agreement as pa
+    from photo_blendshapes import versus
     from harness.baselines import locate
-    from models.blendshapes.definition import FIT_SEED_OFFSET, DefinitionAdapter
+    from models.blendshapes.definition import DefinitionAdapter, fit_points
     from models.face.data_engine import shared_engine
     from models.face.topology import blendshape_names, subset146
     from models.landmarks.task import VAL_SEED_OFFSET, predict, render_set
@@ -50,8 +51,7 @@ def main() -> None:
     def mediapipe_points(imgs):
         return np.stack([mp(imgs[i:i + 1])[sub, :2] for i in range(len(imgs))])
 
-    imgs, lms = render_set(a.fit, FIT_SEED_OFFSET, augment=False, tracked=True)
-    fit_theirs, fit_true = mediapipe_points(imgs), lms[:, sub, :2]
+    fit_theirs, fit_true = fit_points(mp, a.fit)
     adapters = {k: DefinitionAdapter(k).fit(fit_theirs, fit_true) for k in ("offset", "linear")}
     imgs, lms = render_set(a.n, VAL_SEED_OFFSET, augment=False, tracked=True)
     coeffs = shared_engine().sample(a.n, torch.Generator().manual_seed(VAL_SEED_OFFSET), full=True).coeffs.numpy()
@@ -78,8 +78,7 @@ def main() -> None:
         for k in ("offset", "linear"):
             photo[f"mediapipe landmarks -> {k} adapter -> our blendshapes"].append(ours_bs(adapters[k](p_m))[0])
     ref = np.asarray(photo.pop("mediapipe"))
-    photos = {k: {"pearson_r": float(np.corrcoef(np.ravel(v), ref.ravel())[0, 1]),
-                  "mean_abs_diff": float(np.abs(np.asarray(v) - ref).mean())} for k, v in photo.items()}
+    photos = {k: versus(v, ref) for k, v in photo.items()}
     res = {"fit": a.fit, "n": a.n, "views": len(ref), "renders": renders, "photos_vs_mediapipe": photos}
     lines = [f"# Our blendshape model behind MediaPipe's landmarks (`python scripts/definition_adapter.py --fit "
              f"{a.fit} --n {a.n}`)", "", f"Validation renders (n = {a.n}), our blendshape model's 51 scores against "

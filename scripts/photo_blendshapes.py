@@ -58,8 +58,7 @@ def main() -> None:
     for k, v in s.items():
         if k == "mediapipe":
             continue
-        res["pipelines"][k] = {"pearson_r": float(np.corrcoef(v.ravel(), ref.ravel())[0, 1]),
-                               "mean_abs_diff": float(np.abs(v - ref).mean())}
+        res["pipelines"][k] = versus(v, ref)
     res["worst"] = {k: worst(s[k], ref, names) for k in ("ours", "mediapipe landmarks -> our blendshapes")}
     res["scores"] = {k: v.round(4).tolist() for k, v in s.items()}
     lines = ["# The pipeline's blendshapes on the photos (`python scripts/photo_blendshapes.py`)", "",
@@ -75,6 +74,12 @@ def main() -> None:
     a.out.with_suffix(".json").write_text(json.dumps(res, indent=1))
     a.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def versus(v, ref: np.ndarray) -> dict[str, float]:
+    """Pearson r over all scores and their mean absolute difference, ``v`` (views x scores) against ``ref``."""
+    v = np.asarray(v)
+    return {"pearson_r": float(np.corrcoef(v.ravel(), ref.ravel())[0, 1]), "mean_abs_diff": float(np.abs(v - ref).mean())}
 
 
 def worst(v: np.ndarray, ref: np.ndarray, names: list[str], k: int = 8) -> list[dict]:

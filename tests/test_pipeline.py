@@ -188,9 +188,11 @@ def test_definition_adapter_is_fitted_once_per_landmark_file(photo, tmp_path, mo
     from harness.baselines import locate
     from harness.pipeline.definition import pipeline_definition as resolve
     from models.landmarks.renderer import egl_available
-    found = locate()
-    if not found.ok or not egl_available()[0]:
-        pytest.skip(found.reason or egl_available()[1])
+    found, (egl, why) = locate(), egl_available()
+    if not found.ok:
+        pytest.skip(found.reason)                       # MediaPipe's files not fetched
+    if not egl:
+        pytest.skip(f"EGL unavailable: {why} (the adapter is fitted on renders)")
     monkeypatch.setenv("BLENDBENCH_DEFINITION_DIR", str(tmp_path / "def"))
     pipe = Pipeline(str(found.path("landmarks")), TINY[1], box=(150, 40, 300, 220))
     assert resolve(pipe, "none") is None and pipe.definition_note

@@ -7,7 +7,6 @@ through it once (about a minute) and kept there. ``none``: no adapter (the pipel
 """
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 
@@ -17,11 +16,6 @@ from models.paths import REPO_ROOT
 
 def definition_dir() -> Path:
     return Path(os.environ.get("BLENDBENCH_DEFINITION_DIR") or REPO_ROOT / ".cache" / "definition")
-
-
-def needs_adapter(pipe) -> bool:
-    """A landmark file of another layout (another model's placement) behind our own blendshape model."""
-    return pipe.landmark_stage.adapter is not None and pipe.blendshape_stage.adapter is None
 
 
 def pipeline_definition(pipe, how: str, log=None, n: int | None = None):
@@ -34,10 +28,11 @@ def pipeline_definition(pipe, how: str, log=None, n: int | None = None):
         if not Path(how).is_file():
             raise BadInput(f"--definition-adapter {how}: no such file (auto, none or an adapter .npz)")
         return DefinitionAdapter.load(how)
-    if not needs_adapter(pipe):
+    if not pipe.foreign_landmarks:
         return None
     from models.landmarks.renderer import egl_available
-    sha = hashlib.sha256(Path(pipe.landmark_stage.ref).read_bytes()).hexdigest()
+    from quantization.manifest import sha256_file
+    sha = sha256_file(Path(pipe.landmark_stage.ref))
     path = definition_dir() / f"{sha[:16]}.npz"
     if path.is_file():
         try:

@@ -68,10 +68,15 @@ class Pipeline:
             self.detector_stage = DetectorStage(detector, backend, threads)
 
     @property
+    def foreign_landmarks(self) -> bool:
+        """The landmark stage is another model's file (run through an import adapter) and the blendshape stage is
+        ours: each landmark model places the points its own way, and ours reads our placement."""
+        return self.landmark_stage.adapter is not None and self.blendshape_stage.adapter is None
+
+    @property
     def definition_note(self) -> str | None:
-        """A warning when the landmark stage is another model's file (run through an adapter) and the blendshape
-        stage is ours: each landmark model places the points its own way, and ours reads our placement."""
-        if self.landmark_stage.adapter is None or self.blendshape_stage.adapter is not None or self.definition:
+        """A warning when ``foreign_landmarks`` and no definition adapter maps their points into ours."""
+        if not self.foreign_landmarks or self.definition is not None:
             return None
         return (f"note: {self.landmark_stage.kind} places the landmarks its own way and the blendshape model reads "
                 f"ours: behind MediaPipe's landmark model it agreed with MediaPipe's pipeline at r = 0.24 on photos "

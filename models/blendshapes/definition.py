@@ -84,14 +84,19 @@ class DefinitionAdapter:
         return a
 
 
-def fit_through(predict, n: int = FIT_N, source: str = "", log=None) -> DefinitionAdapter:
-    """Fit an adapter for a landmark predictor ((1, 256, 256, 3) crop -> (478, 3) crop pixels) on ``n`` plain
-    renders (tracked crops, their own seeds) against the renders' true points."""
+def fit_points(predict, n: int = FIT_N) -> tuple[np.ndarray, np.ndarray]:
+    """(the predictor's, the true) (n, 146, 2) points on ``n`` plain renders (tracked crops, their own seeds);
+    ``predict``: a (1, 256, 256, 3) crop -> (478, 3) crop pixels."""
     from models.face.topology import subset146
     from models.landmarks.task import render_set
     sub = subset146()
-    if log:
-        log(f"fitting the definition adapter on {n} renders")
     imgs, lms = render_set(n, FIT_SEED_OFFSET, augment=False, tracked=True)
     theirs = np.stack([np.asarray(predict(imgs[i:i + 1]), np.float32).reshape(478, 3)[sub, :2] for i in range(n)])
-    return DefinitionAdapter(source=source).fit(theirs, lms[:, sub, :2])
+    return theirs, lms[:, sub, :2]
+
+
+def fit_through(predict, n: int = FIT_N, source: str = "", log=None) -> DefinitionAdapter:
+    """A linear adapter for a landmark predictor, fitted on ``fit_points``."""
+    if log:
+        log(f"fitting the definition adapter on {n} renders")
+    return DefinitionAdapter(source=source).fit(*fit_points(predict, n))
