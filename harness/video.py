@@ -244,14 +244,14 @@ class VideoTracker:
     ``blendshape_stage`` are ``harness.pipeline.Stage``s; ``detector`` a :data:`Detector` with its crop margin."""
 
     def __init__(self, landmark_stage, blendshape_stage, detector: Detector, margin: float = HAAR_MARGIN,
-                 filter_cfg=None, fps: float = DEFAULT_FPS, calibration=None):
+                 filter_cfg=None, fps: float = DEFAULT_FPS, calibration=None, mirror: bool = False):
         from harness.filters import DEFAULTS, make_filters
         from models.face.topology import blendshape_names, subset146
         self.lm_stage, self.bs_stage = landmark_stage, blendshape_stage
         self.detector, self.margin = detector, margin
         self.filter_cfg = filter_cfg or DEFAULTS
         self.fl, self.fc = make_filters(self.filter_cfg, fps)
-        self.calibration = calibration
+        self.calibration, self.mirror = calibration, mirror
         self.sub, self.names = subset146(), blendshape_names()
         self.prev: np.ndarray | None = None
         self.thumb: np.ndarray | None = None
@@ -260,8 +260,8 @@ class VideoTracker:
 
     def _landmarks(self, img, crop, x=None) -> np.ndarray:
         from harness.pipeline import crop_input
-        (lm,) = self.lm_stage(crop_input(img, crop) if x is None else x)
-        return crop.to_image(np.asarray(lm, np.float32).reshape(478, 3))
+        from harness.pipeline.stage import landmark_pass
+        return crop.to_image(landmark_pass(self.lm_stage, crop_input(img, crop) if x is None else x, self.mirror))
 
     def _still_there(self, img, lm, x, ms) -> bool:
         """The appearance check (module docstring): False when the crop changed and no face box holds ``lm``."""

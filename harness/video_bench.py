@@ -35,8 +35,12 @@ COEF_RULE = {"added_lag_coef_max": 1.0, "dmae": 0.002, "blink_keep": 0.85}
 
 
 def pipelines_for(artifacts: Path | None, variants: list[str] | None = None) -> list[dict]:
-    """[{"pipeline", "landmarks", "blendshapes"}]: torch.fp32, then each kind both models were exported in."""
-    out = [{"pipeline": "torch.fp32", "landmarks": "landmarks", "blendshapes": "blendshapes"}]
+    """[{"pipeline", "landmarks", "blendshapes"(, "mirror")}]: torch.fp32, then each kind both models were exported
+    in; ``torch.fp32+mirror`` (each landmark pass averaged with its mirror image's) only when ``variants`` asks."""
+    torch_fp32 = {"pipeline": "torch.fp32", "landmarks": "landmarks", "blendshapes": "blendshapes"}
+    out = [torch_fp32]
+    if variants and "torch.fp32+mirror" in variants:
+        out.append({**torch_fp32, "pipeline": "torch.fp32+mirror", "mirror": True})
     if artifacts is not None:
         from quantization.manifest import load_manifest
         m = load_manifest(Path(artifacts))
@@ -57,7 +61,8 @@ def tracker_factory(pipe: dict, threads: int = 1, detector: str = "auto"):
     from harness.video import VideoTracker, default_detector
     lm, bs = Stage(pipe["landmarks"], threads=threads), Stage(pipe["blendshapes"], threads=threads)
     det, margin, _ = default_detector(detector)
-    return lambda fps: VideoTracker(lm, bs, det, margin, FilterConfig("none"), fps)
+    mirror = bool(pipe.get("mirror"))
+    return lambda fps: VideoTracker(lm, bs, det, margin, FilterConfig("none"), fps, mirror=mirror)
 
 
 def record(pipe: dict, seqs: list, frames: dict, threads: int = 1, detector: str = "auto") -> list:

@@ -32,7 +32,7 @@ def add_video_arguments(p) -> None:
     g.add_argument("--max-frames", type=int, help="stop after this many frames")
 
 
-def _calibration(arg, pipe_args):
+def _calibration(arg, pipe_args, mirror: bool):
     from harness.filters import NeutralCalibration, eye_ceiling
     if arg is None:
         return None
@@ -46,7 +46,7 @@ def _calibration(arg, pipe_args):
         return NeutralCalibration(n, ceiling=eye_ceiling())
     from harness.pipeline import Pipeline, load_image
     img = load_image(arg)
-    res = Pipeline(*pipe_args)(img)
+    res = Pipeline(*pipe_args, mirror=mirror)(img)
     return NeutralCalibration(rest=np.array(list(res.blendshapes.values())), ceiling=eye_ceiling())
 
 
@@ -66,8 +66,9 @@ def run_video(args) -> int:
     det, margin, det_name = default_detector(args.detector)
     lm = Stage(args.landmarks, args.backend, args.threads)
     bs = Stage(args.blendshapes, args.backend, args.threads)
-    cal = _calibration(args.calibrate_neutral, (args.landmarks, args.blendshapes, args.backend, args.threads))
-    tracker = VideoTracker(lm, bs, det, margin, cfg, src.fps, cal)
+    mirror = args.mirror == "on"          # a video: off unless asked (the frame budget)
+    cal = _calibration(args.calibrate_neutral, (args.landmarks, args.blendshapes, args.backend, args.threads), mirror)
+    tracker = VideoTracker(lm, bs, det, margin, cfg, src.fps, cal, mirror)
     names = tracker.names
     if not args.json:
         print(f"{src.path}: {src.declared or '?'} frames at {src.fps:g} FPS; detector {det_name}; {cfg.describe()}; "

@@ -24,15 +24,17 @@ def blend(base: dict, tuned: dict, alpha: float) -> dict:
     return average_weights([base, tuned], [1.0 - alpha, alpha])
 
 
-def val_sets(n: int) -> dict:
+def val_sets(n: int, split: str = "val") -> dict:
+    """(images, landmarks) of the three sets, tracked crops; ``split="test"``: the same sets on the test seeds."""
     from models.landmarks.appearance import LookConfig
-    from models.landmarks.task import VAL_SEED_OFFSET, render_set
+    from models.landmarks.task import EVAL_SEED_OFFSET, VAL_SEED_OFFSET, render_set
     from models.landmarks.train import wide_engine
     wide = wide_engine()
     kinds = {"plain, clean": dict(augment=False),
              "all realism factors": dict(augment=True, look=LookConfig.preset("real")),
              "wide poses": dict(augment=True, engine=wide)}
-    return {name: render_set(n, VAL_SEED_OFFSET, tracked=True, **kw) for name, kw in kinds.items()}
+    seed = VAL_SEED_OFFSET if split == "val" else EVAL_SEED_OFFSET
+    return {name: render_set(n, seed, tracked=True, **kw) for name, kw in kinds.items()}
 
 
 def main() -> None:

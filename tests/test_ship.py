@@ -73,7 +73,8 @@ def test_ship_landmarks_writes_weights_card_and_metrics(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["landmarks.json", "landmarks.md", "landmarks.pt"]
     assert card["eval"] == {**card["eval"], "n": 2, "n_end_to_end": 2}
     assert card["train"]["evals"] == [{"step": 2, "avg": 9.0}]
-    assert set(card["metrics"]) >= {"mne_clean", "mne_noisy", "end_to_end", "mne_box_clean_two_passes"}
+    assert set(card["metrics"]) >= {"mne_clean", "mne_noisy", "end_to_end", "mne_box_clean_two_passes", "mne_mirror_clean",
+                                    "mne_box_clean_two_passes_mirror"}
     assert "blendbench ship landmarks" in (out / "landmarks.md").read_text()
 
 

@@ -11,7 +11,8 @@ def register(sub):
     p = sub.add_parser("run", help="Image -> faces -> landmarks -> blendshapes: top scores and an overlay picture.",
                        description="Finds the faces with the face detector (up to --max-faces, best first; or crops "
                                    "--box, or the centred square with --no-detector), runs the landmark model on each "
-                                   "(twice: then on the tracked crop its first landmarks define) and the blendshape model "
+                                   "(twice: then on the tracked crop its first landmarks define; each pass averaged with "
+                                   "its mirror image's) and the blendshape model "
                                    "(registered names on torch, or exported .onnx/.tflite files on a harness backend), "
                                    "prints the top blendshapes and saves the landmarks drawn on the image. --json prints "
                                    "a list of faces, each with its box, detector score, landmarks (image pixels, 478x3), "
@@ -24,6 +25,9 @@ def register(sub):
     p.add_argument("--margin", type=float, default=1.8, help="crop side = margin x the box's longer side")
     p.add_argument("--passes", type=int, default=2, choices=(1, 2),
                    help="landmark passes: 2 = box crop, then the tracked crop its landmarks define (default); 1 = box crop")
+    p.add_argument("--mirror", choices=("on", "off"),
+                   help="average each landmark pass with its mirror image's (twice the landmark time, a lower error: "
+                        "README 'Mirror averaging'); default on for a picture, off for a video (its frame budget)")
     p.add_argument("--landmarks", default="landmarks",
                    help="registered model name or .onnx/.tflite file (another layout, e.g. MediaPipe's "
                         "face_landmarks_detector.tflite, runs through the adapter `blendbench import` would record)")
@@ -80,7 +84,7 @@ def run(args) -> int:
     crop_for(img, box, args.margin, str(args.image))        # a bad --box/--margin fails before the models load
     detector = None if (box is not None or args.no_detector) else image_detector(args.detector)
     pipe = Pipeline(args.landmarks, args.blendshapes, args.backend, args.threads, box, args.margin, args.passes,
-                    detector=detector)
+                    detector=detector, mirror=args.mirror != "off")
     from harness.pipeline.definition import pipeline_definition
     pipe.definition = pipeline_definition(pipe, args.definition_adapter,
                                           log=lambda m: print(m, file=sys.stderr, flush=True))
@@ -109,7 +113,9 @@ def run(args) -> int:
           f"models {pipe.landmark_stage.kind} + {pipe.blendshape_stage.kind}")
     for n, res in enumerate(faces, 1):
         found = f", score {res.score:.2f}" if res.score is not None else ""
-        print(f" face {n}: {res.crop.describe()} ({res.passes} landmark pass{'es' if res.passes > 1 else ''}{found})")
+        mirrored = ", each with its mirror image" if res.mirror else ""
+        print(f" face {n}: {res.crop.describe()} ({res.passes} landmark pass{'es' if res.passes > 1 else ''}"
+              f"{mirrored}{found})")
         for name, score in res.top(args.top):
             print(f"  {name:<22} {score:.3f}  {'#' * int(round(score * 30))}")
         yaw, pitch, roll = _angles(res.rotation)

@@ -17,7 +17,8 @@ def register(sub):
                                    "<out>/video.{json,md} and <out>/trace.png. --sweep runs the filter grid on the "
                                    "validation sequences instead (<out>/sweep.{json,md}).")
     p.add_argument("artifacts", nargs="?", type=Path, help="blendbench export folder (default: torch fp32 only)")
-    p.add_argument("--variants", help="comma-separated pipelines, e.g. torch.fp32,onnx.int8-static (default: all)")
+    p.add_argument("--variants", help="comma-separated pipelines, e.g. torch.fp32,onnx.int8-static (default: all); "
+                                      "torch.fp32+mirror: each landmark pass averaged with its mirror image's")
     p.add_argument("--quick", action="store_true", help="5 test sequences instead of 11")
     p.add_argument("--no-calibration", action="store_true", help="leave out the calibration figures")
     p.add_argument("--sweep", action="store_true", help="filter grid on the validation sequences (torch fp32)")

@@ -9,7 +9,7 @@ import numpy as np
 
 from harness.pipeline.crop import Crop, TrackedCrop, crop_for, crop_input, upright_points
 from harness.pipeline.image import check_image
-from harness.pipeline.stage import Stage
+from harness.pipeline.stage import Stage, landmark_pass
 from models.errors import BadInput
 
 
@@ -31,13 +31,15 @@ class Result:
     passes: int = 1                       # landmark passes behind the result (2: on the tracked crop)
     box: tuple | None = None              # the face box the first crop was made from (detector's or --box)
     score: float | None = None            # the detector's score (None: a given box or the centred crop)
+    mirror: bool = False                  # each landmark pass averaged with its mirror image's
 
     def to_json(self) -> dict:
         return {"box": None if self.box is None else [round(float(v), 2) for v in self.box],
                 "score": None if self.score is None else round(float(self.score), 4),
                 "landmarks": np.round(self.landmarks, 3).tolist(),
                 "blendshapes": {k: round(float(v), 6) for k, v in self.blendshapes.items()},
-                "rotation": np.round(self.rotation, 6).tolist()}
+                "rotation": np.round(self.rotation, 6).tolist(), "landmark_passes": self.passes,
+                "mirror": self.mirror}
 
     def top(self, k: int = 8) -> list[tuple[str, float]]:
         items = [(n, s) for n, s in self.blendshapes.items() if n != "_neutral"]
@@ -49,17 +51,21 @@ class Pipeline:
     face centred and scaled, ``models.landmarks.tracking``) and a second landmark pass on it gives the result, as
     MediaPipe's tracker feeds its mesh model; in a video the previous frame's landmarks would make that
     crop, so a frame costs one landmark pass. ``passes=1``: the box crop only. If the first pass gives
-    landmarks no crop can be made from, the first pass is the result (``Result.passes`` says which)."""
+    landmarks no crop can be made from, the first pass is the result (``Result.passes`` says which).
+    ``mirror`` (default): each pass is the mean of the crop's landmarks and its mirror image's, twice the landmark
+    time for a lower error (validation renders: plain 2.69 -> 2.58 %, all realism factors 4.56 -> 4.22, wide
+    poses 4.80 -> 4.60; README, 'Mirror averaging')."""
 
     def __init__(self, landmarks: str = "landmarks", blendshapes: str = "blendshapes", backend: str | None = None,
-                 threads: int = 1, box=None, margin: float = 1.8, passes: int = 2, detector: str | None = None):
+                 threads: int = 1, box=None, margin: float = 1.8, passes: int = 2, detector: str | None = None,
+                 mirror: bool = True):
         from models.face.topology import blendshape_names, subset146
         if passes not in (1, 2):
             raise BadInput(f"--passes {passes}: must be 1 (box crop) or 2 (box crop, then tracked crop)")
         (lm_in, lm_out), (bs_in, bs_out) = task_io("landmarks"), task_io("blendshapes")
         self.landmark_stage = Stage(landmarks, backend, threads, inputs=lm_in, outputs=lm_out, task="landmarks")
         self.blendshape_stage = Stage(blendshapes, backend, threads, inputs=bs_in, outputs=bs_out, task="blendshapes")
-        self.box, self.margin, self.passes = box, margin, passes
+        self.box, self.margin, self.passes, self.mirror = box, margin, passes, mirror
         self.sub, self.names = subset146(), blendshape_names()
         self.definition = None          # a models.blendshapes.definition.DefinitionAdapter (harness.pipeline.definition)
         self.detector_stage = None
@@ -100,8 +106,7 @@ class Pipeline:
         return out
 
     def _landmarks(self, img: np.ndarray, crop) -> np.ndarray:
-        (lm,) = self.landmark_stage(crop_input(img, crop))
-        return np.asarray(lm, np.float32).reshape(478, 3)
+        return landmark_pass(self.landmark_stage, crop_input(img, crop), self.mirror)
 
     def __call__(self, img: np.ndarray, box=None, score: float | None = None) -> Result:
         import torch
@@ -136,4 +141,4 @@ class Pipeline:
         ms.update(blendshapes=(t3 - t2) * 1e3, post=(t4 - t3) * 1e3, total=(t4 - t0) * 1e3)
         given = box if box is not None else self.box
         return Result(lm_image, named, rot.astype(np.float64), crop, lm, ms, passes,
-                      None if given is None else tuple(float(v) for v in given), score)
+                      None if given is None else tuple(float(v) for v in given), score, self.mirror)

@@ -75,3 +75,13 @@ class Stage:
     def __call__(self, x: np.ndarray) -> list[np.ndarray]:
         out = self._names.back(self._backend.run(self._names.feed({self._in: np.ascontiguousarray(x, np.float32)})))
         return [out[n] for n in self._outs]
+
+
+def landmark_pass(stage: Stage, x: np.ndarray, mirror: bool = False) -> np.ndarray:
+    """(478, 3) crop-pixel landmarks of one (1, 256, 256, 3) crop through a landmark ``stage``; ``mirror``: the mean
+    of the crop's and its mirror image's (``models.landmarks.mirror``: two runs of the stage)."""
+    from models.landmarks.mirror import mirror_average
+
+    def run(batch: np.ndarray) -> np.ndarray:
+        return np.asarray(stage(batch)[0], np.float32).reshape(len(batch), 478, 3)
+    return (mirror_average(run, x) if mirror else run(x))[0]

@@ -18,6 +18,7 @@ import torch
 from models.atomic import atomic_write
 from models.blendshapes.evaluate import end_to_end
 from models.landmarks.network import LandmarkConfig, LandmarkNet, flops
+from models.landmarks.mirror import mirror_average
 from models.landmarks.task import WEIGHTS_DIR, make_eval_set, predict, score_passes
 from models.stages import lines as stage_lines
 from models.landmarks.tracking import TRACK_RADIUS
@@ -139,6 +140,8 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
         r = score_passes(run, n, seed, noisy)
         sets[key] = r["tracked"]
         sets[f"box_{key}_one_pass"], sets[f"box_{key}_two_passes"] = r["box_one_pass"], r["box_two_passes"]
+    r = score_passes(lambda x: mirror_average(run, x), n, seed, False)      # what `blendbench run` does on a picture
+    sets["mirror_clean"], sets["box_clean_two_passes_mirror"] = r["tracked"], r["box_two_passes"]
     e2e = end_to_end(n_e2e, seed, landmark_model=model)
     e2e_art = end_to_end(n_e2e, seed, artefacts=True, landmark_model=model)
     x = torch.from_numpy(make_eval_set(1, seed, False).inputs["image"])
@@ -150,7 +153,7 @@ def ship(ckpt: str | Path, out_dir: str | Path = WEIGHTS_DIR, n: int = N_EVAL, s
         "train": {"steps": meta["step"], "wall_minutes": round((meta.get("wall_seconds") or 0) / 60, 1),
                   "config": cfg, "evals": meta.get("evals", []), "interpolation": meta.get("interpolation")},
         "eval": {"n": n, "n_end_to_end": n_e2e, "seed": seed, "seconds": round(time.time() - t0, 1)},
-        "metrics": {"mne_clean": sets["clean"], "mne_noisy": sets["noisy"],
+        "metrics": {"mne_clean": sets["clean"], "mne_noisy": sets["noisy"], "mne_mirror_clean": sets["mirror_clean"],
                     **{f"mne_{k}": v for k, v in sets.items() if k.startswith("box_")},
                     "end_to_end": e2e["realtime_from_landmarks"], "end_to_end_artefacts": e2e_art["realtime_from_landmarks"],
                     "landmarks_e2e_set": e2e["landmark_model"], "realtime_true_landmarks": e2e["realtime_true_landmarks"]},
@@ -199,6 +202,8 @@ Stages (steps: command):
 | box crops, clean, two passes (box, then the tracked crop the first pass defines: `blendbench run`) | {f(sets['box_clean_two_passes'])} |
 | box crops, camera artefacts + crop jitter, one pass | {f(sets['box_noisy_one_pass'])} |
 | box crops, camera artefacts + crop jitter, two passes | {f(sets['box_noisy_two_passes'])} |
+| tracked crops, clean, each pass mirror averaged (`models/landmarks/mirror.py`) | {f(sets['mirror_clean'])} |
+| box crops, clean, two passes, each mirror averaged (`blendbench run` on a picture) | {f(sets['box_clean_two_passes_mirror'])} |
 | end-to-end: image -> landmarks -> `blendshapes` -> 146 rebuilt on the true identity/pose (clean, n = {n_e2e}) | {f(e2e['realtime_from_landmarks'])} |
 | end-to-end with camera artefacts (no crop jitter, so the true pose holds; n = {n_e2e}) | {f(e2e_art['realtime_from_landmarks'])} |
 | (the same `blendshapes` fed the true landmarks) | {f(e2e['realtime_true_landmarks'])} |
@@ -206,7 +211,9 @@ Stages (steps: command):
 Tracked crop: the similarity that puts the eye line level, the landmarks' centroid at the crop centre and their RMS
 radius at {TRACK_RADIUS:g} px, made from the first pass's landmarks (from the last frame's in a video); the held-out
 tracked sets make it from the true landmarks perturbed as much as a first pass errs (centre 0.8 px, scale 1.6 %,
-roll 1.8 deg, one s.d.). The end-to-end rows run both passes.
+roll 1.8 deg, one s.d.). The end-to-end rows run both passes. Mirror averaged: each pass is the mean of the crop's
+landmarks and its mirror image's, mapped back (twice the landmark time; the harness's rows and the video loop run
+one pass per crop).
 
 Training curve ({'VALIDATION split (its own seeds, apart from the test split above)' if cfg.get('init') else 'held-out'} MNE avg % on
 {cfg['eval_n']} renders, by step{'' if cfg.get('init') else '; box crops up to step 14,300, tracked crops after'}): {curve}.

@@ -98,12 +98,12 @@ def score(outputs: dict[str, np.ndarray], es: EvalSet) -> dict[str, float]:
     return mne(torch.from_numpy(pred[:, sub, :2]), torch.from_numpy(es.extra["landmarks"][:, sub, :2]))
 
 
-def score_passes(run, n: int, seed: int, noisy: bool, renderer=None) -> dict[str, dict[str, float]]:
+def score_passes(run, n: int, seed: int, noisy: bool, renderer=None, split: str = "test") -> dict[str, dict[str, float]]:
     """MNE of a landmark predictor ``run`` ((N, 256, 256, 3) -> (N, 478, 3)) on held-out renders three ways:
     ``tracked`` (the harness's set), ``box_one_pass`` and ``box_two_passes`` (``models.landmarks.tracking.two_pass``)."""
     from models.landmarks.tracking import two_pass
-    tracked = make_eval_set(n, seed, noisy, renderer=renderer)
-    box = make_eval_set(n, seed, noisy, tracked=False, renderer=renderer)
+    tracked = make_eval_set(n, seed, noisy, renderer=renderer, split=split)
+    box = make_eval_set(n, seed, noisy, tracked=False, renderer=renderer, split=split)
     second, first = two_pass(run, box.inputs["image"])
     return {"tracked": score({"landmarks": run(tracked.inputs["image"])}, tracked),
             "box_one_pass": score({"landmarks": first}, box),
