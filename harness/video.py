@@ -241,10 +241,12 @@ def iod_px(lm: np.ndarray) -> float:
 
 class VideoTracker:
     """One face across the frames of a stream (see the module docstring). ``landmark_stage`` and
-    ``blendshape_stage`` are ``harness.pipeline.Stage``s; ``detector`` a :data:`Detector` with its crop margin."""
+    ``blendshape_stage`` are ``harness.pipeline.Stage``s; ``detector`` a :data:`Detector` with its crop margin;
+    ``mirror``: each landmark pass averaged with its mirror image's (``models.landmarks.mirror``); ``definition``: the
+    adapter from another landmark model's placement to ours (``harness.pipeline.definition``)."""
 
     def __init__(self, landmark_stage, blendshape_stage, detector: Detector, margin: float = HAAR_MARGIN,
-                 filter_cfg=None, fps: float = DEFAULT_FPS, calibration=None, mirror: bool = False):
+                 filter_cfg=None, fps: float = DEFAULT_FPS, calibration=None, mirror: bool = False, definition=None):
         from harness.filters import DEFAULTS, make_filters
         from models.face.topology import blendshape_names, subset146
         self.lm_stage, self.bs_stage = landmark_stage, blendshape_stage
@@ -252,6 +254,7 @@ class VideoTracker:
         self.filter_cfg = filter_cfg or DEFAULTS
         self.fl, self.fc = make_filters(self.filter_cfg, fps)
         self.calibration, self.mirror = calibration, mirror
+        self.definition = definition        # a models.blendshapes.definition.DefinitionAdapter (foreign landmarks)
         self.sub, self.names = subset146(), blendshape_names()
         self.prev: np.ndarray | None = None
         self.thumb: np.ndarray | None = None
@@ -340,7 +343,8 @@ class VideoTracker:
         self.prev = lm
         t1 = time.perf_counter()
         crop = TrackedCrop.from_landmarks(lm)
-        coef, r6 = self.bs_stage(upright_points(lm[self.sub], crop))
+        pts = upright_points(lm[self.sub], crop)
+        coef, r6 = self.bs_stage(pts if self.definition is None else self.definition(pts))
         raw = np.clip(np.asarray(coef, np.float64).reshape(-1), 0.0, 1.0)
         rot = rotation_from_6d(torch.from_numpy(np.asarray(r6, np.float32).reshape(1, 6))).numpy()[0]
         t2 = time.perf_counter()

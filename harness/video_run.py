@@ -32,7 +32,7 @@ def add_video_arguments(p) -> None:
     g.add_argument("--max-frames", type=int, help="stop after this many frames")
 
 
-def _calibration(arg, pipe_args, mirror: bool):
+def _calibration(arg, pipe):
     from harness.filters import NeutralCalibration, eye_ceiling
     if arg is None:
         return None
@@ -44,15 +44,15 @@ def _calibration(arg, pipe_args, mirror: bool):
         if n < 1:
             raise BadInput(f"--calibrate-neutral {arg}: need at least one frame")
         return NeutralCalibration(n, ceiling=eye_ceiling())
-    from harness.pipeline import Pipeline, load_image
-    img = load_image(arg)
-    res = Pipeline(*pipe_args, mirror=mirror)(img)
+    from harness.pipeline import load_image
+    res = pipe(load_image(arg))
     return NeutralCalibration(rest=np.array(list(res.blendshapes.values())), ceiling=eye_ceiling())
 
 
 def run_video(args) -> int:
     from harness.filters import filter_config
-    from harness.pipeline import Stage
+    from harness.pipeline import Pipeline
+    from harness.pipeline.definition import pipeline_definition
     from harness.video import VideoTracker, default_detector, open_frames
     if args.box is not None:
         raise BadInput("--box: not used for a video (the detector finds the face on the first frame)")
@@ -64,11 +64,17 @@ def run_video(args) -> int:
     src = open_frames(args.image, args.fps)                 # a bad file fails before the models load
     writer = _OverlayWriter(args.overlay, src.fps) if args.overlay is not None else None
     det, margin, det_name = default_detector(args.detector)
-    lm = Stage(args.landmarks, args.backend, args.threads)
-    bs = Stage(args.blendshapes, args.backend, args.threads)
     mirror = args.mirror == "on"          # a video: off unless asked (the frame budget)
-    cal = _calibration(args.calibrate_neutral, (args.landmarks, args.blendshapes, args.backend, args.threads), mirror)
-    tracker = VideoTracker(lm, bs, det, margin, cfg, src.fps, cal, mirror)
+    # the picture pipeline's stages: another layout's file runs through its import adapter, and another landmark
+    # model's points reach our blendshape model through the definition adapter, as on a picture
+    pipe = Pipeline(args.landmarks, args.blendshapes, args.backend, args.threads, mirror=mirror)
+    pipe.definition = pipeline_definition(pipe, args.definition_adapter,
+                                          log=lambda m: print(m, file=sys.stderr, flush=True))
+    if pipe.definition_note:
+        print(pipe.definition_note, file=sys.stderr)
+    lm, bs = pipe.landmark_stage, pipe.blendshape_stage
+    cal = _calibration(args.calibrate_neutral, pipe)
+    tracker = VideoTracker(lm, bs, det, margin, cfg, src.fps, cal, mirror, pipe.definition)
     names = tracker.names
     if not args.json:
         print(f"{src.path}: {src.declared or '?'} frames at {src.fps:g} FPS; detector {det_name}; {cfg.describe()}; "

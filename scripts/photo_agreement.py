@@ -135,11 +135,15 @@ def point_distances(ours: np.ndarray, mp: np.ndarray) -> tuple[np.ndarray, float
 
 
 def agreement(ours: np.ndarray, mp: np.ndarray) -> dict[str, float]:
+    """Distances of our points to MediaPipe's: the 146 and 478 points by MediaPipe's IOD (its points 33 and 263),
+    and ``nme51``, the 300-W NME of the 51 inner 68-point-map points by its outer eye corners (68-point 36, 45)."""
     from models.face.topology import regions146, subset146
+    from models.landmarks.labelled import nme68, to68
     d, iod = point_distances(ours, mp)
     d146, reg = d[subset146()], regions146()
     return {"d146": float(d146.mean()), "d478": float(d.mean()), "iod_px": iod,
-            "d146_lips": float(d146[reg.lips].mean()), "d146_eyes": float(d146[reg.eyes].mean())}
+            "d146_lips": float(d146[reg.lips].mean()), "d146_eyes": float(d146[reg.eyes].mean()),
+            "nme51": float(nme68(to68(ours)[None], to68(mp)[None])[0])}
 
 
 def mediapipe_models(det_path: Path | None = None):
@@ -159,6 +163,8 @@ def main() -> None:
     ap.add_argument("--label", action="append", default=[], help="a name per --weights")
     ap.add_argument("--mp-detector", type=Path, help="MediaPipe face_detector.tflite")
     ap.add_argument("--out", type=Path, default=Path("reports/photo_agreement"))
+    ap.add_argument("--mirror", action="store_true",
+                    help="also score each weights with mirror averaging (label '<label>+mirror')")
     a = ap.parse_args()
     import torch
 
@@ -168,7 +174,13 @@ def main() -> None:
     det, mp = mediapipe_models(a.mp_detector)
     weights = a.weights or [None]
     labels = a.label or [Path(w).stem if w else "shipped" for w in weights]
-    models = {lab: load_model("landmarks", w) for lab, w in zip(labels, weights)}
+    from models.landmarks.mirror import mirror_average
+    models = {}
+    for lab, w in zip(labels, weights):
+        net = load_model("landmarks", w)
+        models[lab] = lambda x, net=net: predict(net, x)[0]
+        if a.mirror:
+            models[lab + "+mirror"] = lambda x, net=net: mirror_average(lambda b: predict(net, b), x)[0]
     rows = []
     for name, img0 in photos().items():
         for kind in VIEWS:
@@ -181,7 +193,7 @@ def main() -> None:
             ref = two_passes(mp, img, box)
             row = {"photo": name, "view": kind, "box": [round(v, 1) for v in box], "mp_detector_score": s}
             for lab, m in models.items():
-                ours = two_passes(lambda x, m=m: predict(m, x)[0], img, box)
+                ours = two_passes(m, img, box)
                 row[lab] = agreement(ours, ref)
                 if kind == "original":
                     row.setdefault("_ours", {})[lab] = ours
@@ -215,8 +227,9 @@ def main() -> None:
         region = {f"median_d146_{g}_astronaut_hopper": float(np.median([r[lab][f"d146_{g}"] for r in clean
                                                                          if lab in r and r["photo"] != "camera"]))
                   for g in ("lips", "eyes")}
+        nme51 = float(np.median([r[lab]["nme51"] for r in clean if lab in r and r["photo"] != "camera"]))
         summary[lab] = {"median_d146": float(np.median(d)), "median_d146_astronaut_hopper": float(np.median(people)),
-                        **region,
+                        **region, "median_nme51_astronaut_hopper": nme51,
                         "median_d146_by_photo": by_photo, "mean_d146": float(np.mean(d)), "max_d146": float(np.max(d)),
                         "median_d478": float(np.median([r[lab]["d478"] for r in clean if lab in r])), "views": len(d)}
     doc = {"box_margin": BOX_MARGIN, "views": VIEWS, "rows": clean, "summary": summary}

@@ -3,7 +3,8 @@
     python scripts/photo_blendshapes.py [--out reports/photo_blendshapes]
 
 The astronaut's and grace_hopper's 14 views of ``scripts/photo_agreement.py`` (MediaPipe's face box for every
-pipeline, two landmark passes). Four pipelines, landmark model -> blendshape model: ours -> ours (the product),
+pipeline, two landmark passes). Four pipelines, landmark model -> blendshape model: ours -> ours (the product; also
+with each landmark pass mirror averaged, what ``blendbench run`` does on a picture),
 MediaPipe's -> MediaPipe's (the reference), and the two crossings, which split a disagreement between the two
 stages: MediaPipe's landmarks -> our blendshape model (ours' blendshape model alone), ours -> MediaPipe's
 (our landmarks alone). Per pipeline against the reference, over views x the 51 scores (no _neutral): Pearson r and
@@ -36,10 +37,13 @@ def main() -> None:
     mp_bs_file = pa.TFLite(locate().path("blendshapes"))
     model = load_model("landmarks")
     ours_bs = Stage("blendshapes")
-    landmarks = {"ours": lambda x: predict(model, x)[0], "mediapipe": mp_lm}
+    from models.landmarks.mirror import mirror_average
+    landmarks = {"ours": lambda x: predict(model, x)[0], "mediapipe": mp_lm,
+                 "ours, mirror averaged": lambda x: mirror_average(lambda b: predict(model, b), x)[0]}
     blends = {"ours": lambda p: np.asarray(ours_bs(p)[0]).reshape(-1),
               "mediapipe": lambda p: np.asarray(mp_bs_file(p)[0]).reshape(-1)}
     kinds = {"ours": ("ours", "ours"), "mediapipe": ("mediapipe", "mediapipe"),
+             "ours, mirror averaged (blendbench run)": ("ours, mirror averaged", "ours"),
              "mediapipe landmarks -> our blendshapes": ("mediapipe", "ours"),
              "our landmarks -> mediapipe blendshapes": ("ours", "mediapipe")}
     all_names = blendshape_names()

@@ -207,3 +207,10 @@ def test_picture_scores_and_threshold_on_fake_detections():
     s = scores_at([dets], shots, 0.55)
     assert (s["tp"], s["fp"], s["missed"], s["recall"], s["precision"]) == (2, 1, 0, 1.0, 0.667)
     assert picture_threshold([dets], shots) == 0.825          # first grid step above the duplicate's 0.8
+
+
+def test_fine_tiles_only_for_large_pictures():
+    from models.detector.detect import FINE, FINE_FROM, LEVELS, picture_levels, views
+    assert picture_levels(512, 512) == LEVELS and picture_levels(860, 1280) == FINE
+    assert picture_levels(FINE_FROM - 1, 100) == LEVELS and picture_levels(100, FINE_FROM) == FINE
+    assert len(views(512, 512, picture_levels(512, 512))) == 10 and len(views(860, 1280, FINE)) > 50

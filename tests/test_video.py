@@ -260,3 +260,29 @@ def test_video_pipelines_pair_our_variants_not_an_imported_release(tmp_path):
         pipes = pipelines_for(tmp_path)
     fp16 = [p for p in pipes if p["pipeline"] == "tflite.fp16"]
     assert len(fp16) == 1 and fp16[0]["landmarks"].endswith("landmarks/fp16.tflite")
+
+
+def test_video_loop_reads_another_landmark_file_through_the_definition_adapter(tmp_path, capsys):
+    """MediaPipe's landmark file in the video loop: through its import adapter, and its points through a definition
+    adapter before our blendshape model (``none``: without, and the warning), as on a picture."""
+    from harness.baselines import locate
+    from models.blendshapes.definition import DefinitionAdapter
+    from models.landmarks.video import write_frames_dir
+    found = locate()
+    if not found.ok:
+        pytest.skip(found.reason)                       # MediaPipe's files not fetched
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 256, (64, 146, 2))
+    shifted = DefinitionAdapter("offset", source="test").fit(pts, pts + rng.normal(0, 4, (146, 2)))  # per point
+    shifted.save(tmp_path / "shift.npz")
+    write_frames_dir(np.stack(_frames(2)), tmp_path / "frames")
+    scores = {}
+    for how in ("none", str(tmp_path / "shift.npz")):
+        assert main(["run", str(tmp_path / "frames"), "--json", "--landmarks", str(found.path("landmarks")),
+                     "--blendshapes", "blendshapes", "--filter", "none", "--definition-adapter", how]) == 0
+        out = capsys.readouterr()
+        docs = [json.loads(x) for x in out.out.strip().splitlines()]
+        assert docs[0]["face"], docs[0]
+        scores[how] = np.array(list(docs[-1]["blendshapes"].values()))
+        assert ("r = 0.24" in out.err) == (how == "none")
+    assert not np.allclose(scores["none"], scores[str(tmp_path / "shift.npz")])

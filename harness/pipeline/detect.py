@@ -39,11 +39,11 @@ class DetectorStage:
         return (mediapipe_to_offsets(reg) if self.mediapipe else reg), cls
 
     def __call__(self, img: np.ndarray, max_faces: int = 1, threshold: float | None = None, levels=None):
-        from models.detector.detect import FINE, detect_faces
+        from models.detector.detect import detect_faces, picture_levels
         from models.detector.task import PICTURE_THRESHOLD
         default = MP_THRESHOLD if self.mediapipe else PICTURE_THRESHOLD
         return detect_faces(img, max_faces, self.run, default if threshold is None else threshold,
-                            levels=levels or FINE)
+                            levels=levels or picture_levels(*np.asarray(img).shape[:2]))
 
 
 def mediapipe_to_offsets(reg: np.ndarray) -> np.ndarray:

@@ -26,6 +26,10 @@ TILE_FROM = 320          # px: pictures whose longer side is at least this are a
 LEVELS = ((3, 2),)
 FINE = ((3, 2), (7, 4))
 NMS_IOU = 0.3
+# FINE only for pictures at least this large (longer side, px): below it the half tiles see the picture at >= 1/3 of
+# its size, so a face box of >= 36 px (IOD ~15 px) is >= 12 px in the detector's input; the 7 x 7 quarter tiles
+# would add 98 detector calls (~0.8 s on torch here) for faces smaller than that (the group photos are 1280 px)
+FINE_FROM = 768
 # mirrored views: on the validation group photos (step-6000 weights, fine tiles) recall / precision 0.943 / 0.928 at
 # 0.6 without, 0.951 / 0.944 with (0.927 / 0.983 at 0.625); twice the detector calls per picture
 FLIP = True
@@ -97,6 +101,11 @@ def views(h: int, w: int, levels=LEVELS) -> list[tuple[int, int, int]]:
                     if x0 < w and y0 < h:
                         out.append((x0, y0, t))
     return out
+
+
+def picture_levels(h: int, w: int):
+    """The tile levels a picture of h x w is searched with: :data:`FINE` from :data:`FINE_FROM` px, else :data:`LEVELS`."""
+    return FINE if max(h, w) >= FINE_FROM else LEVELS
 
 
 def view_input(img: np.ndarray, view: tuple[int, int, int]) -> np.ndarray:
