@@ -46,7 +46,9 @@ Accuracy against history: the row's own bounds are the gate (``harness.row_check
 that misses one is failed). On top, an ok row whose MNE, ΔMNE or per-output error
 (``TRACKED``) is worse than in the newest baseline run's row of the same name by more than
 ``ACCURACY_SLACK`` of its bound (``harness/thresholds.toml``; MNE uses the ΔMNE bound) is a
-regression (kind "accuracy:<metric>"), even while inside the bound.
+regression (kind "accuracy:<metric>"), even while inside the bound; for the score fields, not by less than the
+model's ``accuracy_resolution`` at that precision (the detector's int8 AP: 1.2 points, what two equally good
+builds differ by on the held-out images; ``scripts/detector_ap_resolution.py``).
 Status: a row that was ok in the newest baseline run and now is failed, skipped, fallback,
 unsupported or missing is a regression (kind "status"); a row that was not ok and now is, is
 reported ("fixed"), as is a known engine limit that no longer reproduces (``known_limit_fixed``).
@@ -197,6 +199,15 @@ def _repeat_maps(current_rows: list[dict], runs: list[dict], common_mode: bool, 
 QUICK_FLOOR_PCT = 20.0
 
 
+def _resolution(model: str, precision: str) -> float:
+    """The registered model's ``accuracy_resolution`` at ``precision`` (0 for an unregistered or imported model)."""
+    from models.registry import get_model
+    try:
+        return float(get_model(model).accuracy_resolution.get(precision, 0.0))
+    except KeyError:
+        return 0.0
+
+
 def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dict | None = None,
             alpha: float = DEFAULT_ALPHA, n_boot: int = DEFAULT_BOOT, noise_runs: list[dict] | None = None,
             common_mode: bool = True, stat: str | None = None, floor_pct: float = 0.0) -> dict:
@@ -233,7 +244,8 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
             continue
         lim = bounds_for(thresholds, r.get("model") or "", r.get("precision") or "") or {}
         old = newest.get(key)
-        findings += accuracy_findings(r, old if old and old.get("status") == "ok" else None, lim, where)
+        findings += accuracy_findings(r, old if old and old.get("status") == "ok" else None, lim, where,
+                                      _resolution(r.get("model") or "", r.get("precision") or ""))
         cur = reps["current"].get(key, [])
         base = [b[key] for b in base_reps if b.get(key)]
         if not cur:

@@ -7,6 +7,7 @@ TRACKED = {"mne_avg": "dmne_clean", "mne_avg_noisy": "dmne_noisy", "dmne": "dmne
            "dmne_noisy": "dmne_noisy", "coef_p99": "coef_p99", "rot_p99_deg": "rot_p99_deg",
            "point_p99_px": "point_p99_px"}
 ACCURACY_SLACK = 0.2     # worse than the baseline by > 20 % of the bound: flagged
+SCORE_FIELDS = ("mne_avg", "mne_avg_noisy", "dmne", "dmne_noisy")   # the score's "avg" (MNE, or the detector's AP)
 
 
 def row_key(r: dict) -> tuple:
@@ -39,10 +40,11 @@ def drop_changed(current_rows: list[dict], runs: list[dict]) -> tuple[list[dict]
     return out, changed
 
 
-def accuracy_findings(r: dict, base: dict | None, lim: dict, where: dict) -> list[dict]:
+def accuracy_findings(r: dict, base: dict | None, lim: dict, where: dict, resolution: float = 0.0) -> list[dict]:
     """The tracked metrics of an ok row worse than the newest baseline's by more than the slack; only
     against a baseline row scored on as many held-out samples (another sample count is another set:
-    its MNE is not comparable)."""
+    its MNE is not comparable). ``resolution``: the least worsening of the score fields that counts (the model's
+    ``ModelSpec.accuracy_resolution`` for the row's precision: what two equally good builds differ by)."""
     out = []
     if base is None or (r.get("accuracy_n") is not None and base.get("accuracy_n") is not None
                         and r["accuracy_n"] != base["accuracy_n"]):
@@ -51,12 +53,14 @@ def accuracy_findings(r: dict, base: dict | None, lim: dict, where: dict) -> lis
         cur, old, b = r.get(field), base.get(field), lim.get(bound)
         if cur is None or old is None or b is None:
             continue
-        worse = cur - old > ACCURACY_SLACK * b
-        if worse:
+        floor = resolution if field in SCORE_FIELDS else 0.0
+        tolerated = max(ACCURACY_SLACK * b, floor)
+        if cur - old > tolerated:
+            why = (f"its resolution {floor:g} (> {ACCURACY_SLACK:g} x its bound {b:g})" if floor > ACCURACY_SLACK * b
+                   else f"{ACCURACY_SLACK:g} x its bound {b:g}")
             out.append({"kind": f"accuracy:{field}", **where, "baseline": old, "current": cur,
-                        "bound": ACCURACY_SLACK * b, "verdict": "regression",
-                        "detail": f"{field} {old:.4g} -> {cur:.4g}: worse by {cur - old:.4g} > "
-                                  f"{ACCURACY_SLACK:g} x its bound {b:g}"})
+                        "bound": tolerated, "verdict": "regression",
+                        "detail": f"{field} {old:.4g} -> {cur:.4g}: worse by {cur - old:.4g} > {why}"})
     return out
 
 

@@ -59,6 +59,9 @@ class ModelSpec:
     score: Callable[[dict[str, np.ndarray], EvalSet], dict[str, float]]
     description: str = ""
     task: str = ""                               # the task whose contract it follows: "blendshapes", "landmarks"
+    # precision -> the change of the score's "avg" that output errors of that precision's size make between two
+    # equally good builds: the regression check flags a worsening of a stored row's score only beyond it
+    accuracy_resolution: dict[str, float] = field(default_factory=dict)
 
     def example_inputs(self) -> tuple[torch.Tensor, ...]:
         batch = self.calibration(1, 0)

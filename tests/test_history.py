@@ -374,3 +374,20 @@ def test_runs_of_another_cpu_are_left_out_of_the_baseline(tmp_path):
     assert "2 stored run(s) of another machine left out, e.g. Intel Xeon" in c["summary"]
     c = compare_step(args, "r09", "full", cur, ["this-machine"], stored=False)
     assert c["baseline_runs"] == ["r02", "r01", "r00"] and "left out" not in c["summary"]
+
+
+def test_detector_int8_score_changes_under_its_resolution_are_not_regressions():
+    """The detector's int8 AP moves ~1.2 points between equally good builds (ModelSpec.accuracy_resolution):
+    session 14's 7-bit rebuild (noisy -0.90) is no finding; a 1.5-point loss is, and fp16 keeps 0.2 x its bound."""
+    from harness.regression import _resolution
+    from harness.regression_findings import accuracy_findings
+    assert _resolution("detector", "int8-static") == 1.2 and _resolution("detector", "fp16") == 0.0
+    assert _resolution("not-a-model", "int8-static") == 0.0
+    lim = {"dmne_clean": 2.0, "dmne_noisy": 2.0}
+    base = {"mne_avg_noisy": 14.0, "dmne_noisy": 0.0}
+    where = {"model": "detector", "variant": "detector.onnx.int8-static", "backend": "onnxruntime", "threads": 1}
+    assert accuracy_findings({"mne_avg_noisy": 14.9, "dmne_noisy": 0.9}, base, lim, where, 1.2) == []
+    got = accuracy_findings({"mne_avg_noisy": 15.5, "dmne_noisy": 1.5}, base, lim, where, 1.2)
+    assert {f["kind"] for f in got} == {"accuracy:mne_avg_noisy", "accuracy:dmne_noisy"}
+    assert all("resolution 1.2" in f["detail"] for f in got)
+    assert len(accuracy_findings({"mne_avg_noisy": 14.9, "dmne_noisy": 0.9}, base, lim, where)) == 2
