@@ -92,6 +92,22 @@ def test_loss_falls_on_a_fixed_batch():
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:3]), losses
 
 
+def test_aperture_term_sees_a_half_open_blink():
+    """A lid pair predicted 4 px too open costs little as points and the full 4 px as an opening."""
+    from models.face.topology import APERTURE_PAIRS, LEFT_EYE_OUTER, RIGHT_EYE_OUTER
+    from models.landmarks.train import aperture_error, landmark_loss
+    true = torch.zeros(1, 478, 3)
+    true[0, LEFT_EYE_OUTER, 0], true[0, RIGHT_EYE_OUTER, 0] = 100.0, 0.0           # IOD 100 px
+    pred = true.clone()
+    (up, lo), = APERTURE_PAIRS["eyes"][2:3]
+    pred[0, up, 1] -= 2.0
+    pred[0, lo, 1] += 2.0                                                           # each lid 2 px off: gap 4 px
+    err = aperture_error(pred, true, torch.tensor([100.0]))
+    assert err.shape == (1, 17) and abs(float(err[0, 2]) - 0.04) < 1e-6 and float(err.sum()) == float(err[0, 2])
+    plain, with_term = landmark_loss(pred, true, 0.1), landmark_loss(pred, true, 0.1, 2.0)
+    assert "aperture" not in plain and abs(float(with_term["loss"] - plain["loss"]) - 2.0 * 0.04 / 17) < 1e-6
+
+
 @needs_egl
 def test_int8_static_tflite_keeps_the_pixel_head_float(tmp_path):
     """The head conv has the pixel scale folded in: int8 activations there would be a 1-pixel grid."""

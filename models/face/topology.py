@@ -69,6 +69,15 @@ def regions146() -> Regions:
     )
 
 
+# (upper, lower) points facing each other across an opening (vertical twins on the canonical mesh): five along each
+# eye's lids, seven along the inner lips. Their difference vector is the opening a blink or a parted mouth changes.
+APERTURE_PAIRS = {
+    "eyes": ((161, 163), (160, 144), (159, 145), (158, 153), (157, 154),
+             (388, 390), (387, 373), (386, 374), (385, 380), (384, 381)),
+    "lips": ((80, 88), (81, 178), (82, 87), (13, 14), (312, 317), (311, 402), (310, 318)),
+}
+
+
 @lru_cache(maxsize=1)
 def regions478() -> Regions:
     lips = _vertices("FACEMESH_LIPS")

@@ -62,6 +62,8 @@ class LandmarkTrainConfig:
     warmup: int = 100
     weight_decay: float = 1e-4
     w_z: float = 0.1
+    w_aperture: float = 0.0        # x the error of the eye and inner-lip openings (APERTURE_PAIRS) / IOD: a point loss
+                                   # lets a blink's lids stay half open (predicted gap 8.3 vs true 4.2 % IOD)
     seed: int = 0
     threads: int = 2
     data_dir: str = "runs/landmark_shards"
@@ -269,13 +271,25 @@ class ShardCache:
 
 
 # ---- loss and metric ------------------------------------------------------------------------
-def landmark_loss(pred: torch.Tensor, true: torch.Tensor, w_z: float) -> dict[str, torch.Tensor]:
+def aperture_error(pred: torch.Tensor, true: torch.Tensor, iod: torch.Tensor) -> torch.Tensor:
+    """(N, pairs): distance between the predicted and the true opening vectors (upper - lower) / IOD."""
+    from models.face.topology import APERTURE_PAIRS
+    up, lo = (torch.as_tensor([p[k] for g in APERTURE_PAIRS.values() for p in g]) for k in (0, 1))
+    gap = lambda x: x[:, up, :2] - x[:, lo, :2]  # noqa: E731
+    return (gap(pred) - gap(true)).norm(dim=-1) / iod[:, None]
+
+
+def landmark_loss(pred: torch.Tensor, true: torch.Tensor, w_z: float, w_aperture: float = 0.0) -> dict[str, torch.Tensor]:
     iod = (true[:, LEFT_EYE_OUTER, :2] - true[:, RIGHT_EYE_OUTER, :2]).norm(dim=-1).clamp_min(1.0)
     d = (pred[..., :2] - true[..., :2]).norm(dim=-1) / iod[:, None]
     sub = torch.as_tensor(subset146())
     l_xy = d.mean() + d[:, sub].mean()
     l_z = ((pred[..., 2] - true[..., 2]).abs() / iod[:, None]).mean()
-    return {"loss": l_xy + w_z * l_z, "xy": l_xy, "z": l_z, "mne146": 100 * d[:, sub].mean()}
+    out = {"loss": l_xy + w_z * l_z, "xy": l_xy, "z": l_z, "mne146": 100 * d[:, sub].mean()}
+    if w_aperture:
+        out["aperture"] = aperture_error(pred, true, iod).mean()
+        out["loss"] = out["loss"] + w_aperture * out["aperture"]
+    return out
 
 
 def heldout_mne(model, es) -> dict[str, float]:
@@ -333,7 +347,7 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
             rng_state = rng.bit_generator.state        # sampler state before the batch after this one
             nxt = pool.submit(mixed_batch, cache, plain, cfg, rng, look)
             (pred,) = model(x)
-            rec = optimizer_step(opt, model, landmark_loss(pred, y, cfg.w_z), lr, max_norm=5.0)
+            rec = optimizer_step(opt, model, landmark_loss(pred, y, cfg.w_z, cfg.w_aperture), lr, max_norm=5.0)
             step += 1
             history.append(rec)
             bar.update(step, rec)
