@@ -87,7 +87,7 @@ def test_two_pass_on_an_equivariant_predictor():
 
 def test_pipeline_second_pass_uses_the_tracked_crop(monkeypatch):
     import skimage.data
-    pipe = Pipeline(*TINY)
+    pipe = Pipeline(*TINY, mirror=False)
     seen = []
 
     def stage(x):
@@ -98,6 +98,11 @@ def test_pipeline_second_pass_uses_the_tracked_crop(monkeypatch):
     res = pipe(skimage.data.astronaut())
     assert res.passes == 2 and isinstance(res.crop, TrackedCrop) and len(seen) == 2
     assert "landmarks_tracked" in res.ms
+    seen.clear()
+    mirrored = Pipeline(*TINY)                    # the default: each pass also on the crop's mirror image
+    monkeypatch.setattr(mirrored, "landmark_stage", stage)
+    assert mirrored(skimage.data.astronaut()).passes == 2 and len(seen) == 4
+    assert np.array_equal(seen[1], seen[0][:, :, ::-1]) and np.array_equal(seen[3], seen[2][:, :, ::-1])
     one = Pipeline(*TINY, passes=1)
     monkeypatch.setattr(one, "landmark_stage", stage)
     assert one(skimage.data.astronaut()).passes == 1
