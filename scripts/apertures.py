@@ -6,7 +6,7 @@ VALIDATION renders (plain look, tracked crops, clean; ``--n``), per landmark wei
 146-subset MNE; the opening error of the eyes' 10 and the inner lips' 7 lid / lip pairs
 (``models.face.topology.APERTURE_PAIRS``: distance between the predicted and the true upper-minus-lower vector,
 % IOD, ``models.landmarks.train.aperture_error``); on the faces with eyeBlink > 0.7 (both sides' mean) the true and
-predicted mean lid gap (% IOD) and the shipped blendshape model's eyeBlink on the predicted points (on the true
+predicted mean lid gap (% IOD) and the blendshape model's (``--blendshapes``, default shipped) eyeBlink on the predicted points (on the true
 points for reference); over all faces the blendshape model's mean absolute error and Pearson r against the true
 51 coefficients. ``--mirror`` also scores each weights mirror averaged (``<label>+mirror``).
 """
@@ -27,6 +27,7 @@ def main() -> None:
     ap.add_argument("--label", action="append", default=[])
     ap.add_argument("--n", type=int, default=256)
     ap.add_argument("--mirror", action="store_true")
+    ap.add_argument("--blendshapes", help="blendshape weights that read the points (default: shipped)")
     ap.add_argument("--out", type=Path, default=Path("reports/apertures"))
     a = ap.parse_args()
     import torch
@@ -41,7 +42,7 @@ def main() -> None:
     sub, names = subset146(), blendshape_names()
     keep = [i for i, nm in enumerate(names) if nm != "_neutral"]
     blinks = [keep.index(names.index(f"eyeBlink{s}")) for s in ("Left", "Right")]
-    bs = load_model("blendshapes")
+    bs = load_model("blendshapes", a.blendshapes)
 
     def read(pts: np.ndarray) -> np.ndarray:
         with torch.inference_mode():

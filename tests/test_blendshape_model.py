@@ -94,6 +94,27 @@ def test_losses_are_finite_and_rebuild_matches_truth():
     assert all(torch.isfinite(v) for v in ls.values())
 
 
+def test_landmark_model_pairs_join_a_batch_as_given_inputs(tmp_path):
+    """pred_dir pairs: appended to the engine's batch with their truth; their inputs are the given points."""
+    from models.blendshapes.predicted import FIELDS, load_pairs
+    from models.blendshapes.train import with_pairs
+    from models.errors import BadInput
+    with pytest.raises(BadInput, match="no pairs"):
+        load_pairs(tmp_path)
+    src = shared_engine().sample(6, torch.Generator().manual_seed(2))
+    arrays = {k: getattr(src, k).numpy() for k in FIELDS if k != "pred146"}
+    arrays["pred146"] = arrays["landmarks146"] + 3.0
+    np.savez(tmp_path / "pairs_0000.npz", **arrays)
+    pairs = load_pairs(tmp_path)
+    b = shared_engine().sample(4, torch.Generator().manual_seed(0))
+    merged, given = with_pairs(b, pairs, torch.tensor([1, 5]))
+    assert len(merged) == 6 and torch.equal(merged.coeffs[4:], pairs["coeffs"][[1, 5]])
+    assert torch.equal(given, pairs["landmarks146"][[1, 5]] + 3.0)
+    m = BlendshapeMixer(MixerConfig(**TINY))
+    ls = losses(m, merged, torch.Generator().manual_seed(1), TrainConfig(), given)
+    assert all(torch.isfinite(v) for v in ls.values())
+
+
 def test_fitter_recovers_clean_samples():
     es = make_eval_set(64, seed=3, noisy=False)
     b = es.extra["batch"]

@@ -51,6 +51,8 @@ class TrainConfig:
     init: str = ""                 # start from these weights (fine-tune: fresh optimizer and schedule)
     eval_every: int = 500          # validation MNE every this many steps (0: never)
     val_n: int = 512               # validation samples (task.make_validation_set: its own seed, not the test split)
+    pred_dir: str = ""             # pairs of our landmark model's points and true faces (models.blendshapes.predicted)
+    p_pred: float = 0.0            # share of each batch drawn from pred_dir, read as our landmark model reads them
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -73,13 +75,17 @@ def rot6d_target(r: torch.Tensor) -> torch.Tensor:
     return torch.cat([r[:, :, 0], r[:, :, 1]], 1)
 
 
-def losses(model, batch, g: torch.Generator, cfg: TrainConfig) -> dict[str, torch.Tensor]:
+def losses(model, batch, g: torch.Generator, cfg: TrainConfig, given: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """``given``: (k, 146, 2) inputs for the batch's last k samples (a landmark model's points of those faces),
+    in place of their jittered true points."""
     eng, reg = shared_engine(), regions146()
     x = batch.landmarks146
     iod = (x[:, reg.left_outer] - x[:, reg.right_outer]).norm(dim=-1)
     n = len(x)
     level = torch.rand(n, generator=g) * cfg.noise_max * (torch.rand(n, generator=g) >= cfg.p_clean)
     x_in = x + torch.randn(x.shape, generator=g) * (level * NOISE_SIGMA_IOD * iod)[:, None, None]
+    if given is not None:
+        x_in = torch.cat([x_in[:n - len(given)], given])
     coef, rot6 = model(x_in)
     l_coef = ((coef - batch.coeffs) ** 2).mean()
     rebuilt = eng.rebuild146(coef, batch.identity, batch.rotation, batch.translation)
@@ -110,6 +116,11 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
     log(f"model: {count_params(model):,} params; data seed {cfg.seed}; {cfg.steps} steps x batch {cfg.batch}")
     history_stages = stages.begin(history_stages, "blendshapes", cfg, step, out)
     eng = train_engine(cfg)
+    pairs = None
+    if cfg.p_pred:
+        from models.blendshapes.predicted import load_pairs
+        pairs = load_pairs(cfg.pred_dir)
+        log(f"mixing in {len(pairs['pred146'])} landmark-model pairs from {cfg.pred_dir}, {cfg.p_pred:.0%} of each batch")
     model.train()
     fwd = torch.compile(model) if cfg.compile else model
     t0 = time.time() - wall
@@ -118,8 +129,12 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
     with ctx as bar:
         while step < cfg.steps:
             lr = lr_at(step, cfg, time.time() - t0)
-            batch = eng.sample(cfg.batch, gen)
-            rec = optimizer_step(opt, model, losses(fwd, batch, gen, cfg), lr, max_norm=1.0)
+            k = int(round(cfg.p_pred * cfg.batch)) if pairs is not None else 0
+            batch = eng.sample(cfg.batch - k, gen)
+            given = None
+            if k:
+                batch, given = with_pairs(batch, pairs, torch.randint(0, len(pairs["pred146"]), (k,), generator=gen))
+            rec = optimizer_step(opt, model, losses(fwd, batch, gen, cfg, given), lr, max_norm=1.0)
             step += 1
             history.append(rec)
             bar.update(step, rec)
@@ -138,6 +153,15 @@ def train(cfg: TrainConfig, out: Path, resume: bool = True, progress: bool = Tru
                 break
     return {"step": step, "wall_seconds": time.time() - t0, "last": history[-1] if history else None,
             "first": history[0] if history else None, "validation": val}
+
+
+def with_pairs(batch, pairs: dict, idx: torch.Tensor):
+    """``batch`` with the pairs ``idx`` appended (their true points, coefficients, identity and pose), and those
+    pairs' landmark-model points (the inputs ``losses`` gives them)."""
+    import dataclasses
+    ext = {f.name: torch.cat([getattr(batch, f.name), pairs[f.name][idx].to(getattr(batch, f.name).dtype)])
+           for f in dataclasses.fields(batch) if f.name in pairs}
+    return dataclasses.replace(batch, **ext), pairs["pred146"][idx]
 
 
 @torch.no_grad()
