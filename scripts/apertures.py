@@ -32,10 +32,9 @@ def main() -> None:
     a = ap.parse_args()
     import torch
 
-    from models.face.data_engine import shared_engine
     from models.face.topology import APERTURE_PAIRS, LEFT_EYE_OUTER, RIGHT_EYE_OUTER, blendshape_names, subset146
     from models.landmarks.mirror import mirror_average
-    from models.landmarks.task import VAL_SEED_OFFSET, predict, render_set
+    from models.landmarks.task import VAL_SEED_OFFSET, predict, render_batch, render_set
     from models.landmarks.train import aperture_error
     from models.registry import load_model
     torch.set_num_threads(2)
@@ -49,7 +48,7 @@ def main() -> None:
             return np.clip(bs(torch.from_numpy(np.ascontiguousarray(pts, np.float32)))[0].numpy(), 0, 1)[:, keep]
 
     imgs, lms = render_set(a.n, VAL_SEED_OFFSET, augment=False, tracked=True)
-    truth = shared_engine().sample(a.n, torch.Generator().manual_seed(VAL_SEED_OFFSET), full=True).coeffs.numpy()[:, keep]
+    truth = render_batch(a.n, VAL_SEED_OFFSET).coeffs.numpy()[:, keep]
     closed = truth[:, blinks].mean(1) > BLINK
     iod = np.linalg.norm(lms[:, LEFT_EYE_OUTER, :2] - lms[:, RIGHT_EYE_OUTER, :2], axis=1)
     n_eye = len(APERTURE_PAIRS["eyes"])

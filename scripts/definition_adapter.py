@@ -33,9 +33,8 @@ def main() -> None:
     from photo_blendshapes import versus
     from harness.baselines import locate
     from models.blendshapes.definition import DefinitionAdapter, fit_points
-    from models.face.data_engine import shared_engine
     from models.face.topology import blendshape_names, subset146
-    from models.landmarks.task import VAL_SEED_OFFSET, predict, render_set
+    from models.landmarks.task import VAL_SEED_OFFSET, predict, render_batch, render_set
     from models.registry import load_model
     torch.set_num_threads(2)
     sub = subset146()
@@ -54,7 +53,7 @@ def main() -> None:
     fit_theirs, fit_true = fit_points(mp, a.fit)
     adapters = {k: DefinitionAdapter(k).fit(fit_theirs, fit_true) for k in ("offset", "linear")}
     imgs, lms = render_set(a.n, VAL_SEED_OFFSET, augment=False, tracked=True)
-    coeffs = shared_engine().sample(a.n, torch.Generator().manual_seed(VAL_SEED_OFFSET), full=True).coeffs.numpy()
+    coeffs = render_batch(a.n, VAL_SEED_OFFSET).coeffs.numpy()
     truth = coeffs[:, keep]
     theirs = mediapipe_points(imgs)
     inputs = {"true landmarks": lms[:, sub, :2], "our landmark model": predict(lm_model, imgs)[:, sub, :2],

@@ -35,9 +35,8 @@ def looks() -> dict:
 
 def yaw_of(engine, n: int, seed: int) -> np.ndarray:
     """|yaw| in degrees of the faces ``render_set(n, seed, engine=engine)`` draws (the same generator draws)."""
-    import torch
-    batch = engine.sample(n, torch.Generator().manual_seed(seed), full=True)
-    r = batch.rotation.numpy()
+    from models.landmarks.task import render_batch
+    r = render_batch(n, seed, engine).rotation.numpy()
     return np.degrees(np.abs(np.arcsin(np.clip(-r[:, 2, 0], -1, 1))))    # R = Rz(roll) Ry(yaw) Rx(pitch)
 
 

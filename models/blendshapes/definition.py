@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from models.errors import BadInput
+from models.face.data_engine import HELDOUT_SEED_OFFSET
 
 # the renders an adapter is fitted on: seeds apart from the test, validation and calibration sets
-FIT_SEED_OFFSET = 7 * 1_000_003
+FIT_SEED_OFFSET = 7 * HELDOUT_SEED_OFFSET
 FIT_N = 768
 
 

@@ -28,15 +28,14 @@ def real_look():
 
 def render_pairs(n: int, seed: int, landmarks=None, look=None) -> dict[str, np.ndarray]:
     """``n`` faces of seed ``seed``: FIELDS as float32 arrays (points in the render's pixels)."""
-    from models.face.data_engine import shared_engine
     from models.face.topology import subset146
     from models.landmarks.mirror import mirror_average
-    from models.landmarks.task import predict, render_set
+    from models.landmarks.task import predict, render_batch, render_set
     from models.landmarks.tracking import two_pass
     from models.registry import load_model
     model = landmarks or load_model("landmarks")
-    batch = shared_engine().sample(n, torch.Generator().manual_seed(seed), full=True)
-    imgs, lms = render_set(n, seed, augment=False, look=look)          # the same draws as ``batch``
+    batch = render_batch(n, seed)
+    imgs, lms = render_set(n, seed, augment=False, look=look)
     pred = two_pass(lambda x: mirror_average(lambda b: predict(model, b), x), imgs)[0]
     sub = subset146()
     out = {"pred146": pred[:, sub, :2], "landmarks146": batch.landmarks146.numpy(), "coeffs": batch.coeffs.numpy(),

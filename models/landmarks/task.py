@@ -41,6 +41,12 @@ def default_renderer():
     return Renderer()
 
 
+def render_batch(n: int, seed: int, engine=None):
+    """The data-engine draws behind ``render_set(n, seed, engine=engine)``: the faces' coefficients, identity, pose
+    and true points (``models.face.data_engine.Batch``), for scoring what is read off those renders."""
+    return (engine or shared_engine()).sample(n, torch.Generator().manual_seed(seed), full=True)
+
+
 def render_set(n: int, seed: int, augment: bool, tracked: bool = False, renderer=None, look=None,
                engine=None) -> tuple[np.ndarray, np.ndarray]:
     """(n, 256, 256, 3) float32 images in [0, 1] and (n, 478, 3) true landmarks for one seed.
@@ -53,8 +59,7 @@ def render_set(n: int, seed: int, augment: bool, tracked: bool = False, renderer
     (``scripts/realism_factors.py`` scores each factor so); ``engine`` another DataEngine (e.g. wider poses)."""
     from models.landmarks.appearance import degrade, render_samples
     from models.landmarks.tracking import warp
-    g = torch.Generator().manual_seed(seed)
-    batch = (engine or shared_engine()).sample(n, g, full=True)
+    batch = render_batch(n, seed, engine)
     imgs, lms = render_samples(renderer or default_renderer(), batch, np.random.default_rng(seed), look,
                                augment=augment and not tracked)
     if look is not None and look.overlays:
