@@ -10,10 +10,10 @@ Rows are paired per (model, variant kind = format.precision, backend, threads);
 a model whose kinds differ between the sides (ours vs MediaPipe's fp16 file) is
 paired per (model, format, backend, threads) when one side has a single variant
 of that format. Per pair: latency ratio B/A with its interval
-(``harness.ratios.ratio_ci``), accuracy deltas B − A (MNE avg / lips / eyes /
+(``harness.imports.ratios.ratio_ci``), accuracy deltas B − A (MNE avg / lips / eyes /
 noisy in pp, per-output max/mean abs vs the reference), bytes. Verdict per pair:
 ``worse`` when the latency interval lies above 1 + tol or an MNE delta exceeds the
-precision's ΔMNE bound (``harness/thresholds.toml``), ``better`` for the mirror
+precision's ΔMNE bound (``harness/gate/thresholds.toml``), ``better`` for the mirror
 image, else ``same`` (within noise). :func:`compare_sides` is pure on rows.
 """
 from __future__ import annotations
@@ -26,8 +26,8 @@ from pathlib import Path
 from models.errors import BadInput
 
 from harness.cells import cell_spec
-from harness.ratios import ratio_ci
-from harness.regression import repeat_medians
+from harness.imports.ratios import ratio_ci
+from harness.history.regression import repeat_medians
 
 DEFAULT_LATENCY_TOL = 0.05       # a ratio interval inside 1 ± 5 % is "same within noise"
 ACCURACY_FIELDS = ("mne_avg", "mne_avg_noisy", "mne_lips", "mne_eyes", "real_value")   # the first two decide
@@ -40,14 +40,14 @@ def is_artifact_dir(arg: str) -> bool:
 def load_run(arg: str, reports: str | Path = "reports", db: str | Path | None = None) -> dict:
     """``{"label", "rows", "run_id", "machine"}`` of a stored run: report folder, run id under ``reports``,
     or run id in the history database."""
-    from harness.report import load_report, resolve_run
+    from harness.report.write import load_report, resolve_run
     try:
         rep = load_report(resolve_run(arg, reports))
         return {"source": arg, "run_id": rep["run_id"], "rows": rep["rows"], "machine": rep.get("machine"),
                 "kind": "run"}
     except BadInput as first:
         if db is not None and Path(db).is_file():
-            from harness.history import History
+            from harness.history.store import History
             with History(db, create=False) as h:
                 if any(r["run_id"] == arg for r in h.runs()):
                     return {"source": arg, "run_id": arg, "rows": h.run_rows(arg), "machine": None, "kind": "run"}
@@ -77,7 +77,7 @@ def merge_artifacts(dirs: dict[str, Path], out: Path) -> Path:
 
 def bench_artifacts(a: str, b: str, **bench_kw) -> tuple[dict, dict, dict]:
     """Bench two artifact folders in one interleaved run; (side A, side B, the whole bench result)."""
-    from harness.bench import run_bench
+    from harness.timing.bench import run_bench
     with tempfile.TemporaryDirectory(prefix="bb-compare-") as tmp:
         merged = merge_artifacts({"A": Path(a), "B": Path(b)}, Path(tmp))
         res = run_bench(merged, **bench_kw)
@@ -125,14 +125,14 @@ def _delta(a, b):
 
 def judge(a: dict, b: dict, how: str, paired: bool, thresholds: dict, tol: float = DEFAULT_LATENCY_TOL) -> dict:
     """One pair's numbers and verdict (see the module docstring). Pure."""
-    from harness.accuracy import bounds_for
+    from harness.gate.accuracy import bounds_for
     out = {"model": a["model"], "kind": _kind(a) if how == "same kind" else f"{_kind(a)} vs {_kind(b)}",
            "backend": a["backend"], "threads": int(a["threads"]), "a": a["variant"], "b": b["variant"],
            "paired_by": how, "status_a": a.get("status"), "status_b": b.get("status"),
            "bytes_a": a.get("bytes"), "bytes_b": b.get("bytes"),
            "bytes_ratio": b["bytes"] / a["bytes"] if a.get("bytes") and b.get("bytes") else None,
            "p50_a": a.get("p50_ms"), "p50_b": b.get("p50_ms"), "reasons": []}
-    # timed and scored, but outside its bounds (harness.row_checks: "accuracy (<metric> <value> > <bound>)")
+    # timed and scored, but outside its bounds (harness.gate.row_checks: "accuracy (<metric> <value> > <bound>)")
     measured = lambda r: r.get("status") == "ok" or (r.get("reason") or "").startswith("accuracy (")  # noqa: E731
     for side, r in (("A", a), ("B", b)):
         if r.get("status") != "ok" and measured(r):   # timed and scored, but outside its validation bounds
@@ -219,7 +219,7 @@ def comparison_table(doc: dict) -> str:
 def comparison_html(doc: dict) -> str:
     import html
 
-    from harness.report import CSS
+    from harness.report.write import CSS
     e = html.escape
     cls = {"worse": "fail", "better": "pass"}
     rows = "".join("<tr>" + "".join(f"<td class='{cls.get(c, '')}'>{e(c)}</td>" for c in row) + "</tr>"
@@ -231,4 +231,4 @@ def comparison_html(doc: dict) -> str:
             f"<p class='note'>ratio B/A: geometric mean of the per-repeat p50 ratios (paired) or ratio of the "
             f"median repeat p50s (unpaired), so it can differ from p50 B / p50 A of the pooled runs; interval "
             f"{e(doc['method'])}; ΔMNE = B − A in percentage "
-            f"points (bound per precision from harness/thresholds.toml)</p></body></html>")
+            f"points (bound per precision from harness/gate/thresholds.toml)</p></body></html>")

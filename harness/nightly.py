@@ -22,12 +22,12 @@ import time
 import traceback
 from pathlib import Path
 
-from harness.baselines import NAMES as BASELINE_NAMES, RELEASE, import_into, skipped_rows
-from harness.history import DEFAULT_DB, History, nightly_lock
-from harness.ratios import baseline_ratios, pipeline_ratios
+from harness.imports.baselines import NAMES as BASELINE_NAMES, RELEASE, import_into, skipped_rows
+from harness.history.store import DEFAULT_DB, History, nightly_lock
+from harness.imports.ratios import baseline_ratios, pipeline_ratios
 from harness.progress import stamp
-from harness.per_device import bench_step, compare_step
-from harness.regression import DEFAULT_ALPHA, DEFAULT_K
+from harness.cluster.per_device import bench_step, compare_step
+from harness.history.regression import DEFAULT_ALPHA, DEFAULT_K
 
 DEFAULT_MODELS = ("landmarks", "blendshapes", "detector")
 # held-out samples per set of validate and of every bench row (a slow engine's rows take min(this, its eval_n));
@@ -52,10 +52,10 @@ class NightlyOptions:
     alpha: float = DEFAULT_ALPHA
     variants: str = "*"
     lock_wait: float = 10.0
-    baselines: bool = True          # MediaPipe's released models as baseline rows (harness.baselines)
+    baselines: bool = True          # MediaPipe's released models as baseline rows (harness.imports.baselines)
     op_profiles: bool | None = None  # per-op profiles in the bench (None: the bench's default, not with quick)
     config: str | None = None       # thresholds TOML for validate, bench and the regression check
-    eval_images: str | None = None  # labelled landmark images (harness.labelled)
+    eval_images: str | None = None  # labelled landmark images (harness.gate.labelled)
     eval_data: str | None = None    # labelled blendshape data (.npz)
     cluster: str | None = None      # Ray address: bench on the device hosts of this cluster
     devices: list[str] | None = None  # with cluster: these devices (default: every device in it)
@@ -108,7 +108,7 @@ class StepLog:
 
 
 def roofline_step(out_dir: Path, manifest: dict, rows: list[dict], threads) -> dict:
-    from harness.roofline import annotate, measure_peak, variant_costs
+    from harness.timing.roofline import annotate, measure_peak, variant_costs
 
     costs = variant_costs(out_dir, manifest)
     peak = measure_peak(tuple(threads))
@@ -119,7 +119,8 @@ def roofline_step(out_dir: Path, manifest: dict, rows: list[dict], threads) -> d
 def budget_step(rows: list[dict], devices: list[str] | str | None) -> tuple[list[dict], dict]:
     """The frame budget of each device's rows against that device's profile (``devices``: the run's devices,
     or one profile name / None for the default profile; a row without a device name is the first's)."""
-    from harness.budget import budget_entries, device_profile, pipelines, stage_task
+    from harness.timing.budget import budget_entries, device_profile, pipelines
+    from harness.stages import stage_task
     from harness.pipeline import measure_pre_post_ms
 
     if not isinstance(devices, list):
@@ -131,7 +132,7 @@ def budget_step(rows: list[dict], devices: list[str] | str | None) -> tuple[list
     pre_post = {p: measured["image" if stage_task(stages[0]) == "landmarks" else "landmarks"]
                 for p, stages in pipelines().items()}
     if "video" in pre_post:
-        from harness.video_bench import video_pre_post
+        from harness.video.bench import video_pre_post
         pre_post["video"] = video_pre_post(pre_post["video"])
     entries = []
     for d in devices:
@@ -141,7 +142,7 @@ def budget_step(rows: list[dict], devices: list[str] | str | None) -> tuple[list
 
 
 def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
-    from harness.report import build_report, new_run_id, update_report, write_report
+    from harness.report.write import build_report, new_run_id, update_report, write_report
 
     out_dir, mode = Path(args.out), "quick" if args.quick else "full"
     run_id = new_run_id()
@@ -178,7 +179,7 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
             steps.mark("baselines", "skipped", base_info["reason"])
 
     def validate():
-        from harness.validate import validate_dir
+        from harness.gate.validate import validate_dir
 
         return validate_dir(out_dir, n=QUICK_N if args.quick else FULL_N, backends=args.backends, progress=True,
                             config=args.config, checkpoint=args.checkpoint)
@@ -202,7 +203,7 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
     lost = [r for r in rows if r.get("status") == "lost"]
     if lost:
         steps.mark("bench", "failed", f"{len(lost)} row(s) lost: {lost[0]['reason']}")
-    from harness.video_bench import nightly_step as video_step, skip_reason as video_skip
+    from harness.video.bench import nightly_step as video_step, skip_reason as video_skip
     video = steps.run("video", lambda: video_step(out_dir, args.quick),
                       skip_reason=no_artifacts or video_skip(manifest))
     report = build_report(bench_res, run_id=run_id, manifest=manifest, budget=budget_list, roofline=roof,
@@ -273,14 +274,14 @@ def run_nightly(opts: NightlyOptions, console) -> dict:
     opts = dataclasses.replace(opts, threads=opts.threads or ([1] if opts.quick else [1, 2]))
     with contextlib.ExitStack() as stack:
         if opts.cluster:
-            from harness.cluster import connect, disconnect, pick_devices
+            from harness.cluster.jobs import connect, disconnect, pick_devices
 
             connect(opts.cluster)
             stack.callback(disconnect)
             devices = pick_devices(opts.devices)
             console.print(f"cluster {opts.cluster}: devices {', '.join(devices)}")
         else:
-            from harness.budget import device_profile
+            from harness.timing.budget import device_profile
 
             devices = [device_profile(opts.device).name]
         # SQLite: the history's file lock; PostgreSQL: the report folder's and one per device
@@ -289,7 +290,7 @@ def run_nightly(opts: NightlyOptions, console) -> dict:
         if gone:
             console.print(f"[yellow]removed {len(gone)} leftover(s) of an interrupted run: "
                           f"{', '.join(p.name for p in gone[:3])}{' ...' if len(gone) > 3 else ''}[/]")
-        from harness import eval_cache
+        from harness.gate import eval_cache
         stack.callback(eval_cache.clear)    # the held-out sets and outputs validate and bench shared
         with scratch_dir(Path(opts.reports)):
             res = run_steps(opts, console, devices)
@@ -300,7 +301,7 @@ def run_nightly(opts: NightlyOptions, console) -> dict:
 def run_summary(res: dict) -> tuple[str, int]:
     """The one-line summary of a :func:`run_nightly` result and the exit status."""
     from harness.exitcodes import CLEAN, GATE_FAILURE, REGRESSION
-    from harness.report import failure_summary
+    from harness.report.write import failure_summary
 
     rep, cmp_ = res["report"], res["comparison"]
     problems, gate = [], False

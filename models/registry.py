@@ -26,7 +26,7 @@ class TensorSpec:
     name: str
     shape: tuple[int, ...]
     dtype: str = "float32"
-    # what the values are, for the harness's per-output task metrics (harness/output_metrics.py):
+    # what the values are, for the harness's per-output task metrics (harness/gate/output_metrics.py):
     # "coefficients" (one value per label), "rotation6d", "points" (pixels, x y [z]); "" = plain values
     kind: str = ""
     labels: tuple[str, ...] = ()

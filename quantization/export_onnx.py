@@ -65,7 +65,7 @@ def fp16(job: ExportJob) -> bytes:
 
 
 def int8_dynamic(job: ExportJob, exclude: tuple[str, ...] = (), only: list[str] | None = None) -> bytes:
-    """``exclude``: node names kept in float; ``only``: quantize these nodes alone (``harness.sensitivity``)."""
+    """``exclude``: node names kept in float; ``only``: quantize these nodes alone (``harness.gate.sensitivity``)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -80,7 +80,7 @@ def int8_dynamic(job: ExportJob, exclude: tuple[str, ...] = (), only: list[str] 
 
 
 def int8_static(job: ExportJob, exclude: tuple[str, ...] = (), only: list[str] | None = None) -> bytes:
-    """``exclude``: node names kept in float; ``only``: quantize these nodes alone (``harness.sensitivity``)."""
+    """``exclude``: node names kept in float; ``only``: quantize these nodes alone (``harness.gate.sensitivity``)."""
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
 
     with tempfile.TemporaryDirectory() as tmp:

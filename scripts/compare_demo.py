@@ -20,7 +20,7 @@ from onnx import helper, numpy_helper
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from harness.importer import import_file  # noqa: E402
+from harness.imports.importer import import_file  # noqa: E402
 
 OUT = "blendshapes"
 

@@ -31,7 +31,7 @@ def main() -> None:
 
     import photo_agreement as pa
     from photo_blendshapes import versus
-    from harness.baselines import locate
+    from harness.imports.baselines import locate
     from models.blendshapes.definition import DefinitionAdapter, fit_points
     from models.face.topology import blendshape_names, subset146
     from models.landmarks.task import VAL_SEED_OFFSET, predict, render_batch, render_set

@@ -38,7 +38,7 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
     from harness.cli import main as cli
-    from harness.validate import validate_dir
+    from harness.gate.validate import validate_dir
 
     out, rows = Path(a.out), []
     print("| keep float | n | file | runtime | coef p99 (worst) | rot p99 ° | bytes |\n|---|---|---|---|---|---|---|")

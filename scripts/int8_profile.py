@@ -7,7 +7,7 @@ The first file is the baseline. Every round runs each file ``--inner`` times in 
 so drift hits all alike); per file: wall p50 over rounds of the per-round median, the fastest round,
 and the thread CPU time p50 (1 thread: a run preempted by other work on the cores does not count),
 each with its ratio to the baseline; then the load average. ``--profile`` adds the per-op profile of
-each file (``harness.op_profile.tflite_prefix_profile``) by op type, side by side.
+each file (``harness.backends.op_profile.tflite_prefix_profile``) by op type, side by side.
 
 ``--no-amx`` denies this process the AMX tile permission (``arch_prctl(ARCH_REQ_XCOMP_PERM)``
 answered EPERM through a seccomp filter, before LiteRT loads): XNNPACK then picks its AVX512-VNNI
@@ -98,7 +98,7 @@ def main(argv=None) -> int:
           f"AMX {'denied' if a.no_amx else 'allowed'}; load average {' '.join(f'{x:.2f}' for x in res['loadavg'])}")
     if a.profile:
         from ai_edge_litert.interpreter import Interpreter
-        from harness.op_profile import tflite_prefix_profile
+        from harness.backends.op_profile import tflite_prefix_profile
         profs = []
         for f in a.files:
             it = _interpreter(f, a.threads)

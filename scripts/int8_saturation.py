@@ -37,7 +37,7 @@ def main() -> None:
     import onnxruntime.quantization as oq
 
     from harness.machine import machine_info, machine_line
-    from harness.validate import limiting_text, validate_dir
+    from harness.gate.validate import limiting_text, validate_dir
     from quantization.export import export_all
     models = a.models.split(",")
     orig = oq.quantize_static

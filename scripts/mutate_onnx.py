@@ -19,7 +19,7 @@ if str(REPO) not in sys.path:
 
 
 def main(argv=None) -> int:
-    from harness.mutation import coefficient_index, copy_variant, mutate
+    from harness.gate.mutation import coefficient_index, copy_variant, mutate
     from models.errors import BadInput
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("src", help="artifact folder written by `blendbench export`")

@@ -13,7 +13,7 @@ ours vs MediaPipe's, / MediaPipe's outer-eye-corner distance, in %. MediaPipe is
 the truth: a low number says our model lands where a model trained on real faces does.
 
 MediaPipe's models come from ``blendbench fetch-baselines`` (the face detector too, out of the same
-bundle: ``harness.baselines.detector_path``; or a face_detector.tflite given with ``--mp-detector``). Writes ``OUT.json``, ``OUT.md``
+bundle: ``harness.imports.baselines.detector_path``; or a face_detector.tflite given with ``--mp-detector``). Writes ``OUT.json``, ``OUT.md``
 and one overlay per photo (``OUT_<photo>.png``: ours green, MediaPipe red).
 """
 from __future__ import annotations
@@ -149,7 +149,7 @@ def agreement(ours: np.ndarray, mp: np.ndarray) -> dict[str, float]:
 def mediapipe_models(det_path: Path | None = None):
     """MediaPipe's face detector (``det_path``, default the fetched bundle's) and its landmark model as a
     function of a 256 x 256 crop -> (478, 3); exits with the reason when the baselines are not fetched."""
-    from harness.baselines import detector_path, locate
+    from harness.imports.baselines import detector_path, locate
     base = locate()
     if not base.ok:
         raise SystemExit(f"MediaPipe baselines: {base.reason} (run blendbench fetch-baselines)")

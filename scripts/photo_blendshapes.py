@@ -27,7 +27,7 @@ def main() -> None:
     import torch
 
     import photo_agreement as pa
-    from harness.baselines import locate
+    from harness.imports.baselines import locate
     from harness.pipeline import Stage
     from models.face.topology import blendshape_names
     from models.landmarks.task import predict

@@ -6,7 +6,7 @@ split, k = 5 baseline runs, per-pass common-mode normalization).
     python scripts/regression_power.py --from-json out.json --trial-repeats 3 --rows 75
 
 Measurements are real and go through the harness's own bench path
-(``harness.bench.run_bench``: one worker subprocess per repeat, repeats
+(``harness.timing.bench.run_bench``: one worker subprocess per repeat, repeats
 interleaved round-robin). Each of ``--runs`` runs times, with 1 thread, the
 variant under test (default ``<model>.onnx.fp32``) on ONNX Runtime, the other
 variants of ``COMMON_VARIANTS`` on ONNX Runtime / LiteRT (the rows a run's
@@ -15,9 +15,9 @@ them, the ONNX variants on ``Slowed``, a test-only backend wrapper that makes
 every call take ``FACTOR`` (1.10) times as long as the engine call it wraps.
 
 The runs are then judged exactly as ``blendbench nightly`` judges a row
-(``harness.regression.latency_test``, per-row alpha = family alpha / rows),
+(``harness.history.regression.latency_test``, per-row alpha = family alpha / rows),
 without and with the common-mode normalization of
-``harness.regression.normalize_runs`` (every run's rows divided by the median
+``harness.history.regression.normalize_runs`` (every run's rows divided by the median
 over its rows of their level relative to the other runs; for the slowed trial
 the slowed row replaces the plain one in the current run, so the factor sees
 the slowdown as a nightly would):
@@ -53,7 +53,7 @@ if str(REPO) not in sys.path:
 from harness.backends.onnxruntime_backend import OnnxRuntimeBackend  # noqa: E402
 
 FACTOR = 1.10
-METHOD = "bootstrap"  # --method: harness.regression.latency_test's
+METHOD = "bootstrap"  # --method: harness.history.regression.latency_test's
 PER_PASS = True       # --normalize pass (each round-robin pass by its own factor) or run (one factor per run)
 # variants exported when no artifacts are given: the one under test plus the common-mode rows
 COMMON_VARIANTS = "onnx.fp32,onnx.int8-dynamic,tflite.fp32,tflite.fp16,tflite.int8-dynamic"
@@ -142,7 +142,7 @@ def variant_dir(artifacts: Path | None, model: str, variant: str | None,
 
 def measure(art: Path, name: str, runs: int, repeats: int, slowed_cls, specs: dict | None = None):
     """Per run: {row label: per-repeat medians} of the plain rows, and the slowed row of ``name``."""
-    from harness.bench import run_bench
+    from harness.timing.bench import run_bench
 
     plain, slow = [], []
     for i in range(runs):
@@ -165,8 +165,8 @@ def measure(art: Path, name: str, runs: int, repeats: int, slowed_cls, specs: di
 
 def _test(cur_run: dict, hist_runs: list[dict], key: str, k: int, alpha_row: float, seed: int,
           common_mode: bool) -> tuple[bool, bool]:
-    """(the row under test flagged, the common-mode row flagged) as ``harness.regression.compare`` does."""
-    from harness.regression import common_mode_repeats, latency_test, normalize_runs
+    """(the row under test flagged, the common-mode row flagged) as ``harness.history.regression.compare`` does."""
+    from harness.history.regression import common_mode_repeats, latency_test, normalize_runs
 
     runs = [cur_run] + hist_runs
     cm_flag = False
@@ -183,7 +183,7 @@ def judge(plain, slow, key, k, alpha_row, trials, seed, common_mode, trial_repea
     (an exact slowdown on the measured noise) instead of the wrapper's measured repeats."""
     if synthetic:
         slow = [[x * FACTOR for x in run[key]] for run in plain]
-    from harness.regression import NOISE_WINDOW
+    from harness.history.regression import NOISE_WINDOW
 
     seq = {"aa": [], "slow": [], "aa_cm": []}
     for j in range(1, len(plain)):
@@ -220,7 +220,7 @@ def judge(plain, slow, key, k, alpha_row, trials, seed, common_mode, trial_repea
 
 def noise_summary(plain: list[dict], key: str) -> dict:
     """Within-run and run-level spread of the row under test, raw and common-mode normalized."""
-    from harness.regression import normalize_runs
+    from harness.history.regression import normalize_runs
 
     out = {}
     normed, factors = normalize_runs(plain, per_repeat=PER_PASS)

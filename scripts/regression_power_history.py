@@ -5,7 +5,7 @@
                                                [--json out.json]
 
 Every stored run of the mode (same artifacts: rows of another sha256 are left out by the check itself) is
-the "current" run once, judged by the nightly's own check (``harness.regression.compare``, the nightly's
+the "current" run once, judged by the nightly's own check (``harness.history.regression.compare``, the nightly's
 alpha, k and per-pass common mode) against the other runs as its baseline (the newest k of them):
 
 * A/A: the run as it was measured; any latency regression is a false alarm (the per-nightly rate, and
@@ -54,8 +54,8 @@ def slowed(rows: list[dict], i: int, factor: float) -> list[dict]:
 
 def measure(runs: list[dict], k: int, factor: float, rows_per_run: int, alpha: float, seed: int = 0,
             stat: str | None = None) -> dict:
-    from harness.regression import compare, row_key
-    from harness.validate import load_thresholds
+    from harness.history.regression import compare, row_key
+    from harness.gate.validate import load_thresholds
     thresholds = load_thresholds()
     rng = np.random.default_rng(seed)
     aa_runs = aa_rows = aa_tests = 0
@@ -103,8 +103,8 @@ def noise_table(runs: list[dict], alpha_row: float, k: int, factor: float) -> di
     be caught 95 % of the time at ``alpha_row`` against k baseline runs (z_alpha + z_0.95 = log(factor) / SE)."""
     import statistics as st
 
-    from harness import regression
-    from harness.regression import normalize_by_class, normalize_runs, repeat_medians, repeat_stat, row_key
+    from harness.history.store import regression
+    from harness.history.regression import normalize_by_class, normalize_runs, repeat_medians, repeat_stat, row_key
     stat = repeat_stat([r["rows"] for r in runs])
     maps = [{row_key(x): repeat_medians(x, stat) for x in r["rows"] if x.get("status") == "ok"} for r in runs]
     normed = (normalize_by_class(maps) if regression.CLASS_COMMON_MODE else normalize_runs(maps))[0]  # as the check
@@ -122,8 +122,8 @@ def noise_table(runs: list[dict], alpha_row: float, k: int, factor: float) -> di
 
 
 def main(argv=None) -> int:
-    from harness.history import History
-    from harness.regression import DEFAULT_ALPHA, DEFAULT_K
+    from harness.history.store import History
+    from harness.history.regression import DEFAULT_ALPHA, DEFAULT_K
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--db", required=True)
     ap.add_argument("--mode", default="full")
@@ -152,7 +152,7 @@ def main(argv=None) -> int:
             raise SystemExit(f"error: {a.db}: not stored: {sorted(set(want) - {r['run_id'] for r in runs})}")
     if len(runs) < 2:
         raise SystemExit(f"error: {a.db}: {len(runs)} stored {a.mode} run(s); need at least 2")
-    import harness.regression as regression
+    import harness.history.regression as regression
     regression.POOLED_T, regression.CLASS_COMMON_MODE = a.pooled_t, a.class_common_mode
     if a.protocol_from_p10:
         for run in runs:

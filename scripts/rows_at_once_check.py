@@ -3,7 +3,7 @@
     python scripts/rows_at_once_check.py [ARTIFACTS]      (default: artifacts/ of `blendbench export`)
 
 Two interleaved runs each way (alone, side by side) of every LiteRT / ONNX Runtime variant at 1 thread,
-through the bench's own path (``harness.bench.run_bench``, protocol ``rows_at_once`` False / True).
+through the bench's own path (``harness.timing.bench.run_bench``, protocol ``rows_at_once`` False / True).
 """
 import sys
 from pathlib import Path
@@ -13,7 +13,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 import statistics
-from harness.bench import run_bench, FULL
+from harness.timing.bench import run_bench, FULL
 art = sys.argv[1] if len(sys.argv) > 1 else str(REPO / "artifacts")
 res = {}
 for trial in range(2):

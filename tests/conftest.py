@@ -35,8 +35,8 @@ def pg_url(pg_server):
 
 @pytest.fixture(autouse=True)
 def _fresh_eval_cache():
-    """Each test starts with no held-out sets or outputs remembered from another (harness.eval_cache)."""
-    from harness import eval_cache
+    """Each test starts with no held-out sets or outputs remembered from another (harness.gate.eval_cache)."""
+    from harness.gate import eval_cache
     eval_cache.clear()
     yield
     eval_cache.clear()

@@ -15,13 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.accuracy import Models, evaluate_variants, manifest_variants
+from harness.gate.accuracy import Models, evaluate_variants, manifest_variants
 from harness.backends import BACKENDS, backends_for, resolve_backend
 from harness.backends._tflite import _Tensor
-from harness.bench import run_bench
-from harness.bench_rows import ROW_KEYS
-from harness.runner import run_worker
-from harness.worker import latency_stats
+from harness.timing.bench import run_bench
+from harness.timing.rows import ROW_KEYS
+from harness.workers.runner import run_worker
+from harness.workers.worker import latency_stats
 
 MODEL = "blendshapes-tiny"
 REPO = Path(__file__).resolve().parents[1]
@@ -83,8 +83,8 @@ def test_faults_become_rows_and_the_run_goes_on(artifacts, tmp_path):
     data = bytearray(Path(tfl.path).read_bytes())
     data[len(data) // 2: len(data) // 2 + 64] = bytes(64)          # same size, new content
     Path(tfl.path).write_bytes(bytes(data))
-    res = run_bench(broken, backends=["onnxruntime", "litert", "harness.testing:CrashingBackend",
-                                      "harness.testing:HangingBackend", "harness.testing:MissingBackend"],
+    res = run_bench(broken, backends=["onnxruntime", "litert", "doubles:CrashingBackend",
+                                      "doubles:HangingBackend", "doubles:MissingBackend"],
                     threads=(1,), quick=True, accuracy=False, timeout=6, progress=False,
                     protocol={"min_runs": 10, "min_s": 0.02})
     rows = {(r["variant"].split(".", 1)[1], r["backend"]): r for r in res["rows"]}
@@ -125,7 +125,7 @@ def test_unloadable_file_and_bad_feeds_are_failed_results(artifacts, tmp_path):
 
 
 def test_workers_import_no_torch_unless_torch():
-    code = ("import sys, harness.worker, harness.backends, harness.runner; "
+    code = ("import sys, harness.workers.worker, harness.backends, harness.workers.runner; "
             "[harness.backends.resolve_backend(n)().available() for n in harness.backends.BACKENDS "
             " if not n.startswith('opencl')]; "
             "print(','.join(m for m in ('torch', 'onnxruntime', 'ai_edge_litert') if m in sys.modules))")
@@ -160,7 +160,7 @@ def test_latency_stats_and_backend_table():
     assert latency_stats([])["n_runs"] == 0
     assert [c.name for c in backends_for("tflite", ["litert", "tflite-runtime", "onnxruntime"])] == \
         ["litert", "tflite-runtime"]
-    assert resolve_backend("harness.testing:CrashingBackend").name == "test-crash"
+    assert resolve_backend("doubles:CrashingBackend").name == "test-crash"
     with pytest.raises(KeyError):
         resolve_backend("no-such-backend")
     json.dumps(BACKENDS["litert"]().available())

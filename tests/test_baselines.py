@@ -6,7 +6,7 @@ import zipfile
 
 import pytest
 
-from harness import baselines
+from harness.imports import baselines
 from models.errors import BadInput
 
 
@@ -71,7 +71,7 @@ def _row(model, variant, release, backend="litert", threads=1, reps=(1.0, 1.1, 0
 
 
 def test_ratios_pair_repeats_of_the_same_run():
-    from harness.ratios import baseline_ratios, ratio_ci
+    from harness.imports.ratios import baseline_ratios, ratio_ci
     paired = ratio_ci([2.0, 2.2, 1.8], [4.0, 4.4, 3.6], paired=True)
     assert abs(paired["ratio"] - 0.5) < 1e-9 and abs(paired["lo"] - 0.5) < 1e-9   # common drift cancels
     unpaired = ratio_ci([2.0, 2.2, 1.8], [4.0, 4.4, 3.6], paired=False)
@@ -85,8 +85,8 @@ def test_ratios_pair_repeats_of_the_same_run():
 
 
 def test_budget_keeps_each_release_to_its_own_pipeline():
-    from harness.budget import DeviceProfile, budget_entries
-    from harness.ratios import pipeline_ratios
+    from harness.timing.budget import DeviceProfile, budget_entries
+    from harness.imports.ratios import pipeline_ratios
     rows = [_row("landmarks", "landmarks.tflite.fp16", "ours", reps=(2.0,)),
             _row("blendshapes", "blendshapes.tflite.fp16", "ours", reps=(0.4,)),
             _row("landmarks", "mediapipe.landmarks.tflite.fp16", "mediapipe", reps=(5.0,)),
@@ -101,7 +101,7 @@ def test_budget_keeps_each_release_to_its_own_pipeline():
 
 
 def test_missing_baselines_become_skipped_rows_and_a_report_note(tmp_path):
-    from harness.baseline_report import baseline_tables
+    from harness.report.baselines import baseline_tables
     got = baselines.import_into(tmp_path, ["landmarks", "blendshapes"], baselines.locate(tmp_path / "none"))
     assert got["imported"] == [] and got["reason"].startswith("skipped: ")
     rows = baselines.skipped_rows(["landmarks", "blendshapes-tiny"], ["litert", "onnxruntime"], [1, 2], got["reason"])

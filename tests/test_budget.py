@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from harness.budget import DeviceProfile, budget_entries, device_profile, pipelines, stage_matches
+from harness.stages import stage_matches
+from harness.timing.budget import DeviceProfile, budget_entries, device_profile, pipelines
 from harness.pipeline import measure_pre_post_ms
 from models.errors import BadInput
 

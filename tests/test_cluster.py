@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from harness.cluster_nodes import head_argv, join_argv
-from harness.history import History
+from harness.cluster.nodes import head_argv, join_argv
+from harness.history.store import History
 
 REPO = Path(__file__).resolve().parents[1]
 DEVICES = ("lab-x86-a", "lab-x86-b")
@@ -203,7 +203,7 @@ def test_connect_asks_again_when_the_head_cannot_start_a_client_server(monkeypat
     """Ray Client's "Initialization failure from server" (the head's proxy did not get this driver's server
     process up in time) is retried; other errors are not; the message carries the traceback's last line."""
     import ray
-    from harness import cluster as cl
+    from harness.cluster.jobs import jobs as cl
     from models.errors import BadInput
 
     calls = []

@@ -8,7 +8,7 @@ import pytest
 
 from harness.cli import main
 from harness.compare import compare_sides, judge, pair_rows
-from harness.validate import load_thresholds
+from harness.gate.validate import load_thresholds
 
 
 def row(variant, reps, model="blendshapes", fmt="tflite", prec="fp32", backend="litert", threads=1, mne=0.5,
@@ -80,7 +80,7 @@ def test_two_artifact_folders_bench_together(tmp_path, capsys):
     import onnx
     from onnx import helper, numpy_helper
 
-    from harness.importer import import_file
+    from harness.imports.importer import import_file
     from quantization.export import export_all
     a = tmp_path / "A"
     export_all(a, ["blendshapes-tiny"], calib_n=8, progress=False, variants="onnx.fp32")
@@ -101,7 +101,7 @@ def test_two_artifact_folders_bench_together(tmp_path, capsys):
 
 
 def test_bench_store_makes_a_run_report_and_history_see(tmp_path, capsys):
-    from harness.history import History
+    from harness.history.store import History
     from quantization.export import export_all
     art = tmp_path / "art"
     export_all(art, ["blendshapes-tiny"], calib_n=8, progress=False, variants="onnx.fp32")

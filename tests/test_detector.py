@@ -176,7 +176,7 @@ def test_mediapipe_boxes_reencoded_in_our_convention(tmp_path):
     side = 0.25 * MP_BOX_SCALE
     assert np.allclose(box, [0.4 - side / 2, 0.6 - MP_BOX_RAISE * 0.25 - side / 2,
                              0.4 + side / 2, 0.6 - MP_BOX_RAISE * 0.25 + side / 2], atol=1e-5)
-    from harness.baselines import detector_path
+    from harness.imports.baselines import detector_path
     from models.errors import BadInput
     with pytest.raises(BadInput, match="fetch-baselines"):
         detector_path(tmp_path)
@@ -186,7 +186,7 @@ def test_mediapipe_fallback_detector_loads_from_the_fetched_bundle_and_finds_the
     # `blendbench run --detector mediapipe`: the file comes out of the wheel setup-runtimes fetched (sha256 checked)
     from skimage import data
 
-    from harness.baselines import detector_path
+    from harness.imports.baselines import detector_path
     from harness.pipeline.detect import DetectorStage
     assert detector_path().is_file()
     faces = DetectorStage("mediapipe", "litert")(data.astronaut(), max_faces=3)

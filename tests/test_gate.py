@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from harness.output_metrics import rotation_angle_deg, task_metrics
-from harness.row_checks import accuracy, apply_known_limits, device_proof, load_known_limits
-from harness.validate import load_thresholds, validate_dir
+from harness.gate.output_metrics import rotation_angle_deg, task_metrics
+from harness.gate.row_checks import accuracy, apply_known_limits, device_proof, load_known_limits
+from harness.gate.validate import load_thresholds, validate_dir
 from models.errors import BadInput
 from models.registry import TensorSpec
 
@@ -85,7 +85,7 @@ def test_known_engine_limits_are_unsupported_known_and_a_fixed_one_is_flagged(tm
 
 
 def test_quick_does_not_run_a_known_engine_limit_and_the_full_run_flags_it_fixed(tmp_path):
-    from harness.bench import run_bench
+    from harness.timing.bench import run_bench
     from quantization.export import export_all
     art = tmp_path / "art"
     export_all(art, [MODEL], variants="onnx.fp32", progress=False)
@@ -101,7 +101,7 @@ def test_quick_does_not_run_a_known_engine_limit_and_the_full_run_flags_it_fixed
 
 
 def test_every_repeat_gives_the_same_number_of_timed_runs():
-    from harness.bench_rows import merge_latency
+    from harness.timing.rows import merge_latency
     fast = {"latency": {"times_ms": [1.0] * 90, "p50_ms": 1.0, "mean_ms": 1.0}, "load_ms": 1, "loadavg_before": 0,
             "loadavg_after": 0}
     slow = {"latency": {"times_ms": [3.0] * 30, "p50_ms": 3.0, "mean_ms": 3.0}, "load_ms": 1, "loadavg_before": 0,
@@ -147,7 +147,7 @@ def test_export_checkpoint_then_validate_uses_that_checkpoint_as_reference(other
 def test_one_checkpoint_is_one_reference_wherever_its_path_was_recorded(other_checkpoint, tmp_path):
     # a manifest whose variants were exported from two checkouts records two paths of one checkpoint: one
     # reference run, not two runs of the same name racing for the same output files
-    from harness.accuracy import Artifact, Models, reference_key
+    from harness.gate.accuracy import Artifact, Models, reference_key
     from quantization.manifest import sha256_file
     copy = tmp_path / "elsewhere.pt"
     shutil.copy(other_checkpoint, copy)
@@ -160,7 +160,7 @@ def test_one_checkpoint_is_one_reference_wherever_its_path_was_recorded(other_ch
 
 def test_sensitivity_table_one_layer_in_float(capsys):
     from harness.cli import main
-    from harness.sensitivity import sensitivity, sensitivity_table
+    from harness.gate.sensitivity import sensitivity, sensitivity_table
     res = sensitivity(MODEL, "int8-static", "float-one", n=8, calib_n=16, layers=["/embed_points/Conv"])
     assert [r["layer"] for r in res["rows"]] == ["(all layers quantized)", "(fp32 file)", "/embed_points/Conv"]
     assert res["rows"][1]["metrics"]["coef_p99"] == 0 and res["rows"][0]["metrics"]["coef_p99"] > 0
@@ -178,7 +178,7 @@ def test_float_layers_config_keeps_the_first_convolutions_float():
 
 def test_a_slow_engine_validates_on_its_own_fewer_samples_and_bench_reuses_them(tmp_path, monkeypatch):
     from harness.backends.onnxruntime_backend import OnnxRuntimeBackend
-    from harness.bench import run_bench
+    from harness.timing.bench import run_bench
     from quantization.export import export_all
     art = tmp_path / "art"
     export_all(art, [MODEL], variants="onnx.fp32", progress=False)

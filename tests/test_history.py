@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from harness.cli import main
-from harness.history import History, HistoryLocked, nightly_lock
-from harness.regression import compare, latency_test
+from harness.history.store import History, HistoryLocked, nightly_lock
+from harness.history.regression import compare, latency_test
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -54,7 +54,7 @@ CRASH = """
 import os, signal, sys
 sys.path.insert(0, {repo!r}); sys.path.insert(0, {tests!r})
 from test_history import make_run
-from harness.history import History
+from harness.history.store import History
 
 class Bomb(dict):          # the 3rd row kills the process while its run's transaction is open
     def get(self, k, d=None):
@@ -88,7 +88,7 @@ def test_killed_store_leaves_no_partial_rows(tmp_path):
 HOLDER = """
 import sys, time
 sys.path.insert(0, {repo!r})
-from harness.history import nightly_lock
+from harness.history.store import nightly_lock
 with nightly_lock({db!r}):
     print("locked", flush=True)
     time.sleep(60)
@@ -146,7 +146,7 @@ def test_run_to_run_noise_widens_the_margin():
 
 
 def test_a_quick_run_fails_only_on_slowdowns_past_its_floor():
-    from harness.regression import QUICK_FLOOR_PCT
+    from harness.history.regression import QUICK_FLOOR_PCT
     base = [{"run_id": f"r0{i}", "rows": make_run(f"r0{i}", seed=i, n_rep=1)["rows"]} for i in range(3)]
     cur = make_run("r10", seed=10, n_rep=1)["rows"]
     cur[0]["repeat_p50_ms"] = [x * 1.15 for x in cur[0]["repeat_p50_ms"]]      # 15 %: past zero, under the floor
@@ -215,15 +215,15 @@ def test_nightly_records_failures_and_still_writes_the_report(tmp_path, monkeypa
     """Orchestration with stand-in steps: export ok, validate raises, bench rows; then a slow run regresses."""
     level = {"x": 1.0}
     counter = iter(range(100))
-    fake = {name: types.ModuleType(name) for name in ("quantization.export", "harness.validate", "harness.bench")}
+    fake = {name: types.ModuleType(name) for name in ("quantization.export", "harness.gate.validate", "harness.timing.bench")}
     fake["quantization.export"].export_all = lambda out, models, **kw: {"schema": 1, "variants": []}
-    fake["harness.validate"].validate_dir = lambda d, **kw: (_ for _ in ()).throw(RuntimeError("validator exploded"))
-    fake["harness.validate"].load_thresholds = lambda path=None: {"fp32": {"dmne_clean": 0.01, "dmne_noisy": 0.01}}
+    fake["harness.gate.validate"].validate_dir = lambda d, **kw: (_ for _ in ()).throw(RuntimeError("validator exploded"))
+    fake["harness.gate.validate"].load_thresholds = lambda path=None: {"fp32": {"dmne_clean": 0.01, "dmne_noisy": 0.01}}
     def one_row_slower(seed):       # row 0 at level["x"], the other rows unchanged
         rows = make_run("x", seed=seed)["rows"]
         rows[0]["repeat_p50_ms"] = [x * level["x"] for x in rows[0]["repeat_p50_ms"]]
         return rows
-    fake["harness.bench"].run_bench = lambda d, **kw: {
+    fake["harness.timing.bench"].run_bench = lambda d, **kw: {
         "rows": one_row_slower(next(counter)), "machine": {"cpu": "test"}, "versions": {}}
     for name, mod in fake.items():
         monkeypatch.setitem(sys.modules, name, mod)
@@ -239,7 +239,7 @@ def test_nightly_records_failures_and_still_writes_the_report(tmp_path, monkeypa
     assert rep["comparison"]["summary"] == "no baseline yet (first stored run)"
     assert "validator exploded" in (tmp_path / "reports" / "latest" / "report.html").read_text()
 
-    fake["harness.validate"].validate_dir = lambda d, **kw: {"passed": True, "variants": []}
+    fake["harness.gate.validate"].validate_dir = lambda d, **kw: {"passed": True, "variants": []}
     assert main(args) == 0
     level["x"] = 1.3
     assert main(args) == 1
@@ -256,7 +256,7 @@ def test_no_latency_verdict_without_any_noise_estimate():
 
 
 def test_common_mode_factor_divides_out_a_whole_run_shift_not_one_row():
-    from harness.regression import common_mode_factors, normalize_runs
+    from harness.history.regression import common_mode_factors, normalize_runs
     rng = np.random.default_rng(5)
     levels = {f"row{i}": float(np.exp(rng.normal(0, 1))) for i in range(8)}
 
@@ -298,7 +298,7 @@ def test_rows_timed_by_another_protocol_start_a_new_baseline():
 
 
 def test_the_latency_test_compares_p10_once_every_run_has_it():
-    from harness.regression import repeat_stat
+    from harness.history.regression import repeat_stat
     base = [{"run_id": f"r0{i}", "rows": make_run(f"r0{i}", seed=i)["rows"]} for i in range(3)]
     cur = make_run("r10", seed=10)["rows"]
     for run in [cur, *[b["rows"] for b in base]]:
@@ -313,7 +313,7 @@ def test_the_latency_test_compares_p10_once_every_run_has_it():
 
 
 def test_class_pooled_test_holds_alpha_and_catches_a_10pct_slowdown_of_one_row(monkeypatch):
-    import harness.regression as regression
+    import harness.history.regression as regression
     monkeypatch.setattr(regression, "POOLED_T", True)                          # measured, not the default
     # 24 rows of one runtime x threads, 3 repeats, within-run 2 %, run-to-run 0.5 % per row, 1 % per runtime
     rng = np.random.default_rng(7)
@@ -355,7 +355,7 @@ def test_fewer_than_3_stored_runs_take_a_prior_run_to_run_noise():
 def test_runs_of_another_cpu_are_left_out_of_the_baseline(tmp_path):
     """"this-machine" can be a new machine each night: a baseline measured on another CPU is not this one's."""
     from harness.machine import machine_line, same_machine
-    from harness.per_device import compare_step
+    from harness.cluster.per_device import compare_step
     epyc = {"cpu": "AMD EPYC", "isa": "avx2 fma f16c", "cores_logical": 2}
     xeon = {"cpu": "Intel Xeon", "isa": "avx2 fma f16c avx512f avx512_vnni", "cores_logical": 2}
     assert same_machine(epyc, {**epyc, "mem_gb": 4}) and same_machine(epyc, {"cpu": "AMD EPYC"})   # older records
@@ -379,8 +379,8 @@ def test_runs_of_another_cpu_are_left_out_of_the_baseline(tmp_path):
 def test_detector_int8_score_changes_under_its_resolution_are_not_regressions():
     """The detector's int8 AP moves ~1.2 points between equally good builds (ModelSpec.accuracy_resolution):
     session 14's 7-bit rebuild (noisy -0.90) is no finding; a 1.5-point loss is, and fp16 keeps 0.2 x its bound."""
-    from harness.regression import _resolution
-    from harness.regression_findings import accuracy_findings
+    from harness.history.regression import _resolution
+    from harness.history.findings import accuracy_findings
     assert _resolution("detector", "int8-static") == 1.2 and _resolution("detector", "fp16") == 0.0
     assert _resolution("not-a-model", "int8-static") == 0.0
     lim = {"dmne_clean": 2.0, "dmne_noisy": 2.0}

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from harness.history import History, HistoryLocked, nightly_lock
-from harness.migrations import LATEST, MIGRATIONS
+from harness.history.store import History, HistoryLocked, nightly_lock
+from harness.history.migrations import LATEST, MIGRATIONS
 from test_history import CRASH, make_run
 
 REPO = Path(__file__).resolve().parents[1]
@@ -96,7 +96,7 @@ def test_a_newer_schema_is_refused(db_url):
 MIGRATE = """
 import sys
 sys.path.insert(0, {repo!r})
-from harness.history import History
+from harness.history.store import History
 with History({db!r}) as h:
     print(h.schema_version())
 """
@@ -115,7 +115,7 @@ def test_concurrent_first_connections_migrate_once(pg_url):
 HOLDER = """
 import sys, time
 sys.path.insert(0, {repo!r})
-from harness.history import nightly_lock
+from harness.history.store import nightly_lock
 with nightly_lock({db!r}, devices=["lab-x86-a"], reports={reports!r}):
     print("locked", flush=True)
     time.sleep(60)

@@ -10,11 +10,11 @@ import pytest
 import torch
 from onnx import TensorProto, helper, numpy_helper
 
-from harness.adapters import AdaptedBackend, detect
-from harness.bench import run_bench
+from harness.backends.adapters import AdaptedBackend, detect
+from harness.timing.bench import run_bench
 from harness.cli import main
-from harness.importer import import_file
-from harness.validate import validate_dir
+from harness.imports.importer import import_file
+from harness.gate.validate import validate_dir
 from models.errors import BadInput
 from quantization.manifest import load_manifest
 
@@ -140,7 +140,7 @@ def test_a_file_that_does_not_fit_is_one_error_line(tmp_path, capsys):
 
 
 def test_mediapipe_files_import_with_their_adapters(tmp_path):
-    from harness.baselines import locate
+    from harness.imports.baselines import locate
     found = locate()
     if not found.ok:
         pytest.skip(found.reason)

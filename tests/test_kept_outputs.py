@@ -1,4 +1,4 @@
-"""A slow engine's held-out outputs kept between benches (harness.kept_outputs)."""
+"""A slow engine's held-out outputs kept between benches (harness.gate.kept_outputs)."""
 from __future__ import annotations
 
 import os
@@ -6,7 +6,9 @@ import time
 
 import numpy as np
 
-from harness import eval_cache, kept_outputs
+from harness.gate import eval_cache
+
+from harness.gate import kept_outputs
 
 MODEL = "blendshapes-tiny"
 
@@ -33,13 +35,13 @@ def test_kept_outputs_round_trip_and_key(tmp_path):
 
 def test_a_slow_engine_reuses_its_kept_outputs_only_when_its_first_samples_match(tmp_path, monkeypatch):
     from harness.backends.onnxruntime_backend import OnnxRuntimeBackend
-    from harness.bench import run_bench
+    from harness.timing.bench import run_bench
     from quantization.export import export_all
     art = tmp_path / "art"
     export_all(art, [MODEL], variants="onnx.fp32", progress=False)
     monkeypatch.setattr(OnnxRuntimeBackend, "eval_n", 12, raising=False)     # a slow engine, as OpenCL's
 
-    import harness.bench as bench_mod
+    import harness.timing.bench as bench_mod
     spawned = []                    # accuracy workers of their own (the kept check runs in the timing worker)
     real_measure = bench_mod.measure
     monkeypatch.setattr(bench_mod, "measure", lambda *a, **k: spawned.append(1) or real_measure(*a, **k))
@@ -79,7 +81,7 @@ def test_litert_workers_deny_amx_so_xnnpack_takes_its_vnni_int8_kernels(tmp_path
     env = {**os.environ, "BLENDBENCH_XNNPACK_AMX": ""}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
     assert out.split("\n")[:2] == ["AMX denied", "-1 1"]       # arch_prctl(ARCH_REQ_XCOMP_PERM): EPERM
-    from harness.bench import run_bench
+    from harness.timing.bench import run_bench
     from quantization.export import export_all
     export_all(tmp_path, [MODEL], variants="tflite.fp32", progress=False)
     (row,) = [r for r in run_bench(tmp_path, backends=["litert"], threads=(1,), quick=True, accuracy=False,

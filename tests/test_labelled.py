@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from harness.bench import run_bench
+from harness.timing.bench import run_bench
 from harness.cli import main
 from models.blendshapes import labelled as bs
 from models.errors import BadInput
@@ -83,7 +83,7 @@ def test_bench_scores_every_variant_on_the_labelled_sets(tmp_path, fixture_dir):
     assert lmk["real_metric"] == "nme68_inner" and lmk["real_n"] == 4 and lmk["real_value"] > 0
     assert lmk["real_value"] == pytest.approx(ref["real_value"], rel=1e-3)
     assert rows[("blendshapes-tiny.onnx.fp32", "onnxruntime")]["real_metric"] == "coef_mae"
-    from harness.labelled import report_table
+    from harness.gate.labelled import report_table
     ((title, _, table, _),) = report_table({"rows": res["rows"]})
     assert title.startswith("Labelled data") and len(table) == 4
     assert main(["bench", str(art), "--eval-images", str(tmp_path / "none")]) == 2

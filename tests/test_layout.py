@@ -17,7 +17,7 @@ MAX_LINES = 400
 SHARED_INTERFACES = {
     "register": ["harness/commands/*.py"],               # a CLI command: register(subparsers) ...
     "run": ["harness/commands/*.py"],                    # ... and run(args) -> int (docs/CONTRACTS.md)
-    "main": ["harness/cli.py", "harness/worker.py"],     # process entry points
+    "main": ["harness/cli.py", "harness/workers/worker.py"],     # process entry points
     **{n: ["quantization/export_onnx.py", "quantization/export_tflite.py"]   # one converter per format, called
        for n in ("fp32", "fp16", "int8_dynamic", "int8_static", "op_counts")},   # through quantization.variants
     **{n: ["models/*/task.py"]                           # a task's contract, read through its ModelSpec

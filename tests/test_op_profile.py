@@ -1,4 +1,4 @@
-"""Per-op profiles (harness/op_profile.py), the bench's work plan (harness/bench_plan.py) and the report
+"""Per-op profiles (harness/backends/op_profile.py), the bench's work plan (harness/timing/plan.py) and the report
 sections on where the time goes."""
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import io
 import numpy as np
 import pytest
 
-from harness.bench_plan import latency_config
-from harness.op_profile import profile_summary
+from harness.timing.plan import latency_config
+from harness.backends.op_profile import profile_summary
 from harness.progress import Steps
-from harness.report_sections import op_profile_tables, time_tables
+from harness.report.sections import op_profile_tables, time_tables
 
 
 def test_summarize_sums_by_type():
@@ -25,7 +25,7 @@ def test_tflite_prefix_profile_sums_to_the_model(tmp_path):
     import torch
     from ai_edge_litert.interpreter import Interpreter
 
-    from harness.op_profile import tflite_prefix_profile
+    from harness.backends.op_profile import tflite_prefix_profile
     from quantization.export_tflite import _Named
     import litert_torch
 
@@ -100,7 +100,7 @@ def test_export_reuses_an_artifact_built_from_the_same_inputs(tmp_path):
 def test_op_profiles_are_kept_beside_the_manifest_for_a_week_per_file_and_runtime(tmp_path):
     from types import SimpleNamespace
 
-    from harness.bench_plan import PROFILE_MAX_AGE_DAYS, cached_op_profile, load_op_profiles, store_op_profiles
+    from harness.timing.plan import PROFILE_MAX_AGE_DAYS, cached_op_profile, load_op_profiles, store_op_profiles
 
     class B:
         name = "onnxruntime"
@@ -128,7 +128,7 @@ def test_op_profiles_are_kept_beside_the_manifest_for_a_week_per_file_and_runtim
 
 
 def test_a_pass_times_one_thread_rows_two_at_a_time_on_two_cores_and_the_first_thread_count_first(monkeypatch):
-    from harness.bench_plan import pass_plan
+    from harness.timing.plan import pass_plan
     monkeypatch.setattr("os.cpu_count", lambda: 2)
     todo = [({"threads": t}, f"v{i}", "b") for i in range(3) for t in (1, 2)]
     plan = pass_plan(todo, [1, 2])

@@ -169,7 +169,7 @@ def test_cli_max_faces_json_is_a_list(tmp_path, photo, capsys):
 def test_mediapipe_files_run_through_their_adapters(photo):
     """MediaPipe's landmark file (three outputs) runs as the landmark stage through the importer's adapter, with
     the warning that our blendshape model reads our placement; its blendshape file lacks the head rotation."""
-    from harness.baselines import locate
+    from harness.imports.baselines import locate
     found = locate()
     if not found.ok:
         pytest.skip(found.reason)
@@ -185,7 +185,7 @@ def test_mediapipe_files_run_through_their_adapters(photo):
 def test_definition_adapter_is_fitted_once_per_landmark_file(photo, tmp_path, monkeypatch):
     """--definition-adapter auto: fitted on renders through a foreign landmark file, kept by its sha256 and
     loaded the next time; none: no adapter (and the warning); a missing file: a clear error."""
-    from harness.baselines import locate
+    from harness.imports.baselines import locate
     from harness.pipeline.definition import pipeline_definition as resolve
     from models.landmarks.renderer import egl_available
     found, (egl, why) = locate(), egl_available()

@@ -11,10 +11,10 @@ import subprocess
 import numpy as np
 import pytest
 
-from harness.budget import DeviceProfile, budget_entries
+from harness.timing.budget import DeviceProfile, budget_entries
 from harness.cli import main
-from harness.plots import pareto_front
-from harness.report import build_report, load_report, resolve_run, write_report
+from harness.report.plots import pareto_front
+from harness.report.write import build_report, load_report, resolve_run, write_report
 from models.errors import BadInput
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

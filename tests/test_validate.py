@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from harness.cli import main
-from harness.validate import check_bounds, format_table, load_thresholds, validate_dir
+from harness.gate.validate import check_bounds, format_table, load_thresholds, validate_dir
 from models.errors import BadInput
 
 MODEL = "blendshapes-tiny"
@@ -73,7 +73,7 @@ def test_tflite_runtime_rows_are_reported_not_hidden(result):
 
 def test_validation_runs_on_the_named_runtimes_only():
     from harness.backends import BACKENDS, validation_runtimes
-    from harness.testing import SkewedBackend
+    from doubles import SkewedBackend
     assert [c.name for c in validation_runtimes("onnx")] == ["onnxruntime"]
     assert [c.name for c in validation_runtimes("tflite")] == ["litert", "tflite-runtime"]
     assert validation_runtimes("onnx", ["opencl-opencv", "onnxruntime"]) == [BACKENDS["onnxruntime"]]
@@ -107,7 +107,7 @@ def test_cli_json_exit_codes_and_config(artifacts, tmp_path, capsys):
 
 
 def test_wrong_numbers_on_a_runtime_that_loads_the_file_fail_with_numbers(artifacts):
-    res = validate_dir(artifacts, n=8, backends=["harness.testing:SkewedBackend"])
+    res = validate_dir(artifacts, n=8, backends=["doubles:SkewedBackend"])
     rows = res["variants"]
     assert len(rows) == 4 and res["passed"] is False
     for e in rows:
@@ -160,7 +160,7 @@ def test_thresholds_defaults_override_and_check(tmp_path):
 
 
 def test_per_model_thresholds_override_one_model_only(tmp_path):
-    from harness.accuracy import bounds_for
+    from harness.gate.accuracy import bounds_for
     th = load_thresholds()
     assert bounds_for(th, "landmarks", "fp32")["max_abs"] == 1e-3        # pixels, not coefficients
     assert bounds_for(th, "blendshapes", "fp32")["max_abs"] == 1e-4
@@ -179,7 +179,7 @@ def test_per_model_thresholds_override_one_model_only(tmp_path):
 
 
 def test_every_check_has_a_why_comment_per_model_table():
-    from harness.validate import DEFAULT_THRESHOLDS
+    from harness.gate.validate import DEFAULT_THRESHOLDS
     lines = DEFAULT_THRESHOLDS.read_text().splitlines()
     tables = [i for i, ln in enumerate(lines) if ln.startswith("[")]
     assert {lines[i] for i in tables} >= {f"[{m}.{p}]" for m in ("blendshapes", "landmarks")
@@ -191,7 +191,7 @@ def test_every_check_has_a_why_comment_per_model_table():
 def test_mutated_fp32_files_fail_naming_the_coefficient_and_the_rotation(artifacts, tmp_path):
     """The gate's own mutation check: one coefficient's head channel x 1.2 fails naming that coefficient;
     the rotation head tilted fails naming the rotation error in degrees; the untouched file passes."""
-    from harness.mutation import copy_variant, mutate
+    from harness.gate.mutation import copy_variant, mutate
     from models.face.topology import blendshape_names
     name = f"{MODEL}.onnx.fp32"
     k = blendshape_names().index("jawOpen")

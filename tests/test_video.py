@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from harness.cli import main
-from harness.filters import (DEFAULTS, FilterConfig, NeutralCalibration, OneEuro, OneEuroParams, calibrate_streams,
+from harness.video.filters import (DEFAULTS, FilterConfig, NeutralCalibration, OneEuro, OneEuroParams, calibrate_streams,
                              filter_streams)
-from harness.temporal import lag_frames, landmark_jitter
-from harness.video import VideoTracker, open_frames
+from harness.video.temporal import lag_frames, landmark_jitter
+from harness.video.loop import VideoTracker, open_frames
 from models.errors import BadInput
 from models.face.sequences import FRAMES, KINDS, make_sequence
 from models.face.topology import blendshape_names
@@ -87,7 +87,7 @@ def test_neutral_calibration_maps_rest_to_zero_and_keeps_one():
 
 
 def test_eye_ceiling_maps_the_pipelines_closed_eye_to_one_and_its_value_is_the_measured_one():
-    from harness.filters import EYE_CEILING, eye_ceiling
+    from harness.video.filters import EYE_CEILING, eye_ceiling
     from models.paths import REPO_ROOT
     cal = NeutralCalibration(1, untouched=(), ceiling={1: 0.45})
     cal.observe(np.array([0.1, 0.05]))
@@ -95,7 +95,7 @@ def test_eye_ceiling_maps_the_pipelines_closed_eye_to_one_and_its_value_is_the_m
     assert cal(np.array([1.0, 0.25]))[1] == pytest.approx(0.5)
     cal(np.array([0.1, 0.65]))                                    # a fuller blink of this user raises the top
     assert cal(np.array([0.1, 0.25]))[1] == pytest.approx(0.2 / (0.9 * 0.65 - 0.05))
-    measured = json.loads((REPO_ROOT / "reports" / "video" / "eye_ceiling.json").read_text())["ceiling"]
+    measured = json.loads((REPO_ROOT / "docs" / "results" / "video" / "eye_ceiling.json").read_text())["ceiling"]
     assert measured == EYE_CEILING and len(eye_ceiling()) == 2
 
 
@@ -108,7 +108,7 @@ def test_lag_from_cross_correlation():
 
 def test_defaults_are_the_committed_sweep_choice():
     from models.paths import REPO_ROOT
-    chosen = json.loads((REPO_ROOT / "reports" / "video" / "sweep.json").read_text())["chosen"]
+    chosen = json.loads((REPO_ROOT / "docs" / "results" / "video" / "sweep.json").read_text())["chosen"]
     assert chosen == DEFAULTS.to_dict()
 
 
@@ -195,7 +195,7 @@ def test_run_video_json_lines_and_bad_video(tmp_path, capsys):
 
 
 def test_video_report_tables_render():
-    from harness.video_report import tables, trace_png
+    from harness.report.video import tables, trace_png
     row = {"pipeline": "torch.fp32", "status": "ok", "jitter_lm": 0.3, "jitter_coef": 0.004, "added_lag_lm": 0.0,
            "added_lag_lm_max": 0.0, "added_lag_coef": 0.0, "added_lag_coef_max": 0.0, "lag_lm": 0.1, "lag_coef": 0.0,
            "mne": 1.6, "coef_mae": 0.05, "blink_peak": 0.3, "tracked": 1.0, "jitter_lm_truth": 0.02,
@@ -224,7 +224,7 @@ def test_a_face_that_vanishes_inside_the_frame_is_lost_and_found_again():
 
 
 def test_appearance_check_thumbnails():
-    from harness.video import MIN_NCC, _thumbnail
+    from harness.video.loop import MIN_NCC, _thumbnail
     a = np.asarray(_frames(1)[0][:256, :256], np.float32)[None] / 255
     b = np.roll(a, 2, axis=2)
     other = np.random.default_rng(0).uniform(0, 1, a.shape).astype(np.float32)
@@ -233,12 +233,12 @@ def test_appearance_check_thumbnails():
 
 
 def test_detector_choice():
-    from harness.video import default_detector
+    from harness.video.loop import default_detector
     _, margin, name = default_detector("haar")
     assert name == "opencv-haar-frontalface" and margin > 1
     with pytest.raises(BadInput, match="--detector"):
         default_detector("bogus")
-    from harness.video import project_detector
+    from harness.video.loop import project_detector
     if project_detector() is not None:                 # shipped weights whose card meets the picture bar
         assert default_detector()[2] == "blendbench detector"
     if project_detector() is None:                     # task detector without shipped weights
@@ -248,7 +248,7 @@ def test_detector_choice():
 
 
 def test_video_pipelines_pair_our_variants_not_an_imported_release(tmp_path):
-    from harness.video_bench import pipelines_for
+    from harness.video.bench import pipelines_for
     entry = lambda model, prec, **kw: {"name": f"{model}.tflite.{prec}", "model": model, "format": "tflite",  # noqa: E731
                                        "precision": prec, "path": f"{model}/{prec}.tflite", **kw}
     variants = [entry("landmarks", "fp16"), entry("blendshapes", "fp16"),
@@ -265,7 +265,7 @@ def test_video_pipelines_pair_our_variants_not_an_imported_release(tmp_path):
 def test_video_loop_reads_another_landmark_file_through_the_definition_adapter(tmp_path, capsys):
     """MediaPipe's landmark file in the video loop: through its import adapter, and its points through a definition
     adapter before our blendshape model (``none``: without, and the warning), as on a picture."""
-    from harness.baselines import locate
+    from harness.imports.baselines import locate
     from models.blendshapes.definition import DefinitionAdapter
     from models.landmarks.video import write_frames_dir
     found = locate()

@@ -108,9 +108,9 @@ class TFLiteInterpreterBackend:
         return self._it.invoke
 
     def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 3.0) -> dict | None:
-        """Per-op times by prefix differences (``harness.op_profile``); None where the flatbuffer
+        """Per-op times by prefix differences (``harness.backends.op_profile``); None where the flatbuffer
         tools of ai_edge_litert are missing (the tflite-runtime venv)."""
-        from harness.op_profile import tflite_prefix_profile
+        from harness.backends.op_profile import tflite_prefix_profile
 
         def set_inputs(it):
             for t in self._in:

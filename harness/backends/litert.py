@@ -14,7 +14,7 @@ from ._tflite import TFLiteInterpreterBackend
 class LiteRTBackend(TFLiteInterpreterBackend):
     name = "litert"
     python = None
-    warm_imports = ("numpy", "ai_edge_litert.interpreter")    # harness.worker_server
+    warm_imports = ("numpy", "ai_edge_litert.interpreter")    # harness.workers.worker_server
 
     def worker_setup(self) -> str:
         from harness.backends.xnnpack_amx import amx_allowed, deny_amx

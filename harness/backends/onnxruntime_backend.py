@@ -17,7 +17,7 @@ class OnnxRuntimeBackend:
     name = "onnxruntime"
     formats = ("onnx",)
     python = None
-    warm_imports = ("numpy", "onnxruntime")    # harness.worker_server: imported once, forked per job
+    warm_imports = ("numpy", "onnxruntime")    # harness.workers.worker_server: imported once, forked per job
 
     def __init__(self):
         self._sess = None
@@ -67,7 +67,7 @@ class OnnxRuntimeBackend:
 
     def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 1.5) -> dict:
         """Node kernel times from ONNX Runtime's own profiler, in a second session of the same file."""
-        from harness.op_profile import ort_profile
+        from harness.backends.op_profile import ort_profile
         return ort_profile(self._path, self._threads, {i.name: inputs[i.name] for i in self._inputs}, budget_s)
 
     def profile(self) -> dict | None:

@@ -119,7 +119,7 @@ def _tflite_info(path: Path) -> dict:
 class OpenCLOpenCVBackend:
     name = "opencl-opencv"
     # slow on PoCL's CPU device (25-230 ms per landmark inference): a time-bounded latency row and a
-    # smaller accuracy set (harness.bench_plan)
+    # smaller accuracy set (harness.timing.plan)
     latency_protocol = {"warmup_runs": 2, "warmup_s": 0.0, "min_runs": 10, "min_s": 0.2, "max_s": 1.5, "block": 5}
     eval_n = 64
     formats = ("onnx", "tflite")
@@ -287,7 +287,7 @@ class OpenCLOpenCVBackend:
         """Per-layer times (``net.getPerfProfile``), the median of a few forwards within ``budget_s``."""
         import cv2
 
-        from harness.op_profile import layer_profile
+        from harness.backends.op_profile import layer_profile
         runs, t_end = [], time.perf_counter() + budget_s
         while len(runs) < 3 or (time.perf_counter() < t_end and len(runs) < 20):
             self.run(inputs)

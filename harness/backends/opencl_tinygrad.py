@@ -43,7 +43,7 @@ def _tinygrad_device(dev: cld.CLDevice, devices: list[cld.CLDevice]) -> str | No
 class OpenCLTinygradBackend:
     name = "opencl-tinygrad"
     # slow on PoCL's CPU device (25-230 ms per landmark inference): a time-bounded latency row and a
-    # smaller accuracy set (harness.bench_plan)
+    # smaller accuracy set (harness.timing.plan)
     latency_protocol = {"warmup_runs": 2, "warmup_s": 0.0, "min_runs": 10, "min_s": 0.2, "max_s": 1.5, "block": 5}
     eval_n = 64
     # each worker imports the ONNX graph, compiles and captures the JIT again: 4-16 s before the first timed

@@ -16,7 +16,7 @@ from ._tflite import TFLiteInterpreterBackend
 
 class TFLiteRuntimeBackend(TFLiteInterpreterBackend):
     name = "tflite-runtime"
-    warm_imports = ("numpy", "tflite_runtime.interpreter")    # harness.worker_server, in the venv's interpreter
+    warm_imports = ("numpy", "tflite_runtime.interpreter")    # harness.workers.worker_server, in the venv's interpreter
 
     def __init__(self):
         super().__init__()

@@ -3,7 +3,7 @@
 Its "artifact" is a registered model name (``models.registry.load_model``,
 shipped weights) or a ``.pt`` file written by :func:`write_reference` (a whole
 pickled module plus its I/O names: the harness's reference, built from the
-checkpoint a variant was exported from, ``harness.reference``). torch is imported in ``load`` only.
+checkpoint a variant was exported from, ``harness.gate.reference``). torch is imported in ``load`` only.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ class TorchBackend:
     name = "torch"
     formats = ("torch",)
     python = None
-    warm_imports = ("numpy", "torch")    # harness.worker_server
+    warm_imports = ("numpy", "torch")    # harness.workers.worker_server
 
     def __init__(self, checkpoint: str | None = None):
         self.checkpoint = checkpoint        # for a registered name: weights other than the shipped ones
@@ -82,7 +82,7 @@ class TorchBackend:
         return call
 
     def op_profile(self, inputs: dict[str, np.ndarray], budget_s: float = 1.0) -> dict:
-        from harness.op_profile import torch_profile
+        from harness.backends.op_profile import torch_profile
         return torch_profile(self.bare(inputs), budget_s)
 
     def profile(self) -> dict | None:

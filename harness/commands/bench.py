@@ -5,10 +5,10 @@ import argparse
 import json
 from pathlib import Path
 
-from harness.bench import run_bench
-from harness.bench_rows import format_rows
+from harness.timing.bench import run_bench
+from harness.timing.rows import format_rows
 from harness.commands.options import add_labelled_options, add_list_options
-from harness.history import DEFAULT_DB
+from harness.history.store import DEFAULT_DB
 from models.atomic import atomic_write
 from models.jsonsafe import json_clean
 from harness.exitcodes import CLEAN, GATE_FAILURE, HELP
@@ -22,10 +22,10 @@ def register(subparsers) -> None:
                     "timeout (a crash or hang becomes a failed row); repeats are interleaved round-robin; each "
                     "worker reports load time, p50/p90/p99/mean/std/min, peak RSS and a bare engine-loop p50 "
                     "(harness overhead); each row's own outputs (this backend, this thread count) are checked on the "
-                    "held-out sets against the bounds of harness/thresholds.toml: a miss makes the row "
+                    "held-out sets against the bounds of harness/gate/thresholds.toml: a miss makes the row "
                     "'failed: accuracy (<metric> <value> > <bound>)'. OpenCL rows carry their proof of device; a net "
                     "run on the CPU target is 'fallback: ran on CPU'. Engine limits known per engine version "
-                    "(harness/known_limits.toml) are 'unsupported (known: ...)'. Backends that are missing give "
+                    "(harness/gate/known_limits.toml) are 'unsupported (known: ...)'. Backends that are missing give "
                     "rows 'skipped: <reason>'. " + HELP)
     p.add_argument("dir", help="artifact directory written by `blendbench export --out DIR`")
     add_list_options(p, threads_default=[1, 2])
@@ -66,8 +66,8 @@ def run(args: argparse.Namespace) -> int:
 
 def store_bench(result: dict, artifact_dir: str, reports: str, db: str) -> Path:
     """A bench result as a run: report folder + history row set (mode "adhoc")."""
-    from harness.history import History
-    from harness.report import build_report, write_report
+    from harness.history.store import History
+    from harness.report.write import build_report, write_report
     from quantization.manifest import load_manifest
     try:
         manifest = load_manifest(artifact_dir)

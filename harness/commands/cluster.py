@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import subprocess
 
-from harness.cluster_nodes import DEFAULT_CLIENT_PORT, DEFAULT_OBJECT_STORE_MB, DEFAULT_PORT
+from harness.cluster.nodes import DEFAULT_CLIENT_PORT, DEFAULT_OBJECT_STORE_MB, DEFAULT_PORT
 
 
 def register(subparsers) -> None:
@@ -27,7 +27,7 @@ def register(subparsers) -> None:
     h.add_argument("--temp-dir", help="Ray's session folder (default: Ray's)")
     j = sub.add_parser("join", help="run a device host here, labelled with its device profile")
     j.add_argument("head", metavar="HEAD:PORT", help="the head's cluster address")
-    j.add_argument("--device", required=True, help="device profile in harness/devices.toml this host owns")
+    j.add_argument("--device", required=True, help="device profile in harness/timing/devices.toml this host owns")
     j.add_argument("--host", help="this host's address in the cluster (default: Ray's choice)")
     j.add_argument("--cpus", type=int, default=1, help="CPUs Ray may schedule here besides the device (default: 1)")
     for q in (h, j):
@@ -39,10 +39,10 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from harness import cluster_nodes as nodes
+    from harness.cluster.jobs import nodes
 
     if args.action == "status":
-        from harness.cluster import cluster_devices, connect, disconnect
+        from harness.cluster.jobs import cluster_devices, connect, disconnect
 
         nodes.token_env()
         connect(args.address)

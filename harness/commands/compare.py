@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from harness.commands.options import add_labelled_options, add_list_options
-from harness.history import DEFAULT_DB
+from harness.history.store import DEFAULT_DB
 
 
 def register(subparsers) -> None:
@@ -29,7 +29,7 @@ def register(subparsers) -> None:
                    help="latency change inside ±PCT %% counts as the same (default 5)")
     p.add_argument("--reports", default="reports", help="reports folder for run ids (default: reports)")
     p.add_argument("--db", default=str(DEFAULT_DB), help=f"history database for run ids (default: {DEFAULT_DB})")
-    add_list_options(p, config_help="thresholds TOML: the ΔMNE bounds per precision (default harness/thresholds.toml)")
+    add_list_options(p, config_help="thresholds TOML: the ΔMNE bounds per precision (default harness/gate/thresholds.toml)")
     p.add_argument("--quick", action="store_true", help="artifact folders: short protocol (3 repeats)")
     p.add_argument("--repeats", type=int, default=None, metavar="R",
                    help="artifact folders: interleaved repeats per configuration (default 5; quick 3)")
@@ -39,7 +39,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from harness.compare import bench_artifacts, comparison_html, comparison_table, compare_sides, is_artifact_dir, load_run
-    from harness.validate import json_clean, load_thresholds
+    from harness.gate.validate import json_clean, load_thresholds
     from models.errors import BadInput
 
     thresholds = load_thresholds(args.config)

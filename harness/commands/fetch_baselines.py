@@ -21,7 +21,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from harness.baselines import fetch
+    from harness.imports.baselines import fetch
 
     found = fetch(Path(args.dir) if args.dir else None, force=args.force)
     if not found.ok:

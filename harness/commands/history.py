@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from harness.history import DEFAULT_DB, History
+from harness.history.store import DEFAULT_DB, History
 
 
 def register(subparsers) -> None:
@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
                "runs": [r for r, _ in v], "p50_ms": [p for _, p in v]}
               for k, v in sorted(series.items(), key=lambda kv: (kv[0][4], *kv[0][:4]))]
     if args.plot:
-        from harness.plots import history_png
+        from harness.report.plots import history_png
 
         with open(args.plot, "wb") as f:
             f.write(history_png(trends))

@@ -35,7 +35,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from models.errors import BadInput
-    from harness.importer import import_file
+    from harness.imports.importer import import_file
 
     try:
         lo, hi = (float(x) for x in args.input_range.split(","))

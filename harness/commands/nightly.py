@@ -5,9 +5,9 @@ import argparse
 
 from harness.commands.options import ListArg, add_labelled_options, add_list_options
 from harness.exitcodes import HELP
-from harness.history import DEFAULT_DB
+from harness.history.store import DEFAULT_DB
 from harness.nightly import DEFAULT_MODELS, NightlyOptions, run_nightly, run_summary
-from harness.regression import DEFAULT_ALPHA, DEFAULT_K
+from harness.history.regression import DEFAULT_ALPHA, DEFAULT_K
 
 
 def register(subparsers) -> None:
@@ -40,11 +40,11 @@ def register(subparsers) -> None:
                      backends_help="backends to bench (default: all registered)",
                      threads_help="comma-separated thread counts (default: 1,2; with --quick 1)",
                      config_help="thresholds TOML for validate, bench and the regression check (default: "
-                                 "harness/thresholds.toml)")
+                                 "harness/gate/thresholds.toml)")
     p.add_argument("--json", action="store_true",
                    help="print the run_summary as JSON (run id, status, failed steps, regressions, ratios, report)")
     p.add_argument("--repeats", type=int, help="interleaved repeats per row (default: the bench's, fewer with --quick)")
-    p.add_argument("--device", help="device profile in harness/devices.toml this machine is (its rows, history and "
+    p.add_argument("--device", help="device profile in harness/timing/devices.toml this machine is (its rows, history and "
                                     "budget; default: the file's default)")
     p.add_argument("--cluster", metavar="ADDRESS",
                    help="bench on the device hosts of a Ray cluster instead of here: ray://HEAD:CLIENT_PORT, "

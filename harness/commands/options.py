@@ -31,7 +31,7 @@ class ListArg(argparse.Action):
 def add_list_options(p: argparse.ArgumentParser, *, backends: bool = True, threads: bool = True,
                      models: bool = True, config: bool = True, threads_default=None, spaces: bool = False,
                      backends_help: str = "comma-separated backends (default: all)", threads_help: str | None = None,
-                     config_help: str = "thresholds TOML overriding harness/thresholds.toml key by key") -> None:
+                     config_help: str = "thresholds TOML overriding harness/gate/thresholds.toml key by key") -> None:
     nargs = "+" if spaces else None
     if backends:
         p.add_argument("--backends", "--backend", dest="backends", action=ListArg, nargs=nargs, metavar="A,B",

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from harness.report import failure_summary, load_report, render_run, resolve_run
+from harness.report.write import failure_summary, load_report, render_run, resolve_run
 
 
 def register(subparsers) -> None:

@@ -1,5 +1,5 @@
 """blendbench run IMAGE: the faces of one picture, their landmarks and blendshapes, with an overlay; VIDEO.mp4 or
-FRAMES_DIR: the video loop (``harness.video_run``), one JSON line per frame."""
+FRAMES_DIR: the video loop (``harness.video.run``), one JSON line per frame."""
 from __future__ import annotations
 
 import json
@@ -44,7 +44,7 @@ def register(sub):
     p.add_argument("--json", action="store_true", help="print JSON (overlay only if --overlay is given)")
     p.add_argument("--top", type=int, default=8, help="how many blendshapes to print")
     p.add_argument("--time", type=int, default=0, metavar="N", help="also time N runs (p50/p90 per stage)")
-    from harness.video_run import add_video_arguments
+    from harness.video.run import add_video_arguments
     add_video_arguments(p)                 # --detector is shared: on a picture, image_detector() below
 
 
@@ -71,11 +71,11 @@ def run(args) -> int:
     import numpy as np
 
     from harness.pipeline import Pipeline, crop_for, load_image, overlay_faces, parse_box, save_png
-    from harness.video import is_video_input
+    from harness.video.loop import is_video_input
     from models.errors import BadInput
 
     if is_video_input(args.image):
-        from harness.video_run import run_video
+        from harness.video.run import run_video
         return run_video(args)
     if args.max_faces < 1:
         raise BadInput(f"--max-faces {args.max_faces}: must be at least 1")

@@ -25,7 +25,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from harness.sensitivity import sensitivity, sensitivity_table
+    from harness.gate.sensitivity import sensitivity, sensitivity_table
     from models.jsonsafe import json_clean
     from models.errors import BadInput
     if args.n < 1 or args.calib_n < 1:

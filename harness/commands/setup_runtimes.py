@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{name}: setup failed: {e}")
             failed += 1
     if not args.only:
-        from harness.baselines import fetch
+        from harness.imports.baselines import fetch
         found = fetch()   # MediaPipe's models: missing ones are skipped rows later, not a failed setup
         if not found.ok:
             print(f"mediapipe baselines: {found.reason}")

@@ -6,7 +6,7 @@ import json
 
 from harness.commands.options import add_list_options
 from harness.exitcodes import CLEAN, GATE_FAILURE, HELP
-from harness.validate import format_table, json_summary, validate_dir
+from harness.gate.validate import format_table, json_summary, validate_dir
 from models.jsonsafe import json_clean
 
 
@@ -18,7 +18,7 @@ def register(subparsers) -> None:
                     "the same held-out samples (clean and noisy). Reports max/mean abs diff, cosine of the "
                     "coefficient vectors and ΔMNE (pp) and checks them against thresholds per precision "
                     "and per output in its own units (worst coefficient p99, rotation error in degrees, landmark error "
-                    "in pixels) against bounds per model x precision (defaults: harness/thresholds.toml), vs the "
+                    "in pixels) against bounds per model x precision (defaults: harness/gate/thresholds.toml), vs the "
                     "checkpoint each variant was exported from (the manifest's sha256). Fails (exit 3) when a "
                     "runtime that ran the file gives numbers outside the bounds (any runtime), or when the "
                     "primary runtime (onnxruntime, litert) cannot load or run it. A secondary runtime "

@@ -25,7 +25,7 @@ def register(sub):
     p.add_argument("--eye-ceiling", action="store_true",
                    help="the pipeline's eyeBlink reading on a closed eye, on the validation blink sequences (torch "
                         "fp32, default filter): <out>/eye_ceiling.json, what the neutral calibration maps to 1")
-    from harness.video import DETECTORS
+    from harness.video.loop import DETECTORS
     p.add_argument("--detector", choices=DETECTORS, default="auto",
                    help="face detector (default auto: the project's when its weights ship, else OpenCV's Haar cascade)")
     p.add_argument("--out", type=Path, default=REPO_ROOT / "reports" / "video", help="output folder")
@@ -33,12 +33,12 @@ def register(sub):
 
 def run(args) -> int:
     from harness.progress import Steps
-    from harness.video_bench import measure_video, neutral_calibration, pipelines_for, sweep
-    from harness.video_report import tables, trace_png
+    from harness.video.bench import measure_video, neutral_calibration, pipelines_for, sweep
+    from harness.report.video import tables, trace_png
 
     args.out.mkdir(parents=True, exist_ok=True)
     if args.eye_ceiling:
-        from harness.video_bench import measure_eye_ceiling
+        from harness.video.bench import measure_eye_ceiling
         with Steps(True, 3, "eye ceiling") as step:
             res = measure_eye_ceiling(progress=step, detector=args.detector)
         (args.out / "eye_ceiling.json").write_text(json.dumps(res, indent=1) + "\n")
@@ -75,7 +75,7 @@ def _md_table(header, rows) -> list[str]:
 
 
 def markdown(rep: dict) -> str:
-    from harness.video_report import tables
+    from harness.report.video import tables
     lines = []
     for title, header, rows, note in tables(rep):
         lines += [f"## {title}", ""] + _md_table(header, rows) + ["", f"_{note}_", ""]

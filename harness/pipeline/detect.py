@@ -1,7 +1,7 @@
 """The face-detector stage: a registered detector (torch) or an exported file on a harness backend, as the
 ``run`` that :func:`models.detector.detect.detect_faces` feeds its views to (one view per call: exported
 files take a batch of one). ``mediapipe`` is the packaged fallback: MediaPipe's BlazeFace (short range,
-``face_detector.tflite`` of the Face Landmarker bundle, Apache-2.0; ``harness.baselines.detector_path``),
+``face_detector.tflite`` of the Face Landmarker bundle, Apache-2.0; ``harness.imports.baselines.detector_path``),
 its input mapped from [0, 1] to its [-1, 1] and its boxes re-encoded as our anchors' offsets, in our box
 convention (its boxes are tighter: x ``MP_BOX_SCALE`` about a centre ``MP_BOX_RAISE`` of the side higher,
 as measured against its own landmark model's extents on the package photos)."""
@@ -26,7 +26,7 @@ class DetectorStage:
         inputs, outputs = [t.name for t in spec.inputs], [t.name for t in spec.outputs]
         self.mediapipe = ref == "mediapipe"
         if self.mediapipe:
-            from harness.baselines import detector_path
+            from harness.imports.baselines import detector_path
             ref = str(detector_path())
         self.stage = Stage(ref, backend, threads, inputs=inputs, outputs=outputs)
         self.kind = "mediapipe:" + self.stage.kind if self.mediapipe else self.stage.kind

@@ -16,13 +16,13 @@ class Stage:
     file on a harness backend. ``__call__(array)`` feeds the model's one input and returns its outputs in
     ``outputs`` order (a file's own names are mapped to them by name, else by position, as the worker does;
     default: the model's own order). ``task``: a file whose I/O does not line up with it (MediaPipe's landmark
-    model: three outputs) runs through the adapter ``blendbench import`` would record (``harness.adapters``);
+    model: three outputs) runs through the adapter ``blendbench import`` would record (``harness.backends.adapters``);
     ``adapter`` is then its name, else None."""
 
     def __init__(self, ref: str, backend: str | None = None, threads: int = 1, checkpoint: str | None = None,
                  inputs: list[str] | None = None, outputs: list[str] | None = None, task: str | None = None):
         from harness.backends import BACKENDS, TorchBackend
-        from harness.worker import InputError, NameMap
+        from harness.workers.worker import InputError, NameMap
         self.ref = ref
         suffix = Path(ref).suffix
         if suffix in FILE_BACKENDS:
@@ -62,8 +62,8 @@ class Stage:
 
     def _adapted(self, b, ref: str, suffix: str, task: str, outputs: list[str] | None):
         """``b`` behind the adapter of its file for ``task``, or BadInput saying why the file does not fit."""
-        from harness.adapters import AdaptedBackend
-        from harness.importer import adapter_for
+        from harness.backends.adapters import AdaptedBackend
+        from harness.imports.importer import adapter_for
         from models.registry import get_model
         adapter = adapter_for(Path(ref), suffix[1:], get_model(task))
         lacking = [o for o in adapter.get("missing", []) if outputs is None or o in outputs]

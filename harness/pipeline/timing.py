@@ -1,4 +1,4 @@
-"""Per-frame timing: the app-side work around the models, what ``harness.budget`` adds to a pipeline's
+"""Per-frame timing: the app-side work around the models, what ``harness.timing.budget`` adds to a pipeline's
 stage latencies."""
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.accuracy import manifest_variants
+from harness.gate.accuracy import manifest_variants
 from harness.backends import BACKENDS, backends_for
 
 MODEL = os.environ.get("BLENDBENCH_BENCH_MODEL", "blendshapes-tiny")

@@ -10,24 +10,24 @@ from __future__ import annotations
 
 import pytest
 
-from harness.bench import run_bench
-from harness.report import failure_summary
+from harness.timing.bench import run_bench
+from harness.report.write import failure_summary
 
 FAULTS = {  # backend -> (status, text the reason must hold)
-    "harness.testing:CrashingBackend": ("failed", "crashed: signal SIGSEGV"),
-    "harness.testing:HangingBackend": ("failed", "timeout after 8s"),
-    "harness.testing:OOMBackend": ("failed", "out of memory (limit 1024 MB)"),
-    "harness.testing:NaNBackend": ("failed", "accuracy (max_abs nan > "),
-    "harness.testing:ZerosBackend": ("failed", "accuracy (max_abs "),
-    "harness.testing:SkewedBackend": ("failed", "accuracy (max_abs "),
-    "harness.testing:UnsupportedBackend": ("skipped", "skipped: unsupported: test engine has no kernel"),
-    "harness.testing:MissingBackend": ("skipped", "skipped: test-missing is not installed on purpose"),
+    "doubles:CrashingBackend": ("failed", "crashed: signal SIGSEGV"),
+    "doubles:HangingBackend": ("failed", "timeout after 8s"),
+    "doubles:OOMBackend": ("failed", "out of memory (limit 1024 MB)"),
+    "doubles:NaNBackend": ("failed", "accuracy (max_abs nan > "),
+    "doubles:ZerosBackend": ("failed", "accuracy (max_abs "),
+    "doubles:SkewedBackend": ("failed", "accuracy (max_abs "),
+    "doubles:UnsupportedBackend": ("skipped", "skipped: unsupported: test engine has no kernel"),
+    "doubles:MissingBackend": ("skipped", "skipped: test-missing is not installed on purpose"),
 }
 
 
 @pytest.fixture(scope="module")
 def bench(tiny_artifacts, monkeypatch_module):
-    monkeypatch_module.setattr("harness.runner.DEFAULT_MEM_LIMIT_MB", 1024)
+    monkeypatch_module.setattr("harness.workers.runner.DEFAULT_MEM_LIMIT_MB", 1024)
     return run_bench(tiny_artifacts, backends=["onnxruntime", "litert", *FAULTS], threads=(1,), quick=True,
                      timeout=8, n_eval=8, progress=False, protocol={"min_runs": 10, "min_s": 0.02})
 

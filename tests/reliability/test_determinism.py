@@ -63,7 +63,7 @@ def test_same_inputs_same_artifacts(two_exports):
 
 
 def test_same_artifacts_same_accuracy_numbers(two_exports):
-    from harness.validate import validate_dir
+    from harness.gate.validate import validate_dir
     (d1, _d2), _ = two_exports
     keys = ("max_abs", "mean_abs", "cosine_min", "mne_clean", "mne_noisy", "dmne_clean", "dmne_noisy")
     runs = [validate_dir(d1, n=8, seed=4, backends=["onnxruntime", "litert"]) for _ in range(2)]

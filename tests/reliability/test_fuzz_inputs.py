@@ -9,7 +9,7 @@ no traceback.
 
 Loaders: dataset .npz (``blendbench fit FILE``), landmark arrays
 (``models.face.mne.check_landmarks``), the worker's feed checks
-(``harness.worker.check_arrays``), thresholds TOML (``--config``), device
+(``harness.workers.worker.check_arrays``), thresholds TOML (``--config``), device
 profiles TOML, manifests (missing fields, wrong types, wrong sha256, paths
 with ``..`` / absolute / control characters, random JSON), model files (zero
 bytes, truncated, random bytes, bit flips, a valid file of the other format).
@@ -98,7 +98,7 @@ class _Meta:
 @FUZZ
 @given(st.one_of(arrays(), st.none()), st.sampled_from(["landmarks", "image"]))
 def test_fuzz_worker_feed_checks(a, name):
-    from harness.worker import InputError, check_arrays
+    from harness.workers.worker import InputError, check_arrays
     feed = {} if a is None else {name: a}
     try:
         check_arrays(feed, _Meta(), "feed.npz")
@@ -198,7 +198,7 @@ toml_texts = st.one_of(tables.map(to_toml), tables.map(to_toml), st.text(max_siz
 @FUZZ
 @given(toml_texts)
 def test_fuzz_thresholds_toml(text):
-    from harness.validate import load_thresholds
+    from harness.gate.validate import load_thresholds
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "t.toml"
         path.write_text(text)
@@ -210,7 +210,7 @@ def test_fuzz_thresholds_toml(text):
 @FUZZ
 @given(st.one_of(tables.map(lambda t: to_toml({"profiles": {"p": t}, "default": "p"})), toml_texts))
 def test_fuzz_device_profiles_toml(text):
-    from harness.budget import device_profile, pipelines
+    from harness.timing.budget import device_profile, pipelines
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "devices.toml"
         path.write_text(text)

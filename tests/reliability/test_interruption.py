@@ -72,7 +72,7 @@ def check_state(root: Path) -> dict:
 def _workers_in(root: Path) -> list[int]:
     """Worker processes still alive whose job file lies under ``root`` (the nightly's scratch folder)."""
     out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout.splitlines()
-    return [int(ln.split()[0]) for ln in out[1:] if "harness.worker" in ln and str(root) in ln]
+    return [int(ln.split()[0]) for ln in out[1:] if "harness.workers.worker" in ln and str(root) in ln]
 
 
 PHASES = ("export", "validate", "bench", "report", "store", "compare")

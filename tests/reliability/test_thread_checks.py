@@ -6,11 +6,11 @@ sets and is scored on them, so a bug that only shows with 2 threads fails its ro
 """
 from __future__ import annotations
 
-from harness.bench import run_bench
+from harness.timing.bench import run_bench
 
 
 def test_a_two_thread_only_bug_fails_its_row_and_clean_rows_say_how_they_were_checked(tiny_artifacts):
-    res = run_bench(tiny_artifacts, backends=["onnxruntime", "harness.testing:ThreadSkewedBackend"], threads=(1, 2),
+    res = run_bench(tiny_artifacts, backends=["onnxruntime", "doubles:ThreadSkewedBackend"], threads=(1, 2),
                     quick=True, timeout=30, n_eval=32, progress=False, protocol={"min_runs": 10, "min_s": 0.02})
     rows = {(r["backend"], r["threads"]): r for r in res["rows"] if r["format"] == "onnx"}
     assert rows[("onnxruntime", 1)]["status"] == "ok" and not rows[("onnxruntime", 1)].get("accuracy_note")
@@ -24,7 +24,7 @@ def test_a_two_thread_only_bug_fails_its_row_and_clean_rows_say_how_they_were_ch
 
 
 def test_bench_rows_take_the_outputs_validate_measured_for_the_same_configuration(tiny_artifacts):
-    from harness.validate import validate_dir
+    from harness.gate.validate import validate_dir
     val = validate_dir(tiny_artifacts, n=32, backends=["onnxruntime"])
     assert val["passed"]
     res = run_bench(tiny_artifacts, backends=["onnxruntime"], threads=(1, 2), quick=True, timeout=30, n_eval=32,

@@ -1,4 +1,4 @@
-"""Workers forked from a warm parent (harness.worker_server) behave like spawned ones.
+"""Workers forked from a warm parent (harness.workers.worker_server) behave like spawned ones.
 
 Each job gets a process of its own (a new pid every time), the same numbers as a fresh interpreter, a
 hang is killed at its timeout without taking the parent down, and a parent that died costs a spawn,
@@ -9,14 +9,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from harness import runner, warm_pool
+from harness.workers import runner
+
+from harness.workers import warm_pool
 from harness.backends import resolve_backend
-from harness.runner import run_worker
+from harness.workers.runner import run_worker
 
 
 @pytest.fixture(scope="module")
 def job(tiny_artifacts, tmp_path_factory):
-    from harness.accuracy import manifest_variants
+    from harness.gate.accuracy import manifest_variants
     from quantization.manifest import load_manifest
     v = next(v for v in manifest_variants(load_manifest(tiny_artifacts), tiny_artifacts) if v.format == "onnx")
     src = tmp_path_factory.mktemp("warm") / "in.npz"
@@ -46,7 +48,7 @@ def test_warm_and_cold_workers_agree_and_every_job_has_its_own_process(job, tmp_
 
 
 def test_a_hang_is_killed_and_the_parent_serves_the_next_job(job, tmp_path):
-    hang = resolve_backend("harness.testing:HangingBackend")()
+    hang = resolve_backend("doubles:HangingBackend")()
     res, _ = _run(hang, job, tmp_path, "hang", timeout=3)
     assert res["status"] == "failed" and res["reason"] == "timeout after 3s"
     again, _ = _run(hang, job, tmp_path, "again", timeout=3)

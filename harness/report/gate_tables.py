@@ -1,0 +1,60 @@
+"""The report's gate tables (rendered by ``harness.report.write`` in report.md and report.html):
+the proof of device of every OpenCL row, and per variant the output and metric closest to its bound."""
+from __future__ import annotations
+
+OPENCL_BACKENDS = ("opencl-opencv", "opencl-tinygrad")
+
+
+def _f(v, nd=3) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{nd}g}"
+    return str(v)
+
+
+def opencl_table(rows: list[dict]) -> tuple | None:
+    """Every OpenCL row that ran: platform, device, ran_on_opencl, target, fallback layer counts."""
+    ran = [r for r in rows if r.get("backend") in OPENCL_BACKENDS and r.get("status") in ("ok", "fallback")]
+    if not ran:
+        return None
+    out = []
+    for r in sorted(ran, key=lambda r: (r["variant"], r["backend"], r["threads"])):
+        d = r.get("opencl") or {}
+        targets = ", ".join(f"{t} {n}" for t, n in (d.get("layer_targets") or {}).items())
+        if d.get("jit_captured_kernels") is not None:
+            targets = targets or f"{d['jit_captured_kernels']} JIT kernels on {', '.join(d.get('jit_kernel_devices') or [])}"
+        fb = d.get("cpu_fallback_layers")
+        out.append([r["variant"], r["backend"], str(r["threads"]), r["status"], _f(d.get("platform")),
+                    _f(d.get("device")), _f(d.get("ran_on_opencl")), _f(d.get("target")),
+                    "–" if fb is None else f"{fb} of {d.get('layers', '?')}", targets or "–"])
+    note = ("ran_on_opencl: the engine's own evidence (harness/backends/opencl_*.py, docs/opencl.md); a row whose "
+            "net ran on the CPU target is status 'fallback' and never counted as an OpenCL result. A row without "
+            "a device ran without a proof and is a bug.")
+    return ("OpenCL rows: proof of device", ["variant", "backend", "threads", "status", "platform", "device",
+                                              "ran_on_opencl", "target", "CPU-fallback layers", "layer targets"],
+            out, note)
+
+
+def limiting_table(rows: list[dict], validation: dict | None) -> tuple | None:
+    """Per variant (validation entries, else bench rows at 1 thread): the metric closest to its bound."""
+    entries = [e for e in (validation or {}).get("variants", []) if e.get("limiting")]
+    src = "validation"
+    if not entries:
+        entries = [{**r, "name": r["variant"], "runtime": r["backend"]} for r in rows
+                   if r.get("limiting") and r.get("threads") == 1]
+        src = "bench rows (1 thread)"
+    if not entries:
+        return None
+    out = []
+    for e in sorted(entries, key=lambda e: (e["name"], e["runtime"])):
+        lim = e["limiting"]
+        where = ": ".join(x for x in (lim.get("output"), lim.get("worst")) if x)
+        out.append([e["name"], e["runtime"], lim["metric"], where or "–", _f(lim.get("value"), 4),
+                    f"{lim['op']} {lim['threshold']:g}", _f(lim.get("ratio"), 3),
+                    "PASS" if lim.get("passed") else "FAIL"])
+    return ("Closest to its bound, per variant", ["variant", "runtime", "metric", "output", "value", "bound",
+                                                  "value / bound", "verdict"], out,
+            f"from the {src}; bounds per model x precision in harness/gate/thresholds.toml (each with why)")
