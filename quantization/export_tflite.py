@@ -109,7 +109,7 @@ def int8_static(job: ExportJob) -> bytes:
     # The stem conv (fed by a PAD of the float input) stays float: in int8 a QUANTIZE sits between that
     # PAD and the conv, so XNNPACK cannot fold the PAD into it (it folds PADs into convs of the same
     # type only) and runs it as a separate op over every pixel of the 258x258 input: 0.5 ms of a 3.3 ms
-    # int8 landmark file (docs/quantization.md, scripts/int8_profile.py).
+    # int8 landmark file (docs/quantization.md, research/int8_profile.py).
     base = job.base("tflite")
     stems = stem_convs(base) + first_convs(job, "int8-static")     # + the first ones float_layers.toml keeps
     int8_convs = [n for n in conv_outputs(base) if n not in stems]

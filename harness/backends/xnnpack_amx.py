@@ -4,7 +4,7 @@ On a CPU with AMX (this machine: Sapphire Rapids class), XNNPACK runs every int8
 microkernel (``xnn_qs8_qc8w_[i]gemm_minmax_fp32_ukernel_16x64c4__avx512amx``: 16 rows x 64 output channels
 per tile), whose fixed per-tile cost loses to fp32 on the landmark model's 8-48-channel layers at
 128x128 (int8-static / fp32 p50 1.15 in the nightlies). A process whose ``arch_prctl(ARCH_REQ_XCOMP_PERM)``
-fails gets XNNPACK's AVX512-VNNI int8 kernels instead (0.68 in ``scripts/int8_profile.py --no-amx``), the
+fails gets XNNPACK's AVX512-VNNI int8 kernels instead (0.68 in ``research/int8_profile.py --no-amx``), the
 kind of dot-product kernel the phones this harness stands in for run (no phone CPU has AMX). fp32 and fp16
 files take the same AVX-512 float kernels either way. ``BLENDBENCH_XNNPACK_AMX=1`` keeps AMX.
 

@@ -5,7 +5,7 @@ output is multiplied by ``factor``: for the blendshape head, one coefficient's l
 ``mix_output_channel``: channel ``dst`` += ``amount`` x channel ``src`` of that convolution: for the
 6D rotation head, r10 += 0.1 r00 tilts the first column by ~6° on a frontal face.
 ``validate`` must fail the mutated file naming that coefficient / the rotation error in degrees, and
-pass the untouched one (tests/test_validate.py; the README has the command, scripts/mutate_onnx.py).
+pass the untouched one (tests/test_validate.py; the README has the command, research/mutate_onnx.py).
 """
 from __future__ import annotations
 

@@ -48,7 +48,7 @@ that misses one is failed). On top, an ok row whose MNE, ΔMNE or per-output err
 ``ACCURACY_SLACK`` of its bound (``harness/gate/thresholds.toml``; MNE uses the ΔMNE bound) is a
 regression (kind "accuracy:<metric>"), even while inside the bound; for the score fields, not by less than the
 model's ``accuracy_resolution`` at that precision (the detector's int8 AP: 1.2 points, what two equally good
-builds differ by on the held-out images; ``scripts/detector_ap_resolution.py``).
+builds differ by on the held-out images; ``research/detector_ap_resolution.py``).
 Status: a row that was ok in the newest baseline run and now is failed, skipped, fallback,
 unsupported or missing is a regression (kind "status"); a row that was not ok and now is, is
 reported ("fixed"), as is a known engine limit that no longer reproduces (``known_limit_fixed``).
@@ -79,7 +79,7 @@ PRIOR_RUN_SD_PCT = 3.0
 CM_NOTE = " divided by the common-mode factor of their round-robin pass"
 # Measured on five nightlies of timing protocol 2 (docs/regression.md, session 9): the bootstrap of the medians with
 # the all-rows common mode caught 37 % of one-row 10 % slowdowns, the class-pooled t test 16 %, the class common
-# mode 28 %; both kept off, for the measurement (scripts/regression_power_history.py --pooled-t --class-common-mode)
+# mode 28 %; both kept off, for the measurement (research/regression_power_history.py --pooled-t --class-common-mode)
 POOLED_T = False
 CLASS_COMMON_MODE = False
 def repeat_medians(row: dict, stat: str = "p50") -> list[float]:

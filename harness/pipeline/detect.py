@@ -14,7 +14,7 @@ from harness.pipeline.stage import Stage
 MP_BOX_SCALE = 1.2
 MP_BOX_RAISE = 0.05
 # MediaPipe's score threshold: the lowest at which precision is >= 0.95 on the validation group photos with the
-# fine tile levels (scripts/detector_photos.py --split val: 0.75 -> recall 0.878, precision 0.973), the rule the
+# fine tile levels (research/detector_photos.py --split val: 0.75 -> recall 0.878, precision 0.973), the rule the
 # project detector's card threshold follows on its own validation pool
 MP_THRESHOLD = 0.75
 

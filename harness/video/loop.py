@@ -182,7 +182,7 @@ def default_detector(which: str = "auto") -> tuple[Detector, float, str]:
 # The per-128-px-view figures are not the bar: a quarter of those faces are 7-12 px boxes no video frame has.
 # On the 11 video test sequences (torch fp32) the project's detector tracked 100 % of face frames, Haar 99.6 %,
 # same MNE (1.898 vs 1.899 %); a face that left the frame was found again at frame 73 (Haar: 77), then lost and
-# found again once more on frame 79 (scripts/video_demo.py; README, "Video").
+# found again once more on frame 79 (research/video_demo.py; README, "Video").
 DETECTOR_BAR = {"recall": 0.95, "precision": 0.95}
 
 

@@ -2,7 +2,7 @@
 
 Our blendshape model learnt our landmark definition (ICT vertices registered to MediaPipe's mesh). Another
 landmark model (MediaPipe's) places the same points its own way, and the blendshape model reads the difference as
-expressions (``scripts/definition_adapter.py``: on photos r 0.24 with MediaPipe's own pipeline). A
+expressions (``research/definition_adapter.py``: on photos r 0.24 with MediaPipe's own pipeline). A
 ``DefinitionAdapter`` is a ridge-regressed linear map from that model's 146 points to the renders' true points,
 fitted on renders the other model was run on, in a frame centred on the points' mean and scaled by their
 eye-corner distance (so it holds at any crop size); r 0.64 with it on the photos.

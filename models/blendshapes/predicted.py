@@ -3,7 +3,7 @@ our landmark model reads off them (as ``blendbench run`` does on a picture: box 
 pass mirror averaged), and the faces' true coefficients, identity and pose.
 
 The blendshape model learnt on the data engine's true points plus Gaussian jitter; the landmark model's errors are
-not Gaussian (a blink's lids stay half open: ``scripts/apertures.py``), so the blendshape model reads them wrong.
+not Gaussian (a blink's lids stay half open: ``research/apertures.py``), so the blendshape model reads them wrong.
 ``TrainConfig.pred_dir`` / ``p_pred`` mix these pairs into its batches. Seeds: ``PRED_SEED_OFFSET`` + shard, apart
 from every held-out split.
 """
@@ -61,7 +61,7 @@ def load_pairs(folder: str | Path) -> dict[str, torch.Tensor]:
     from models.errors import BadInput
     files = sorted(Path(folder).glob("pairs_*.npz"))
     if not files:
-        raise BadInput(f"{folder}: no pairs_*.npz (python scripts/predicted_pairs.py --out {folder})")
+        raise BadInput(f"{folder}: no pairs_*.npz (python research/predicted_pairs.py --out {folder})")
     parts = []
     for f in files:
         with np.load(f) as z:

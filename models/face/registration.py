@@ -16,7 +16,7 @@ surface:
 - everything else: closest point on the face triangles;
 - the 10 iris points are ICT iris vertices (centre + 4 ring points) and
   follow the eyeball rotation of the face model.
-Regenerate with ``python scripts/register_topology.py``.
+Regenerate with ``python research/register_topology.py``.
 """
 from __future__ import annotations
 

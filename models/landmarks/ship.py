@@ -59,14 +59,14 @@ STAGES = [
 
 
 def interpolation_text(interp: dict | None) -> str:
-    """The card's line for weights blended between the shipped ones and a fine-tune (scripts/landmark_interpolate.py)."""
+    """The card's line for weights blended between the shipped ones and a fine-tune (research/landmark_interpolate.py)."""
     if not interp:
         return ""
     a = interp["alpha"]
     base = f"`{interp['base']}`" + (f" (sha256 {interp['base_sha256'][:12]}…)" if interp.get("base_sha256") else "")
     return (f"\nShipped weights = {1 - a:g} x {base} + {a:g} x the fine-tune above (`{interp['tuned']}`, "
             f"step {interp.get('tuned_step')}), every parameter and BatchNorm statistic (`python "
-            f"scripts/landmark_interpolate.py --save {a:g} …`); alpha chosen on held-out data, never the test split "
+            f"research/landmark_interpolate.py --save {a:g} …`); alpha chosen on held-out data, never the test split "
             f"({interp.get('rule', 'see the README')}).\n" + graft_text(interp.get("graft")))
 
 
@@ -76,7 +76,7 @@ def graft_text(graft: dict | None) -> str:
         return ""
     return (f"\nThen + {graft['lambda']:g} x (`{graft['run']}` - `{graft['control']}`): what the `{graft['member']}` "
             f"factor's ablation run learned beyond its control run (same recipe without the factor), every parameter "
-            f"and BatchNorm statistic (`python scripts/factor_ablation.py graft --member {graft['member']} "
+            f"and BatchNorm statistic (`python research/factor_ablation.py graft --member {graft['member']} "
             f"--lam {graft['lambda']:g} …`).\n")
 
 

@@ -56,7 +56,7 @@ def render_set(n: int, seed: int, augment: bool, tracked: bool = False, renderer
     pass would give (``models.landmarks.tracking``, true landmarks perturbed by ``EVAL_TRACK_JITTER``), then the
     artefacts if ``augment``. ``renderer``: default :func:`default_renderer`. ``look`` (a ``LookConfig``; default
     the plain look of the card's sets) also brings its overlays (hair, hats, glasses, occluders) onto the renders
-    (``scripts/realism_factors.py`` scores each factor so); ``engine`` another DataEngine (e.g. wider poses)."""
+    (``research/realism_factors.py`` scores each factor so); ``engine`` another DataEngine (e.g. wider poses)."""
     from models.landmarks.appearance import degrade, render_samples
     from models.landmarks.tracking import warp
     batch = render_batch(n, seed, engine)

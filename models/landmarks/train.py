@@ -63,7 +63,7 @@ class LandmarkTrainConfig:
     weight_decay: float = 1e-4
     w_z: float = 0.1
     w_aperture: float = 0.0        # x the error of the eye and inner-lip openings (APERTURE_PAIRS) / IOD: a point loss
-                                   # lets a blink's lids stay half open (closed eyes: gap 5.9 vs 2.9 % IOD, scripts/apertures.py)
+                                   # lets a blink's lids stay half open (closed eyes: gap 5.9 vs 2.9 % IOD, research/apertures.py)
     seed: int = 0
     threads: int = 2
     data_dir: str = "runs/landmark_shards"
