@@ -1,4 +1,4 @@
-"""Face detector (issue 19): anchors and box coding, composed training images, scoring, picture-level
+"""Face detector: anchors and box coding, composed training images, scoring, picture-level
 detection with tiles, a tiny training step, and the export variants."""
 import numpy as np
 import pytest

@@ -378,7 +378,7 @@ def test_runs_of_another_cpu_are_left_out_of_the_baseline(tmp_path):
 
 def test_detector_int8_score_changes_under_its_resolution_are_not_regressions():
     """The detector's int8 AP moves ~1.2 points between equally good builds (ModelSpec.accuracy_resolution):
-    session 14's 7-bit rebuild (noisy -0.90) is no finding; a 1.5-point loss is, and fp16 keeps 0.2 x its bound."""
+    a 7-bit calibration rebuild (noisy -0.90) is no finding; a 1.5-point loss is, and fp16 keeps 0.2 x its bound."""
     from harness.history.regression import _resolution
     from harness.history.findings import accuracy_findings
     assert _resolution("detector", "int8-static") == 1.2 and _resolution("detector", "fp16") == 0.0

@@ -183,7 +183,7 @@ def test_export_by_registered_name(exported, tmp_path):
 
 def test_onnx_static_weights_fit_seven_bits(exported):
     """ONNX Runtime's u8 x s8 kernel on x86 without VNNI sums pairs of products in int16: with weights in
-    [-64, 64] those sums cannot saturate (255 x 64 x 2 = 32,640; README "Session 13"), so the file is as accurate
+    [-64, 64] those sums cannot saturate (255 x 64 x 2 = 32,640; docs/quantization.md), so the file is as accurate
     on any CPU. The output heads' int8 weights (``int8_weights``, names ``*_int8``) feed float convolutions."""
     import onnx
     from onnx import numpy_helper

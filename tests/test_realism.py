@@ -1,4 +1,4 @@
-"""Realism factors of the renders (issue 19): each switch does its one thing, and off means the old renders."""
+"""Realism factors of the renders: each switch does its one thing, and off means the old renders."""
 import numpy as np
 import pytest
 

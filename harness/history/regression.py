@@ -72,12 +72,12 @@ DEFAULT_BOOT = 2000
 NOISE_WINDOW = 10
 MIN_REPEATS = 3          # fewer repeats than this and < 3 stored runs: no latency verdict
 # Run-to-run SD of a run's median assumed while fewer than 3 stored runs measure it (the first runs after a new
-# baseline): the median row's night-to-night SD on five nightlies (docs/regression.md, session 9: LiteRT 2.1 % at
+# baseline): the median row's night-to-night SD on five nightlies (docs/regression.md: LiteRT 2.1 % at
 # 1 thread, 3.4 % at 2, tinygrad 6.3 %). Without it the repeats alone bounded the change and +2.5-3.4 % moves of
 # quiet nights were regressions (the first full nightly after protocol 2 flagged 5 rows so).
 PRIOR_RUN_SD_PCT = 3.0
 CM_NOTE = " divided by the common-mode factor of their round-robin pass"
-# Measured on five nightlies of timing protocol 2 (docs/regression.md, session 9): the bootstrap of the medians with
+# Measured on five nightlies of timing protocol 2 (docs/regression.md): the bootstrap of the medians with
 # the all-rows common mode caught 37 % of one-row 10 % slowdowns, the class-pooled t test 16 %, the class common
 # mode 28 %; both kept off, for the measurement (research/regression_power_history.py --pooled-t --class-common-mode)
 POOLED_T = False
@@ -93,7 +93,7 @@ def repeat_medians(row: dict, stat: str = "p50") -> list[float]:
 
 def repeat_stat(rows_of_runs: list[list[dict]]) -> str:
     """What the latency test compares: each repeat's p10 when every ok row of every run compared has it
-    (rows stored since session 9), else each repeat's p50 (older history: one statistic for all runs)."""
+    (rows stored by the current bench), else each repeat's p50 (older history: one statistic for all runs)."""
     ok = [r for rows in rows_of_runs for r in rows if r.get("status") == "ok"]
     return "p10" if ok and all(r.get("repeat_p10_ms") for r in ok) else "p50"
 
@@ -193,7 +193,7 @@ def _repeat_maps(current_rows: list[dict], runs: list[dict], common_mode: bool, 
 
 
 # A --quick run times one repeat per row: its own spread says nothing, and run-to-run noise of one-repeat runs on
-# this machine is past the stored runs' estimate (three quick runs in a row, session 11: the torch rows +15-19 %,
+# this machine is past the stored runs' estimate (three quick runs in a row: the torch rows +15-19 %,
 # lower bounds +0.7 ... +7.1 %; a tinygrad row +2.5 %, bound +0.5 %). A quick run fails on a slowdown only when
 # its lower bound passes this floor (a 1.5x slowdown does); smaller ones are reported as "slower (under the floor)".
 QUICK_FLOOR_PCT = 20.0

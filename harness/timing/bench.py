@@ -1,7 +1,7 @@
 """``blendbench bench``: latency and accuracy per model variant × backend × threads.
 
 :func:`run_bench` is the library entry point (report / history / nightly build
-on it). Protocol (issue 5 §2): every (variant × backend × threads) runs in its
+on it). Protocol: every (variant × backend × threads) runs in its
 own worker subprocess with a timeout; repeats are interleaved round-robin over
 all configurations so that drift hits all alike; each worker measures load
 time, warms up, times runs until both a minimum count and a minimum time are

@@ -16,7 +16,7 @@ Per sample (each data-engine sample is its own identity):
 - crop jitter: a similarity warp (shift, scale, as a face detector's box gives)
   applied to the image and, identically, to the landmarks (x, y and z scale).
 
-Realism factors for real photos (issue 19), each behind a ``LookConfig`` switch that is off by
+Realism factors for real photos, each behind a ``LookConfig`` switch that is off by
 default (the default config draws exactly the random numbers it always did, so the held-out sets
 and the old shards are unchanged; ``LookConfig.preset("real")`` turns them all on):
 ``texture_p`` (UV detail maps, ``models.landmarks.texture``), ``fill_light_p`` (a second, coloured
@@ -75,7 +75,7 @@ class LookConfig:
     gray_p: float = 0.05
     jitter_shift_px: float = 10.0
     jitter_scale: tuple[float, float] = (0.9, 1.1)
-    # realism factors (issue 19): all off by default
+    # realism factors: all off by default
     texture_p: float = 0.0
     fill_light_p: float = 0.0
     side_light_p: float = 0.0
