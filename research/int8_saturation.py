@@ -3,8 +3,8 @@
     python research/int8_saturation.py [--models blendshapes,landmarks,detector] [--n 256] [--out reports/int8_saturation]
 
 Three builds of each model's ``onnx.int8-static`` file (the calibration of ``blendbench export``: 256 samples,
-seed 0, min/max): 8-bit s8 weights (the build up to session 13), 7-bit s8 weights (``reduce_range``, the build
-since session 14), u8 activations x 8-bit u8 weights. Each is validated as the nightly does (``blendbench
+seed 0, min/max): 8-bit s8 weights (the earlier build), 7-bit s8 weights (``reduce_range``, the build ``blendbench
+export`` makes), u8 activations x 8-bit u8 weights. Each is validated as the nightly does (``blendbench
 validate DIR --backends onnxruntime``: torch fp32 beside it on ``n`` held-out samples, clean and noisy, seed 7).
 On x86 without VNNI (AVX2 only) ONNX Runtime computes u8 x s8 products with VPMADDUBSW, whose pairwise int16
 sums saturate when the weights use all 8 bits (255 * 127 * 2 > 32767); with VNNI (VPDPBUSD, int32 sums) or
@@ -21,8 +21,8 @@ from unittest import mock
 
 def builds():
     import onnxruntime.quantization as oq
-    return {"8-bit s8 weights (up to session 13)": {"reduce_range": False},
-            "7-bit s8 weights (reduce_range, since session 14)": {},
+    return {"8-bit s8 weights (the earlier build)": {"reduce_range": False},
+            "7-bit s8 weights (reduce_range, the current build)": {},
             "u8 activations x 8-bit u8 weights": {"reduce_range": False, "activation_type": oq.QuantType.QUInt8,
                                                   "weight_type": oq.QuantType.QUInt8}}
 

@@ -1,4 +1,6 @@
 """Write reports/prior_histogram.png and reports/landmarks_on_ict*.png."""
+import argparse
+
 import torch
 
 from models.face.figures import draw_landmarks_on_ict, write_prior_histogram
@@ -7,6 +9,7 @@ from models.face.prior import BlendshapePrior
 from models.face.topology import blendshape_names
 
 if __name__ == "__main__":
+    argparse.ArgumentParser(description=__doc__).parse_args()
     rep = REPO_ROOT / "reports"
     write_prior_histogram(BlendshapePrior().sample(100_000, torch.Generator().manual_seed(123)),
                           rep / "prior_histogram.png")

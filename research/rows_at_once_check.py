@@ -12,9 +12,13 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+import argparse
 import statistics
-from harness.timing.bench import run_bench, FULL
-art = sys.argv[1] if len(sys.argv) > 1 else str(REPO / "artifacts")
+
+ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+ap.add_argument("artifacts", nargs="?", default=str(REPO / "artifacts"), help="artifact folder (default: artifacts/)")
+art = ap.parse_args().artifacts
+from harness.timing.bench import run_bench, FULL  # noqa: E402
 res = {}
 for trial in range(2):
     for mode in (False, True):
