@@ -172,3 +172,74 @@ def test_html_renders_its_plots_in_headless_chromium(tmp_path):
     img = matplotlib.image.imread(str(shot))[..., :3]
     colored = (img.max(axis=2) - img.min(axis=2)) > 0.25       # plot colours, not text greys
     assert colored.mean() > 0.002, "screenshot shows no coloured plot pixels"
+
+
+def _with_figures_data(rep: dict) -> dict:
+    """The synthetic report plus what the README's tables read that a bench alone does not write: a validation
+    block, a full-pipeline budget row and a ratio to a baseline release."""
+    ok = {"name": "blendshapes.onnx.fp32", "model": "blendshapes", "format": "onnx", "precision": "fp32",
+          "runtime": "onnxruntime", "bytes": 2_000_000, "status": "ok", "reason": "", "max_abs": 2.5e-5,
+          "dmne_clean": 0.0, "dmne_noisy": -0.0001, "passed": True, "gating": False,
+          "checks": [{"metric": "max_abs", "value": 2.5e-5, "threshold": 1e-4, "op": "<=", "passed": True,
+                      "ratio": 0.25}],
+          "limiting": {"metric": "max_abs", "value": 2.5e-5, "threshold": 1e-4, "op": "<=", "ratio": 0.25,
+                       "passed": True, "output": None, "worst": None}}
+    bad = {**ok, "name": "blendshapes.onnx.int8-dynamic", "precision": "int8-dynamic", "bytes": 600_000,
+           "status": "failed", "reason": "cannot load: truncated file", "max_abs": None, "passed": False,
+           "gating": True, "checks": [], "limiting": None}
+    full = {"pipeline": "full", "variant": "full.onnx.fp32", "backend": "onnxruntime", "threads": 1,
+            "stages": {"landmarks": 2.5, "blendshapes": 1.1}, "pre_post_ms": 1.0, "p90_ms": 4.6, "budget_ms": 33.3,
+            "headroom_ms": 28.7, "fps": 217.4, "passed": True, "device": "this-machine", "release": "ours"}
+    ratio = {"model": "blendshapes", "variant": "blendshapes.tflite.fp32", "baseline": "mediapipe.blendshapes.tflite.fp16",
+             "backend": "litert", "threads": 1, "ours_p50_ms": 0.4, "baseline_p50_ms": 0.6, "ratio_p50": 0.667,
+             "ratio_lo": 0.6, "ratio_hi": 0.74, "ratio_p90": 0.7}
+    return {**rep, "validation": {"n": 16, "variants": [ok, bad]}, "budget": rep["budget"] + [full],
+            "baseline_ratios": [ratio, {**ratio, "backend": "tflite-runtime"}]}
+
+
+def test_readme_tables_from_stored_runs(tmp_path, capsys):
+    first = write_report(_with_figures_data(synthetic_report("20250101T000000Z-0001")), tmp_path)
+    second = write_report(_with_figures_data(synthetic_report("20250102T000000Z-0002", seed=1)), tmp_path)
+    assert main(["report", str(first), str(second), "--tables", "--backend", "litert"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("<!-- blendbench report ") and "run 20250101T000000Z-0001, 20250102T000000Z-0002 -->" in out
+    assert "| blendshapes.onnx.fp32 | onnxruntime | 2,000,000 (100 %) | 2.5e-05 | +0.000 / -0.000 | " \
+           "max_abs 2.5e-05 / 0.0001 | PASS |" in out
+    assert "| blendshapes.onnx.int8-dynamic | onnxruntime | 600,000 (30 %) | – | – | cannot load: truncated file | FAIL |" \
+        in out
+    assert "| blendshapes.tflite.fp32 | litert | failed: worker crashed: signal 11 (SIGSEGV) |" not in out  # 1 thread ok
+    assert "| blendshapes.onnx.fp32 | onnxruntime | ok | " in out
+    assert "| full.onnx.fp32 | ours | onnxruntime | 1 | 2.50 | 1.10 | 1.00 | 4.60 | PASS |" in out
+    assert "| blendshapes | blendshapes.tflite.fp32 | mediapipe.blendshapes.tflite.fp16 | litert | 1 |" in out
+    assert "tflite-runtime | 1 | 0.400" not in out                                   # --backend litert
+    wall = out[out.index("## Wall time and steps (seconds)"):]
+    assert "| 20250101T000000Z-0001 | 0.0 min (1 s) | 1 |" in wall and "| 20250102T000000Z-0002 |" in wall
+    assert main(["report", str(second), "--tables", "int8", "--backend", "onnxruntime"]) == 0
+    int8 = capsys.readouterr().out
+    assert "## int8 / fp32 on onnxruntime" in int8 and "| blendshapes | 1 | " in int8
+    for argv, msg in ((["--tables", "nope"], "--tables nope: unknown"), (["--tables", "--model", "x"], "--model x"),
+                      ([str(first), "--example", str(tmp_path / "ex")], "--example writes the report of one run")):
+        assert main(["report", str(second), *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ") and msg in err[0], err
+
+
+def test_example_report_is_small_and_complete(tmp_path, capsys):
+    run_dir = write_report(_with_figures_data(synthetic_report()), tmp_path / "reports")
+    out = tmp_path / "example"
+    (out).mkdir()
+    (out / "stale.png").write_bytes(PNG_MAGIC)                  # a plot of an earlier example is not left behind
+    assert main(["report", str(run_dir), "--example", str(out)]) == 0
+    assert "example report in" in capsys.readouterr().out
+    files = sorted(p.name for p in out.iterdir())
+    pngs = [f for f in files if f.endswith(".png")]
+    assert "report.md" in files and 1 <= len(pngs) <= 3 and "stale.png" not in files
+    assert sum(p.stat().st_size for p in out.iterdir()) < 1_000_000
+    md = (out / "report.md").read_text()
+    assert md.startswith(f"# Example report: run {run_dir.name}")
+    for title in ("## Summary", "## Steps", "## Validation: blendshapes", "## Bench rows: blendshapes, 1 thread",
+                  "## Full pipeline budget (this-machine)", "## Latency ratio ours / MediaPipe (same run)", "## Plots"):
+        assert title in md, title
+    assert "tflite-runtime | 1 | 0.400" not in md                                        # LiteRT ratios only
+    for png in pngs:
+        assert f"]({png})" in md and (out / png).read_bytes().startswith(PNG_MAGIC)

@@ -179,7 +179,7 @@ def failure_summary(rep: dict) -> str:
     return " | ".join(parts) if parts else "no rows failed or skipped"
 
 
-def _tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
+def report_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     """(title, header, rows, note) for every table both renderers show."""
     out = []
     counts = status_counts(rep)
@@ -263,21 +263,25 @@ def _md_cell(s) -> str:
     return str(s).replace("|", "\\|").replace("\n", " ")
 
 
+def markdown_table(title: str, header: list[str], rows: list[list[str]], note: str = "") -> list[str]:
+    """One (title, header, rows, note) table as markdown lines: a ``##`` title, the table (or "(none)"), the note."""
+    lines = [f"## {title}", ""]
+    if not rows:
+        return lines + ["(none)", ""]
+    if header != ["", ""]:
+        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    else:
+        lines += ["| | |", "|---|---|"]
+    lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in rows]
+    if note:
+        lines += ["", f"_{note}_"]
+    return lines + [""]
+
+
 def render_markdown(rep: dict, plot_files: dict[str, str]) -> str:
     lines = [f"# blendbench report {rep['run_id']}", ""]
-    for title, header, rows, note in _tables(rep):
-        lines += [f"## {title}", ""]
-        if not rows:
-            lines += ["(none)", ""]
-            continue
-        if header != ["", ""]:
-            lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        else:
-            lines += ["| | |", "|---|---|"]
-        lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in rows]
-        if note:
-            lines += ["", f"_{note}_"]
-        lines.append("")
+    for table in report_tables(rep):
+        lines += markdown_table(*table)
     if plot_files:
         lines += ["## Plots", ""]
         from .plots import PLOTS
@@ -299,7 +303,7 @@ def render_html(rep: dict, plots: dict[str, bytes | None]) -> str:
     e = html.escape
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>blendbench {e(rep['run_id'])}</title>"
              f"<style>{CSS}</style></head><body><h1>blendbench report {e(rep['run_id'])}</h1>"]
-    tables = _tables(rep)
+    tables = report_tables(rep)
     for i, (title, header, rows, note) in enumerate(tables):
         parts.append(f"<h2>{e(title)}</h2>")
         if not rows:
