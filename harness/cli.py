@@ -26,6 +26,7 @@ COMMANDS = {
     "fetch-baselines": "Fetch MediaPipe's released landmark and blendshape models (baseline rows).",
     "import": "Import an ONNX/TFLite file of a task (checked against its contract) into an artifact folder.",
     "sensitivity": "Per-layer int8 sensitivity: one layer kept in float (or quantized alone), per-output errors.",
+    "selftest": "Self-checks: the gate must fail mutated files; the regression check's power on stored runs.",
     "bench": "Measure latency and accuracy per model variant x backend x threads.",
     "report": "Render report.md / report.html from a stored run.",
     "nightly": "export -> validate -> bench -> report -> history -> regression check.",
