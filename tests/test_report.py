@@ -200,7 +200,7 @@ def _with_figures_data(rep: dict) -> dict:
 def test_readme_tables_from_stored_runs(tmp_path, capsys):
     first = write_report(_with_figures_data(synthetic_report("20250101T000000Z-0001")), tmp_path)
     second = write_report(_with_figures_data(synthetic_report("20250102T000000Z-0002", seed=1)), tmp_path)
-    assert main(["report", str(first), str(second), "--tables", "--backend", "litert"]) == 0
+    assert main(["report", "--tables", str(first), str(second), "--backend", "litert"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("<!-- blendbench report ") and "run 20250101T000000Z-0001, 20250102T000000Z-0002 -->" in out
     assert "| blendshapes.onnx.fp32 | onnxruntime | 2,000,000 (100 %) | 2.5e-05 | +0.000 / -0.000 | " \
@@ -214,10 +214,10 @@ def test_readme_tables_from_stored_runs(tmp_path, capsys):
     assert "tflite-runtime | 1 | 0.400" not in out                                   # --backend litert
     wall = out[out.index("## Wall time and steps (seconds)"):]
     assert "| 20250101T000000Z-0001 | 0.0 min (1 s) | 1 |" in wall and "| 20250102T000000Z-0002 |" in wall
-    assert main(["report", str(second), "--tables", "int8", "--backend", "onnxruntime"]) == 0
+    assert main(["report", str(second), "--table", "int8", "--backend", "onnxruntime"]) == 0
     int8 = capsys.readouterr().out
     assert "## int8 / fp32 on onnxruntime" in int8 and "| blendshapes | 1 | " in int8
-    for argv, msg in ((["--tables", "nope"], "--tables nope: unknown"), (["--tables", "--model", "x"], "--model x"),
+    for argv, msg in ((["--table", "nope"], "--table nope: unknown"), (["--tables", "--model", "x"], "--model x"),
                       ([str(first), "--example", str(tmp_path / "ex")], "--example writes the report of one run")):
         assert main(["report", str(second), *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()

@@ -21,8 +21,9 @@ def register(subparsers) -> None:
     p.add_argument("run", nargs="*", default=["latest"], metavar="RUN",
                    help="run directory, run id, or 'latest' (default)")
     p.add_argument("--reports", default="reports", help="reports folder holding run ids and 'latest' (default: reports)")
-    p.add_argument("--tables", nargs="?", const="all", metavar="A,B",
-                   help=f"print these markdown tables (default: all): {', '.join(TABLES)}")
+    p.add_argument("--tables", action="store_true", help="print the README's markdown tables of RUN (all of them "
+                                                         "unless --table)")
+    p.add_argument("--table", metavar="A,B", help=f"only these tables (implies --tables): {', '.join(TABLES)}")
     p.add_argument("--model", help="--tables validation, rows, int8: only this model (default: every model of the run)")
     p.add_argument("--backend", help="--tables ratios: only this backend (default all); int8, peak: this backend "
                                      "(default litert)")
@@ -33,7 +34,8 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from models.errors import BadInput
     runs = [resolve_run(r, args.reports) for r in args.run]
-    if args.tables is None and args.example is None:
+    tables = args.tables or args.table is not None
+    if not tables and args.example is None:
         for run_dir in runs:
             paths = render_run(run_dir)
             rep = load_report(run_dir)
@@ -43,11 +45,11 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from harness.report.figures import TABLES, figure_tables, tables_markdown, write_example
     reps = [load_report(r) for r in runs]
-    if args.tables is not None:
-        names = TABLES if args.tables == "all" else tuple(x.strip() for x in args.tables.split(",") if x.strip())
+    if tables:
+        names = TABLES if args.table is None else tuple(x.strip() for x in args.table.split(",") if x.strip())
         if args.threads < 1:
             raise BadInput(f"--threads {args.threads}: must be at least 1")
-        print(f"<!-- blendbench report {' '.join(args.run)} --tables {','.join(names)}: run "
+        print(f"<!-- blendbench report {' '.join(args.run)} --table {','.join(names)}: run "
               f"{', '.join(r['run_id'] for r in reps)} -->\n")
         print(tables_markdown(figure_tables(reps, names, args.model, args.backend, args.threads)), end="")
     if args.example is not None:

@@ -20,7 +20,8 @@ def register(subparsers) -> None:
                     "float-one table), bisect finds the smallest N first layers in execution order as Polygraphy's "
                     "`debug precision` does; every step prints the layers float, the file's bytes, its latency "
                     "against the fully quantized file (a short ONNX Runtime timing in this process, labelled so; "
-                    "not a bench row) and the metric closest to its bound.")
+                    "not a bench row) and the metric closest to its bound. --search exits 0 when a set is found, 3 "
+                    "when not even every layer kept float meets the bounds, 2 on bad input.")
     p.add_argument("target", help="artifact folder written by `blendbench export`, or a registered model name")
     p.add_argument("--scheme", default="int8-static", choices=("int8-static", "int8-dynamic"))
     p.add_argument("--mode", choices=("float-one", "quant-one"), help="table: float-one (default) or quant-one")

@@ -155,7 +155,7 @@ def figure_tables(reps: list[dict], names=TABLES, model: str | None = None, back
     """The tables ``names`` (module docstring): ``wall`` over every run of ``reps``, the others from the last."""
     unknown = [n for n in names if n not in TABLES]
     if unknown:
-        raise BadInput(f"--tables {','.join(unknown)}: unknown (tables: {', '.join(TABLES)})")
+        raise BadInput(f"--table {','.join(unknown)}: unknown (tables: {', '.join(TABLES)})")
     rep, models = reps[-1], _models(reps[-1], model)
     out: list = []
     for name in names:
