@@ -8,7 +8,8 @@ import tomllib
 import pytest
 
 from harness.cli import main
-from harness.gate.sensitivity import search, search_table
+from harness.commands.sensitivity import search_table
+from harness.gate.sensitivity import search
 from quantization import float_layers
 
 MODEL = "blendshapes-tiny"
@@ -82,3 +83,46 @@ def test_search_bad_input_is_one_line(capsys):
         assert main(["sensitivity", MODEL, "--n", "4", "--calib-n", "8", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: ") and msg in err[0], err
+
+
+def test_tflite_check_bisects_upward_when_the_tflite_file_needs_more(result, monkeypatch, tmp_path):
+    """The TFLite file checked at the search's first-N answer; here (a stand-in exporter and gate) it needs 4."""
+    import copy
+
+    import harness.gate.validate as validate
+    import quantization.export as export
+    from harness.gate.sensitivity import tflite_check
+    built = []
+
+    def fake_export(out, models, **kw):
+        assert kw["variants"] == "tflite.fp32,tflite.int8-static"
+        built.append(float_layers.float_first(MODEL, "int8-static"))
+        return {}
+
+    def fake_validate(d, **kw):
+        assert kw["backends"] == ["litert"]
+        k = built[-1]
+        worst = {"metric": "coef_p99", "value": 0.001 * (6 - k), "threshold": 0.0025, "passed": k >= 4}
+        return {"variants": [{"precision": "fp32", "bytes": 1000, "passed": True, "limiting": None},
+                             {"precision": "int8-static", "bytes": 500 + k, "passed": k >= 4, "limiting": worst}]}
+    monkeypatch.setattr(export, "export_all", fake_export)
+    monkeypatch.setattr(validate, "validate_dir", fake_validate)
+    res = tflite_check(copy.deepcopy(result), MODEL, tmp_path)
+    start = result["recipe"]["first_n"]
+    assert built[0] == start and built[1] == len(result["convs"]) and 4 in built and 3 in built
+    assert res["tflite"] == {"first_n": 4, "checked_from": start}
+    assert res["recipe"]["first_n"] == 4 and res["recipe"]["found_by"] == "bisect + tflite"
+    assert res["recipe"]["layers"] == result["convs"][:4] and res["recipe"]["bytes_pct"] == 50.4
+    assert [s["strategy"] for s in res["steps"][-len(built):]] == ["tflite"] * len(built)
+    assert float_layers.float_first(MODEL, "int8-static") == 0
+
+
+def test_cli_tflite_check_exports_and_validates_the_tflite_file(tmp_path, capsys):
+    from pathlib import Path
+    bounds = Path(__file__).with_name("tiny_thresholds.toml")        # loose enough: nothing needs to stay float
+    rc = main(["sensitivity", MODEL, "--search", "bisect", "--tflite", "--n", "8", "--calib-n", "16",
+               "--config", str(bounds), "--timing-s", "0", "--json", str(tmp_path / "s.json")])
+    out = capsys.readouterr().out
+    doc = json.loads((tmp_path / "s.json").read_text())
+    assert rc == 0 and "| tflite | 0 | 0 | first 0 (LiteRT) |" in out and 'Rows "tflite"' in out
+    assert doc["tflite"] == {"first_n": 0, "checked_from": 0} and doc["recipe"]["first_n"] == 0

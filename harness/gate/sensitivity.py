@@ -327,36 +327,58 @@ def search(target: str, scheme: str = "int8-static", strategy: str = "both", n: 
     clean = lambda r: r and {k: v for k, v in r.items() if k != "_data"}  # noqa: E731
     return {"model": p.spec.name, "scheme": scheme, "n": n, "seed": seed, "calib_n": calib_n, "bounds": bounds,
             "direction": direction, "layers_total": len(candidates), "timing": TIMING_LABEL if timing_s > 0 else None,
-            "steps": steps, "results": {k: clean(r) for k, r in results.items()}, "recipe": recipe}
+            "convs": convs, "steps": steps, "results": {k: clean(r) for k, r in results.items()}, "recipe": recipe}
 
 
-def _worst_text(w: dict | None) -> str:
-    if not w:
-        return "-"
-    who = w.get("worst") or w.get("output")
-    return f"{w['metric']} {w['value']:.4g} / {w['threshold']:g}" + (f" ({who})" if who else "")
+def _source_checkpoint(target: str) -> str | None:
+    """The checkpoint an artifact folder's onnx.fp32 file was exported from (None: a registered model's weights)."""
+    if not Path(target).is_dir():
+        return None
+    from quantization.manifest import load_manifest
+    e = next(e for e in load_manifest(target)["variants"] if e["format"] == "onnx" and e["precision"] == "fp32")
+    return e.get("source_checkpoint")
 
 
-def search_table(res: dict) -> str:
-    """Markdown: one row per step of each strategy, then the recipe found. Pure."""
-    bounds = ", ".join(f"{k} {v:g}" for k, v in res["bounds"].items())
-    lines = [f"{res['model']} ONNX {res['scheme']}: the smallest set of layers kept float (of "
-             f"{res['layers_total']}) meeting its bounds ({bounds}) on {res['n']} clean + {res['n']} noisy "
-             f"held-out samples, vs the fp32 graph. Latency: {res['timing'] or 'not timed (--timing-s 0)'}.",
-             "", "| strategy | step | layers float | change | bytes (% of fp32) | latency vs fully quantized | "
-             "worst metric / bound | verdict |", "|---|---:|---:|---|---:|---:|---|---|"]
-    for s in res["steps"]:
-        lat = "-" if s["latency_ratio"] is None else f"x{s['latency_ratio']:.2f}"
-        lines.append(f"| {s['strategy']} | {s['step']} | {s['n_float']} | {s['change']} | {s['bytes']:,} "
-                     f"({s['bytes_pct']:.0f} %) | {lat} | {_worst_text(s['worst'])} | "
-                     f"{'PASS' if s['passed'] else 'FAIL'} |")
-    r = res["recipe"]
-    lines.append("")
-    if r is None:
-        lines.append("no set of layers kept float meets the bounds (not even every layer float)")
-    else:
-        form = (f"the first {r['first_n']} convolutions (quantization/float_layers.toml: "
-                f"{res['scheme']} = {r['first_n']})" if r["first_n"] is not None else "not a first-N prefix")
-        lines.append(f"recipe ({r['found_by']}): {r['n_float']} layer(s) float, {form}: "
-                     + (", ".join(r["layers"]) or "(none)"))
-    return "\n".join(lines)
+def tflite_check(res: dict, target: str, workdir: str | Path, config=None, progress=None) -> dict:
+    """The search's first-N answer on the TFLite file (``float_layers.toml`` keeps the same first N convolutions
+    float in both formats): ``blendbench export`` of tflite.fp32 + the scheme with N first convolutions float,
+    ``validate_dir`` on LiteRT; when it misses the bounds, bisection between N and every convolution. Adds the
+    steps (strategy "tflite") to ``res`` and, when the TFLite file needs more, makes that N the recipe."""
+    from harness.gate.validate import validate_dir
+    from quantization import float_layers
+    from quantization.export import export_all
+    bis, rec = res["results"].get("bisect"), res["recipe"]
+    start = rec["first_n"] if rec and rec["first_n"] is not None else (bis or {}).get("n_float")
+    if start is None:
+        raise BadInput("--tflite checks a first-N answer: the search found none (use --search bisect or both)")
+    tick, ckpt, steps = progress or (lambda _m: None), _source_checkpoint(target), []
+
+    def at(k: int) -> bool:
+        d = Path(workdir) / f"first-{k}"
+        tick(f"TFLite {res['scheme']}, first {k} convolutions float: export, validate on LiteRT")
+        with float_layers.overridden(res["model"], res["scheme"], k):
+            export_all(d, [res["model"]], checkpoint=ckpt, calib_n=res["calib_n"],
+                       variants=f"tflite.fp32,tflite.{res['scheme']}", progress=False)
+        v = validate_dir(d, n=res["n"], seed=res["seed"], config=config, backends=["litert"])["variants"]
+        e, f = (next(x for x in v if x["precision"] == prec) for prec in (res["scheme"], "fp32"))
+        steps.append({"strategy": "tflite", "step": len(steps), "change": f"first {k} (LiteRT)", "n_float": k,
+                      "float": res["convs"][:k], "bytes": e["bytes"], "bytes_pct": 100.0 * e["bytes"] / f["bytes"],
+                      "latency_ratio": None, "ms": None, "passed": bool(e["passed"]), "worst": e["limiting"]})
+        return bool(e["passed"])
+    found, total = start, len(res["convs"])
+    if not at(start):
+        lo, hi, found = start, total, None
+        if at(total):
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                lo, hi = (lo, mid) if at(mid) else (mid, hi)
+            found = hi
+    res["steps"] += steps
+    res["tflite"] = {"first_n": found, "checked_from": start}
+    if found is None:
+        res["recipe"] = None
+    elif rec is None or rec["first_n"] != found:
+        last = next(s for s in steps[::-1] if s["n_float"] == found)
+        res["recipe"] = {"found_by": "bisect + tflite", "layers": res["convs"][:found], "first_n": found,
+                         **{k: last[k] for k in ("n_float", "bytes", "bytes_pct", "latency_ratio", "worst")}}
+    return res
