@@ -123,17 +123,17 @@ def _delta(a, b):
     return None if a is None or b is None else float(b) - float(a)
 
 
-def judge(a: dict, b: dict, how: str, paired: bool, thresholds: dict, tol: float = DEFAULT_LATENCY_TOL) -> dict:
+def judge_pair(a: dict, b: dict, how: str, paired: bool, thresholds: dict, tol: float = DEFAULT_LATENCY_TOL) -> dict:
     """One pair's numbers and verdict (see the module docstring). Pure."""
-    from harness.gate.accuracy import bounds_for
+    from harness.gate.bounds import bounds_for
     out = {"model": a["model"], "kind": _kind(a) if how == "same kind" else f"{_kind(a)} vs {_kind(b)}",
            "backend": a["backend"], "threads": int(a["threads"]), "a": a["variant"], "b": b["variant"],
            "paired_by": how, "status_a": a.get("status"), "status_b": b.get("status"),
            "bytes_a": a.get("bytes"), "bytes_b": b.get("bytes"),
            "bytes_ratio": b["bytes"] / a["bytes"] if a.get("bytes") and b.get("bytes") else None,
            "p50_a": a.get("p50_ms"), "p50_b": b.get("p50_ms"), "reasons": []}
-    # timed and scored, but outside its bounds (harness.gate.row_checks: "accuracy (<metric> <value> > <bound>)")
-    measured = lambda r: r.get("status") == "ok" or (r.get("reason") or "").startswith("accuracy (")  # noqa: E731
+    # timed and scored, but outside its bounds: the row carries its structured failures (harness.gate.bounds)
+    measured = lambda r: r.get("status") == "ok" or bool(r.get("failures"))  # noqa: E731
     for side, r in (("A", a), ("B", b)):
         if r.get("status") != "ok" and measured(r):   # timed and scored, but outside its validation bounds
             out["reasons"].append(f"{side} {r['reason'][:160]}")
@@ -178,7 +178,7 @@ def judge(a: dict, b: dict, how: str, paired: bool, thresholds: dict, tol: float
 def compare_sides(a: dict, b: dict, thresholds: dict, tol: float = DEFAULT_LATENCY_TOL) -> dict:
     """The comparison document (``--json``): sides, pairs with verdicts, counts and the overall verdict."""
     paired = a["kind"] == b["kind"] == "artifacts"
-    pairs = [judge(x, y, how, paired, thresholds, tol) for x, y, how in pair_rows(a["rows"], b["rows"])]
+    pairs = [judge_pair(x, y, how, paired, thresholds, tol) for x, y, how in pair_rows(a["rows"], b["rows"])]
     if not pairs:
         raise BadInput(f"{a['source']} and {b['source']}: no configuration (model, format, backend, threads) "
                        f"was measured on both sides")

@@ -141,14 +141,9 @@ def budget_step(rows: list[dict], devices: list[str] | str | None) -> tuple[list
     return entries, {"pre_post": pre_post, "device": ", ".join(devices)}
 
 
-def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
-    from harness.report.write import build_report, new_run_id, update_report, write_report
-
-    out_dir, mode = Path(args.out), "quick" if args.quick else "full"
-    run_id = new_run_id()
-    steps = StepLog(console)
-    console.print(f"[bold]nightly {run_id}[/] ({mode}) models={' '.join(args.models)} -> {out_dir}")
-
+def artifact_steps(args: NightlyOptions, out_dir: Path, steps: "StepLog") -> tuple:
+    """The export and baselines steps: (manifest, why there are no artifacts or None, the models with a
+    MediaPipe baseline, what the baselines step imported)."""
     def export():
         from quantization.export import export_all
 
@@ -177,6 +172,18 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
         manifest = base[1]
         if base_info["reason"]:
             steps.mark("baselines", "skipped", base_info["reason"])
+    return manifest, no_artifacts, tasks, base_info
+
+
+def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
+    from harness.report.write import build_report, new_run_id, update_report, write_report
+
+    out_dir, mode = Path(args.out), "quick" if args.quick else "full"
+    run_id = new_run_id()
+    steps = StepLog(console)
+    console.print(f"[bold]nightly {run_id}[/] ({mode}) models={' '.join(args.models)} -> {out_dir}")
+
+    manifest, no_artifacts, tasks, base_info = artifact_steps(args, out_dir, steps)
 
     def validate():
         from harness.gate.validate import validate_dir

@@ -203,7 +203,7 @@ def test_connect_asks_again_when_the_head_cannot_start_a_client_server(monkeypat
     """Ray Client's "Initialization failure from server" (the head's proxy did not get this driver's server
     process up in time) is retried; other errors are not; the message carries the traceback's last line."""
     import ray
-    from harness.cluster.jobs import jobs as cl
+    from harness.cluster import jobs as cl
     from models.errors import BadInput
 
     calls = []

@@ -7,8 +7,8 @@ import shutil
 import pytest
 
 from harness.cli import main
-from harness.compare import compare_sides, judge, pair_rows
-from harness.gate.validate import load_thresholds
+from harness.compare import compare_sides, judge_pair, pair_rows
+from harness.gate.bounds import load_thresholds
 
 
 def row(variant, reps, model="blendshapes", fmt="tflite", prec="fp32", backend="litert", threads=1, mne=0.5,
@@ -33,15 +33,15 @@ def test_pairs_by_kind_then_by_format():
 
 def test_verdicts():
     th = load_thresholds()
-    same = judge(row("v", [1.0, 1.02, 0.98]), row("v", [1.0, 1.03, 0.99]), "same kind", True, th)
+    same = judge_pair(row("v", [1.0, 1.02, 0.98]), row("v", [1.0, 1.03, 0.99]), "same kind", True, th)
     assert same["verdict"] == "same" and same["ratio_lo"] < 1 < same["ratio_hi"]
-    slow = judge(row("v", [1.0, 1.02, 0.98]), row("v", [1.5, 1.53, 1.47]), "same kind", True, th)
+    slow = judge_pair(row("v", [1.0, 1.02, 0.98]), row("v", [1.5, 1.53, 1.47]), "same kind", True, th)
     assert slow["verdict"] == "worse" and slow["ratio"] == pytest.approx(1.5)
-    fast = judge(row("v", [1.0, 1.02, 0.98]), row("v", [0.5, 0.51, 0.49]), "same kind", True, th)
+    fast = judge_pair(row("v", [1.0, 1.02, 0.98]), row("v", [0.5, 0.51, 0.49]), "same kind", True, th)
     assert fast["verdict"] == "better"
-    acc = judge(row("v", [1.0, 1.02, 0.98]), row("v", [1.0, 1.02, 0.98], mne=0.6), "same kind", True, th)
+    acc = judge_pair(row("v", [1.0, 1.02, 0.98]), row("v", [1.0, 1.02, 0.98], mne=0.6), "same kind", True, th)
     assert acc["verdict"] == "worse" and acc["d_mne_avg"] == pytest.approx(0.1)
-    broke = judge(row("v", [1.0]), row("v", [1.0], status="failed", reason="crashed: signal SIGSEGV"),
+    broke = judge_pair(row("v", [1.0]), row("v", [1.0], status="failed", reason="crashed: signal SIGSEGV"),
                   "same kind", True, th)
     assert broke["verdict"] == "worse" and "SIGSEGV" in broke["reasons"][0]
 

@@ -11,7 +11,8 @@ import torch
 
 from harness.gate.output_metrics import rotation_angle_deg, task_metrics
 from harness.gate.row_checks import accuracy, apply_known_limits, device_proof, load_known_limits
-from harness.gate.validate import load_thresholds, validate_dir
+from harness.gate.validate import validate_dir
+from harness.gate.bounds import load_thresholds
 from models.errors import BadInput
 from models.registry import TensorSpec
 

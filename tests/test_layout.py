@@ -115,3 +115,83 @@ def test_no_import_cycles_between_modules():
         if m not in state:
             visit(m, [m])
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+# harness/ by concern: each sub-package imports only the ones before it (top-level utilities first, the CLI last)
+HARNESS_LAYERS = [
+    {"cells", "exitcodes", "machine", "progress", "runtimes", "stages", "toml_files"},
+    {"backends"}, {"workers"}, {"gate"}, {"timing"}, {"history"}, {"imports"}, {"report"}, {"pipeline"},
+    {"video"}, {"cluster"}, {"compare", "nightly"}, {"commands", "cli"},
+]
+MAX_HARNESS_TOP_MODULES = 12
+MAX_FUNCTION_LINES = 80
+
+
+def _harness_unit(module: str) -> str | None:
+    parts = module.split(".")
+    return parts[1] if parts[0] == "harness" and len(parts) > 1 else None
+
+
+def test_harness_is_grouped_by_concern():
+    top = sorted(p.name for p in (REPO / "harness").glob("*.py") if p.name != "__init__.py")
+    assert len(top) <= MAX_HARNESS_TOP_MODULES, f"{len(top)} modules directly in harness/ (move some): {top}"
+    units = {u for layer in HARNESS_LAYERS for u in layer}
+    here = {p.stem for p in (REPO / "harness").glob("*.py") if p.name != "__init__.py"} | \
+        {p.name for p in (REPO / "harness").iterdir() if (p / "__init__.py").is_file()}
+    assert here <= units, f"place these in HARNESS_LAYERS: {sorted(here - units)}"
+    for p in (REPO / "harness").iterdir():
+        if (p / "__init__.py").is_file():
+            assert ast.get_docstring(ast.parse((p / "__init__.py").read_text())), \
+                f"harness/{p.name}/__init__.py must say what it owns and what it may import"
+
+
+def test_harness_sub_packages_import_one_way():
+    rank = {u: i for i, layer in enumerate(HARNESS_LAYERS) for u in layer}
+    files = _files("harness")
+    known = {_module_name(p) for p in files}
+    upward = []
+    for p in files:
+        src = _harness_unit(_module_name(p))
+        for m in _imports(p, known):
+            dst = _harness_unit(m)
+            if src in rank and dst in rank and src != dst and rank[dst] > rank[src]:
+                upward.append(f"{p.relative_to(REPO)} imports {m}")
+    assert not upward, "harness sub-packages import only the ones before them: " + "; ".join(sorted(set(upward)))
+
+
+def test_no_function_over_80_lines_in_harness():
+    long = [f"{p.relative_to(REPO)}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
+            for p in _files("harness") for n in ast.walk(ast.parse(p.read_text()))
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > MAX_FUNCTION_LINES]
+    assert not long, f"split these (> {MAX_FUNCTION_LINES} lines): {long}"
+
+
+def _tracked_text_files() -> list[Path]:
+    import subprocess
+    try:
+        names = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True).stdout
+        paths = [REPO / n for n in names.decode().split("\0") if n]
+    except (OSError, subprocess.CalledProcessError):      # not a git checkout: every file of the tree
+        paths = [p for p in REPO.rglob("*") if p.is_file() and ".git" not in p.parts]
+    return [p for p in paths if p.is_file() and p.suffix in {".py", ".md", ".toml", ".txt", ".json", ".sh", ".cfg",
+                                                              ".yaml", ".yml", ".html", ""}]
+
+
+def test_no_text_names_a_work_session_or_an_issue_number():
+    import re
+    word = re.compile(r"\b(session[ -]\d|issue \d)", re.IGNORECASE)
+    hits = []
+    for p in _tracked_text_files():
+        try:
+            text = p.read_text()
+        except (UnicodeDecodeError, OSError):
+            continue
+        hits += [f"{p.relative_to(REPO)}:{i}: {line.strip()[:100]}" for i, line in enumerate(text.splitlines(), 1)
+                 if word.search(line)]
+    assert not hits, "say what a thing is, not which work session or issue made it:\n" + "\n".join(hits[:40])
+
+
+def test_scripts_holds_only_set_up_and_run_outputs_are_not_tracked():
+    assert sorted(p.name for p in (REPO / "scripts").iterdir()) == ["install.sh", "pg_test_server.sh"]
+    tracked = [p for p in _tracked_text_files() if "reports" in p.relative_to(REPO).parts[:1]]
+    assert len(tracked) <= 20, f"{len(tracked)} tracked files under reports/: generated outputs are not tracked"

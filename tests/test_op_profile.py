@@ -130,9 +130,10 @@ def test_op_profiles_are_kept_beside_the_manifest_for_a_week_per_file_and_runtim
 def test_a_pass_times_one_thread_rows_two_at_a_time_on_two_cores_and_the_first_thread_count_first(monkeypatch):
     from harness.timing.plan import pass_plan
     monkeypatch.setattr("os.cpu_count", lambda: 2)
-    todo = [({"threads": t}, f"v{i}", "b") for i in range(3) for t in (1, 2)]
+    from harness.gate.row_checks import RowJob
+    todo = [RowJob({"threads": t}, f"v{i}", "b", 8) for i in range(3) for t in (1, 2)]
     plan = pass_plan(todo, [1, 2])
-    assert [(slots, [c[0]["threads"] for c in rows]) for slots, rows in plan] == [(2, [1, 1, 1]), (1, [2, 2, 2])]
-    assert [c[1] for c in plan[0][1]] == ["v0", "v1", "v2"]
+    assert [(slots, [c.row["threads"] for c in rows]) for slots, rows in plan] == [(2, [1, 1, 1]), (1, [2, 2, 2])]
+    assert [c.v for c in plan[0][1]] == ["v0", "v1", "v2"]
     assert [slots for slots, _ in pass_plan(todo, [1, 2], at_once=False)] == [1, 1]
-    assert [rows[0][0]["threads"] for _, rows in pass_plan(todo, [2, 1])] == [2, 1]
+    assert [rows[0].row["threads"] for _, rows in pass_plan(todo, [2, 1])] == [2, 1]

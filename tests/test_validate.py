@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from harness.cli import main
-from harness.gate.validate import check_bounds, format_table, load_thresholds, validate_dir
+from harness.gate.validate import format_table, validate_dir
+from harness.gate.bounds import check_bounds, load_thresholds
 from models.errors import BadInput
 
 MODEL = "blendshapes-tiny"
@@ -113,7 +114,7 @@ def test_wrong_numbers_on_a_runtime_that_loads_the_file_fail_with_numbers(artifa
     for e in rows:
         assert e["runtime"] == "test-skewed" and e["status"] == "ok" and e["passed"] is False
         assert e["max_abs"] >= 0.04 and e["dmne_clean"] > 0.5
-        assert e["reason"].startswith("accuracy: ") and "dmne_clean " in e["reason"]
+        assert e["reason"].startswith("accuracy (") and "dmne_clean " in e["reason"]
 
 
 def test_bad_input_is_one_clear_line(artifacts, tmp_path, capsys):
@@ -160,7 +161,7 @@ def test_thresholds_defaults_override_and_check(tmp_path):
 
 
 def test_per_model_thresholds_override_one_model_only(tmp_path):
-    from harness.gate.accuracy import bounds_for
+    from harness.gate.bounds import bounds_for
     th = load_thresholds()
     assert bounds_for(th, "landmarks", "fp32")["max_abs"] == 1e-3        # pixels, not coefficients
     assert bounds_for(th, "blendshapes", "fp32")["max_abs"] == 1e-4
@@ -179,7 +180,7 @@ def test_per_model_thresholds_override_one_model_only(tmp_path):
 
 
 def test_every_check_has_a_why_comment_per_model_table():
-    from harness.gate.validate import DEFAULT_THRESHOLDS
+    from harness.gate.bounds import DEFAULT_THRESHOLDS
     lines = DEFAULT_THRESHOLDS.read_text().splitlines()
     tables = [i for i, ln in enumerate(lines) if ln.startswith("[")]
     assert {lines[i] for i in tables} >= {f"[{m}.{p}]" for m in ("blendshapes", "landmarks")

@@ -219,6 +219,19 @@ def plan_jobs(artifact_dir: Path, devices: Sequence[str], backends: Sequence[str
     return jobs, files
 
 
+def _lose_stalled(pending: dict, last_progress: dict, job_timeout: float, lose) -> None:
+    """Pending jobs whose device left the cluster, or finished no job for ``job_timeout`` s, are lost."""
+    alive = cluster_devices()
+    now = time.monotonic()
+    for ref, job in list(pending.items()):
+        d = job["device"]
+        if d not in alive:
+            lose(ref, f"the host of device {d} left the cluster (node died or was stopped) before this job "
+                      f"finished")
+        elif now - last_progress[d] > job_timeout:
+            lose(ref, f"device {d} finished no job in {job_timeout:g} s")
+
+
 def bench_on_cluster(artifact_dir: str | Path, devices: Sequence[str], backends: Sequence[str] | None = None,
                      threads: Sequence[int] = (1, 2), quick: bool = False, repeats: int | None = None,
                      job_timeout: float | None = None, progress=print, bench_kw: dict | None = None) -> dict:
@@ -283,15 +296,7 @@ def bench_on_cluster(artifact_dir: str | Path, devices: Sequence[str], backends:
                          f"{r.get('status', '?')}" + (f" p50 {p50:.3f} ms" if p50 else ""))
         if not pending:
             break
-        alive = cluster_devices()
-        now = time.monotonic()
-        for ref, job in list(pending.items()):
-            d = job["device"]
-            if d not in alive:
-                lose(ref, f"the host of device {d} left the cluster (node died or was stopped) before this job "
-                          f"finished")
-            elif now - last_progress[d] > job_timeout:
-                lose(ref, f"device {d} finished no job in {job_timeout:g} s")
+        _lose_stalled(pending, last_progress, job_timeout, lose)
     rows = [r for job in jobs for r in rows_by_job.get(id(job), [])]
     for d, nodes in cluster_devices().items():
         if d in info and nodes:

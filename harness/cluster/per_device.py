@@ -50,7 +50,7 @@ def compare_step(args, run_id: str, mode: str, rows: list[dict], devices: list[s
     ``machine`` (a local run's machine block): stored runs of another CPU are left out of the baseline and
     the noise window (a device name such as "this-machine" can be a new machine each night), and the
     summary says how many."""
-    from harness.gate.validate import load_thresholds
+    from harness.gate.bounds import load_thresholds
 
     per = {}
     with History(args.db) as h:

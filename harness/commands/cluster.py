@@ -39,7 +39,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from harness.cluster.jobs import nodes
+    from harness.cluster import nodes
 
     if args.action == "status":
         from harness.cluster.jobs import cluster_devices, connect, disconnect

@@ -39,7 +39,8 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from harness.compare import bench_artifacts, comparison_html, comparison_table, compare_sides, is_artifact_dir, load_run
-    from harness.gate.validate import json_clean, load_thresholds
+    from harness.gate.validate import json_clean
+    from harness.gate.bounds import load_thresholds
     from models.errors import BadInput
 
     thresholds = load_thresholds(args.config)

@@ -22,10 +22,9 @@ import numpy as np
 from models.errors import BadInput
 
 from harness.backends import BACKENDS
-from harness.gate.output_metrics import task_metrics
+from harness.gate.output_metrics import EVAL_SETS, output_metrics
 from harness.workers.runner import run_worker
 
-EVAL_SETS = ("clean", "noisy")
 # accuracy workers run at once (measuring outputs, never latency): one per core, at most two
 PARALLEL_WORKERS = max(1, min(2, os.cpu_count() or 1))
 
@@ -153,7 +152,6 @@ class Models:
         checkpoint it was exported from (``source``; without ``of``, the shipped weights); for an
         imported one, what it names (a checkpoint in torch, another file or itself on the primary runtime)."""
         from harness.backends.torch_backend import write_reference
-        from harness.gate.reference import Reference
         spec = self.spec(name)
         ref = (of.reference if of is not None else None) or {"kind": "task"}
         io = {"inputs": [t.name for t in spec.inputs], "outputs": [t.name for t in spec.outputs]}
@@ -223,61 +221,6 @@ def measure(variant: Artifact, backend, eval_npz: dict[str, Path], workdir: Path
     return res, outs
 
 
-def tensor_diffs(ref: dict[str, np.ndarray], out: dict[str, np.ndarray], coef: str) -> dict:
-    """Max / mean abs diff over all outputs, per output, and the cosine of the
-    coefficient vectors (per sample; mean and min). Pure."""
-    per = {}
-    for k, r in ref.items():
-        if k not in out:
-            raise KeyError(f"output {k!r} missing (got {sorted(out)})")
-        d = np.abs(out[k].astype(np.float64) - r.astype(np.float64))
-        per[k] = {"max_abs": float(np.max(d)) if d.size else 0.0, "mean_abs": float(np.mean(d)) if d.size else 0.0}
-    all_max = max(v["max_abs"] for v in per.values())
-    total = sum(ref[k].size for k in per)
-    all_mean = sum(per[k]["mean_abs"] * ref[k].size for k in per) / max(1, total)
-    a = ref[coef].reshape(len(ref[coef]), -1).astype(np.float64)
-    b = out[coef].reshape(len(out[coef]), -1).astype(np.float64)
-    cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
-    return {"max_abs": all_max, "mean_abs": all_mean, "cosine": float(cos.mean()), "cosine_min": float(cos.min()),
-            "per_output": per}
-
-
-def _finite(d: dict) -> bool:
-    return all(np.isfinite(v).all() for v in d.values())
-
-
-def output_metrics(spec, sets: dict, ref: dict[str, dict[str, np.ndarray]],
-                   out: dict[str, dict[str, np.ndarray]],
-            outputs: list[str] | None = None) -> dict:
-    """Metrics of one variant's outputs vs the reference outputs on the same sets. Pure.
-
-    ``outputs``: the outputs that can be compared (an imported file may lack some, e.g. MediaPipe's
-    blendshape model has no rotation); default all of the reference's.
-    Keys: max_abs, mean_abs, cosine, cosine_min (over clean+noisy), per_output, the per-output task
-    metrics of ``harness.gate.output_metrics.task_metrics`` (coef_p99, rot_p99_deg, point_p99_px, ...; "task"
-    names the output / coefficient behind each),
-    mne_lips/eyes/avg (clean), mne_*_noisy, ref_mne_avg(_noisy), dmne, dmne_noisy (pp)."""
-    coef = spec.outputs[0].name
-    if outputs is not None:
-        ref = {s: {k: d[k] for k in outputs if k in d} for s, d in ref.items()}
-        out = {s: {k: d[k] for k in outputs} for s, d in out.items()}
-    cat = lambda d: {k: np.concatenate([d[s][k] for s in EVAL_SETS]) for k in d["clean"]}  # noqa: E731
-    m = tensor_diffs(cat(ref), cat(out), coef)
-    m.update(task_metrics(spec.outputs, cat(ref), cat(out)))
-    for s in EVAL_SETS:
-        suffix = "" if s == "clean" else "_noisy"
-        if not _finite(out[s]):
-            mne = {"lips": float("nan"), "eyes": float("nan"), "avg": float("nan")}
-        else:
-            mne = spec.score(out[s], sets[s])
-        r = spec.score(ref[s], sets[s])
-        for part in ("lips", "eyes", "avg"):        # a task without lips/eyes parts (the detector) reports avg only
-            m[f"mne_{part}{suffix}"] = float(mne.get(part, float("nan")))
-        m[f"ref_mne_avg{suffix}"] = float(r["avg"])
-        m[f"dmne{suffix}"] = float(mne["avg"]) - float(r["avg"])
-    return m
-
-
 def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n: int, seed: int, workdir: Path,
              timeout: float, on_step: Callable[[str], None] | None = None,
              include_reference: bool = False, runtimes_for: Callable | None = None) -> list[dict]:
@@ -292,73 +235,12 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
     ``runtimes_for(fmt, backend_names) -> [class]`` picks the backends per
     format (default ``harness.backends.backends_for``)."""
     from harness.gate import eval_cache
-    from harness.backends import PRIMARY, backends_for
-    from harness.backends.base import samples_for
+    from harness.backends import backends_for
     runtimes_for = runtimes_for or backends_for
     workdir = Path(workdir)
-    rows: list[dict] = []
-    groups: dict[tuple, list[Artifact]] = {}
-    for v in variants:
-        groups.setdefault(reference_key(v, models), []).append(v)
     step = on_step or (lambda _msg: None)
-    sets_of: dict[tuple, tuple] = {}
-    refs: dict[tuple, tuple] = {}
-    ref_runs: list[tuple] = []          # (reference key, samples per set): one reference run each
-    for key, vs in groups.items():
-        model = vs[0].model
-        spec = models.spec(model)
-        ref_v = models.reference(model, workdir, of=vs[0])
-        refs[key] = (spec, ref_v, "torch" if ref_v.format == "torch" else PRIMARY[ref_v.format])
-        for m in {n, *(samples_for(cls, n) for v in vs for cls in runtimes_for(v.format, backend_names))}:
-            if (model, m) not in sets_of:
-                sets = eval_sets(spec, m, seed)
-                sets_of[(model, m)] = (sets, write_eval_npz(sets, workdir, model if m == n else f"{model}-n{m}"))
-            ref_runs.append((key, m))
-
-    def run_ref(key_m):
-        (key, m), (spec, ref_v, ref_backend) = key_m, refs[key_m[0]]
-        step(f"{ref_v.name} on {ref_backend}" + ("" if m == n else f" ({m} samples)"))
-        npz = sets_of[(groups[key][0].model, m)][1]
-        return _measure_reference(ref_v, BACKENDS[ref_backend](), npz, workdir, timeout, (spec, m, seed))
-
-    # accuracy is not timed: references, then every variant x runtime, each two at a time (one per core)
-    with ThreadPoolExecutor(max(1, min(PARALLEL_WORKERS, len(ref_runs)))) as pool:
-        ref_results = dict(zip(ref_runs, pool.map(run_ref, ref_runs)))
-    todo: list[tuple[dict, Artifact, object, object, dict, dict, dict, int]] = []
-    for key, vs in groups.items():
-        spec, ref_v, ref_backend = refs[key]
-        sets, _npz = sets_of[(vs[0].model, n)]
-        ref_res, ref_out = ref_results[(key, n)]
-        label = reference_label(vs[0], models)
-        if include_reference and key[1] == "task":
-            row = {**ref_v.to_dict(), **ref_v.row_fields(), "backend": "torch", "backend_version": ref_res.get("version"),
-                   "io_mapping": ref_res.get("io_mapping"), "reference": label}
-            if ref_out is None:
-                rows.append({**row, "status": "failed", "reason": ref_res.get("reason", ""), "metrics": None})
-            else:
-                rows.append({**row, "status": "ok", "reason": "",
-                             "metrics": output_metrics(spec, sets, ref_out, ref_out)})
-        for v in vs:
-            for cls in runtimes_for(v.format, backend_names):
-                b = cls()
-                m = samples_for(cls, n)
-                sets, npz = sets_of[(v.model, m)]
-                ref_res, ref_out = ref_results[(key, m)]
-                row = {**v.to_dict(), **v.row_fields(), "backend": b.name, "metrics": None, "reference": label}
-                if m != n:
-                    row["n"] = m
-                ok, why = b.available()
-                if not ok:
-                    rows.append({**row, "status": "skipped", "reason": f"skipped: {why}", "backend_version": None})
-                    step(f"{v.name} on {b.name} (skipped)")
-                    continue
-                row["backend_version"] = b.version()
-                if ref_out is None:
-                    rows.append({**row, "status": "failed",
-                                 "reason": f"reference {ref_v.name} on {ref_backend} failed: {ref_res.get('reason')}"})
-                    continue
-                rows.append(row)
-                todo.append((row, v, b, spec, sets, npz, ref_out, m))
+    plan = _EvalPlan(variants, backend_names, models, n, seed, workdir, timeout, step, runtimes_for)
+    rows, todo = plan.rows(include_reference)
 
     def run(job):
         row, v, b, spec, _sets, npz, _ref, m = job
@@ -381,6 +263,87 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
     return rows
 
 
+class _EvalPlan:
+    """:func:`evaluate_variants`' references (one run per distinct reference and sample count, two at a time:
+    accuracy is not timed) and its rows, before any variant runs."""
+
+    def __init__(self, variants, backend_names, models, n, seed, workdir, timeout, step, runtimes_for):
+        from harness.backends import PRIMARY
+        from harness.backends.base import samples_for
+        self.backend_names, self.models, self.n, self.step = backend_names, models, n, step
+        self.runtimes_for = runtimes_for
+        self.groups: dict[tuple, list[Artifact]] = {}
+        for v in variants:
+            self.groups.setdefault(reference_key(v, models), []).append(v)
+        self.sets_of: dict[tuple, tuple] = {}
+        self.refs: dict[tuple, tuple] = {}
+        ref_runs: list[tuple] = []          # (reference key, samples per set): one reference run each
+        for key, vs in self.groups.items():
+            model = vs[0].model
+            spec = models.spec(model)
+            ref_v = models.reference(model, workdir, of=vs[0])
+            self.refs[key] = (spec, ref_v, "torch" if ref_v.format == "torch" else PRIMARY[ref_v.format])
+            for m in {n, *(samples_for(cls, n) for v in vs for cls in runtimes_for(v.format, backend_names))}:
+                if (model, m) not in self.sets_of:
+                    sets = eval_sets(spec, m, seed)
+                    self.sets_of[(model, m)] = (sets, write_eval_npz(sets, workdir, model if m == n else f"{model}-n{m}"))
+                ref_runs.append((key, m))
+
+        def run_ref(key_m):
+            (key, m), (spec, ref_v, ref_backend) = key_m, self.refs[key_m[0]]
+            step(f"{ref_v.name} on {ref_backend}" + ("" if m == n else f" ({m} samples)"))
+            npz = self.sets_of[(self.groups[key][0].model, m)][1]
+            return _measure_reference(ref_v, BACKENDS[ref_backend](), npz, workdir, timeout, (spec, m, seed))
+
+        with ThreadPoolExecutor(max(1, min(PARALLEL_WORKERS, len(ref_runs)))) as pool:
+            self.ref_results = dict(zip(ref_runs, pool.map(run_ref, ref_runs)))
+
+    def rows(self, include_reference: bool) -> tuple[list[dict], list[tuple]]:
+        """(every row, the jobs of the rows still to run): the reference's own row first per model when asked,
+        then each variant x runtime (skipped: runtime missing; failed: its reference failed)."""
+        from harness.backends.base import samples_for
+        rows: list[dict] = []
+        todo: list[tuple] = []
+        for key, vs in self.groups.items():
+            spec, ref_v, ref_backend = self.refs[key]
+            sets, _npz = self.sets_of[(vs[0].model, self.n)]
+            ref_res, ref_out = self.ref_results[(key, self.n)]
+            label = reference_label(vs[0], self.models)
+            if include_reference and key[1] == "task":
+                rows.append(_reference_row(ref_v, ref_res, ref_out, label, spec, sets))
+            for v in vs:
+                for cls in self.runtimes_for(v.format, self.backend_names):
+                    b = cls()
+                    m = samples_for(cls, self.n)
+                    sets, npz = self.sets_of[(v.model, m)]
+                    ref_res, ref_out = self.ref_results[(key, m)]
+                    row = {**v.to_dict(), **v.row_fields(), "backend": b.name, "metrics": None, "reference": label}
+                    if m != self.n:
+                        row["n"] = m
+                    ok, why = b.available()
+                    if not ok:
+                        rows.append({**row, "status": "skipped", "reason": f"skipped: {why}", "backend_version": None})
+                        self.step(f"{v.name} on {b.name} (skipped)")
+                        continue
+                    row["backend_version"] = b.version()
+                    if ref_out is None:
+                        rows.append({**row, "status": "failed",
+                                     "reason": f"reference {ref_v.name} on {ref_backend} failed: {ref_res.get('reason')}"})
+                        continue
+                    rows.append(row)
+                    todo.append((row, v, b, spec, sets, npz, ref_out, m))
+        return rows, todo
+
+
+def _reference_row(ref_v: Artifact, ref_res: dict, ref_out, label: str, spec, sets) -> dict:
+    """The torch reference's own row: zero diffs and its MNE (or why it failed)."""
+    row = {**ref_v.to_dict(), **ref_v.row_fields(), "backend": "torch", "backend_version": ref_res.get("version"),
+           "io_mapping": ref_res.get("io_mapping"), "reference": label}
+    if ref_out is None:
+        return {**row, "status": "failed", "reason": ref_res.get("reason", ""), "metrics": None}
+    return {**row, "status": "ok", "reason": "", "metrics": output_metrics(spec, sets, ref_out, ref_out)}
+
+
 def _measure_reference(ref_v: Artifact, backend, npz, workdir, timeout, sets_of: tuple):
     """The reference's outputs on the sets of ``sets_of`` = (spec, n, seed), run once per process
     (``harness.gate.eval_cache``: validate and bench share them)."""
@@ -390,11 +353,3 @@ def _measure_reference(ref_v: Artifact, backend, npz, workdir, timeout, sets_of:
         return {"status": "failed", "reason": f"{backend.name} is not available: {why}"}, None
     return eval_cache.reference_outputs(ref_v, backend.name, *sets_of,
                                         lambda: measure(ref_v, backend, npz, workdir, timeout))
-
-
-def bounds_for(thresholds: dict, model: str, precision: str) -> dict | None:
-    """The precision's bounds with the model's own overrides applied (None: no bounds at all)."""
-    base, own = thresholds.get(precision), thresholds.get(f"{model}.{precision}")
-    if base is None and own is None:
-        return None
-    return {**(base or {}), **(own or {})}

@@ -28,6 +28,7 @@ METRICS = {
     "value_p99": ("", ""), "value_max": ("", ""),
 }
 PERCENTILE = 99.0
+EVAL_SETS = ("clean", "noisy")       # the held-out sets every variant is measured on
 
 
 def rotation_matrices(r6: np.ndarray) -> np.ndarray:
@@ -118,3 +119,58 @@ def describe(metric: str, value, task: dict | None = None) -> str:
     w = (task or {}).get(metric) or {}
     who = w.get("worst") or w.get("output")
     return f"{metric} {v}{unit}" + (f" ({who})" if who and metric.startswith(("coef", "point", "value")) else "")
+
+
+def tensor_diffs(ref: dict[str, np.ndarray], out: dict[str, np.ndarray], coef: str) -> dict:
+    """Max / mean abs diff over all outputs, per output, and the cosine of the
+    coefficient vectors (per sample; mean and min). Pure."""
+    per = {}
+    for k, r in ref.items():
+        if k not in out:
+            raise KeyError(f"output {k!r} missing (got {sorted(out)})")
+        d = np.abs(out[k].astype(np.float64) - r.astype(np.float64))
+        per[k] = {"max_abs": float(np.max(d)) if d.size else 0.0, "mean_abs": float(np.mean(d)) if d.size else 0.0}
+    all_max = max(v["max_abs"] for v in per.values())
+    total = sum(ref[k].size for k in per)
+    all_mean = sum(per[k]["mean_abs"] * ref[k].size for k in per) / max(1, total)
+    a = ref[coef].reshape(len(ref[coef]), -1).astype(np.float64)
+    b = out[coef].reshape(len(out[coef]), -1).astype(np.float64)
+    cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+    return {"max_abs": all_max, "mean_abs": all_mean, "cosine": float(cos.mean()), "cosine_min": float(cos.min()),
+            "per_output": per}
+
+
+def _finite(d: dict) -> bool:
+    return all(np.isfinite(v).all() for v in d.values())
+
+
+def output_metrics(spec, sets: dict, ref: dict[str, dict[str, np.ndarray]],
+                   out: dict[str, dict[str, np.ndarray]],
+            outputs: list[str] | None = None) -> dict:
+    """Metrics of one variant's outputs vs the reference outputs on the same sets. Pure.
+
+    ``outputs``: the outputs that can be compared (an imported file may lack some, e.g. MediaPipe's
+    blendshape model has no rotation); default all of the reference's.
+    Keys: max_abs, mean_abs, cosine, cosine_min (over clean+noisy), per_output, the per-output task
+    metrics of ``harness.gate.output_metrics.task_metrics`` (coef_p99, rot_p99_deg, point_p99_px, ...; "task"
+    names the output / coefficient behind each),
+    mne_lips/eyes/avg (clean), mne_*_noisy, ref_mne_avg(_noisy), dmne, dmne_noisy (pp)."""
+    coef = spec.outputs[0].name
+    if outputs is not None:
+        ref = {s: {k: d[k] for k in outputs if k in d} for s, d in ref.items()}
+        out = {s: {k: d[k] for k in outputs} for s, d in out.items()}
+    cat = lambda d: {k: np.concatenate([d[s][k] for s in EVAL_SETS]) for k in d["clean"]}  # noqa: E731
+    m = tensor_diffs(cat(ref), cat(out), coef)
+    m.update(task_metrics(spec.outputs, cat(ref), cat(out)))
+    for s in EVAL_SETS:
+        suffix = "" if s == "clean" else "_noisy"
+        if not _finite(out[s]):
+            mne = {"lips": float("nan"), "eyes": float("nan"), "avg": float("nan")}
+        else:
+            mne = spec.score(out[s], sets[s])
+        r = spec.score(ref[s], sets[s])
+        for part in ("lips", "eyes", "avg"):        # a task without lips/eyes parts (the detector) reports avg only
+            m[f"mne_{part}{suffix}"] = float(mne.get(part, float("nan")))
+        m[f"ref_mne_avg{suffix}"] = float(r["avg"])
+        m[f"dmne{suffix}"] = float(mne["avg"]) - float(r["avg"])
+    return m

@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import fnmatch
 import re
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -54,6 +55,21 @@ def references(configs, want: set, registry, seed: int, work: Path, timeout: flo
             out[key] = {"sets": sets, "npz": npz, "out": ref_out, "reason": res.get("reason", ""),
                         "label": reference_label(v, registry), "n": n}
     return out
+
+
+@dataclass(eq=False)
+class RowJob:
+    """A bench row being measured: the row, its variant and backend, the samples per set it is checked on, and
+    what it gathered (timing results, its own outputs and where they came from)."""
+    row: dict
+    v: Any                      # harness.gate.accuracy.Artifact
+    b: Any                      # a backend instance
+    n: int
+    results: list = field(default_factory=list)
+    outputs: dict | None = None
+    source: str = ""            # "validate" | "kept" | "subset": outputs not from a worker of its own
+    kept_at: float | None = None
+    pending: tuple | None = None    # (Keep, (kept outputs, stored when)): kept outputs to check after timing
 
 
 SUBSET_N = 8       # samples per set a row at another thread count runs first (bench: ``subset_feed``)
@@ -92,18 +108,20 @@ def read_outputs(dsts: dict) -> dict | None:
         return None
 
 
-def check_rows(configs, refs: dict, outputs: dict, n_of: dict, registry, thresholds: Mapping) -> None:
+def check_rows(jobs: list[RowJob], refs: dict, registry, thresholds: Mapping) -> None:
     """Every measured row's own outputs against its reference and bounds (:func:`accuracy`); a row whose
     outputs equal, bit for bit, those of the same file and backend at another thread count reuses them."""
-    from harness.gate.accuracy import output_metrics, reference_key
-    from harness.gate.validate import compared
+    from harness.gate.accuracy import reference_key
+    from harness.gate.output_metrics import output_metrics
+    from harness.gate.bounds import compared
     seen: dict = {}
-    for row, v, _b in configs:
-        ref = refs.get((reference_key(v, registry), n_of[id(row)]))
+    for job in jobs:
+        row, v = job.row, job.v
+        ref = refs.get((reference_key(v, registry), job.n))
         if ref is None or row["status"] not in ("ok", "fallback"):
             continue
         row["reference"], row["accuracy_n"] = ref["label"], ref["n"]
-        out = outputs.get(id(row))
+        out = job.outputs
         if ref["out"] is None or out is None:
             why = f"reference failed: {ref['reason']}" if ref["out"] is None else "outputs unreadable"
             row.update(status="failed", reason=f"accuracy: no outputs to compare ({why})")
@@ -129,10 +147,9 @@ def identical(a: dict, b: dict) -> bool:
 
 
 def accuracy(row: dict, metrics: dict | None, thresholds: Mapping, outputs_spec, note: str = "") -> None:
-    """Metrics into the row; a missed bound fails it (module docstring)."""
-    from harness.gate.accuracy import bounds_for
+    """Metrics into the row; a missed bound fails it (``harness.gate.bounds.judge``, module docstring)."""
+    from harness.gate.bounds import judge, reason_text
     from harness.gate.output_metrics import METRICS
-    from harness.gate.validate import applicable, check_bounds, failure_text, limiting
     if metrics is None:
         return
     row.update({k: metrics.get(k) for k in ACCURACY_FIELDS})
@@ -140,15 +157,12 @@ def accuracy(row: dict, metrics: dict | None, thresholds: Mapping, outputs_spec,
     row["task"] = metrics.get("task")
     if note:
         row["accuracy_note"] = note
-    bounds = bounds_for(thresholds, row.get("model") or "", row["precision"])
-    if not bounds:
+    verdict = judge(metrics, thresholds, row.get("model") or "", row["precision"], outputs_spec)
+    if verdict is None:
         return
-    checks = check_bounds({**metrics, "dmne_clean": metrics.get("dmne")}, applicable(bounds, outputs_spec))
-    row["limiting"] = limiting(checks, metrics.get("task"))
-    bad = [c for c in checks if not c["passed"]]
-    if bad and row["status"] == "ok":
-        row.update(status="failed", reason="accuracy (" + "; ".join(failure_text(c, metrics.get("task"))
-                                                                   for c in bad) + ")")
+    row["limiting"] = verdict["limiting"]
+    if verdict["failures"] and row["status"] == "ok":
+        row.update(status="failed", reason=reason_text(verdict["failures"]), failures=verdict["failures"])
 
 
 def device_proof(row: dict, profile: dict | None) -> None:

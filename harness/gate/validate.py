@@ -17,14 +17,12 @@ Pass / fail rule (one verdict per variant × runtime, the run's exit code from t
   run does not fail for it;
 * a runtime missing on this machine → skip (never fails).
 
-:func:`validate_dir` is the library entry point (nightly builds on it);
-:func:`check_bounds` applies the thresholds and :func:`format_table` renders the
-result — both pure.
+:func:`validate_dir` is the library entry point (nightly builds on it); the verdict per entry is
+``harness.gate.bounds.judge`` (the one accuracy check) and :func:`format_table` renders the result (pure).
 """
 from __future__ import annotations
 
 import json
-import math
 import tempfile
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -33,120 +31,12 @@ from models.atomic import atomic_write
 from models.errors import BadInput
 from models.jsonsafe import json_clean
 
-from harness.gate.accuracy import Models, bounds_for, evaluate_variants, manifest_variants, reference_key
+from harness.gate.accuracy import Models, evaluate_variants, manifest_variants, reference_key
 from harness.backends import validation_runtimes
 from harness.cells import cell_spec
-from harness.gate.output_metrics import METRICS, metrics_for
+from harness.gate.bounds import compared, failure_text, judge, load_thresholds, reason_text
+from harness.gate.output_metrics import METRICS
 from harness.progress import Steps
-
-DEFAULT_THRESHOLDS = Path(__file__).with_name("thresholds.toml")
-GENERIC = ("max_abs", "mean_abs", "dmne_clean", "dmne_noisy")  # any model
-UPPER = GENERIC + tuple(METRICS)                               # value <= bound
-LOWER = ("cosine_min",)                                        # value >= bound
-_KEYS = set(UPPER) | set(LOWER) | {"dmne"}
-
-
-def _read_toml(path: Path) -> dict:
-    """{precision: bounds} and {"<model>.<precision>": bounds} (a ``[<model>.<precision>]`` table
-    overrides the precision's bounds for that model only: the landmark model's outputs are pixels)."""
-    from models.registry import list_models
-    from quantization.variants import PRECISIONS
-    from harness.toml_files import read_toml
-    data = read_toml(path, "thresholds file")
-    tables = []
-    for key, table in data.items():
-        if key in PRECISIONS:
-            tables.append((key, key, table))
-        elif key in list_models() and isinstance(table, dict):
-            for prec, sub in table.items():
-                if prec not in PRECISIONS:
-                    raise BadInput(f"{path}: unknown precision table [{key}.{prec}] (known: {', '.join(PRECISIONS)})")
-                tables.append((f"{key}.{prec}", f"{key}.{prec}", sub))
-        else:
-            raise BadInput(f"{path}: unknown table [{key!r}] (known: {', '.join(PRECISIONS)}, "
-                           f"or <model>.<precision> for a model of the registry)")
-    out = {}
-    for name, label, table in tables:
-        if not isinstance(table, dict):
-            raise BadInput(f"{path}: [{label}] must be a table of metric = bound")
-        for k, v in table.items():
-            if k not in _KEYS:
-                raise BadInput(f"{path}: [{label}] unknown metric {k!r} (known: {', '.join(sorted(_KEYS))})")
-            if not _finite_number(v):
-                raise BadInput(f"{path}: [{label}] {k} must be a finite number, got {str(v)[:40]!r}")
-        out[name] = {m: float(b) for k, b in table.items()
-                     for m in (("dmne_clean", "dmne_noisy") if k == "dmne" else (k,))}
-    return out
-
-
-def _finite_number(v) -> bool:
-    """A TOML int or float that is a finite double (bools and huge ints are not)."""
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        return False
-    try:
-        return math.isfinite(float(v))
-    except OverflowError:
-        return False
-
-
-def load_thresholds(path: str | Path | None = None) -> dict[str, dict[str, float]]:
-    """{precision: {metric: bound}}: the shipped defaults, overridden key by key by ``path``."""
-    th = _read_toml(DEFAULT_THRESHOLDS)
-    if path is not None:
-        for prec, table in _read_toml(Path(path)).items():
-            th.setdefault(prec, {}).update(table)
-    return th
-
-
-def check_bounds(metrics: Mapping[str, float], bounds: Mapping[str, float]) -> list[dict]:
-    """[{metric, value, threshold, op, passed, ratio}] for every bound. NaN fails. ``ratio`` is how
-    close the value is to its bound (1 = on it; for a lower bound, of 1 - value to 1 - bound). Pure."""
-    out = []
-    for metric, bound in bounds.items():
-        value = metrics.get(metric)
-        lower = metric in LOWER
-        ok = value is not None and math.isfinite(value) and (value >= bound if lower else value <= bound)
-        if value is None or not math.isfinite(value):
-            ratio = math.inf
-        elif lower:
-            ratio = (1.0 - value) / max(1.0 - bound, 1e-12)
-        else:
-            ratio = value / bound if bound > 0 else (0.0 if value <= 0 else math.inf)
-        out.append({"metric": metric, "value": value, "threshold": bound, "op": ">=" if lower else "<=",
-                    "passed": bool(ok), "ratio": ratio})
-    return out
-
-
-def compared(outputs_spec, names) -> tuple:
-    """The outputs a row is compared on (an imported file may lack some: bounds on those do not apply)."""
-    return tuple(t for t in outputs_spec if not names or t.name in names)
-
-
-def applicable(bounds: Mapping[str, float], outputs_spec) -> dict[str, float]:
-    """The bounds whose metric this model produces (a coefficient bound means nothing to a landmark model)."""
-    own = metrics_for(outputs_spec) | set(GENERIC) | set(LOWER)
-    return {k: v for k, v in bounds.items() if k in own}
-
-
-def limiting(checks: list[dict], task: dict | None) -> dict | None:
-    """The check closest to (or furthest past) its bound, with the output (and coefficient) behind it."""
-    if not checks:
-        return None
-    c = max(checks, key=lambda c: c["ratio"])
-    w = (task or {}).get(c["metric"]) or {}
-    return {"metric": c["metric"], "value": c["value"], "threshold": c["threshold"], "op": c["op"],
-            "ratio": c["ratio"], "passed": c["passed"], "output": w.get("output"), "worst": w.get("worst")}
-
-
-def failure_text(c: dict, task: dict | None = None) -> str:
-    """``coef_p99 0.082 > 0.05 (eyeBlinkLeft)`` / ``rot_p99_deg 3.1° > 2°`` for one failed check."""
-    from harness.gate.output_metrics import describe
-    unit = METRICS.get(c["metric"], ("", ""))[1]
-    text = describe(c["metric"], c["value"], task)
-    head, _, who = text.partition(" (")
-    op = "<" if c["op"] == ">=" else ">"
-    return f"{head} {op} {c['threshold']:g}{unit}" + (f" ({who}" if who else "")
-
 
 def _check_entry(row: dict, thresholds: dict, outputs_spec=()) -> dict:
     m = row.get("metrics") or {}
@@ -159,23 +49,21 @@ def _check_entry(row: dict, thresholds: dict, outputs_spec=()) -> dict:
          "mne_lips": m.get("mne_lips"), "mne_eyes": m.get("mne_eyes"),
          "ref_mne_clean": m.get("ref_mne_avg"), "ref_mne_noisy": m.get("ref_mne_avg_noisy"),
          "dmne_clean": m.get("dmne"), "dmne_noisy": m.get("dmne_noisy"),
-         "per_output": m.get("per_output"), "task": m.get("task"), "checks": [], "limiting": None,
+         "per_output": m.get("per_output"), "task": m.get("task"), "checks": [], "limiting": None, "failures": [],
          **{k: m.get(k) for k in METRICS if k in m},
          "release": row.get("release", "ours"), "reference": row.get("reference"),
          "compared_outputs": row.get("compared_outputs"), "adapter": row.get("adapter"),
          "n": row.get("n")}     # a slow engine's fewer held-out samples per set (its eval_n); None: validate's n
     if row["status"] == "ok":
-        bounds = bounds_for(thresholds, row["model"], row["precision"])
-        if bounds is None:
+        verdict = judge(m, thresholds, row["model"], row["precision"], outputs_spec)
+        if verdict is None:
             e["status"], e["reason"] = "failed", f"no thresholds for precision {row['precision']!r}"
             e["passed"] = False
         else:
-            e["checks"] = check_bounds({**m, "dmne_clean": m.get("dmne")}, applicable(bounds, outputs_spec))
-            e["limiting"] = limiting(e["checks"], m.get("task"))
-            e["passed"] = all(c["passed"] for c in e["checks"])
+            e.update(checks=verdict["checks"], limiting=verdict["limiting"], failures=verdict["failures"],
+                     passed=verdict["passed"])
             if not e["passed"]:
-                e["reason"] = "accuracy: " + "; ".join(failure_text(c, m.get("task"))
-                                                       for c in e["checks"] if not c["passed"])
+                e["reason"] = reason_text(verdict["failures"])
     else:
         e["passed"] = None if row["status"] == "skipped" else False
     # wrong numbers fail the run on any runtime; "cannot run" only on the primary one
@@ -326,10 +214,9 @@ def format_table(result: dict) -> str:
 def _failure_lines(entries: list[dict]) -> list[str]:
     lines = []
     for e in entries:
-        bad = [c for c in e["checks"] if not c["passed"]]
-        if bad:
-            for c in bad:
-                lines.append(f"- {e['name']} on {e['runtime']}: {failure_text(c, e.get('task'))}")
+        if e.get("failures"):
+            for f in e["failures"]:
+                lines.append(f"- {e['name']} on {e['runtime']}: {failure_text(f)}")
         else:
             reason = e["reason"] if len(e["reason"]) <= 240 else e["reason"][:237] + "..."
             lines.append(f"- {e['name']} on {e['runtime']}: {e['status']}: {reason}")
@@ -340,7 +227,7 @@ def json_summary(result: dict) -> dict:
     """The ``--json`` document: {"passed", "variants": [...]} without per-output detail."""
     keep = ("name", "model", "format", "precision", "runtime", "runtime_version", "bytes", "status", "reason",
             "max_abs", "mean_abs", "cosine", "cosine_min", "mne_clean", "mne_noisy", "dmne_clean", "dmne_noisy",
-            *METRICS, "task", "limiting", "passed", "primary", "gating", "checks", "release", "reference",
+            *METRICS, "task", "limiting", "passed", "primary", "gating", "checks", "failures", "release", "reference",
             "compared_outputs", "adapter")
     return {"passed": result["passed"], "n": result["n"], "seed": result["seed"],
             "variants": [{k: e.get(k) for k in keep} for e in result["variants"]]}

@@ -220,7 +220,7 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
     ``floor_pct``: a latency regression needs its lower bound above this slowdown (``QUICK_FLOOR_PCT`` for quick
     runs; 0 = any bound past zero).
     """
-    from harness.gate.accuracy import bounds_for
+    from harness.gate.bounds import bounds_for
     thresholds = thresholds or {}
     newest = {row_key(r): r for r in baseline_runs[0]["rows"]} if baseline_runs else {}
     baseline_runs, changed = drop_changed(current_rows, baseline_runs)
@@ -270,6 +270,14 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
                             {"model": "*", "variant": f"* (common mode of {what})", "backend": backend,
                              "threads": threads},
                             fr["current"], cm_base, [fr[run["run_id"]] for run in noise_runs if fr.get(run["run_id"])]))
+    findings += _latency_findings(latency, per_row_alpha, n_boot, stored, pooled, inflate, floor_pct)
+    return _comparison(findings, baseline_runs, alpha, per_row_alpha, common_mode, factors, stat, disturbed)
+
+
+def _latency_findings(latency: list, per_row_alpha: float, n_boot: int, stored, pooled, inflate,
+                      floor_pct: float) -> list[dict]:
+    """One latency finding per compared row (and per common-mode "row"): the test, its verdict and detail."""
+    findings: list[dict] = []
     for key, where, cur, base, hist in latency:
         t = latency_test(cur, base, hist, alpha=per_row_alpha, n_boot=n_boot, seed=zlib.crc32(repr(key).encode()),
                          noise=None if key[0] == "*" or not POOLED_T else _with_inflation(
@@ -288,6 +296,11 @@ def compare(current_rows: list[dict], baseline_runs: list[dict], thresholds: dic
                                    + (f" (a run's median, pooled over {key[2]} t={key[3]} rows, {t['dof']} dof)"
                                       if t.get("dof") else ""),
                          "stats": t})
+    return findings
+
+
+def _comparison(findings, baseline_runs, alpha, per_row_alpha, common_mode, factors, stat, disturbed) -> dict:
+    """:func:`compare`'s result: the findings, their one-line summary and the method that found them."""
     regressions = [f for f in findings if f["verdict"] == "regression"]
     shift = next((f for f in findings if f["kind"] == "latency:common-mode" and f["backend"] == "*"
                   and f["verdict"].startswith("shift")), None)

@@ -41,7 +41,7 @@ def pass_plan(todo: list, threads, at_once: bool = True) -> list[tuple[int, list
     cores = os.cpu_count() or 1
     out = []
     for t in [threads[0], *[x for x in dict.fromkeys(threads) if x != threads[0]]]:
-        rows = [c for c in todo if c[0]["threads"] == t]
+        rows = [c for c in todo if c.row["threads"] == t]
         if rows:
             out.append((max(1, cores // max(1, int(t))) if at_once else 1, rows))
     return out
@@ -113,3 +113,17 @@ def op_profile_job(backend, v, threads: int, feed, timeout: float, workdir) -> d
         return {**res["op_profile"], "measured_unix": now,
                 "measured": datetime.fromtimestamp(now, timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
     return {"error": res.get("reason") or "the runtime gave no per-op profile"}
+
+
+def run_op_profiles(profiled: list, artifact_dir, feeds: dict, timeout: float, work, step) -> None:
+    """Per-op times once per variant x backend, fewest threads, in a worker of its own (kept ones reused)."""
+    fresh, kept_profiles = [], load_op_profiles(artifact_dir)
+    for job in profiled:
+        row, v, b = job.row, job.v, job.b
+        if row["status"] == "ok":
+            kept = cached_op_profile(kept_profiles, v, b, row["threads"])
+            step(f"{v.name} {b.name} t={row['threads']} per-op profile" + (" (kept)" if kept else ""))
+            row["op_profile"] = kept or op_profile_job(b, v, row["threads"], feeds[v.model], timeout, work)
+            if not kept:
+                fresh.append((v, b, row["threads"], row["op_profile"]))
+    store_op_profiles(artifact_dir, fresh)

@@ -1,10 +1,14 @@
 """A bench row: its keys, an empty one, its repeats pooled into it, the plain-text table of rows (pure)."""
 from __future__ import annotations
 
+import json
 import statistics
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from models.errors import BadInput
 
 from harness.workers.worker import latency_stats
 
@@ -76,3 +80,43 @@ def format_rows(result: dict) -> str:
     lines.append(f"times in ms; harness overhead vs bare engine loop (median over rows): "
                  f"{'-' if o is None else f'{o:.1f} %'}")
     return "\n".join(lines)
+
+
+def entry_problem(root: Path, e: dict) -> str | None:
+    """Why one manifest entry cannot be benchmarked (None if it can)."""
+    from quantization.manifest import check_artifact_bytes, sha256_file
+    path = root / str(e.get("path", ""))
+    try:
+        if not path.is_file():
+            return f"{path}: artifact missing"
+        if path.stat().st_size != e.get("bytes"):
+            return f"{path}: {path.stat().st_size} bytes, manifest says {e.get('bytes')} (truncated or replaced)"
+        if sha256_file(path) != e.get("sha256"):
+            return f"{path}: sha256 does not match the manifest"
+        check_artifact_bytes(path, e.get("format"), path.read_bytes())
+    except BadInput as err:
+        return str(err)
+    return None
+
+
+def bench_variants(artifact_dir: Path) -> tuple[list[Artifact], dict[str, str]]:
+    """Variants of the manifest and {variant name: problem} for the broken ones.
+
+    A manifest that passes ``load_manifest`` has no problems; otherwise each
+    entry is checked on its own so one corrupt artifact becomes failed rows and
+    the others still run. A missing or unreadable manifest raises BadInput."""
+    from harness.gate.accuracy import manifest_variants
+    from quantization.manifest import MANIFEST, load_manifest
+    try:
+        return manifest_variants(load_manifest(artifact_dir), artifact_dir), {}
+    except BadInput as strict:
+        try:
+            raw = json.loads((Path(artifact_dir) / MANIFEST).read_text())
+            entries = [e for e in raw["variants"] if isinstance(e, dict) and {"name", "model", "format",
+                                                                               "precision", "path"} <= set(e)]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise strict from None
+        if not entries:
+            raise strict from None
+        problems = {e["name"]: p for e in entries if (p := entry_problem(Path(artifact_dir), e))}
+        return manifest_variants({"variants": entries}, artifact_dir), problems
