@@ -115,7 +115,7 @@ as `picture_threshold` and used by `detect_faces` by default.
 |---|---|---|---|---|
 {chr(10).join(f"| {k} | {v['tp'] + v['missed']} | {v['recall']:.3f} | {v['precision']:.3f} | {v['tp']} / {v['fp']} / {v['missed']} |" for k, v in (("validation", pictures['val']), ("test", pt)))}
 
-Bar of issue 19 (recall >= 95 % at precision >= 95 % on held-out renders): per 128x128 view (faces of 7-110 px
+The release bar (recall >= 95 % at precision >= 95 % on held-out renders): per 128x128 view (faces of 7-110 px
 box side, a third of them under {SMALL_PX} px) **{'met' if bar else 'not met'}**; on the test group photos
 **{'met' if bar_pictures else 'not met'}**.
 
