@@ -7,7 +7,7 @@ from pathlib import Path
 
 from harness.timing.bench import run_bench
 from harness.timing.rows import format_rows
-from harness.commands.options import add_labelled_options, add_list_options
+from harness.commands.options import add_ci_options, add_labelled_options, add_list_options
 from harness.history.store import DEFAULT_DB
 from models.atomic import atomic_write
 from models.jsonsafe import json_clean
@@ -43,6 +43,7 @@ def register(subparsers) -> None:
                         "(mode 'adhoc'), so `blendbench report` / `history` / `compare` see it")
     p.add_argument("--reports", default="reports", help="reports folder for --store (default: reports)")
     p.add_argument("--db", default=str(DEFAULT_DB), help=f"history database for --store (default: {DEFAULT_DB})")
+    add_ci_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
     if args.store:
         run_dir = store_bench(result, args.dir, args.reports, args.db)
         print(f"stored as run {run_dir.name}: {run_dir / 'report.html'}")
+    from harness.report.ci import write_ci_files
+    write_ci_files(result, junit=args.junit, summary=args.summary_md, suite="blendbench bench")
     return GATE_FAILURE if any(r["status"] == "failed" for r in result["rows"]) else CLEAN
 
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from harness.commands.options import ListArg, add_labelled_options, add_list_options
+from harness.commands.options import ListArg, add_ci_options, add_labelled_options, add_list_options
 from harness.exitcodes import HELP
 from harness.history.store import DEFAULT_DB
 from harness.nightly import DEFAULT_MODELS, NightlyOptions, run_nightly, run_summary
@@ -66,6 +66,7 @@ def register(subparsers) -> None:
                    "instead of the shipped ones")
     p.add_argument("--lock-wait", type=float, default=10.0,
                    help="seconds to wait for another nightly's lock before refusing (default: 10)")
+    add_ci_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -81,4 +82,11 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(json_clean(json_verdict(res, line, status)), indent=1, default=str))
     else:
         print(line)
+    if args.junit or args.summary_md:
+        from harness.report.ci import write_ci_files
+        report = res["report"]
+        if res.get("coverage") and not report.get("coverage"):
+            report = {**report, "coverage": res["coverage"]}
+        write_ci_files(report, junit=args.junit, summary=args.summary_md, suite="blendbench nightly",
+                       title=f"nightly {report.get('run_id')}: {res['run_dir'] / 'report.html'}")
     return status

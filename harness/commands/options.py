@@ -1,6 +1,7 @@
 """The options every command spells the same way: ``--backends a,b``, ``--threads 1,2``, ``--models a,b``,
-``--config TOML``. Lists are comma-separated; commands without a positional argument (nightly) also take
-them space-separated as they used to (``--backends litert torch``)."""
+``--config TOML``; the gate commands' CI files ``--junit FILE`` / ``--summary-md FILE``. Lists are
+comma-separated; commands without a positional argument (nightly) also take them space-separated as they
+used to (``--backends litert torch``)."""
 from __future__ import annotations
 
 import argparse
@@ -54,3 +55,24 @@ def add_labelled_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-data", metavar="F.npz",
                    help="labelled data for the blendshape task (landmarks146 (N,146,2) + coeffs (N,52)): score "
                         "MAE per variant")
+
+
+class OutFileArg(argparse.Action):
+    """A file the command writes at the end, checked when parsed (its folder exists or can be made and is
+    writable), so a bad path is one clear line before a long run rather than after it."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from harness.report.ci import check_writable
+        check_writable(values, option_string)
+        setattr(namespace, self.dest, values)
+
+
+def add_ci_options(p: argparse.ArgumentParser) -> None:
+    """``--junit FILE`` and ``--summary-md FILE`` (``harness.report.ci``), written when the command ends."""
+    g = p.add_argument_group("CI files")
+    g.add_argument("--junit", action=OutFileArg, metavar="FILE",
+                   help="also write a JUnit XML file: one testcase per row (variant on backend t=threads), a "
+                        "failed row as <failure> with its reason, a skipped or unsupported one as <skipped>")
+    g.add_argument("--summary-md", "--ci-summary", dest="summary_md", action=OutFileArg, metavar="FILE",
+                   help="also write a short Markdown summary (verdict with counts, then the failed rows) for "
+                        "a CI job page, e.g. --summary-md \"$GITHUB_STEP_SUMMARY\" (the file is replaced)")

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from harness.commands.options import add_list_options
+from harness.commands.options import add_ci_options, add_list_options
 from harness.exitcodes import CLEAN, GATE_FAILURE, HELP
 from harness.gate.validate import format_table, json_summary, validate_dir
 from models.jsonsafe import json_clean
@@ -34,6 +34,7 @@ def register(subparsers) -> None:
     p.add_argument("--checkpoint", metavar="PT", help="the checkpoint the variants were exported from, if it is not "
                    "at the path the manifest records (found by the manifest's sha256; a different file is an error)")
     p.add_argument("--report-dir", metavar="DIR", help="also write validation.md and validation.json there")
+    add_ci_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,4 +56,6 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(json_clean(json_summary(result)), indent=2))
     else:
         print(format_table(result))
+    from harness.report.ci import write_ci_files
+    write_ci_files(result, junit=args.junit, summary=args.summary_md, suite="blendbench validate")
     return CLEAN if result["passed"] else GATE_FAILURE
