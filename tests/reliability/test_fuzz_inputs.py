@@ -65,8 +65,12 @@ dtypes = st.sampled_from([np.float32, np.float64, np.float16, np.int32, np.int64
                           np.complex64, "U3"])
 shapes = st.one_of(hnp.array_shapes(min_dims=0, max_dims=4, min_side=0, max_side=5),
                    st.tuples(st.integers(0, 3), st.sampled_from([146, 145, 478]), st.sampled_from([2, 3, 1])))
+# The huge finite values are written as the float32 numbers they stand for (1e30 itself is not one): these
+# elements also fill float32 and complex64 arrays, and newer hypothesis refuses an element such an array
+# cannot hold exactly instead of rounding it.
 finite_or_not = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32),
-                          st.floats(-1e4, 1e4, width=32), st.sampled_from([1e30, -1e38, 0.0]))
+                          st.floats(-1e4, 1e4, width=32),
+                          st.sampled_from([float(np.float32(1e30)), float(np.float32(-1e38)), 0.0]))
 
 
 @st.composite
