@@ -324,8 +324,10 @@ def run_summary(res: dict) -> tuple[str, int]:
     rows_note = failure_summary(rep)
     word = "FAIL" if problems else "OK"
     detail = "; ".join(problems) if problems else (cmp_["summary"] if cmp_ else "not compared")
-    line = (f"nightly {rep['run_id']}: {word} - {detail}; {rows_note}; {res['seconds']:.0f} s; "
-            f"report {res['run_dir'] / 'report.html'}")
+    from harness.gate.coverage import coverage, coverage_text
+    cov = coverage(rep.get("rows", []))
+    line = (f"{coverage_text(cov)}: nightly {rep['run_id']}: {word} - {detail}; {rows_note}; "
+            f"{res['seconds']:.0f} s; report {res['run_dir'] / 'report.html'}")
     return line, GATE_FAILURE if gate else REGRESSION if problems else CLEAN
 
 
@@ -337,4 +339,10 @@ def json_verdict(res: dict, line: str, status: int) -> dict:
             "comparison": cmp_.get("summary"), "rows": dict(Counter(r.get("status") for r in rep["rows"])),
             "baselines": rep.get("baselines"), "baseline_ratios": rep.get("baseline_ratios"),
             "pipeline_ratios": rep.get("pipeline_ratios"), "seconds": round(res["seconds"], 1),
-            "report": str(res["run_dir"] / "report.json")}
+            "report": str(res["run_dir"] / "report.json"), "coverage": _coverage(rep)}
+
+
+def _coverage(rep: dict) -> dict:
+    from harness.gate.coverage import coverage
+    cov = coverage(rep.get("rows", []))
+    return {**cov, "missing": cov["missing"][:200]}

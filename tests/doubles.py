@@ -187,7 +187,7 @@ class OOMBackend(OnnxRuntimeBackend):
 
 
 class UnsupportedBackend(OnnxRuntimeBackend):
-    """An engine that cannot run the graph: its rows are "skipped: unsupported: ..."."""
+    """An engine that cannot run the graph: its rows fail ("unsupported: ...") unless a known limit names them."""
     name = "test-unsupported"
 
     def load(self, path: Path, threads: int) -> None:

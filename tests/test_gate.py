@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from harness.gate.output_metrics import rotation_angle_deg, task_metrics
-from harness.gate.row_checks import accuracy, apply_known_limits, device_proof, load_known_limits
+from harness.gate.known_limits import apply_known_limits, load_known_limits
+from harness.gate.row_checks import accuracy, device_proof
 from harness.gate.validate import validate_dir
 from harness.gate.bounds import load_thresholds
 from models.errors import BadInput
@@ -64,41 +65,66 @@ def test_a_row_outside_its_bounds_fails_with_the_metric_and_a_fallback_row_is_la
     assert r["opencl"]["platform"] == "Portable Computing Language" and r["opencl"]["ran_on_opencl"] is False
 
 
-def test_known_engine_limits_are_unsupported_known_and_a_fixed_one_is_flagged(tmp_path):
-    limits = load_known_limits()
-    rows = [{"variant": "landmarks.tflite.fp16", "backend": "opencl-opencv", "status": "failed",
-             "reason": "crashed: signal SIGSEGV"},
-            {"variant": "blendshapes.tflite.int8-static", "backend": "opencl-opencv", "status": "ok", "reason": ""},
-            {"variant": "landmarks.tflite.fp32", "backend": "opencl-opencv", "status": "failed",
-             "reason": "crashed: signal SIGSEGV"}]
-    apply_known_limits(rows, limits, {"opencl-opencv": "4.14.0.94"})
-    assert rows[0]["status"] == "unsupported" and rows[0]["reason"].startswith("unsupported (known: OpenCV DNN 4.14")
-    assert "segfaults" in rows[1]["known_limit_fixed"]
-    assert rows[2]["status"] == "failed"                       # not a known limit: a new failure
-    other = [{"variant": "landmarks.tflite.fp16", "backend": "opencl-opencv", "status": "failed",
-              "reason": "crashed: signal SIGSEGV"}]
-    apply_known_limits(other, limits, {"opencl-opencv": "4.15.0"})
+LIMIT = ('[[limit]]\nbackend = "opencl-opencv"\nversion = "4.14.*"\nvariants = ["*.tflite.fp16"]\n'
+         'feature = "op:DEQUANTIZE"\nerror = "signal SIGSEGV"\nwhy = "segfaults on fp16 weights"\n')
+
+
+def _row(variant="landmarks.tflite.fp16", status="failed", error="signal SIGSEGV", **kw):
+    return {"variant": variant, "backend": "opencl-opencv", "status": status, "reason": "crashed: signal SIGSEGV",
+            "engine_error": error, **kw}
+
+
+def test_a_known_limit_excuses_only_its_exact_failure_on_a_file_with_its_feature(tmp_path):
+    path = tmp_path / "k.toml"
+    path.write_text(LIMIT)
+    limits = load_known_limits(path)
+    fp16 = lambda row: {"op:DEQUANTIZE", "op:CONV_2D"}       # noqa: E731  (the file's features)
+    rows = [_row(), _row(status="ok", reason="", engine_error=None), _row(error="cv2.error at x.cpp in f"),
+            _row(variant="landmarks.tflite.fp32")]
+    apply_known_limits(rows, limits, {"opencl-opencv": "4.14.0.94"}, fp16)
+    assert rows[0]["status"] == "unsupported" and rows[0]["reason"] == "unsupported (known: segfaults on fp16 weights)"
+    assert rows[0]["known_limit"]["error"] == "signal SIGSEGV"
+    assert rows[1]["known_limit_fixed"] == "segfaults on fp16 weights"        # the limit no longer reproduces
+    assert rows[2]["status"] == "failed" and "error changed" in rows[2]["reason"]   # another error: a finding
+    assert rows[3]["status"] == "failed"                       # a variant no limit names: a new failure
+    no_feature = [_row()]
+    apply_known_limits(no_feature, limits, {"opencl-opencv": "4.14.0.94"}, lambda row: {"op:CONV_2D"})
+    assert no_feature[0]["status"] == "failed"                 # the file lacks what the limit says it has
+    other = [_row()]
+    apply_known_limits(other, limits, {"opencl-opencv": "4.15.0"}, fp16)
     assert other[0]["status"] == "failed"                      # another engine version: not known
+    numbers = [_row(failures=[{"metric": "coef_p99"}])]
+    apply_known_limits(numbers, limits, {"opencl-opencv": "4.14.0.94"}, fp16)
+    assert numbers[0]["status"] == "failed"                    # numbers that are off are never excused
+
+
+def test_the_limits_file_refuses_a_message_pattern_an_accuracy_reason_and_a_loose_feature(tmp_path):
     bad = tmp_path / "k.toml"
-    bad.write_text('[[limit]]\nbackend = "x"\n')
-    with pytest.raises(BadInput, match="misses"):
-        load_known_limits(bad)
+    for text, match in [('[[limit]]\nbackend = "x"\n', "misses"),
+                        (LIMIT.replace('error = "signal SIGSEGV"', 'error = "signal SIGSEGV"\nreason = "crash"'),
+                         "not accepted"),
+                        (LIMIT.replace('"signal SIGSEGV"', '"accuracy (coef_p99 0.01"'), "no engine failure"),
+                        (LIMIT.replace('"signal SIGSEGV"', '"cv2.error"'), "no engine failure"),
+                        (LIMIT.replace('"op:DEQUANTIZE"', '"int8"'), "feature")]:
+        bad.write_text(text)
+        with pytest.raises(BadInput, match=match):
+            load_known_limits(bad)
+    assert all(lim["error"] and lim["feature"] for lim in load_known_limits())    # the shipped file loads
 
 
-def test_quick_does_not_run_a_known_engine_limit_and_the_full_run_flags_it_fixed(tmp_path):
+def test_quick_runs_a_known_limited_row_and_flags_a_limit_that_no_longer_reproduces(tmp_path):
+    from harness.gate.known_limits import file_features
     from harness.timing.bench import run_bench
     from quantization.export import export_all
     art = tmp_path / "art"
     export_all(art, [MODEL], variants="onnx.fp32", progress=False)
+    feature = sorted(f for f in file_features(next(art.rglob("*.onnx")), "onnx") if f.startswith("op:"))[0]
     lim = tmp_path / "limits.toml"
-    lim.write_text('[[limit]]\nbackend = "onnxruntime"\nversion = "*"\nvariants = ["*.onnx.fp32"]\n'
-                   'reason = "never"\nwhy = "a limit this engine no longer has"\n')
+    lim.write_text(f'[[limit]]\nbackend = "onnxruntime"\nversion = "*"\nvariants = ["*.onnx.fp32"]\n'
+                   f'feature = "{feature}"\nerror = "signal SIGSEGV"\nwhy = "a limit this engine no longer has"\n')
     kw = dict(backends=["onnxruntime"], threads=(1,), progress=False, n_eval=8, known_limits=lim)
     (quick,) = run_bench(art, quick=True, **kw)["rows"]
-    assert quick["status"] == "unsupported" and quick["p50_ms"] is None
-    assert quick["reason"] == "unsupported (known: a limit this engine no longer has; not run by --quick)"
-    (full,) = run_bench(art, quick=False, repeats=1, op_profiles=False, **kw)["rows"]
-    assert full["status"] == "ok" and full["known_limit_fixed"] == "a limit this engine no longer has"
+    assert quick["status"] == "ok" and quick["known_limit_fixed"] == "a limit this engine no longer has"
 
 
 def test_every_repeat_gives_the_same_number_of_timed_runs():

@@ -100,7 +100,7 @@ def test_interpolated_landmark_weights_are_blended_and_said_on_the_card():
     import torch
 
     from models.landmarks.ship import interpolation_text
-    spec = importlib.util.spec_from_file_location("landmark_interpolate", REPO / "scripts" / "landmark_interpolate.py")
+    spec = importlib.util.spec_from_file_location("landmark_interpolate", REPO / "research" / "landmark_interpolate.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     base = {"w": torch.zeros(3), "bn.num_batches_tracked": torch.tensor(5)}
@@ -139,7 +139,7 @@ def test_a_factor_graft_adds_the_run_minus_its_control_and_the_card_says_so(tmp_
     import torch
 
     from models.landmarks.ship import interpolation_text
-    spec = importlib.util.spec_from_file_location("factor_ablation", REPO / "scripts" / "factor_ablation.py")
+    spec = importlib.util.spec_from_file_location("factor_ablation", REPO / "research" / "factor_ablation.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     state = lambda w, var: {"w": torch.full((2,), w), "bn.running_var": torch.full((2,), var)}  # noqa: E731

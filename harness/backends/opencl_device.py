@@ -182,6 +182,13 @@ def enumerate_in_process() -> tuple[list[CLDevice], str]:
     return out, ""
 
 
+def device_key(spec: str | None = None) -> str:
+    """``platform|device|driver version`` of the device ``spec`` picks ("" when none): what outputs kept from
+    an earlier run are keyed on besides the engine's version (a driver update must not reuse them)."""
+    dev, _ = pick_device(spec)
+    return f"{dev.platform}|{dev.device}|{dev.driver_version}" if dev is not None else ""
+
+
 def pick_device(spec: str | None = None, devices: list[CLDevice] | None = None) -> tuple[CLDevice | None, str]:
     """The device to run on, or (None, reason). ``spec`` defaults to $BLENDBENCH_OPENCL_DEVICE."""
     reason = ""

@@ -138,6 +138,10 @@ class OpenCLOpenCVBackend:
                 continue
         return "unknown"
 
+    def device_key(self) -> str:
+        """The OpenCL device and driver this backend runs on (kept outputs are keyed on it)."""
+        return cld.device_key(self.device_spec)
+
     def available(self) -> tuple[bool, str]:
         if importlib.util.find_spec("cv2") is None:
             return False, "opencv-python-headless not installed"

@@ -75,6 +75,10 @@ class OpenCLTinygradBackend:
                                 f"not {dev.device!r} on platform {dev.platform_index}")
         return dev, tg, ""
 
+    def device_key(self) -> str:
+        """The OpenCL device and driver this backend runs on (kept outputs are keyed on it)."""
+        return cld.device_key(self.device_spec)
+
     def available(self) -> tuple[bool, str]:
         if importlib.util.find_spec("tinygrad") is None:
             return False, "tinygrad not installed"

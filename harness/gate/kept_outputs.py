@@ -3,8 +3,9 @@
 An OpenCL engine on PoCL takes 25-140 ms a sample: its two 64-sample sets cost 80-95 s of every nightly
 (both OpenCL engines, all their files), for outputs that are the same bits night after night as long as the
 file, the engine and the inputs are. The bench keeps them here, keyed by the file's sha256, the backend and
-its version, the thread count and the sha256 of the input arrays; the next run reruns only the first
-``SUBSET_N`` samples of each set (in the row's first timing worker, after its timing) and takes the kept
+its version (with the OpenCL device and driver version for OpenCL engines), the thread count and the sha256 of the input arrays; the next run reruns only the first
+``SUBSET_N`` samples of each set drawn with the night's seed (in the row's first timing worker, after its
+timing) and takes the kept
 outputs when those come out bit-identical (a changed
 driver, device or kernel cache shows there), else it runs the whole sets again. Entries older than
 ``KEEP_DAYS`` are not used (and removed), so every file's sets are run in full at least weekly.
@@ -85,14 +86,15 @@ def note(when: float) -> str:
     """The row's ``accuracy_note`` when its outputs were kept from the run at ``when`` (epoch seconds)."""
     from harness.gate.row_checks import SUBSET_N
     return (f"outputs kept from {time.strftime('%Y-%m-%d %H:%M', time.gmtime(when))} UTC (same file, engine "
-            f"version, threads and inputs; the first {SUBSET_N} samples per set rerun bit-identical; "
+            f"version, device, threads and inputs; {SUBSET_N} samples per set drawn with tonight's seed rerun "
+            f"bit-identical; "
             f"harness.gate.kept_outputs)")
 
 
 class Keep:
     """One bench row's kept outputs, for a slow engine only (a backend with ``eval_n``; the others are
     fast enough to run their sets every time): ``lookup`` gives (kept outputs, when stored) or None; the bench
-    reruns the first ``SUBSET_N`` samples per set in the row's first timing worker and takes them when those
+    reruns ``SUBSET_N`` samples per set (the night's seed) in the row's first timing worker and takes them when those
     come out bit-identical; ``store`` keeps a full run's."""
 
     def __init__(self, artifact_dir: Path, variant, backend, version: str | None, threads: int, ref: dict, lock):

@@ -7,27 +7,18 @@
   (``accuracy_note``) and reuses its metrics; a row at another thread count shows that on the first
   ``SUBSET_N`` samples per set (``subset_feed``) and runs the whole sets only when they differ.
 * :func:`device_proof` copies an OpenCL engine's proof of device (``profile()``: platform, device,
-  ``ran_on_opencl``, layer targets, CPU-fallback layer counts) into ``row["opencl"]`` (``row["device"]``
-  is the device profile the row was measured on); a net the engine
-  moved to its CPU target gets status ``fallback`` (reason ``fallback: ran on CPU ...``), never counted
-  as an OpenCL result.
-* :func:`apply_known_limits` turns a failed/unsupported row that matches ``harness/gate/known_limits.toml``
-  (same backend, engine version, variant, reason) into status ``unsupported`` with reason
-  ``unsupported (known: <why>)``; an ok row a known limit names is flagged ``known_limit_fixed``.
+  ``ran_on_opencl``, layer targets, CPU-fallback layer counts) into ``row["opencl"]``; a net the engine
+  moved to its CPU target gets status ``fallback``, one with some layers on the CPU ``partial`` ("partial:
+  K of N layers on the CPU"): neither is an OpenCL latency result, and both are gated on their numbers.
 """
 from __future__ import annotations
 
-import fnmatch
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-from models.errors import BadInput
-
-KNOWN_LIMITS = Path(__file__).with_name("known_limits.toml")
 ACCURACY_FIELDS = ("max_abs", "mean_abs", "cosine", "cosine_min", "mne_lips", "mne_eyes", "mne_avg",
                    "mne_avg_noisy", "dmne", "dmne_noisy")
 
@@ -72,27 +63,35 @@ class RowJob:
     pending: tuple | None = None    # (Keep, (kept outputs, stored when)): kept outputs to check after timing
 
 
-SUBSET_N = 8       # samples per set a row at another thread count runs first (bench: ``subset_feed``)
+CHECKED = ("ok", "fallback", "partial")     # rows that ran to the end: their numbers are gated
+SUBSET_N = 32      # samples per set a row checks first against outputs it may reuse (bench: ``subset_feed``)
+FULL_CHECK_EVERY = 7    # every row checks its whole sets at least once in this many nightlies (bench: full_slot)
 
 
-def subset_feed(ref: dict, k: int, work: Path) -> dict[str, Path]:
-    """The first ``k`` samples per set of ``ref``'s held-out inputs, as npz files (written once per reference).
-    A row at another thread count than the first runs these; bit-identical to the first-thread row's outputs
-    on them, that row's metrics stand, else the row runs the whole sets (``bench``)."""
-    if k not in ref.setdefault("subset_npz", {}):
+def subset_index(n: int, k: int, seed: int) -> np.ndarray:
+    """``k`` of ``n`` sample indices, drawn with the night's ``seed`` (sorted): every night other inputs."""
+    return np.sort(np.random.default_rng(seed).choice(n, size=min(k, n), replace=False))
+
+
+def subset_feed(ref: dict, idx: np.ndarray, work: Path) -> dict[str, Path]:
+    """The samples ``idx`` per set of ``ref``'s held-out inputs, as npz files (written once per reference and
+    index set). A row that may reuse other outputs (the first thread count's, or kept ones) runs these first;
+    bit-identical to those outputs there, they stand, else the row runs the whole sets (``bench``)."""
+    key = hash(idx.tobytes())
+    if key not in ref.setdefault("subset_npz", {}):
         paths = {}
         for s, p in ref["npz"].items():
-            dst = Path(work) / f"{Path(p).stem}.first{k}.npz"
+            dst = Path(work) / f"{Path(p).stem}.subset{len(idx)}-{abs(key) % 10**8}.npz"
             with np.load(p) as z:
-                np.savez(dst, **{name: z[name][:k] for name in z.files})
+                np.savez(dst, **{name: z[name][idx] for name in z.files})
             paths[s] = dst
-        ref["subset_npz"][k] = paths
-    return ref["subset_npz"][k]
+        ref["subset_npz"][key] = paths
+    return ref["subset_npz"][key]
 
 
-def first_k(out: dict, k: int) -> dict:
-    """{set: {output: array}} cut to the first ``k`` samples of every set (pure)."""
-    return {s: {name: a[:k] for name, a in o.items()} for s, o in out.items()}
+def pick(out: dict, idx: np.ndarray) -> dict:
+    """{set: {output: array}} cut to the samples ``idx`` of every set (pure)."""
+    return {s: {name: a[idx] for name, a in o.items()} for s, o in out.items()}
 
 
 def read_outputs(dsts: dict) -> dict | None:
@@ -118,10 +117,13 @@ def check_rows(jobs: list[RowJob], refs: dict, registry, thresholds: Mapping) ->
     for job in jobs:
         row, v = job.row, job.v
         ref = refs.get((reference_key(v, registry), job.n))
-        if ref is None or row["status"] not in ("ok", "fallback"):
+        if ref is None or row["status"] not in CHECKED:
             continue
         row["reference"], row["accuracy_n"] = ref["label"], ref["n"]
         out = job.outputs
+        if out is not None and (v.reference or {}).get("parity") is False:    # an import without a reference
+            task_metrics_only(row, registry.spec(v.model), ref["sets"], out, v.compare_outputs)
+            continue
         if ref["out"] is None or out is None:
             why = f"reference failed: {ref['reason']}" if ref["out"] is None else "outputs unreadable"
             row.update(status="failed", reason=f"accuracy: no outputs to compare ({why})")
@@ -138,6 +140,23 @@ def check_rows(jobs: list[RowJob], refs: dict, registry, thresholds: Mapping) ->
                 continue
         seen.setdefault(key, (out, metrics, row["threads"]))
         accuracy(row, metrics, thresholds, compared(registry.spec(v.model).outputs, v.compare_outputs), note)
+
+
+def task_metrics_only(row: dict, spec, sets: dict, out: dict, outputs=None) -> None:
+    """A row of an import without a reference: the task metrics of its own outputs (``spec.score``'s MNE per
+    held-out set) and no parity bound, since its outputs are compared with nothing; non-finite outputs fail."""
+    from harness.gate.output_metrics import EVAL_SETS
+    row.update(reference_kind="none", accuracy_note="no reference given: task metrics only, no parity bounds")
+    for s in EVAL_SETS:
+        o = {k: out[s][k] for k in (outputs or out[s])}
+        if not all(np.isfinite(a).all() for a in o.values()):
+            row.update(status="failed", reason=f"accuracy: outputs not finite ({s} set)")
+            return
+        mne = spec.score(o, sets[s])
+        if s == "clean":
+            row.update({f"mne_{p}": float(mne[p]) if p in mne else None for p in ("lips", "eyes", "avg")})
+        else:
+            row["mne_avg_noisy"] = float(mne["avg"])
 
 
 def identical(a: dict, b: dict) -> bool:
@@ -161,7 +180,7 @@ def accuracy(row: dict, metrics: dict | None, thresholds: Mapping, outputs_spec,
     if verdict is None:
         return
     row["limiting"] = verdict["limiting"]
-    if verdict["failures"] and row["status"] == "ok":
+    if verdict["failures"] and row["status"] in CHECKED:
         row.update(status="failed", reason=reason_text(verdict["failures"]), failures=verdict["failures"])
 
 
@@ -176,50 +195,14 @@ def device_proof(row: dict, profile: dict | None) -> None:
                                    "failed_opencl_programs", "opencv_opened_device", "tinygrad_opened_device",
                                    "jit_captured_kernels", "jit_kernel_devices") if k in ev})
     row["opencl"] = dev
-    if not dev["ran_on_opencl"] and row["status"] == "ok":
+    if row["status"] != "ok":
+        return
+    if not dev["ran_on_opencl"]:
         targets = ev.get("layer_targets") or {}
         where = ", ".join(f"{n} layers on {t}" for t, n in targets.items()) or "outputs not on the OpenCL device"
         row.update(status="fallback", reason=f"fallback: ran on CPU ({where}; device {dev.get('device')})")
-
-
-def load_known_limits(path: str | Path | None = None) -> list[dict]:
-    """``[[limit]]`` tables: backend, version (glob), variants (globs), reason (regex), why."""
-    path = Path(path or KNOWN_LIMITS)
-    from harness.toml_files import read_toml
-    data = read_toml(path, "known-limits file")
-    out = []
-    for i, lim in enumerate(data.get("limit", [])):
-        missing = {"backend", "version", "variants", "reason", "why"} - set(lim)
-        if missing:
-            raise BadInput(f"{path}: [[limit]] #{i + 1} misses {', '.join(sorted(missing))}")
-        try:
-            re.compile(lim["reason"])
-        except re.error as e:
-            raise BadInput(f"{path}: [[limit]] #{i + 1} reason is not a regex ({e})") from None
-        out.append(lim)
-    return out
-
-
-def _matches(lim: dict, row: dict, version: str | None) -> bool:
-    return (row.get("backend") == lim["backend"] and fnmatch.fnmatch(version or "", lim["version"])
-            and any(fnmatch.fnmatch(row.get("variant") or "", v) for v in lim["variants"]))
-
-
-def known_limit(limits: list[dict], row: dict, version: str | None) -> dict | None:
-    """The first limit naming ``row``'s backend, engine version and variant (whatever the reason), else None."""
-    return next((lim for lim in limits if _matches(lim, row, version)), None)
-
-
-def apply_known_limits(rows: list[dict], limits: list[dict], versions: Mapping) -> None:
-    """Known engine limits (module docstring); ``versions`` {backend: engine version}."""
-    for row in rows:
-        version = row.get("backend_version") or versions.get(row.get("backend"))
-        for lim in limits:
-            if not _matches(lim, row, version):
-                continue
-            if row["status"] in ("failed", "skipped") and re.search(lim["reason"], row.get("reason") or ""):
-                row.update(status="unsupported", reason=f"unsupported (known: {lim['why']})",
-                           engine_reason=row.get("reason"))
-            elif row["status"] == "ok":
-                row["known_limit_fixed"] = lim["why"]
-            break
+    elif ev.get("cpu_fallback_layers"):
+        # part of the graph on the CPU: no OpenCL latency result, but its numbers are gated like any row's
+        types = ", ".join(f"{k} x{n}" for k, n in (ev.get("cpu_fallback_layer_types") or {}).items())
+        row.update(status="partial", reason=f"partial: {ev['cpu_fallback_layers']} of {ev.get('layers', '?')} "
+                                            f"layers on the CPU" + (f" ({types})" if types else ""))

@@ -17,7 +17,7 @@ def _f(v, nd=3) -> str:
 
 def opencl_table(rows: list[dict]) -> tuple | None:
     """Every OpenCL row that ran: platform, device, ran_on_opencl, target, fallback layer counts."""
-    ran = [r for r in rows if r.get("backend") in OPENCL_BACKENDS and r.get("status") in ("ok", "fallback")]
+    ran = [r for r in rows if r.get("backend") in OPENCL_BACKENDS and r.get("status") in ("ok", "fallback", "partial")]
     if not ran:
         return None
     out = []

@@ -168,7 +168,7 @@ def status_counts(rep: dict) -> Counter:
 def failure_summary(rep: dict) -> str:
     """One line: how many rows failed/skipped/lost (a device host died) and the commonest reasons."""
     parts = []
-    for status in ("failed", "fallback", "unsupported", "skipped", "lost"):
+    for status in ("failed", "fallback", "partial", "unsupported", "skipped", "lost"):
         reasons = Counter((r.get("reason") or "no reason given").splitlines()[0][:120]
                           for r in rep["rows"] if r.get("status") == status)
         if reasons:
@@ -278,8 +278,18 @@ def markdown_table(title: str, header: list[str], rows: list[list[str]], note: s
     return lines + [""]
 
 
+def coverage_line(rep: dict) -> str:
+    """The report's first line: ``measured N of M planned rows`` and what is missing, by reason."""
+    from harness.gate.coverage import coverage, coverage_text
+    cov = coverage(rep.get("rows") or [])
+    why = Counter(f"{m['status']}: {m['why'][:90]}" for m in cov["missing"])
+    missing = "; ".join(f"{n} × {w}" for w, n in why.most_common(6)) + (
+        f"; +{len(why) - 6} other reasons" if len(why) > 6 else "")
+    return coverage_text(cov) + (f"; not measured: {missing}" if missing else "; every planned row measured")
+
+
 def render_markdown(rep: dict, plot_files: dict[str, str]) -> str:
-    lines = [f"# blendbench report {rep['run_id']}", ""]
+    lines = [f"# blendbench report {rep['run_id']}", "", f"**{coverage_line(rep)}**", ""]
     for table in report_tables(rep):
         lines += markdown_table(*table)
     if plot_files:
@@ -302,7 +312,8 @@ def render_html(rep: dict, plots: dict[str, bytes | None]) -> str:
 
     e = html.escape
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>blendbench {e(rep['run_id'])}</title>"
-             f"<style>{CSS}</style></head><body><h1>blendbench report {e(rep['run_id'])}</h1>"]
+             f"<style>{CSS}</style></head><body><h1>blendbench report {e(rep['run_id'])}</h1>",
+             f"<p class='coverage'><b>{e(coverage_line(rep))}</b></p>"]
     tables = report_tables(rep)
     for i, (title, header, rows, note) in enumerate(tables):
         parts.append(f"<h2>{e(title)}</h2>")

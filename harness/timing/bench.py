@@ -13,6 +13,23 @@ count and samples as a check ``validate`` ran in this process takes that worker'
 outputs (``harness.gate.eval_cache``); a row at another thread count than the first runs
 the first ``SUBSET_N`` samples per set, and only if its numbers differ from the
 first thread count's there, the whole sets.
+
+The result: ``{"rows": [row], "machine": machine_info() + loadavg_end,
+"versions": {backend: version|None}, "overhead": {"median_pct", "rows":
+[{variant, backend, threads, p50_ms, bare_p50_ms, overhead_pct}]},
+"protocol": {...}}``. A row has every key of the CONTRACTS.md row schema
+(``ROW_KEYS``; ``gflops`` is None here) plus "bytes", "sha256" (the artifact's), "reference",
+"repeats", "runs_per_repeat", "repeat_p50_ms", "repeat_mean_ms", "repeat_p10_ms", "timing_protocol",
+"bare_p50_ms", "overhead_pct",
+"backend_version", "bench_s" (wall seconds of its latency workers), "op_profile" (where the runtime
+gives one), the accuracy and per-output metrics of its own outputs (``harness.gate.row_checks``; slow
+engines, a backend class's ``eval_n``, on fewer samples per set) and "device" (OpenCL rows: the
+proof of device). Statuses: "ok"; "failed" (crash, hang, load error, or ``accuracy (<metric>
+<value> > <bound>)``, its latency kept; or the engine cannot run the file, "unsupported: ..."); "skipped"
+(the backend is not installed here); "fallback" (an OpenCL engine ran the net on its CPU target);
+"partial" (part of the graph ran on the CPU); "unsupported" (a failure that a known engine limit names
+exactly, ``harness.gate.known_limits``). The run goes on; ``result["coverage"]`` says how many of the
+planned rows were measured and why the others were not (:func:`coverage`).
 """
 from __future__ import annotations
 
@@ -21,17 +38,18 @@ import statistics
 import tempfile
 import threading
 import time
+import zlib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
+import numpy as np
+
 from models.errors import BadInput
 
-from harness.gate import eval_cache
 
-from harness.gate import kept_outputs
-from harness.gate.accuracy import (PARALLEL_WORKERS, Artifact, Models, eval_sets, measure,
+from harness.gate.accuracy import (PARALLEL_WORKERS, Artifact, Models, eval_sets,
                               reference_key, select_models, write_eval_npz)
 from harness.backends import BACKENDS, backends_for, resolve_backend
 from harness.backends.base import samples_for
@@ -41,8 +59,10 @@ from harness.timing.rows import TIMING_PROTOCOL, bench_variants, empty_row, merg
 from harness.machine import machine_info
 from harness.workers.runner import run_worker
 from harness.progress import Steps
-from harness.gate.row_checks import (SUBSET_N, RowJob, device_proof, first_k, identical, read_outputs,
-                                      references, subset_feed)
+from harness.timing.outputs import accuracy_note, engine_failed, output_check, own_outputs, settle_outputs
+from harness.gate.coverage import coverage
+from harness.gate.row_checks import (FULL_CHECK_EVERY, SUBSET_N, RowJob, device_proof, read_outputs, references,
+                                      subset_feed, subset_index)
 
 # rows_at_once: rows of t threads are timed cpu_count // t at a time (harness.timing.plan.pass_plan): on 2
 # cores two 1-thread rows side by side, a 2-thread row alone; False times one row at a time
@@ -59,7 +79,8 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
               op_profiles: bool | None = None, config: str | Path | None = None,
               only_models: Sequence[str] | None = None, eval_images: str | Path | None = None,
               eval_data: str | Path | None = None, checkpoint: str | Path | None = None,
-              known_limits: str | Path | None = None) -> dict:
+              known_limits: str | Path | None = None, check_seed: int | None = None,
+              full_slot: int | None = None) -> dict:
     """Benchmark every variant of ``artifact_dir/manifest.json`` (plus the torch
     fp32 reference of each model) on every selected backend that loads it.
 
@@ -77,26 +98,18 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     (``harness.gate.reference``); ``known_limits``: engine-limits file (default ``harness/gate/known_limits.toml``);
     ``only_models``: bench only the
     manifest's variants of these models (globs); ``eval_images`` / ``eval_data``: labelled data of the
-    landmark / blendshape task, scored per row beside the synthetic MNE (``harness.gate.labelled``).
+    landmark / blendshape task, scored per row beside the synthetic MNE (``harness.gate.labelled``);
+    ``check_seed``: the seed of tonight's subsets (a row that may reuse outputs checks ``SUBSET_N`` samples per
+    set drawn with it; default: drawn now, recorded in each row); ``full_slot``: rows whose key falls in this
+    slot of ``FULL_CHECK_EVERY`` check their whole sets tonight whatever they could reuse (the nightly turns
+    the slot night by night; None: no row is forced).
 
-    Returns ``{"rows": [row], "machine": machine_info() + loadavg_end,
-    "versions": {backend: version|None}, "overhead": {"median_pct", "rows":
-    [{variant, backend, threads, p50_ms, bare_p50_ms, overhead_pct}]},
-    "protocol": {...}}``. A row has every key of the CONTRACTS.md row schema
-    (``ROW_KEYS``; ``gflops`` is None here) plus "bytes", "sha256" (the artifact's), "reference",
-    "repeats", "runs_per_repeat", "repeat_p50_ms", "repeat_mean_ms", "repeat_p10_ms", "timing_protocol",
-    "bare_p50_ms", "overhead_pct",
-    "backend_version", "bench_s" (wall seconds of its latency workers), "op_profile" (where the runtime
-    gives one), the accuracy and per-output metrics of its own outputs (``harness.gate.row_checks``; slow
-    engines, a backend class's ``eval_n``, on fewer samples per set) and "device" (OpenCL rows: the
-    proof of device). Statuses: "ok"; "failed" (crash, hang, load error, or ``accuracy (<metric>
-    <value> > <bound>)``, its latency kept); "skipped" (backend missing, or the engine says
-    "unsupported: ..."); "fallback" (an OpenCL engine ran the net on its CPU target); "unsupported"
-    (a known engine limit, ``harness/gate/known_limits.toml``; with ``quick`` such a row is not run at all).
-    The run goes on.
+    Returns the rows and what they were measured on (module docstring, "The result").
     """
     run = _settings(artifact_dir, threads, quick, repeats, models, timeout, n_eval, seed, accuracy, protocol,
                     op_profiles, checkpoint, known_limits)
+    run.check_seed = int(check_seed) if check_seed is not None else int.from_bytes(os.urandom(4), "little") >> 1
+    run.full_slot = full_slot
     from harness.gate import labelled
     real_sets = labelled.load_sets(eval_images, eval_data) if accuracy else []
     run.variants, run.problems = bench_variants(run.artifact_dir)
@@ -119,7 +132,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
             run.refs_out = references([(j.row, j.v, j.b) for j in run.jobs], want, run.registry, run.seed,
                                       run.work, run.timeout, step)
             with ThreadPoolExecutor(PARALLEL_WORKERS) as pool:
-                list(pool.map(lambda j: _own_outputs(run, j), firsts))
+                list(pool.map(lambda j: own_outputs(run, j), firsts))
             run.accuracy_s = time.perf_counter() - t_acc
             _timing_passes(run)
             if run.op_profiles:
@@ -162,9 +175,19 @@ class _Run:
     lock: threading.Lock = field(default_factory=threading.Lock)
     step: Callable = print
     accuracy_s: float = 0.0
+    check_seed: int = 0
+    full_slot: int | None = None
 
     def ref_of(self, job: RowJob) -> dict | None:
         return self.refs_out.get((reference_key(job.v, self.registry), job.n))
+
+    def full_check(self, job: RowJob) -> bool:
+        """Tonight this row checks its whole sets (the rotation: each row once in ``FULL_CHECK_EVERY`` nights)."""
+        key = f"{job.v.name}/{job.b.name}/{job.row['threads']}".encode()
+        return self.full_slot is not None and zlib.crc32(key) % FULL_CHECK_EVERY == self.full_slot % FULL_CHECK_EVERY
+
+    def subset(self, job: RowJob) -> np.ndarray:
+        return subset_index(job.n, SUBSET_N, self.check_seed)
 
     def first_job(self, job: RowJob) -> RowJob | None:
         """The row of the same file and backend at the first thread count."""
@@ -175,7 +198,7 @@ class _Run:
 def _settings(artifact_dir, threads, quick, repeats, models, timeout, n_eval, seed, accuracy, protocol,
               op_profiles, checkpoint, known_limits) -> _Run:
     """The run's protocol from the arguments (``QUICK`` or ``FULL``, overridden)."""
-    from harness.gate.row_checks import load_known_limits
+    from harness.gate.known_limits import load_known_limits
     threads = [int(t) for t in threads]
     if not threads or any(t < 1 for t in threads):
         raise BadInput(f"--threads {threads}: thread counts must be positive integers")
@@ -217,7 +240,6 @@ def _references_to_time(run: _Run) -> list[Artifact]:
 
 def _plan_rows(run: _Run, refs: list[Artifact], quick: bool) -> None:
     """One row per variant x backend x threads; the runnable ones become jobs."""
-    from harness.gate.row_checks import known_limit
     for v in refs + run.variants:
         for cls in backends_for(v.format, run.selected):
             b = run.instances[cls]
@@ -227,12 +249,6 @@ def _plan_rows(run: _Run, refs: list[Artifact], quick: bool) -> None:
                     run.rows.append(empty_row(v, b.name, t, "failed", run.problems[v.name]))
                 elif not ok:
                     run.rows.append(empty_row(v, b.name, t, "skipped", f"skipped: {why}"))
-                elif quick and (lim := known_limit(run.limits, {"backend": b.name, "variant": v.name},
-                                                   run.versions[b.name])):
-                    # a smoke run does not spend workers on what this engine version is known not to run;
-                    # the full nightly still runs it (and flags a limit that no longer holds)
-                    run.rows.append(empty_row(v, b.name, t, "unsupported",
-                                              f"unsupported (known: {lim['why']}; not run by --quick)"))
                 else:
                     row = empty_row(v, b.name, t)
                     run.rows.append(row)
@@ -246,35 +262,6 @@ def _latency_feeds(run: _Run) -> None:
         run.feeds[model] = write_eval_npz({"clean": sets["clean"]}, run.work, f"{model}-latency")["clean"]
 
 
-def _own_outputs(run: _Run, job: RowJob) -> None:
-    """A first-thread-count row's outputs: validate's (same file, runtime, threads, samples), kept ones (slow
-    engines), else a worker's, before any row is timed (no timed row beside accuracy jobs)."""
-    row, v, b = job.row, job.v, job.b
-    ref = run.ref_of(job)
-    if ref is None:
-        return
-    done = eval_cache.measured_outputs(v, b.name, row["threads"], run.registry.spec(v.model), job.n, run.seed)
-    if done is not None:
-        job.outputs, job.source = done, "validate"
-        return
-    keep = kept_outputs.Keep(run.artifact_dir, v, b, run.versions.get(b.name), row["threads"], ref, run.lock)
-    if (kept := keep.lookup()) is not None:
-        job.pending = (keep, kept)      # checked in the row's first timing worker, after its timing
-        with run.lock:
-            run.step(f"{v.name} {b.name} t={row['threads']} outputs kept (first {SUBSET_N} rerun after its timing)")
-        return
-    with run.lock:
-        run.step(f"{v.name} {b.name} t={row['threads']} outputs")
-    res, out = measure(v, b, ref["npz"], run.work, run.timeout, row["threads"])
-    if res.get("unsupported"):
-        row.update(status="skipped", reason=f"skipped: {res['unsupported']}")
-    elif out is None:
-        row.update(status="failed", reason=res.get("reason", "failed"))
-    else:
-        keep.store(out)
-    job.outputs = out
-
-
 def _timing_passes(run: _Run) -> None:
     """The interleaved repeats: each pass times every ok row (first-thread-count rows first)."""
     for rep in range(run.repeats):
@@ -283,21 +270,6 @@ def _timing_passes(run: _Run) -> None:
         for slots, jobs in pass_plan(todo, run.threads, run.cfg.get("rows_at_once", True)):
             with ThreadPoolExecutor(min(slots, len(jobs))) as pool:
                 list(pool.map(lambda j: _time_row(run, j, rep), jobs))
-
-
-def _output_check(run: _Run, job: RowJob, rep: int) -> tuple[dict | None, dict | None, int | None]:
-    """What the row's first timing worker also computes after its timing: (reference, base outputs to compare
-    with, samples per set to run). First-thread rows with kept outputs check those; other thread counts check
-    theirs against the first-thread row's, on the first ``SUBSET_N`` samples per set."""
-    if rep != 0 or not (job.row["threads"] != run.threads[0] or job.pending):
-        return None, None, None
-    ref = run.ref_of(job)
-    if not ref:
-        return None, None, None
-    first = run.first_job(job)
-    base = job.pending[1][0] if job.pending else (first.outputs if first is not None else None)
-    k = SUBSET_N if base is not None and SUBSET_N < job.n else None
-    return ref, base, k
 
 
 def _time_row(run: _Run, job: RowJob, rep: int) -> None:
@@ -309,21 +281,18 @@ def _time_row(run: _Run, job: RowJob, rep: int) -> None:
                 "adapter": v.adapter,
                 "latency": {**latency_config(run.cfg, b, run.protocol, rep, row["threads"] == run.threads[0]),
                             "feed": str(run.feeds[v.model])}}
-    ref, base, k = _output_check(run, job, rep)
+    ref, base, k = output_check(run, job, rep)
     dsts = {}
     if ref:
         with run.lock:
-            feed_npz = subset_feed(ref, k, run.work) if k else ref["npz"]
+            feed_npz = subset_feed(ref, k, run.work) if k is not None else ref["npz"]
         dsts = {s: run.work / f"out-{id(row)}-{s}.npz" for s in ref["npz"]}
         job_spec["run"] = [[str(feed_npz[s]), str(dsts[s])] for s in ref["npz"]]
     res = run_worker(b, job_spec, timeout=run.timeout, workdir=run.work)
     row["bench_s"] = round((row.get("bench_s") or 0.0) + res.get("wall_s", 0.0), 2)
-    load = {"loadavg_before": res.get("loadavg_before"), "loadavg_after": res.get("loadavg_after")}
-    if res.get("unsupported"):
-        row.update(status="skipped", reason=f"skipped: {res['unsupported']}", **load)
-        return
     if res.get("status") != "ok":
-        row.update(status="failed", reason=res.get("reason", "failed"), **load)
+        engine_failed(row, res)
+        row.update(loadavg_before=res.get("loadavg_before"), loadavg_after=res.get("loadavg_after"))
         return
     job.results.append(res)
     if rep == 0:
@@ -331,47 +300,35 @@ def _time_row(run: _Run, job: RowJob, rep: int) -> None:
         if res.get("setup"):        # what the worker set before loading (LiteRT: "AMX denied")
             row["worker_setup"] = res["setup"]
         if ref:
-            _settle_outputs(run, job, ref, base, k, read_outputs(dsts))
-
-
-def _settle_outputs(run: _Run, job: RowJob, ref: dict, base, k, got) -> None:
-    """The row's outputs after its check: the base ones when bit-identical on the subset, else the whole sets."""
-    if k and got is not None and identical(first_k(base, k), got):
-        job.outputs = base                  # the kept outputs, or the first-thread row's
-        if job.pending:
-            job.source, job.kept_at = "kept", job.pending[1][1]
-        else:
-            job.source = "subset"
-        return
-    # other numbers (or sets too small to cut): the whole sets, to be scored (and kept)
-    job.outputs = measure(job.v, job.b, ref["npz"], run.work, run.timeout, job.row["threads"])[1] if k else got
-    if job.pending and job.outputs is not None:
-        job.pending[0].store(job.outputs)
+            settle_outputs(run, job, ref, base, k, read_outputs(dsts))
 
 
 def _finish_rows(run: _Run, real: dict, config) -> None:
     """Latency pooled into the rows, labelled scores, the accuracy checks and notes, the known limits."""
     from harness.gate.bounds import load_thresholds
-    from harness.gate.row_checks import apply_known_limits, check_rows
+    from harness.gate.known_limits import apply_known_limits, file_features
+    from harness.gate.row_checks import check_rows
     results = {id(j.row): j.results for j in run.jobs}
     for row in run.rows:
         reps = results.get(id(row))
-        if row["status"] in ("ok", "fallback") and reps:
+        if row["status"] in ("ok", "fallback", "partial") and reps:
             merge_latency(row, reps)
         if row["status"] != "skipped":
             row.update(real.get((row["variant"], row["backend"]), {}))
     if run.accuracy:
         check_rows(run.jobs, run.refs_out, run.registry, load_thresholds(config))
         for job in run.jobs:
-            if job.source == "validate":
-                job.row["accuracy_note"] = ("outputs from validate's worker (same file, runtime, thread count and "
-                                            "samples)")
-            elif job.source == "kept":
-                job.row["accuracy_note"] = kept_outputs.note(job.kept_at)
-            elif job.source == "subset":
-                job.row["accuracy_note"] = (f"outputs on the first {SUBSET_N} samples per set bit-identical to the "
-                                            f"{run.threads[0]}-thread row's: its metrics reused")
-    apply_known_limits(run.rows, run.limits, run.versions)
+            accuracy_note(run, job)
+    paths = {v.name: (v.path, v.format) for v in run.variants}
+    feats: dict = {}
+
+    def features(row: dict) -> set[str]:
+        if row["variant"] not in feats:
+            path, fmt = paths.get(row["variant"], (None, None))
+            feats[row["variant"]] = file_features(path, fmt) if path else set()
+        return feats[row["variant"]]
+
+    apply_known_limits(run.rows, run.limits, run.versions, features)
 
 
 def _bench_result(run: _Run) -> dict:
@@ -388,4 +345,4 @@ def _bench_result(run: _Run) -> dict:
                          "latency_pooling": "equal runs per repeat (the first n of each)",
                          "timing_protocol": TIMING_PROTOCOL, "regression_statistic": "p10 per repeat",
                          "litert_int8_kernels": int8_kernels()},
-            "timing": {"accuracy_s": round(run.accuracy_s, 2)}}
+            "timing": {"accuracy_s": round(run.accuracy_s, 2)}, "coverage": coverage(run.rows)}

@@ -104,13 +104,14 @@ def run_worker(backend, job: dict, timeout: float, workdir: Path | None = None) 
     meta = {"loadavg_before": load_before, "loadavg_after": os.getloadavg()[0], "wall_s": wall}
     try:
         if rc is None:
-            res = {"status": "failed", "reason": f"timeout after {timeout:g}s"}
+            res = {"status": "failed", "reason": f"timeout after {timeout:g}s", "error": {"type": "timeout", "where": ""}}
         elif result_path.is_file():
             res = json.loads(result_path.read_text())
         elif rc < 0:
             sig = signal.Signals(-rc).name if -rc in signal.Signals._value2member_map_ else str(-rc)
             tail = _tail(stderr_path)
-            res = {"status": "failed", "reason": f"crashed: signal {sig}" + (f"; stderr: {tail}" if tail else "")}
+            res = {"status": "failed", "reason": f"crashed: signal {sig}" + (f"; stderr: {tail}" if tail else ""),
+                   "error": {"type": "signal", "where": sig}}
         else:
             res = {"status": "failed",
                    "reason": f"worker exited with code {rc} without a result; stderr: {_tail(stderr_path)}"}

@@ -27,8 +27,9 @@ the worker writes to ``job["result"]`` (stdout when absent). Job keys:
 The result: ``{"status": "ok"|"failed", "reason", "version", "load_ms",
 "latency": {...stats, "times_ms", "bare": {...}, "overhead_pct"}, "peak_rss_mb",
 "io_mapping"}``, plus ``"unsupported": <engine's reason>`` when ``load`` raised an
-error starting with ``"unsupported:"`` (the engine cannot run this graph). A Python error becomes ``status="failed"`` with the reason;
-a crash or hang is seen by the parent.
+error starting with ``"unsupported:"`` (the engine cannot run this graph). A Python error becomes ``status="failed"`` with the reason
+and ``"error": {"type", "where"}`` (:func:`engine_error`: the exception's type and source location, what a known
+engine limit is matched on); a crash or hang is seen by the parent.
 """
 from __future__ import annotations
 
@@ -222,6 +223,26 @@ def limit_memory(mb: float | None) -> None:
         resource.setrlimit(resource.RLIMIT_DATA, (limit, hard))
 
 
+def engine_error(e: BaseException) -> dict:
+    """The exception's type and source location, without line numbers (a rebuilt engine moves lines):
+    ``{"type": "cv2.error", "where": "convolution_layer.cpp in getMemoryShapes"}`` for an OpenCV error (the
+    C++ file and function it carries), else the innermost frame outside the standard library. An engine
+    error a backend re-raised as ``unsupported: ...`` is described by its cause."""
+    cause = e.__cause__ if e.__cause__ is not None else e
+    kind = type(cause).__name__
+    module = type(cause).__module__
+    if module not in ("builtins", "__main__"):
+        kind = f"{module.split('.')[0]}.{kind}"
+    if getattr(cause, "file", None) and getattr(cause, "func", None):      # cv2.error carries its C++ location
+        return {"type": kind, "where": f"{os.path.basename(str(cause.file))} in {cause.func}"}
+    import sysconfig
+    stdlib = sysconfig.get_paths()["stdlib"]
+    frames = traceback.extract_tb(cause.__traceback__) or traceback.extract_tb(e.__traceback__)
+    own = [f for f in frames if not f.filename.startswith(stdlib)] or frames
+    where = f"{os.path.basename(own[-1].filename)} in {own[-1].name}" if own else "?"
+    return {"type": kind, "where": where}
+
+
 def execute(job: dict) -> dict:
     res: dict = {"status": "ok", "reason": "", "pid": os.getpid()}
     limit_memory(job.get("mem_limit_mb"))
@@ -239,7 +260,8 @@ def execute(job: dict) -> dict:
         backend.load(artifact, threads)
     except Exception as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        out = {**res, "status": "failed", "reason": f"{artifact}: cannot load: {type(e).__name__}: {msg}"[:500]}
+        out = {**res, "status": "failed", "reason": f"{artifact}: cannot load: {type(e).__name__}: {msg}"[:500],
+               "error": engine_error(e)}
         if msg.startswith("unsupported:"):
             out["unsupported"] = msg[:500]   # the engine says it cannot run this graph (not a fault)
         return out
@@ -279,7 +301,8 @@ def execute(job: dict) -> dict:
                 "reason": f"out of memory (limit {job.get('mem_limit_mb')} MB): MemoryError: {e}"[:400]}
     except Exception as e:
         tb = traceback.format_exc(limit=3).strip().splitlines()[-1]
-        return {**res, "status": "failed", "reason": f"{type(e).__name__}: {e}"[:400], "traceback": tb}
+        return {**res, "status": "failed", "reason": f"{type(e).__name__}: {e}"[:400], "traceback": tb,
+                "error": engine_error(e)}
     res.setdefault("peak_rss_mb", peak_rss_mb())
     return res
 

@@ -20,7 +20,7 @@ FAULTS = {  # backend -> (status, text the reason must hold)
     "doubles:NaNBackend": ("failed", "accuracy (max_abs nan > "),
     "doubles:ZerosBackend": ("failed", "accuracy (max_abs "),
     "doubles:SkewedBackend": ("failed", "accuracy (max_abs "),
-    "doubles:UnsupportedBackend": ("skipped", "skipped: unsupported: test engine has no kernel"),
+    "doubles:UnsupportedBackend": ("failed", "unsupported: test engine has no kernel"),
     "doubles:MissingBackend": ("skipped", "skipped: test-missing is not installed on purpose"),
 }
 
@@ -47,4 +47,11 @@ def test_every_fault_is_its_own_row_and_the_run_goes_on(bench):
 
 def test_the_report_counts_the_failures(bench):
     note = failure_summary({"rows": bench["rows"]})
-    assert "6 rows failed" in note and "2 rows skipped" in note, note
+    # an engine that cannot run the file is a failed row (no known limit names it); a missing backend is skipped
+    assert "7 rows failed" in note and "1 row skipped" in note, note
+    from harness.gate.coverage import coverage
+    cov = coverage(bench["rows"])
+    rows = bench["rows"]
+    numbers = [r for r in rows if r["status"] == "ok" or r.get("failures")]     # measured: ok or off its bounds
+    assert cov["planned"] == len(rows) and cov["measured"] == len(numbers) == 5, cov
+    assert {m["why"][:11] for m in cov["missing"]} >= {"crashed: si", "timeout aft", "unsupported"}
