@@ -197,7 +197,7 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
         bad = [v for v in checks if v.get("passed") is False and v.get("gating", True)]
         steps.mark("validate", "failed", f"validation failed for {len(bad)} of {len(checks)} variant checks")
 
-    bench_res = steps.run("bench", lambda: bench_step(args, out_dir, devices, validation), skip_reason=no_artifacts)
+    bench_res = steps.run("bench", lambda: bench_step(args, out_dir, devices, validation, run_id), skip_reason=no_artifacts)
     rows = (bench_res or {}).get("rows", [])
     if bench_res is not None and base_info["reason"]:
         for d in devices:

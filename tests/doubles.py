@@ -12,7 +12,10 @@ regression checks of nightly can inject a crash, a hang or a slowdown:
 - :class:`MissingBackend` is never available;
 - :class:`NaNBackend` / :class:`ZerosBackend` return NaN / all zeros of the right shape;
 - :class:`OOMBackend` allocates far past the worker's memory limit in ``run``;
-- :class:`UnsupportedBackend` says "unsupported: ..." in ``load`` (like an OpenCL engine).
+- :class:`UnsupportedBackend` says "unsupported: ..." in ``load`` (like an OpenCL engine);
+- :class:`ThreadSkewedBackend` / :class:`SomeSamplesThreadSkewedBackend` are wrong only with 2 threads (on every
+  sample / on about one in ten);
+- :class:`PartialWrongBackend` reports part of its graph on the CPU and returns wrong numbers.
 
 torch is imported only by :func:`tiny_spec`.
 """
@@ -21,6 +24,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -130,6 +134,35 @@ class ThreadSkewedBackend(OnnxRuntimeBackend):
         first = next(iter(out))
         out[first] = out[first] + self._skew
         return out
+
+
+class SomeSamplesThreadSkewedBackend(ThreadSkewedBackend):
+    """Wrong numbers with more than one thread on about one sample in ten only (those whose input bytes hash
+    to 0 mod 10): a bug that a check on a few fixed samples can miss night after night."""
+    name = "test-some-samples-skewed"
+
+    def run(self, inputs):
+        x = next(iter(inputs.values()))
+        if zlib.crc32(np.ascontiguousarray(x).tobytes()) % 10:
+            return OnnxRuntimeBackend.run(self, inputs)
+        return super().run(inputs)
+
+
+class PartialWrongBackend(OnnxRuntimeBackend):
+    """An OpenCL-like engine that ran part of the graph on its CPU (its proof of device says 3 of 9 layers)
+    and returns wrong numbers: partial, and failed on its numbers like any row."""
+    name = "test-partial-wrong"
+
+    def run(self, inputs):
+        out = super().run(inputs)
+        first = next(iter(out))
+        out[first] = out[first] + np.float32(0.05)
+        return out
+
+    def profile(self):
+        return {"platform": "test", "device": "test-device", "ran_on_opencl": True, "target": "OPENCL",
+                "evidence": {"layers": 9, "layer_targets": {"OCV/OCL": 9}, "cpu_fallback_layers": 3,
+                             "cpu_fallback_layer_types": {"Reshape": 3}}}
 
 
 class SlowedBackend(OnnxRuntimeBackend):

@@ -10,7 +10,39 @@ from harness.machine import machine_line, same_machine
 from harness.history.regression import NOISE_WINDOW, QUICK_FLOOR_PCT, compare
 
 
-def bench_step(args, out_dir: Path, devices: list[str], validation: dict | None) -> dict:
+def check_plan(db, mode: str, run_id: str) -> tuple[int, int, dict]:
+    """Tonight's accuracy-check plan: (the seed of tonight's subsets, from the run id; the full-check slot, the
+    number of stored runs of this mode modulo ``FULL_CHECK_EVERY``; {(variant, backend, threads): the newest
+    stored run whose row checked its whole sets})."""
+    import zlib
+    from harness.gate.row_checks import FULL_CHECK_EVERY
+    seed = zlib.crc32(run_id.encode()) & 0x7FFFFFFF
+    try:
+        with History(db) as h:
+            slot = len(h.runs(mode=mode)) % FULL_CHECK_EVERY
+            last: dict = {}
+            for run in h.recent(FULL_CHECK_EVERY, mode=mode):          # newest first
+                for r in run["rows"]:
+                    if r.get("accuracy_check") == "full":
+                        last.setdefault((r.get("variant"), r.get("backend"), r.get("threads")),
+                                        f"{run['run_id']} ({run['created']})")
+    except Exception:     # noqa: BLE001 (no readable history: every row's first full check is tonight's)
+        slot, last = 0, {}
+    return seed, slot, last
+
+
+def mark_full_checks(rows: list[dict], run_id: str, last: dict) -> None:
+    """Each row says when its whole sets were last checked: tonight, a stored run, or not in the window."""
+    from harness.gate.row_checks import FULL_CHECK_EVERY
+    for r in rows:
+        if r.get("accuracy_check") == "full":
+            r["last_full_check"] = f"{run_id} (this run)"
+        elif r.get("accuracy_check"):
+            r["last_full_check"] = last.get((r.get("variant"), r.get("backend"), r.get("threads")),
+                                            f"none in the last {FULL_CHECK_EVERY} stored runs")
+
+
+def bench_step(args, out_dir: Path, devices: list[str], validation: dict | None, run_id: str = "") -> dict:
     """``run_bench`` here (rows named with this machine's device) or, with ``args.cluster``, one job per
     (device, variant, backend, threads) on the device hosts (``harness.cluster.jobs``)."""
     kw = {"backends": args.backends, "threads": tuple(args.threads), "quick": args.quick}
@@ -29,7 +61,9 @@ def bench_step(args, out_dir: Path, devices: list[str], validation: dict | None)
     # runtime and thread count as a validate check takes that worker's outputs (harness.gate.eval_cache)
     if validation and validation.get("n"):
         kw["n_eval"] = int(validation["n"])
-    res = run_bench(out_dir, progress=True, **extra, **kw)
+    seed, slot, last = check_plan(args.db, "quick" if args.quick else "full", run_id)
+    res = run_bench(out_dir, progress=True, check_seed=seed, full_slot=slot, **extra, **kw)
+    mark_full_checks(res["rows"], run_id, last)
     for r in res["rows"]:
         r["device"] = devices[0]
     return res
