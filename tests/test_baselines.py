@@ -108,3 +108,24 @@ def test_missing_baselines_become_skipped_rows_and_a_report_note(tmp_path):
     assert len(rows) == 2 and all(r["status"] == "skipped" and r["release"] == "mediapipe" for r in rows)
     titles = [t for t, *_ in baseline_tables({"baselines": got})]
     assert titles == ["Baselines: MediaPipe's released models"]
+
+
+def test_baselines_are_checked_against_themselves_not_our_model(tmp_path):
+    """MediaPipe's files have no float original here and our model is another model, not their reference:
+    the nightly lists them with reference "self" (each runtime vs LiteRT on the same file), their rows carry
+    the task metrics, and differing from our model fails nothing."""
+    from harness.gate.validate import validate_dir
+    from quantization.manifest import load_manifest
+    found = baselines.locate()
+    if not found.ok:
+        pytest.skip(found.reason)
+    got = baselines.import_into(tmp_path, ["landmarks", "blendshapes"], found)
+    assert got["imported"] == [baselines.NAMES["landmarks"], baselines.NAMES["blendshapes"]]
+    entries = {v["name"]: v for v in load_manifest(tmp_path)["variants"]}
+    assert {n: (v["reference"]["kind"], v["adapter"]["name"]) for n, v in entries.items()} == {
+        baselines.NAMES["landmarks"]: ("self", "mediapipe-landmarks"),
+        baselines.NAMES["blendshapes"]: ("self", "mediapipe-blendshapes")}
+    res = validate_dir(tmp_path, n=4, backends=["litert"], only_models=["blendshapes"])
+    (e,) = res["variants"]
+    assert res["passed"] and e["passed"] and e["max_abs"] == 0 and "torch" not in e["reference"]
+    assert 0 < e["mne_clean"] < 100

@@ -11,8 +11,12 @@ def register(subparsers) -> None:
         help="Import an ONNX/TFLite file of a task (checked against its contract) into an artifact folder.",
         description="Check FILE's inputs and outputs against the task's contract (blendshapes: landmarks "
                     "[1,146,2] px -> blendshapes [1,52] (+ rotation6d [1,6]); landmarks: image [1,256,256,3] in "
-                    "[0,1] -> landmarks [1,478,3]), with an adapter for layouts that differ (MediaPipe's landmark "
-                    "model: outputs (1,1,1,1434) + a face flag; its blendshape model: 52 scores, no rotation). "
+                    "[0,1] -> landmarks [1,478,3]) by shape: equal apart from size-1 dimensions, an image input "
+                    "in NCHW is transposed, and MediaPipe's known layouts are adapted (its landmark model: "
+                    "outputs (1,1,1,1434) + a face flag; its blendshape model: 52 scores, no rotation); any "
+                    "other shape is refused (exit 2, naming the expected and found shapes). "
+                    "Without --reference the file has no parity reference: its rows carry the task metrics "
+                    "(MNE on the held-out sets) and say 'none (no reference given)'. "
                     "Copies FILE to DIR/imported/, records format, detected precision, sha256, the adapter, "
                     "which outputs can be compared and the reference in DIR/manifest.json (other entries are "
                     "kept). validate, bench, report and nightly then treat it like an exported variant.")
@@ -21,10 +25,11 @@ def register(subparsers) -> None:
     p.add_argument("--name", required=True, help="variant name in rows and reports, e.g. candidate-1.5.tflite.fp16")
     p.add_argument("--into", required=True, metavar="DIR", help="artifact folder (created; manifest.json updated)")
     p.add_argument("--reference", metavar="REF",
-                   help="what it is compared with: 'task' (default: the task's torch fp32 on the shipped "
-                        "weights), a .pt checkpoint of the task's architecture, another .onnx/.tflite file "
-                        "(run on its format's primary runtime), or 'self' (the file on its primary runtime: "
-                        "checks the other runtimes only)")
+                   help="what it is compared with (default: nothing: task metrics only, no parity check): "
+                        "the file's float original (a .pt checkpoint of the task's architecture, or an "
+                        ".onnx/.tflite file, run on its format's primary runtime), 'self' (the file on its primary "
+                        "runtime: checks the other runtimes only) or 'task' (blendbench's own torch fp32 of the "
+                        "task, shipped weights)")
     p.add_argument("--release", help="label grouping rows in budget and ratio tables (default: imported)")
     p.add_argument("--precision", help="override the detected precision (fp32, fp16, int8-dynamic, int8-static)")
     p.add_argument("--input-range", default="0,1", metavar="LO,HI",
@@ -56,5 +61,7 @@ def run(args: argparse.Namespace) -> int:
           + (f"; ignored file outputs: {', '.join(d['file'] + ' (' + d['why'] + ')' for d in a['dropped'])}"
              if a["dropped"] else ""))
     print(f"  reference: {e['reference']['name']}")
+    for note in e.get("notes") or []:
+        print(f"  note: {note}")
     print(f"  -> {args.into}/manifest.json")
     return 0

@@ -23,6 +23,7 @@ Pass / fail rule (one verdict per variant × runtime, the run's exit code from t
 from __future__ import annotations
 
 import json
+import math
 import tempfile
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -33,6 +34,7 @@ from models.jsonsafe import json_clean
 
 from harness.gate.accuracy import Models, evaluate_variants, manifest_variants, reference_key
 from harness.backends import validation_runtimes
+from harness.backends.adapters import NO_REFERENCE
 from harness.cells import cell_spec
 from harness.gate.bounds import compared, failure_text, judge, load_thresholds, reason_text
 from harness.gate.output_metrics import METRICS
@@ -54,7 +56,9 @@ def _check_entry(row: dict, thresholds: dict, outputs_spec=()) -> dict:
          "release": row.get("release", "ours"), "reference": row.get("reference"),
          "compared_outputs": row.get("compared_outputs"), "adapter": row.get("adapter"),
          "n": row.get("n")}     # a slow engine's fewer held-out samples per set (its eval_n); None: validate's n
-    if row["status"] == "ok":
+    if row["status"] == "ok" and row.get("reference") == NO_REFERENCE:
+        _no_reference(e)
+    elif row["status"] == "ok":
         verdict = judge(m, thresholds, row["model"], row["precision"], outputs_spec)
         if verdict is None:
             e["status"], e["reason"] = "failed", f"no thresholds for precision {row['precision']!r}"
@@ -72,6 +76,19 @@ def _check_entry(row: dict, thresholds: dict, outputs_spec=()) -> dict:
     return e
 
 
+def _no_reference(e: dict) -> None:
+    """An import without a reference: its task metrics (``spec.score``'s MNE) stand alone, no parity bound
+    applies (its outputs were compared with nothing); non-finite outputs still fail."""
+    e.update({k: None for k in _PARITY_FIELDS if k in e}, reference_kind="none", passed=None,
+             reason="task metrics only: no reference given, no parity bounds applied")
+    if not all(isinstance(e[k], float) and math.isfinite(e[k]) for k in ("mne_clean", "mne_noisy")):
+        e.update(passed=False, reason=f"outputs not finite (MNE clean {e['mne_clean']}, noisy {e['mne_noisy']})")
+
+
+_PARITY_FIELDS = ("max_abs", "mean_abs", "cosine", "cosine_min", "ref_mne_clean", "ref_mne_noisy", "dmne_clean",
+                  "dmne_noisy", "per_output", "task", *METRICS)
+
+
 def _is_primary(fmt: str, runtime: str) -> bool:
     """The format's primary runtime, or a runtime outside the registry (test-only backends)."""
     from harness.backends import BACKENDS, PRIMARY
@@ -79,7 +96,9 @@ def _is_primary(fmt: str, runtime: str) -> bool:
 
 
 def verdict(e: dict) -> str:
-    """PASS / FAIL / "FAIL (secondary: cannot run)" / skip for one entry (pure)."""
+    """PASS / FAIL / "FAIL (secondary: cannot run)" / skip / "task metrics only" for one entry (pure)."""
+    if e.get("reference_kind") == "none" and e["passed"] is None:
+        return "task metrics only"
     if e["passed"] is None:
         return "skip"
     if e["passed"]:
@@ -195,19 +214,26 @@ def format_table(result: dict) -> str:
                      f"| {num(e['dmne_noisy'], '+.4f')} | {limiting_text(e)} | {ref} | {verdict(e)} |")
     fails = [e for e in result["variants"] if e["passed"] is False and e.get("gating", True)]
     secondary = [e for e in result["variants"] if e["passed"] is False and not e.get("gating", True)]
-    skips = [e for e in result["variants"] if e["passed"] is None]
+    task_only = [e for e in result["variants"] if e["passed"] is None and e.get("reference_kind") == "none"]
+    skips = [e for e in result["variants"] if e["passed"] is None and e.get("reference_kind") != "none"]
     if fails:
         lines += ["", "Failures (these fail the run: wrong numbers, or the primary runtime cannot run it):"]
         lines += _failure_lines(fails)
     if secondary:
         lines += ["", "Fails on a secondary runtime that cannot run the file (reported; does not fail the run):"]
         lines += _failure_lines(secondary)
+    if task_only:
+        lines += ["", "Task metrics only (no reference given: no parity bounds applied; import with --reference "
+                      "for parity):"]
+        lines += [f"- {e['name']} on {e['runtime']}: MNE clean {num(e['mne_clean'], '.4g')} %, noisy "
+                  f"{num(e['mne_noisy'], '.4g')} %" for e in task_only]
     if skips:
         lines += ["", "Skipped:"] + [f"- {e['name']} on {e['runtime']}: {e['reason']}" for e in skips]
     lines += ["", f"{'PASSED' if result['passed'] else 'FAILED'}: "
                   f"{sum(e['passed'] is True for e in result['variants'])} passed, {len(fails)} failed, "
                   f"{len(secondary)} failed on a secondary runtime (not gating), "
-                  f"{len(skips)} skipped (n = {result['n']} per set, seed {result['seed']})"]
+                  + (f"{len(task_only)} with task metrics only (no reference given), " if task_only else "")
+                  + f"{len(skips)} skipped (n = {result['n']} per set, seed {result['seed']})"]
     return "\n".join(lines)
 
 
@@ -228,7 +254,7 @@ def json_summary(result: dict) -> dict:
     keep = ("name", "model", "format", "precision", "runtime", "runtime_version", "bytes", "status", "reason",
             "max_abs", "mean_abs", "cosine", "cosine_min", "mne_clean", "mne_noisy", "dmne_clean", "dmne_noisy",
             *METRICS, "task", "limiting", "passed", "primary", "gating", "checks", "failures", "release", "reference",
-            "compared_outputs", "adapter")
+            "compared_outputs", "adapter", "reference_kind")
     return {"passed": result["passed"], "n": result["n"], "seed": result["seed"],
             "variants": [{k: e.get(k) for k in keep} for e in result["variants"]]}
 

@@ -197,8 +197,9 @@ RELEASE = "mediapipe"
 
 def import_into(out_dir: str | Path, tasks, found: Baselines | None = None) -> dict:
     """List MediaPipe's files of ``tasks`` in the artifact folder ``out_dir`` (``blendbench import`` with
-    reference "self": there is no float original of them to compare with, so validation checks each
-    runtime against LiteRT running the same file). Returns ``{"imported": [names], "reason": str}``;
+    reference "self": there is no float original of them to compare with, and blendbench's own model is
+    another model, not a reference; so each runtime is checked against LiteRT running the same file, and
+    the rows carry the task metrics (MNE) and latency, never a verdict for differing from our model). Returns ``{"imported": [names], "reason": str}``;
     ``reason`` ("skipped: ...") when the files are not there."""
     from harness.imports.importer import import_file
     tasks = [t for t in tasks if t in NAMES]

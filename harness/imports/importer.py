@@ -1,23 +1,33 @@
 """``blendbench import``: bring any ONNX / TFLite file of a task into an artifact folder.
 
 The file's inputs and outputs are checked against the task's contract
-(``models.registry``: ``blendshapes`` or ``landmarks``) and an adapter is
-recorded when the layout differs (``harness.backends.adapters``: MediaPipe's landmark
-model gives (1, 1, 1, 1434) + a face flag, its blendshape model 52 scores and no
-rotation). The file is copied to ``DIR/imported/<name>.<ext>`` and listed in
-``DIR/manifest.json`` beside (or instead of) exported variants, with the
-fields every entry has plus::
+(``models.registry``: ``blendshapes`` or ``landmarks``) by shape, and an adapter is
+recorded when the layout differs (``harness.backends.adapters``: size-1 dimensions, an image
+input in NCHW transposed to the task's NHWC or the reverse, MediaPipe's known layouts: its landmark
+model gives (1, 1, 1, 1434) + a face flag, its blendshape model 52 scores and no rotation); any
+other shape is refused with one line naming the expected and found shapes. The file is copied to
+``DIR/imported/<name>.<ext>`` and listed in ``DIR/manifest.json`` beside (or instead of) exported
+variants, with the fields every entry has plus::
 
     "task": "landmarks", "release": "mediapipe", "imported": {"source", "source_sha256"},
     "adapter": {...} (harness.backends.adapters), "compare_outputs": ["blendshapes"],
-    "reference": {"kind": "task"}                                   # the task's torch fp32 (shipped weights)
+    "notes": ["input 'x' is NCHW ...: transposed"],                 # what the adapter does, in words
+    "reference": {"kind": "self", "parity": false, "name": "none (no reference given)"}
+                                                                    # no --reference: task metrics only
+               | {"kind": "task"}                                   # --reference task: blendbench's own torch fp32
                | {"kind": "checkpoint", "path": "imported/x.pt", "sha256", "bytes"}   # torch, these weights
                | {"kind": "file", "path": "imported/x.tflite", "format", "sha256", "bytes", "adapter"}
                | {"kind": "self"},                                 # the file itself on its primary runtime
     "licence": str | null
 
 so validate, bench, report and nightly run it like an exported variant and
-each row can say what it was compared with.
+each row can say what it was compared with. Without ``--reference`` a file has no parity reference:
+a foreign file compared with blendbench's own model says nothing about its conversion. Its rows carry
+the task metrics on the held-out sets (MNE, ``spec.score``; NME / MAE where labelled data is given)
+and say "none (no reference given)"; no parity bound applies to them (validate: "task metrics only").
+The manifest format knows the reference kinds task / self / checkpoint / file, so this is recorded as
+kind "self" with ``"parity": false``: the file runs on its primary runtime only as the metrics' input,
+nothing is judged against it.
 """
 from __future__ import annotations
 
@@ -27,10 +37,12 @@ from pathlib import Path
 
 from models.errors import BadInput
 
-from harness.backends.adapters import detect
+from harness.backends.adapters import NO_REFERENCE, detect
 
 FORMAT_OF = {".onnx": "onnx", ".tflite": "tflite"}
 REFERENCE_KINDS = ("task", "self")
+NO_REFERENCE_NOTE = ("no reference given: task metrics only (MNE on the held-out sets), no parity bounds; "
+                     "give --reference (the float original: .pt, .onnx or .tflite; or self / task) for parity")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
 
 
@@ -114,8 +126,10 @@ def _copy_in(src: Path, root: Path, stem: str) -> tuple[str, str, int]:
 
 
 def _reference(ref: str | None, spec, root: Path, name: str) -> dict:
-    if ref in (None, "task"):
-        return {"kind": "task", "name": f"{spec.name}.torch.fp32"}
+    if ref is None:
+        return {"kind": "self", "parity": False, "name": NO_REFERENCE, "note": NO_REFERENCE_NOTE}
+    if ref == "task":
+        return {"kind": "task", "name": f"{spec.name}.torch.fp32 (blendbench's own model of the task)"}
     if ref == "self":
         return {"kind": "self", "name": f"{name} on its format's primary runtime"}
     path = Path(ref)
@@ -191,6 +205,7 @@ def import_file(file: str | Path, task: str, name: str, into: str | Path, *, ref
              "task": spec.name, "release": release or "imported", "detected_precision": found,
              "imported": {"source": str(src), "source_sha256": sha}, "adapter": adapter,
              "compare_outputs": [t.name for t in spec.outputs if t.name in present], "reference": ref,
+             "notes": adapter["notes"] + ([NO_REFERENCE_NOTE] if ref.get("parity") is False else []),
              "licence": licence}
     manifest["variants"] = [e for e in manifest["variants"] if e["name"] != name] + [entry]
     write_manifest(root, manifest)
