@@ -54,7 +54,7 @@ def validation_table(rep: dict, model: str) -> tuple | None:
     for v in vs:
         base = fp32.get((v["format"], v.get("release", "ours")))
         size = f"{v['bytes']:,}" + (f" ({100 * v['bytes'] / base:.0f} %)" if base and v.get("bytes") else "")
-        if v["status"] != "ok" and v.get("max_abs") is None:
+        if v.get("max_abs") is None:      # not run, or an import with no reference (task metrics only)
             rows.append([v["name"], v["runtime"], size, "–", "–", _cut(v.get("reason") or v["status"]), verdict(v)])
             continue
         dm = f"{_signed(v.get('dmne_clean'))} / {_signed(v.get('dmne_noisy'))}"
