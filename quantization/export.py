@@ -28,7 +28,8 @@ from models.registry import ModelSpec, get_model, load_checkpoint_module
 
 from .calibration import CalibrationConfig, calibration_samples
 from .manifest import MANIFEST, SCHEMA, load_manifest, sha256_bytes, sha256_file, write_manifest
-from .variants import ExportJob, Variant, select
+from .float_layers import float_first
+from .variants import MIXED, ExportJob, Variant, select
 
 LOG = "export.log"
 # (event, variant name, entry or None): event is "start" or "done"
@@ -86,6 +87,8 @@ def export_all(out_dir: str | Path, models: list[str | ModelSpec], checkpoint: s
             job = None
             for v in chosen:
                 name = v.name(spec.name)
+                if v.precision in MIXED and float_first(spec.name, v.precision) == 0:
+                    continue        # no mixed recipe for this model: its file would be the fully quantized one
                 if tick:
                     tick("start", name, None)
                 key = build_key(v, ckpt_sha, calib, code) if reuse and ckpt_sha else None

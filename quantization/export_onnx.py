@@ -64,6 +64,11 @@ def fp16(job: ExportJob) -> bytes:
     return model.SerializeToString()
 
 
+def int8_static_mixed(job: ExportJob) -> bytes:
+    """int8-static with the first convolutions ``float_layers.toml`` names for ``int8-static-mixed`` in float."""
+    return int8_static(job, precision="int8-static-mixed")
+
+
 def int8_dynamic(job: ExportJob, exclude: tuple[str, ...] = (), only: list[str] | None = None) -> bytes:
     """``exclude``: node names kept in float; ``only``: quantize these nodes alone (``harness.gate.sensitivity``)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
@@ -79,8 +84,11 @@ def int8_dynamic(job: ExportJob, exclude: tuple[str, ...] = (), only: list[str] 
     return model.SerializeToString()
 
 
-def int8_static(job: ExportJob, exclude: tuple[str, ...] = (), only: list[str] | None = None) -> bytes:
-    """``exclude``: node names kept in float; ``only``: quantize these nodes alone (``harness.gate.sensitivity``)."""
+def int8_static(job: ExportJob, exclude: tuple[str, ...] = (), only: list[str] | None = None,
+                precision: str = "int8-static") -> bytes:
+    """``exclude``: node names kept in float; ``only``: quantize these nodes alone (``harness.gate.sensitivity``);
+    ``precision``: whose row of ``float_layers.toml`` says how many first convolutions stay float (none for the
+    fully quantized ``int8-static``; the recipe for ``int8-static-mixed``)."""
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -88,7 +96,7 @@ def int8_static(job: ExportJob, exclude: tuple[str, ...] = (), only: list[str] |
         # The output head keeps float activations (int8 weights only), as in the TFLite int8-static file: the
         # landmark model's last conv has the pixel scale folded in, so an int8 output is a ~1 px grid.
         heads = head_nodes(onnx.load(str(pre)))
-        exclude = tuple(exclude) + _float_first(onnx.load(str(pre)), job.spec.name, "int8-static")
+        exclude = tuple(exclude) + _float_first(onnx.load(str(pre)), job.spec.name, precision)
         # reduce_range: 7-bit weights. On x86 without VNNI (AVX2 only, e.g. an AMD EPYC) ONNX Runtime multiplies
         # u8 activations by s8 weights with VPMADDUBSW, whose pairwise int16 sums saturate at 8-bit weights
         # (255 * 127 * 2 > 32767): the landmark file lost dMNE 0.142 there against 0.004 on a VNNI machine.

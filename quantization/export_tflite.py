@@ -96,7 +96,14 @@ def first_convs(job: ExportJob, precision: str) -> list[str]:
     return conv_outputs(job.base("tflite"))[:float_first(job.spec.name, precision)]
 
 
-def int8_static(job: ExportJob) -> bytes:
+def int8_static_mixed(job: ExportJob) -> bytes:
+    """int8-static with the first convolutions ``float_layers.toml`` names for ``int8-static-mixed`` in float."""
+    return int8_static(job, precision="int8-static-mixed")
+
+
+def int8_static(job: ExportJob, precision: str = "int8-static") -> bytes:
+    """Static int8 convolutions; ``precision``: whose ``float_layers.toml`` row keeps first convolutions float
+    (none for the fully quantized file)."""
     from ai_edge_quantizer import qtyping, recipe_manager
     from ai_edge_quantizer.algorithm_manager import AlgorithmName
 
@@ -111,7 +118,7 @@ def int8_static(job: ExportJob) -> bytes:
     # type only) and runs it as a separate op over every pixel of the 258x258 input: 0.5 ms of a 3.3 ms
     # int8 landmark file (docs/quantization.md, research/int8_profile.py).
     base = job.base("tflite")
-    stems = stem_convs(base) + first_convs(job, "int8-static")     # + the first ones float_layers.toml keeps
+    stems = stem_convs(base) + first_convs(job, precision)     # + the first ones float_layers.toml keeps
     int8_convs = [n for n in conv_outputs(base) if n not in stems]
     for name in int8_convs:
         for op in (ops.CONV_2D, ops.DEPTHWISE_CONV_2D):

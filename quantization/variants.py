@@ -21,7 +21,11 @@ from . import export_onnx, export_tflite
 from .calibration import CalibrationConfig
 
 FORMATS = ("onnx", "tflite")
-PRECISIONS = ("fp32", "fp16", "int8-dynamic", "int8-static")
+# int8-static is the fully quantized file (every convolution but the stem and the output head in int8); a
+# model whose fully quantized file misses its bounds also ships int8-static-mixed, the same scheme with the first
+# convolutions its recipe names in float (quantization/float_layers.toml: which, and why)
+PRECISIONS = ("fp32", "fp16", "int8-dynamic", "int8-static", "int8-static-mixed")
+MIXED = ("int8-static-mixed",)
 _EXT = {"onnx": "onnx", "tflite": "tflite"}
 
 
@@ -81,10 +85,13 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("onnx", "fp16", export_onnx.fp16, (*_ONNX, "onnxconverter-common")),
     Variant("onnx", "int8-dynamic", export_onnx.int8_dynamic, _ORT),
     Variant("onnx", "int8-static", export_onnx.int8_static, _ORT, calibrated=True),
+    Variant("onnx", "int8-static-mixed", export_onnx.int8_static_mixed, _ORT, calibrated=True),
     Variant("tflite", "fp32", export_tflite.fp32, _TFL),
     Variant("tflite", "fp16", export_tflite.fp16, _AEQ),
     Variant("tflite", "int8-dynamic", export_tflite.int8_dynamic, _AEQ),
     Variant("tflite", "int8-static", export_tflite.int8_static, _AEQ, calibrated=True, calib_method="minmax"),
+    Variant("tflite", "int8-static-mixed", export_tflite.int8_static_mixed, _AEQ, calibrated=True,
+            calib_method="minmax"),
 )
 
 

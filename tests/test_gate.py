@@ -199,7 +199,8 @@ def test_sensitivity_table_one_layer_in_float(capsys):
 
 def test_float_layers_config_keeps_the_first_convolutions_float():
     from quantization.float_layers import float_first
-    assert float_first("blendshapes", "int8-static") == 12 and float_first("blendshapes", "int8-dynamic") == 2
+    assert float_first("blendshapes", "int8-static-mixed") == 12 and float_first("blendshapes", "int8-dynamic") == 2
+    assert float_first("blendshapes", "int8-static") == 0          # int8-static is the fully quantized file
     assert float_first("landmarks", "int8-static") == 0 and float_first(MODEL, "int8-dynamic") == 0
 
 

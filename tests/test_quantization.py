@@ -13,7 +13,7 @@ from models.registry import ModelSpec, get_model, load_model
 from quantization import export_tflite
 from quantization.export import export_all
 from quantization.manifest import MANIFEST, load_manifest
-from quantization.variants import VARIANTS, select
+from quantization.variants import MIXED, VARIANTS, select
 
 MODEL = "blendshapes-tiny"
 # max abs diff to torch fp32 per precision, on (blendshapes in [0, 1], rotation6d)
@@ -45,7 +45,7 @@ def _run(entry: dict, path, x: np.ndarray) -> dict[str, np.ndarray]:
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
 
-@pytest.mark.parametrize("key", [v.key for v in VARIANTS])
+@pytest.mark.parametrize("key", [v.key for v in VARIANTS if v.precision not in MIXED])
 def test_variant_matches_torch(exported, spec, key):
     out, manifest = exported
     entry = next(e for e in manifest["variants"] if e["name"] == f"{MODEL}.{key}")
@@ -169,7 +169,7 @@ def test_bad_export_arguments(spec, tmp_path):
         export_all(tmp_path, [spec], method="kl", progress=False)
     with pytest.raises(BadInput, match="matches none"):
         export_all(tmp_path, [spec], variants="coreml.*", progress=False)
-    assert len(select("onnx.*")) == 4 and len(select("*.int8-*")) == 4
+    assert len(select("onnx.*")) == 5 and len(select("*.int8-*")) == 6     # int8-dynamic, int8-static, int8-static-mixed
 
 
 def test_export_by_registered_name(exported, tmp_path):
@@ -198,3 +198,15 @@ def test_onnx_static_weights_fit_seven_bits(exported):
     assert weights
     assert all(np.abs(w.astype(int)).max() <= 64 for w in weights)
     assert max(int(np.abs(w).max()) for w in weights) > 32          # and they use those 7 bits
+
+
+def test_a_mixed_file_only_where_a_recipe_keeps_layers_float(exported, spec, tmp_path):
+    from quantization import float_layers
+    _, manifest = exported
+    assert not any(e["precision"] == "int8-static-mixed" for e in manifest["variants"])   # no recipe: no file
+    with float_layers.overridden(MODEL, "int8-static-mixed", 1):
+        m = export_all(tmp_path, [spec], calib_n=32, calib_seed=0, method="minmax", progress=False,
+                       variants="tflite.int8-static,tflite.int8-static-mixed")
+    by = {e["precision"]: e for e in m["variants"]}
+    full, mixed = by["int8-static"]["op_counts"], by["int8-static-mixed"]["op_counts"]
+    assert mixed.get("CONV_2D", 0) == full.get("CONV_2D", 0) + 1       # one more convolution left in float

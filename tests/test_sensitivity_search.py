@@ -70,7 +70,7 @@ def test_cli_writes_the_recipe_as_a_float_layers_row(bounds, tmp_path, capsys):
     assert doc["direction"] == "reverse" and layers and "greedy" not in doc["results"]
     stored = tomllib.loads(recipe.read_text())
     assert stored["other"] == {"int8-static": 3}                                   # the rest of the file kept
-    value = stored[MODEL]["int8-static"]
+    value = stored[MODEL]["int8-static-mixed"]           # int8-static stays the fully quantized file
     assert value == (doc["recipe"]["first_n"] if doc["recipe"]["first_n"] is not None else layers)
     assert "--search`: " in recipe.read_text() and f"wrote {recipe}" in out
 

@@ -128,7 +128,7 @@ def _run_search(args, console) -> int:
     if args.write_recipe and r is not None:
         from quantization.float_layers import write_recipe
         value = r["first_n"] if r["first_n"] is not None else r["layers"]
-        print(f"wrote {write_recipe(args.write_recipe, res['model'], res['scheme'], value, _recipe_comment(res, args.target))}")
+        print(f"wrote {write_recipe(args.write_recipe, res['model'], _recipe_row(res['scheme']), value, _recipe_comment(res, args.target))}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(json_clean(res), f, indent=1)
@@ -157,3 +157,9 @@ def run(args: argparse.Namespace) -> int:
         with open(args.json, "w") as f:
             json.dump(json_clean({**res, "rows": rows}), f, indent=1)
     return 0
+
+
+def _recipe_row(scheme: str) -> str:
+    """The float_layers.toml row a found recipe sets: a static int8 file with float layers is the mixed variant
+    (int8-static stays the fully quantized file)."""
+    return "int8-static-mixed" if scheme == "int8-static" else scheme

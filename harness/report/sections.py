@@ -6,7 +6,7 @@ from collections import defaultdict
 
 from harness.cells import cell
 
-PRECISION_ORDER = ("fp32", "fp16", "int8-dynamic", "int8-static")
+PRECISION_ORDER = ("fp32", "fp16", "int8-dynamic", "int8-static", "int8-static-mixed")
 PROFILED = "LiteRT (prefix differences), ONNX Runtime (its profiler), OpenCV DNN (getPerfProfile), torch " \
            "(torch.profiler)"
 NOT_PROFILED = "tflite-runtime (its venv has no flatbuffer tools for the prefix models) and tinygrad (its JIT " \

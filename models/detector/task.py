@@ -45,7 +45,7 @@ SMALL_PX = 12            # faces smaller than this (box side, input px) are repo
 # 100 x (1 - AP) moves by s.d. 0.43 points on the nightly's 2 x 256 images for raw-output errors of an int8 file's
 # size (p99 0.42; research/detector_ap_resolution.py, reports/detector_ap_resolution.md): two such builds differ by
 # 2 x sqrt(2) x 0.43 = 1.2 points without either being worse (a 7-bit calibration rebuild: noisy -0.90, clean +0.46)
-ACCURACY_RESOLUTION = {"int8-dynamic": 1.2, "int8-static": 1.2}
+ACCURACY_RESOLUTION = {"int8-dynamic": 1.2, "int8-static": 1.2, "int8-static-mixed": 1.2}
 
 
 @lru_cache(maxsize=4)
