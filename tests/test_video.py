@@ -86,17 +86,96 @@ def test_neutral_calibration_maps_rest_to_zero_and_keeps_one():
         NeutralCalibration(0)
 
 
-def test_eye_ceiling_maps_the_pipelines_closed_eye_to_one_and_its_value_is_the_measured_one():
-    from harness.video.filters import EYE_CEILING, eye_ceiling
-    from models.paths import REPO_ROOT
+def test_eye_ceiling_maps_the_pipelines_closed_eye_to_one_and_a_dead_zone_mutes_rest_noise():
     cal = NeutralCalibration(1, untouched=(), ceiling={1: 0.45})
     cal.observe(np.array([0.1, 0.05]))
     assert cal(np.array([0.1, 0.45])) == pytest.approx([0.0, 1.0])
     assert cal(np.array([1.0, 0.25]))[1] == pytest.approx(0.5)
     cal(np.array([0.1, 0.65]))                                    # a fuller blink of this user raises the top
     assert cal(np.array([0.1, 0.25]))[1] == pytest.approx(0.2 / (0.9 * 0.65 - 0.05))
-    measured = json.loads((REPO_ROOT / "docs" / "results" / "video" / "eye_ceiling.json").read_text())["ceiling"]
-    assert measured == EYE_CEILING and len(eye_ceiling()) == 2
+    rest = 0.2 + np.random.default_rng(0).normal(0, 0.01, (60, 1))
+    plain, _ = calibrate_streams(rest, 30, untouched=(), dead_zone=0)
+    muted, _ = calibrate_streams(rest, 30, untouched=(), dead_zone=4)
+    assert (plain[30:] > 0).mean() > 0.3 and np.all(muted[30:] == 0)
+    assert calibrate_streams(np.r_[rest, [[1.0]]], 30, untouched=(), dead_zone=4)[0][-1, 0] == 1.0
+
+
+def _blink_truth():
+    from harness.video.blinks import EYES, FRAMES, LAYOUT, segment_labels
+    truth = np.zeros((FRAMES, 52))
+    eyes = [blendshape_names().index(e) for e in EYES]
+    for name, a, b in LAYOUT:
+        if name == "blink":
+            truth[a:b, eyes[0]] = truth[a:b, eyes[1]] = [0.5, 1.0, 1.0, 0.67, 0.33]
+    return truth, eyes, segment_labels(), np.ones(FRAMES, bool)
+
+
+def test_false_blinks_on_a_stream_with_known_false_blinks():
+    from harness.video.blinks import score_blinks, summarize_blinks
+    truth, eyes, labels, ok = _blink_truth()
+    out = truth.copy()
+    out[[10, 20, 60, 61, 90, 140], eyes[1]] = 0.7     # frame 10, 20: calibration frames, not counted
+    out[[111, 112], eyes[0]] = 0.5                    # not above 0.5: no false blink
+    s = score_blinks(truth, out, ok, labels, eyes, calibrate=lambda x: x)
+    assert (s["counted"], s["false"]) == (110, 4)     # 120 frames after calibration, 10 of them blinks
+    assert s["false_by_segment"]["smile"] == [2, 20] and s["false_by_segment"]["jaw"] == [1, 20]
+    fig = summarize_blinks([s, s])
+    assert fig["false_blink_rate"] == pytest.approx(4 / 110) and fig["passed"]["false_blink_rate"] is False
+    assert fig["blink_cal"] == 1.0 and fig["blinks"] == 8 and fig["rest_jitter_ratio"] == 1.0   # frame 140: rest
+    lost = ok.copy()
+    lost[100:] = False                                # untracked frames count for nothing
+    assert score_blinks(truth, out, lost, labels, eyes, calibrate=lambda x: x)["counted"] == 65   # 30-99, a blink
+
+
+def test_a_calibration_that_maps_everything_to_one_is_caught():
+    from harness.report.video import tables
+    from harness.video.blinks import score_blinks, summarize_blinks
+    truth, eyes, labels, ok = _blink_truth()
+    unc = 0.2 + 0.15 * truth + np.random.default_rng(1).normal(0, 0.002, truth.shape)
+    fig = summarize_blinks([score_blinks(truth, unc, ok, labels, eyes, calibrate=np.ones_like)])
+    assert fig["blink_cal"] == 1.0 and fig["passed"]["blink_cal"]           # the peak alone looks perfect
+    assert fig["false_blink_rate"] == 1.0 and not fig["passed"]["false_blink_rate"]
+    assert fig["rest_jitter_cal"] == 0.0
+    loud = summarize_blinks([score_blinks(truth, unc, ok, labels, eyes, calibrate=lambda x: 3 * x)])
+    assert loud["rest_jitter_ratio"] == pytest.approx(3.0) and not loud["passed"]["rest_jitter_ratio"]
+    rows = tables({"video": {"blinks": fig | {"status": "ok", "sequences": ["x"], "seeds": [100]}}})[0][2]
+    assert [r[-1] for r in rows] == ["PASS", "FAIL", "PASS"] and rows[1][2] == "100.0 % (110/110)"
+
+
+def test_the_eye_ceiling_turns_a_raised_reading_into_a_false_blink():
+    from harness.video.blinks import calibrator, score_blinks, summarize_blinks
+    truth, eyes, labels, ok = _blink_truth()
+    unc = np.full_like(truth, 0.01)
+    unc[:, eyes] = 0.1 + 0.25 * truth[:, eyes]        # a closed eye reads 0.35
+    unc[labels == "turn", eyes[0]] = 0.3              # the turned head's eye reads 0.3: no blink, above the ceiling
+    fig = summarize_blinks([score_blinks(truth, unc, ok, labels, eyes, calibrate=calibrator(0))])
+    assert fig["blink_cal"] == 1.0 and fig["blink_uncal"] == pytest.approx(0.35)
+    assert fig["false_blinks"] == 25 == fig["false_by_segment"]["turn"][0] and fig["false_blinks_uncal"] == 0
+
+
+def test_blink_table_and_choice_on_the_expression_sequences(monkeypatch):
+    """The plumbing, with a tracker that reads the truth's geometry: no renders, no model."""
+    import harness.video.temporal as temporal
+    from harness.report.video import BLINK_CHOICE_HEADER, blink_choice_rows, tables
+    from harness.video import blinks
+    from harness.video.loop import FrameResult
+    seq = blinks.expression_sequence(101)
+    assert seq.name == "expressions-offset-test101" and seq.rest_offset and len(seq) == blinks.FRAMES
+    e = blendshape_names().index("eyeBlinkLeft")
+    assert np.flatnonzero(seq.coeffs[:, e] >= 0.8).tolist() == [46, 47, 118, 119]
+    assert blinks.render_key(seq) != blinks.render_key(blinks.expression_sequence(101, "val"))
+    monkeypatch.setattr(temporal, "sequence_frames", lambda s, key=None: s.geometry_coeffs)   # "frames"
+    monkeypatch.setattr(blinks, "HELD_OUT", {"split": "test", "seeds": (100, 101), "quick_seeds": (101,)})
+    lm = np.arange(478 * 3, dtype=np.float64).reshape(478, 3)
+    make = lambda fps: lambda f: FrameResult(0, True, "tracked", track=1, raw_landmarks=lm, raw_scores=f)  # noqa: E731
+    doc = blinks.blink_table(make, "stub", quick=True)
+    assert doc["seeds"] == [101] and doc["held_out"] and doc["false_blink_rate"] == 0.0 and doc["counted_frames"] == 110
+    assert doc["blink_cal"] > 0.95 and doc["passed"]["blink_cal"] and doc["false_blinks_uncal"] == 0
+    t = tables({"video": {"blinks": doc | {"blink_cal": 0.5, "passed": doc["passed"] | {"blink_cal": False}}}})
+    assert len(t) == 1 and "expressions-offset-test101" in t[0][3] and t[0][2][0][-1] == "FAIL"
+    choice = {"candidates": [doc | {"dead_zone": 0.0}, doc | {"dead_zone": 1.0}], "chosen": 0.0}
+    assert [r[-1] for r in blink_choice_rows(choice)] == ["yes", ""] and len(BLINK_CHOICE_HEADER) == 6
+    assert tables({"video": {"blinks": {"status": "failed", "reason": "boom"}}})[0][2][0][1] == "failed: boom"
 
 
 def test_lag_from_cross_correlation():

@@ -74,7 +74,66 @@ CAL_HEADER = ["input", "rest max (uncal → cal)", "rest, offset shapes", "blink
               "bars"]
 CAL_NOTE = ("held-out identities with a rest offset (jawOpen, mouthFunnel, mouthPucker, eyeBlink L/R); calibrated "
             "on the first {n} frames; rest = mean over the later rest frames (max over the 51 shapes, _neutral left out); bars: rest ≤ 0.05, "
-            "blink ≥ 0.8, smile and jawOpen peaks within 0.1 of uncalibrated")
+            "blink ≥ 0.8 (it holds by construction: a reading at the eye ceiling maps to 1; the blink table scores "
+            "what that costs on held-out sequences), smile and jawOpen peaks within 0.1 of uncalibrated")
+
+
+BLINK_HEADER = ["measure", "uncalibrated", "calibrated", "calibrated / uncalibrated", "goal", "pass/fail"]
+BLINK_CHOICE_HEADER = ["dead zone k", "blink peak cal", "false blinks", "rest jitter ratio", "all goals", "chosen"]
+
+
+def _verdict(ok) -> str:
+    return "–" if ok is None else ("PASS" if ok else "FAIL")
+
+
+def _rate(false, n) -> str:
+    return "–" if not n or false is None else f"{100 * false / n:.1f} % ({false}/{n})"
+
+
+def blink_rows(b: dict) -> list[list[str]]:
+    """The blink table: each figure uncalibrated and calibrated beside its goal (from the stored goals)."""
+    if b.get("status") == "failed":
+        return [["blink table", f"failed: {b.get('reason', '')}", "", "", "", ""]]
+    g, ok, n = b.get("goals", {}), b.get("passed", {}), b.get("counted_frames")
+    ratio = b.get("rest_jitter_ratio")
+    return [["blink peak (median over blinks and eyes)", cell(b.get("blink_uncal")), cell(b.get("blink_cal")), "–",
+             f"calibrated ≥ {g.get('blink_cal', '?')}", _verdict(ok.get("blink_cal"))],
+            ["false blinks (frames with true eyeBlink < 0.2)", _rate(b.get("false_blinks_uncal"), n),
+             _rate(b.get("false_blinks"), n), "–",
+             f"calibrated ≤ {100 * g['false_blink_rate']:g} %" if "false_blink_rate" in g else "?",
+             _verdict(ok.get("false_blink_rate"))],
+            ["rest jitter, eyeBlink L/R (RMS frame-to-frame)", cell(b.get("rest_jitter_uncal"), 4),
+             cell(b.get("rest_jitter_cal"), 4), "–" if ratio is None else f"{ratio:.2f}×",
+             f"≤ {g.get('rest_jitter_ratio', '?')}× uncalibrated", _verdict(ok.get("rest_jitter_ratio"))]]
+
+
+def blink_note(b: dict) -> str:
+    if b.get("status") == "failed":
+        return "the blink table did not run"
+    which = ("held-out" if b.get("held_out") else "calibration (NOT held-out)")
+    segs = ", ".join(f"{k} {f}/{n}" for k, (f, n) in (b.get("false_by_segment") or {}).items() if n)
+    return (f"{b.get('pipeline')} on {len(b.get('sequences', []))} {which} expression sequences "
+            f"({', '.join(b.get('sequences', []))}: {b.get('split')} split, seeds "
+            f"{', '.join(str(x) for x in b.get('seeds', []))}; {b.get('apart_from', '')}), {b.get('frames')} frames "
+            f"each: rest, a blink, a smile, a jaw "
+            f"opening, a head turn with a blink, rest; default filter on both arms; calibrated on the first "
+            f"{b.get('calib_frames')} tracked frames (dead zone k = {b.get('dead_zone', 0):g}), only later frames "
+            f"count. Blink peak: per blink and eye, the highest output on the frames whose true eyeBlink ≥ 0.8, "
+            f"median over {b.get('blinks')}; false blinks: frames whose true eyeBlink < 0.2 (both eyes) where either "
+            f"eyeBlink > 0.5 (calibrated, by segment: {segs}); rest jitter on rest frames away from the events. "
+            f"{b.get('seconds')} s")
+
+
+def blink_choice_rows(res: dict) -> list[list[str]]:
+    """``video-bench --blink-val``: each dead-zone candidate's figures on the calibration sequences."""
+    out = []
+    for r in res.get("candidates", []):
+        ratio = r.get("rest_jitter_ratio")
+        out.append([f"{r['dead_zone']:g}", cell(r.get("blink_cal")),
+                    _rate(r.get("false_blinks"), r.get("counted_frames")),
+                    "–" if ratio is None else f"{ratio:.2f}×", _verdict(all(r.get("passed", {}).values())),
+                    "yes" if r["dead_zone"] == res.get("chosen") else ""])
+    return out
 
 
 def tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
@@ -87,7 +146,7 @@ def tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     tc = cell(ok[0].get("jitter_coef_truth"), 4) if ok else "–"
     out = [("Video: jitter, lag, accuracy (unfiltered vs filtered)", [h for _, h in COLUMNS], video_rows(video),
             NOTE.format(tl=tl, tc=tc) + f"; {len(video.get('sequences', []))} test sequences; detector: "
-            f"{video.get('detector', '?')}")]
+            f"{video.get('detector', '?')}")] if video.get("rows") else []
     goals = goal_rows(video)
     if goals:
         out.append(("Video: default filter vs the goal", ["pipeline", "filter", "jitter cut lm", "jitter cut coef",
@@ -96,6 +155,9 @@ def tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     if video.get("calibration"):
         cal = video["calibration"]
         out.append(("Video: neutral calibration", CAL_HEADER, calibration_rows(cal), CAL_NOTE.format(n=cal["frames"])))
+    if video.get("blinks"):
+        out.append(("Video: blink table (calibrated blinks, false blinks, rest jitter)", BLINK_HEADER,
+                    blink_rows(video["blinks"]), blink_note(video["blinks"])))
     return out
 
 

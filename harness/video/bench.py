@@ -1,5 +1,6 @@
 """The video measurements: jitter / lag / accuracy per pipeline variant x filter, the filter sweep that chose
-the defaults, and the neutral-calibration figures (``blendbench video-bench``; the nightly's video step).
+the defaults, the neutral-calibration figures and the blink table (``blendbench video-bench``; the nightly's
+video step).
 
 A pipeline is a landmark + blendshape pair of one variant kind: torch fp32 from the registry, and each
 ``format.precision`` both models were exported in (ONNX on ONNX Runtime, TFLite on LiteRT). Rows:
@@ -17,14 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from harness.video.filters import DEFAULTS, FilterConfig, OneEuroParams
+from harness.video.filters import CALIB_FRAMES, DEFAULTS, FilterConfig, OneEuroParams
 from harness.video.temporal import QUICK_SET, TEST_SET, evaluate_filters, run_streams, sequence_frames
 from models.face.sequences import make_sequence
 
 VAL_SET = (("still", 0), ("still", 1), ("smooth", 0), ("blink", 0), ("mouth_step", 0), ("turn_step", 0))
 CALIB_IDS = 4
 VIDEO_WORKERS = max(1, min(2, os.cpu_count() or 1))    # pipelines recorded at once (measure_video)
-CALIB_FRAMES = 30
 SWEEP_MIN_CUTOFF = (0.1, 0.25, 0.5, 1.0, 2.0)
 SWEEP_BETA = (5.0, 10.0, 20.0, 40.0, 80.0)
 # the rules that picked the defaults on the validation sequences (README, "Video")
@@ -291,11 +291,28 @@ QUICK_FORMATS = ("tflite",)     # --quick's pipelines: torch's and the mobile fi
 
 
 def nightly_step(artifacts: Path, quick: bool = False) -> dict:
-    """The nightly's video section: every pipeline on the test sequences, the calibration; with --quick
-    torch's and the TFLite pipelines on 4 sequences, the calibration on 1 identity."""
+    """The nightly's video section: every pipeline on the test sequences, the calibration, the blink table;
+    with --quick torch's and the TFLite pipelines on 4 sequences, the calibration on 1 identity, the blink table
+    on 1 held-out sequence."""
     pipes = pipelines_for(artifacts)
     if quick:
         pipes = [p for p in pipes if p["pipeline"] == "torch.fp32" or p["pipeline"].split(".")[0] in QUICK_FORMATS]
     video = measure_video(pipes, quick=quick)
     video["calibration"] = neutral_calibration(n_ids=1 if quick else CALIB_IDS)
+    video["blinks"] = blink_section(quick=quick)
     return video
+
+
+def blink_section(quick: bool = False, progress=None, detector: str = "auto", choice: bool = False) -> dict:
+    """The blink table (``harness.video.blinks``) of torch fp32 on the held-out expression sequences, or
+    (``choice``) the dead-zone choice on the calibration ones; a run that fails is {"status": "failed", ...}."""
+    from harness.video.blinks import blink_table, choose_dead_zone
+    pipe = pipelines_for(None)[0]
+    try:
+        make = tracker_factory(pipe, detector=detector)
+        if choice:
+            return choose_dead_zone(make, pipe["pipeline"], progress)
+        return blink_table(make, pipe["pipeline"], quick=quick, progress=progress) | {"status": "ok"}
+    except Exception as e:
+        return {"status": "failed", "reason": f"{type(e).__name__}: {e}".splitlines()[0][:300],
+                "pipeline": pipe["pipeline"]}

@@ -125,13 +125,19 @@ def filter_streams(cfg: FilterConfig, landmarks: np.ndarray, coeffs: np.ndarray,
 
 
 # the full pipeline's eyeBlink reading on a closed eye, measured on the validation blink sequences (torch
-# fp32) by `blendbench video-bench --eye-ceiling` (docs/results/video/eye_ceiling.json; a test pins these to it).
+# fp32) by `blendbench video-bench --eye-ceiling` (docs/results/video/eye_ceiling.json). What it costs (false
+# blinks, rest jitter) is scored on held-out sequences by the blink table (harness.video.blinks).
 # Our landmark model closes rendered eyelids only part way (eyeBlink peaks ~0.3-0.5 through the pipeline,
 # 0.89 on the true landmarks): a calibration that kept 1 as the top would leave every blink at a third.
 # The readings differ per identity (0.23-0.54 over the 9 validation blinks), so the calibration raises a
 # coefficient's top to EYE_ADAPT x the highest reading it has seen of this user: one full blink sets it.
 EYE_CEILING = {"eyeBlinkLeft": 0.32, "eyeBlinkRight": 0.27}
 EYE_ADAPT = 0.9
+# k of NeutralCalibration's dead zone (rest + k x the user's rest noise maps to 0). 0: none, the calibration as it
+# was. Chosen by ``blendbench video-bench --blink-val`` on the calibration sequences only (harness.video.blinks
+# CHOICE, val split), by a rule written before any held-out figure was seen (blinks.DEAD_ZONE_RULE).
+REST_DEAD_ZONE = 0.0
+CALIB_FRAMES = 30       # the calibration frames of the measurements (the neutral-calibration figures, the blink table)
 
 
 def eye_ceiling() -> dict[int, float]:
@@ -147,17 +153,21 @@ class NeutralCalibration:
     ``untouched`` pass through (``_neutral``, output 0, is high at rest by design). ``ceiling`` {index: value}:
     for those coefficients (the eye blinks, :func:`eye_ceiling`) the pipeline's closed-eye reading is mapped
     to 1 instead of 1 itself: (s - rest) / (top - rest), top = max(ceiling, EYE_ADAPT x the user's highest
-    reading so far)."""
+    reading so far). ``dead_zone`` k: the user's own rest noise maps to 0 too, ``rest`` above becomes
+    ``rest + k x noise`` (noise: 1.4826 x the median absolute deviation of the calibration frames, per
+    coefficient; none from a neutral picture), so the gain 1 / (top - rest) does not multiply the rest jitter."""
 
     def __init__(self, n: int = 30, rest: np.ndarray | None = None, untouched: tuple[int, ...] = (0,),
-                 ceiling: dict[int, float] | None = None):
+                 ceiling: dict[int, float] | None = None, dead_zone: float | None = None):
         if rest is None and n < 1:
             raise BadInput(f"--calibrate-neutral {n}: need at least one frame")
         self.n, self.untouched = n, list(untouched)
         self.ceiling = dict(ceiling or {})
+        self.dead_zone = REST_DEAD_ZONE if dead_zone is None else float(dead_zone)
         self.highest: dict[int, float] = {}
         self.seen: list[np.ndarray] = []
         self.rest = None if rest is None else np.clip(np.asarray(rest, np.float64), 0.0, 0.95)
+        self.noise = None if rest is None else np.zeros_like(self.rest)
 
     @property
     def ready(self) -> bool:
@@ -168,7 +178,9 @@ class NeutralCalibration:
             return
         self.seen.append(np.asarray(scores, np.float64))
         if len(self.seen) >= self.n:
-            self.rest = np.clip(np.median(np.stack(self.seen), 0), 0.0, 0.95)
+            seen = np.stack(self.seen)
+            self.rest = np.clip(np.median(seen, 0), 0.0, 0.95)
+            self.noise = 1.4826 * np.median(np.abs(seen - np.median(seen, 0)), 0)
 
     def __call__(self, scores: np.ndarray) -> np.ndarray:
         s = np.asarray(scores, np.float64)
@@ -180,15 +192,17 @@ class NeutralCalibration:
                 if np.isfinite(s[i]):
                     self.highest[i] = max(self.highest.get(i, 0.0), float(s[i]))
                 top[i] = min(1.0, max(float(c), EYE_ADAPT * self.highest.get(i, 0.0), float(self.rest[i]) + 0.05))
-        out = np.clip((s - self.rest) / (top - self.rest), 0.0, 1.0)
+        lo = np.minimum(self.rest + self.dead_zone * self.noise, (self.rest + top) / 2)
+        out = np.clip((s - lo) / (top - lo), 0.0, 1.0)
         out[self.untouched] = s[self.untouched]
         return out
 
 
 def calibrate_streams(coeffs: np.ndarray, n: int, untouched: tuple[int, ...] = (0,),
-                      ceiling: dict[int, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      ceiling: dict[int, float] | None = None, dead_zone: float | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """(T, C) scores calibrated on their own first ``n`` frames, as the live loop does; returns (out, rest)."""
-    cal = NeutralCalibration(n, untouched=untouched, ceiling=ceiling)
+    cal = NeutralCalibration(n, untouched=untouched, ceiling=ceiling, dead_zone=dead_zone)
     out = np.empty_like(coeffs, np.float64)
     for i, s in enumerate(coeffs):
         cal.observe(s)

@@ -52,12 +52,13 @@ class Streams:
         return self.track >= 0
 
 
-def sequence_frames(seq: Sequence, cache: Path | None = CACHE) -> np.ndarray:
-    """The rendered frames of ``seq``, cached under .cache/video (renders take ~0.1 s a frame)."""
+def sequence_frames(seq: Sequence, cache: Path | None = CACHE, key: str | None = None) -> np.ndarray:
+    """The rendered frames of ``seq``, cached under .cache/video as ``key`` (default: its name; renders take
+    ~0.1 s a frame)."""
     from models.landmarks.video import render_sequence
     if cache is None:
         return render_sequence(seq)
-    path = Path(cache) / f"{seq.name}-r{RENDER_VERSION}.npy"
+    path = Path(cache) / f"{key or seq.name}-r{RENDER_VERSION}.npy"
     if path.is_file():
         return np.load(path)
     frames = render_sequence(seq)
