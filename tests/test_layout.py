@@ -19,7 +19,7 @@ SHARED_INTERFACES = {
     "run": ["harness/commands/*.py"],                    # ... and run(args) -> int (docs/CONTRACTS.md)
     "main": ["harness/cli.py", "harness/workers/worker.py"],     # process entry points
     **{n: ["quantization/export_onnx.py", "quantization/export_tflite.py"]   # one converter per format, called
-       for n in ("fp32", "fp16", "int8_dynamic", "int8_static", "op_counts")},   # through quantization.variants
+       for n in ("fp32", "fp16", "int8_dynamic", "int8_static", "int8_static_mixed", "op_counts")},   # via variants
     **{n: ["models/*/task.py"]                           # a task's contract, read through its ModelSpec
        for n in ("spec", "calibration", "make_eval_set", "score", "predict")},
     "score": ["models/*/task.py", "models/*/labelled.py"],   # (outputs, EvalSet) -> metrics, held-out or labelled
