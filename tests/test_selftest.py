@@ -61,6 +61,9 @@ def test_a_gate_that_misses_or_blames_the_wrong_output_is_not_caught():
     table = selftest_table(res)
     assert "| **NO** | PASS |" in table and "**FALSE ALARM**" in table
     assert table.splitlines()[-1].startswith("FAILED: 0 of 1 mutations caught; control FAILED")
+    skipped = {**res, "rows": [{**res["rows"][0], "caught": None, "change": "not mutated", "verdict": "skipped: x"},
+                               {**res["rows"][1], "caught": True}]}         # e.g. the detector: two heads per output
+    assert selftest_table(skipped).splitlines()[-1].startswith("FAILED: no output of this file could be mutated")
 
 
 def test_gate_selftest_bad_input_is_one_line(fp32_artifacts, tmp_path, capsys):

@@ -221,6 +221,9 @@ def selftest_table(res: dict) -> str:
     n_m = sum(1 for r in res["rows"] if r["output"] and r["caught"] is not None)
     caught = sum(1 for r in res["rows"] if r["output"] and r["caught"])
     control = next((r for r in res["rows"] if not r["output"]), None)
+    if n_m == 0:
+        return "\n".join(lines + ["", "FAILED: no output of this file could be mutated (each needs one head "
+                                       "convolution), so nothing was checked"])
     lines += ["", f"{'PASSED' if res['passed'] else 'FAILED'}: {caught} of {n_m} mutations caught; control "
               + ("passed" if control and control["caught"] else "FAILED (the gate fails an unchanged file)")]
     return "\n".join(lines)
