@@ -106,7 +106,7 @@ class Probe:
         return export_onnx.quantizable_nodes(self.job)
 
 
-def probe(target: str, scheme: str = "int8-static", n: int = 64, seed: int = 7, calib_n: int = 128,
+def sensitivity_probe(target: str, scheme: str = "int8-static", n: int = 64, seed: int = 7, calib_n: int = 128,
           calib_seed: int = 0) -> Probe:
     """The :class:`Probe` of a registered model or an artifact folder's onnx.fp32 variant."""
     if scheme not in SCHEMES:
@@ -148,7 +148,7 @@ def sensitivity(target: str, scheme: str = "int8-static", mode: str = "float-one
     from harness.gate.bounds import bounds_for, load_thresholds
     if mode not in MODES:
         raise BadInput(f"--mode {mode!r}: one of {', '.join(MODES)}")
-    p = probe(target, scheme, n, seed, calib_n, calib_seed)
+    p = sensitivity_probe(target, scheme, n, seed, calib_n, calib_seed)
     rows = layer_rows(p, mode, layers, progress)
     return {"model": p.spec.name, "scheme": scheme, "mode": mode, "n": n, "seed": seed, "calib_n": calib_n,
             "rows": rows, "bounds": bounds_for(load_thresholds(), p.spec.name, scheme) or {}}
@@ -298,7 +298,7 @@ def search(target: str, scheme: str = "int8-static", strategy: str = "both", n: 
         raise BadInput(f"--search {strategy!r}: greedy, bisect or both")
     if direction not in ("forward", "reverse"):
         raise BadInput(f"--direction {direction!r}: forward or reverse")
-    p = probe(target, scheme, n, seed, calib_n, calib_seed)
+    p = sensitivity_probe(target, scheme, n, seed, calib_n, calib_seed)
     thresholds = load_thresholds(config)
     bounds = applicable(bounds_for(thresholds, p.spec.name, scheme) or {}, p.spec.outputs)
     if not bounds:
