@@ -79,7 +79,7 @@ def search_table(res: dict) -> str:
         lines.append("no set of layers kept float meets the bounds (not even every layer float)")
     else:
         form = (f"the first {r['first_n']} convolutions (quantization/float_layers.toml: "
-                f"{res['scheme']} = {r['first_n']})" if r["first_n"] is not None else "not a first-N prefix")
+                f"{_recipe_row(res['scheme'])} = {r['first_n']})" if r["first_n"] is not None else "not a first-N prefix")
         lines.append(f"recipe ({r['found_by']}): {r['n_float']} layer(s) float, {form}: "
                      + (", ".join(r["layers"]) or "(none)"))
     return "\n".join(lines)
