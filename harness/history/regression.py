@@ -79,7 +79,7 @@ PRIOR_RUN_SD_PCT = 3.0
 CM_NOTE = " divided by the common-mode factor of their round-robin pass"
 # Measured on five nightlies of timing protocol 2 (docs/regression.md): the bootstrap of the medians with
 # the all-rows common mode caught 37 % of one-row 10 % slowdowns, the class-pooled t test 16 %, the class common
-# mode 28 %; both kept off, for the measurement (research/regression_power_history.py --pooled-t --class-common-mode)
+# mode 28 %; both kept off, for the measurement (blendbench selftest regression-power --pooled-t --class-common-mode)
 POOLED_T = False
 CLASS_COMMON_MODE = False
 def repeat_medians(row: dict, stat: str = "p50") -> list[float]:
