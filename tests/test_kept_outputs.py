@@ -39,9 +39,9 @@ def test_a_slow_engine_reuses_its_kept_outputs_only_when_its_first_samples_match
     from quantization.export import export_all
     art = tmp_path / "art"
     export_all(art, [MODEL], variants="onnx.fp32", progress=False)
-    monkeypatch.setattr(OnnxRuntimeBackend, "eval_n", 12, raising=False)     # a slow engine, as OpenCL's
+    monkeypatch.setattr(OnnxRuntimeBackend, "eval_n", 64, raising=False)     # a slow engine, as OpenCL's
 
-    import harness.timing.bench as bench_mod
+    import harness.timing.outputs as bench_mod     # where a row measures its own outputs
     spawned = []                    # accuracy workers of their own (the kept check runs in the timing worker)
     real_measure = bench_mod.measure
     monkeypatch.setattr(bench_mod, "measure", lambda *a, **k: spawned.append(1) or real_measure(*a, **k))
@@ -49,7 +49,7 @@ def test_a_slow_engine_reuses_its_kept_outputs_only_when_its_first_samples_match
     def bench():
         eval_cache.clear()          # as in a new nightly: nothing from this process's validate
         spawned.clear()
-        rows = run_bench(art, backends=["onnxruntime"], threads=(1,), quick=True, progress=False, n_eval=16)["rows"]
+        rows = run_bench(art, backends=["onnxruntime"], threads=(1,), quick=True, progress=False, n_eval=64)["rows"]
         (row,) = [r for r in rows if r["variant"].endswith("onnx.fp32")]
         return row
 

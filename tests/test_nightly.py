@@ -22,7 +22,7 @@ def _result(failed=(), regressions=()):
 
 def test_summary_exit_codes_clean_regression_gate_failure():
     line, status = run_summary(_result())
-    assert status == 0 and line.startswith("nightly r1: OK - 0 regression(s);") and "report /x/r1/report.html" in line
+    assert status == 0 and line.startswith("measured 0 of 0 planned rows: nightly r1: OK - 0 regression(s);") and "report /x/r1/report.html" in line
     line, status = run_summary(_result(failed=["bench"]))
     assert status == 3 and "FAIL - failed steps: bench" in line                    # gate failure
     line, status = run_summary(_result(regressions=[{"row": 1}]))

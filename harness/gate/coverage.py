@@ -13,7 +13,7 @@ def coverage(rows: list[dict]) -> dict:
     [{"variant", "backend", "threads", "status", "why"}]}``. Measured: ok, or failed on its accuracy bounds
     (the numbers were taken); every other row is listed with why it was not measured."""
     measured = [r for r in rows if r["status"] in MEASURED or r.get("failures")]
-    missing = [{"variant": r["variant"], "backend": r["backend"], "threads": r["threads"], "status": r["status"],
+    missing = [{"variant": r.get("variant"), "backend": r.get("backend"), "threads": r.get("threads"), "status": r["status"],
                 "why": (r.get("reason") or "").splitlines()[0][:200] if r.get("reason") else ""}
                for r in rows if not (r["status"] in MEASURED or r.get("failures"))]
     return {"planned": len(rows), "measured": len(measured),
