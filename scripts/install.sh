@@ -9,6 +9,18 @@ if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
     if [ -n "$missing" ]; then
         apt-get update -qq && apt-get install -y -qq --no-install-recommends $missing
     fi
+    # LiteRT's GPU accelerator (Dawn on Vulkan: the litert-gpu backends) needs Mesa's Vulkan driver from
+    # bookworm-backports (25.x); Dawn refuses bookworm's own 22.3 ("No adapters found"). Same mirror as the
+    # sources already configured.
+    if grep -qs '^VERSION_CODENAME=bookworm' /etc/os-release && ! dpkg --compare-versions \
+            "$(dpkg-query -W -f '${Version}' mesa-vulkan-drivers 2>/dev/null || echo 0)" ge 25; then
+        mirror=$(grep -hsE '^(URIs:|deb )' /etc/apt/sources.list /etc/apt/sources.list.d/*.list \
+                     /etc/apt/sources.list.d/*.sources | grep -oE 'https?://[^ ]+/debian/?( |$)' | head -n 1 | tr -d ' ' || true)
+        if ! grep -rqs 'bookworm-backports' /etc/apt/sources.list /etc/apt/sources.list.d/; then
+            echo "deb ${mirror:-http://deb.debian.org/debian} bookworm-backports main" > /etc/apt/sources.list.d/backports.list
+        fi
+        apt-get update -qq && apt-get install -y -qq --no-install-recommends -t bookworm-backports mesa-vulkan-drivers libvulkan1
+    fi
 fi
 # Python packages, into whatever `python` is: an activated venv, or the machine's Python.
 # torch first, by its exact pin: pip takes the CPU build that lies on this machine's disk (2.13.0+cpu; a bare
@@ -23,6 +35,9 @@ if [ "${CI:-}" = "true" ]; then
     # CI: a backend the README promises (tflite-runtime's venv, PoCL) that cannot be set up fails the run here
     blendbench setup-runtimes
     clinfo -l 2>/dev/null | grep -q "Platform" || { echo "error: no OpenCL platform after installing PoCL" >&2; exit 1; }
+    # the GPU rows (LiteRT's GPU delegate on Vulkan) must run under CI: a Vulkan adapter Dawn accepts
+    python -c "from harness.backends.litert_gpu import LiteRTGPUBackend as B; ok, why = B().available(); \
+ok or print('error: litert-gpu:', why); raise SystemExit(0 if ok else 1)" >&2 || exit 1
 else
     blendbench setup-runtimes || echo "warning: side runtimes not set up; their backends will be skipped"
 fi

@@ -16,6 +16,7 @@ from __future__ import annotations
 import importlib
 
 from .litert import LiteRTBackend
+from .litert_gpu import LiteRTGPUBackend, LiteRTGPUF32Backend
 from .onnxruntime_backend import OnnxRuntimeBackend
 from .opencl_opencv import OpenCLOpenCVBackend
 from .opencl_tinygrad import OpenCLTinygradBackend
@@ -29,11 +30,13 @@ BACKENDS: dict[str, type] = {
     "tflite-runtime": TFLiteRuntimeBackend,
     "opencl-opencv": OpenCLOpenCVBackend,
     "opencl-tinygrad": OpenCLTinygradBackend,
+    "litert-gpu": LiteRTGPUBackend,
+    "litert-gpu-f32": LiteRTGPUF32Backend,
 }
 
 # The runtime that must pass a variant of each format (the others are reported too).
 PRIMARY = {"torch": "torch", "onnx": "onnxruntime", "tflite": "litert"}
-# The runtimes `blendbench validate` runs each format on (the OpenCL engines are bench-only).
+# The runtimes `blendbench validate` runs each format on (the OpenCL and GPU engines are bench-only).
 VALIDATION_RUNTIMES = {"onnx": ("onnxruntime",), "tflite": ("litert", "tflite-runtime")}
 
 

@@ -206,3 +206,29 @@ def device_proof(row: dict, profile: dict | None) -> None:
         types = ", ".join(f"{k} x{n}" for k, n in (ev.get("cpu_fallback_layer_types") or {}).items())
         row.update(status="partial", reason=f"partial: {ev['cpu_fallback_layers']} of {ev.get('layers', '?')} "
                                             f"layers on the CPU" + (f" ({types})" if types else ""))
+
+
+def gpu_proof(row: dict, profile: dict | None, rules: dict | None = None) -> None:
+    """A GPU delegate's proof of device (``profile()["gpu_delegate"]``, ``harness.backends.litert_gpu``) into
+    ``row["gpu"]``. A file the delegate did not take whole gets status "partial: K of N ops on the CPU
+    (<types>)", or "failed" where ``gpu_rules.toml`` requires the model to be fully delegated; on a software
+    adapter (Mesa's llvmpipe) the latency is labelled (``latency_label``): no phone's GPU latency."""
+    d = (profile or {}).get("gpu_delegate")
+    if not d:
+        return
+    from harness.backends.gpu_graph import cpu_summary
+    from harness.gate.gpu_rules import load_gpu_rules, required_by
+    row["gpu"] = {k: d.get(k) for k in ("fully_delegated", "compiled_for", "ops", "gpu_ops", "cpu_ops",
+                                        "cpu_op_types", "refused_ops", "refused_op_types", "partitions",
+                                        "counts_match", "device", "adapter_type", "graphics_api", "driver", "icd",
+                                        "emulated", "precision", "arithmetic", "compile_ms")}
+    if d.get("emulated"):
+        row["latency_label"] = f"CPU-emulated GPU device ({(d.get('device') or 'software').split(' (')[0]})"
+    if row["status"] != "ok" or d.get("fully_delegated"):
+        return
+    what = f"{d.get('cpu_ops', '?')} of {d.get('ops', '?')} ops on the CPU ({cpu_summary(d)})"
+    rule = required_by(row, load_gpu_rules() if rules is None else rules)
+    if rule:
+        row.update(status="failed", reason=f"gpu: not fully delegated ({rule}): {what}")
+    else:
+        row.update(status="partial", reason=f"partial: {what}")

@@ -58,3 +58,51 @@ def limiting_table(rows: list[dict], validation: dict | None) -> tuple | None:
     return ("Closest to its bound, per variant", ["variant", "runtime", "metric", "output", "value", "bound",
                                                   "value / bound", "verdict"], out,
             f"from the {src}; bounds per model x precision in harness/gate/thresholds.toml (each with why)")
+
+
+GPU_BACKENDS = ("litert-gpu", "litert-gpu-f32")     # harness.backends.litert_gpu: default precision, enforce_f32
+
+
+def _gpu_error(r: dict | None) -> str:
+    """A GPU row's error vs its reference: max |diff| and the metric closest to its bound, or its status."""
+    if r is None:
+        return "–"
+    lim = r.get("limiting") or {}
+    near = (f"{lim['metric']} {_f(lim.get('value'), 3)} {'<=' if lim.get('passed') else '>'} {lim['threshold']:g}"
+            if lim.get("metric") and lim.get("threshold") is not None else "")
+    if r.get("max_abs") is None and not near:
+        return f"{r.get('status')}: {(r.get('reason') or '')[:90]}".rstrip(": ")
+    text = f"{_f(r.get('max_abs'), 3)}" + (f" ({near})" if near else "")
+    return text if r.get("status") in ("ok", "partial") else f"{r.get('status')}: {text}"
+
+
+def gpu_table(rows: list[dict]) -> tuple | None:
+    """Per TFLite variant on LiteRT's GPU delegate: delegated whole or not, the ops left on the CPU, the
+    partitions, and the error at the delegate's default precision and at fp32 (first thread count's rows)."""
+    gpu = [r for r in rows if r.get("backend") in GPU_BACKENDS and (r.get("gpu") or r.get("status") == "failed")]
+    if not gpu:
+        return None
+    first = min(int(r.get("threads") or 1) for r in gpu)
+    by: dict = {}
+    for r in gpu:
+        if int(r.get("threads") or 1) == first:
+            by.setdefault(r["variant"], {})[r["backend"]] = r
+    out = []
+    for variant in sorted(by):
+        pair = by[variant]
+        d = next((r["gpu"] for r in pair.values() if r.get("gpu")), {})
+        parts = d.get("partitions") or {}
+        cpu = "–" if d.get("cpu_ops") is None else (
+            "none" if not d["cpu_ops"] else f"{d['cpu_ops']} of {d.get('ops', '?')}: " + ", ".join(
+                f"{k} x{n}" for k, n in (d.get("cpu_op_types") or d.get("refused_ops") or {}).items()))
+        out.append([variant, _f(d.get("fully_delegated")), cpu,
+                    f"{parts.get('gpu', '?')} GPU / {parts.get('cpu', '?')} CPU" if parts else "–",
+                    _f(d.get("device")), _gpu_error(pair.get("litert-gpu")), _gpu_error(pair.get("litert-gpu-f32"))])
+    labels = sorted({r["latency_label"] for r in gpu if r.get("latency_label")})
+    note = ("what keeps a file off the GPU: the ops the delegate left on the CPU (the refused types and the "
+            "GPU-capable ops outside the one partition it takes) and the partitions a frame crosses; the error is "
+            "max |diff| vs the row's reference, with the metric closest to its bound (harness/gate/thresholds.toml), "
+            "at the delegate's default precision (fp16 arithmetic) and with enforce_f32. "
+            + (f"Latency of these rows: {'; '.join(labels)}, no phone's GPU latency (docs/gpu.md)." if labels else ""))
+    return ("GPU delegate", ["variant", "delegated", "ops on CPU", "partitions", "device", "error, default precision",
+                             "error, fp32"], out, note)

@@ -206,8 +206,9 @@ def report_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]
                 "another) in percentage points; coef p99 = worst coefficient's p99 error, rot p99 in degrees, point p99 "
                 "in crop pixels (this row's own outputs); "
                 "GFLOP/s achieved at p50 and % of the measured peak at the same thread count"))
-    from .gate_tables import limiting_table, opencl_table
-    out += [t for t in (limiting_table(rep["rows"], rep.get("validation")), opencl_table(rep["rows"])) if t]
+    from .gate_tables import gpu_table, limiting_table, opencl_table
+    out += [t for t in (limiting_table(rep["rows"], rep.get("validation")), opencl_table(rep["rows"]),
+                        gpu_table(rep["rows"])) if t]
     bad = [r for r in rep["rows"] if r.get("status") != "ok"]
     out.append(("Failed, fallback, unsupported, skipped and lost rows", ["device", "model", "variant", "backend", "threads", "status", "reason"],
                 [[cell(r.get("device")), r.get("model"), r.get("variant"), r.get("backend"), cell(r.get("threads")),

@@ -62,7 +62,7 @@ from harness.progress import Steps
 from harness.timing.outputs import accuracy_note, engine_failed, output_check, own_outputs, settle_outputs
 from harness.gate.coverage import coverage
 from harness.gate.row_checks import (FULL_CHECK_EVERY, SUBSET_N, RowJob, device_proof, read_outputs, references,
-                                      subset_feed, subset_index)
+                                      subset_feed, subset_index, gpu_proof)
 
 # rows_at_once: rows of t threads are timed cpu_count // t at a time (harness.timing.plan.pass_plan): on 2
 # cores two 1-thread rows side by side, a 2-thread row alone; False times one row at a time
@@ -297,6 +297,7 @@ def _time_row(run: _Run, job: RowJob, rep: int) -> None:
     job.results.append(res)
     if rep == 0:
         device_proof(row, res.get("profile"))
+        gpu_proof(row, res.get("profile"))
         if res.get("setup"):        # what the worker set before loading (LiteRT: "AMX denied")
             row["worker_setup"] = res["setup"]
         if ref:

@@ -13,6 +13,10 @@ pair only with each other) x backend x variant kind (``format.precision``) x
 threads, with every stage benchmarked ok, one entry:
 ``{"pipeline", "release", "device", "backend", "variant", "threads", "stages", "p90_ms",
 "pre_post_ms", "budget_ms", "headroom_ms", "fps", "fps_target", "headroom_fps", "passed"}``.
+
+Rows of a backend whose device is emulated (class attribute ``emulated = True``: LiteRT's GPU delegate on
+Mesa's llvmpipe, a CPU running the GPU's shaders) are no latency of the device they stand for and stay out of
+the budget, unless the device profile says ``count_emulated = true`` (a host whose adapter is the real GPU).
 """
 from __future__ import annotations
 
@@ -33,6 +37,7 @@ class DeviceProfile:
     budget_ms: float
     fps_target: float
     description: str = ""
+    count_emulated: bool = False    # rows of backends flagged ``emulated`` count toward this device's budget
 
 
 def load_config(path: Path = DEVICES_TOML) -> dict:
@@ -69,11 +74,19 @@ def device_profile(name: str | None = None, path: Path = DEVICES_TOML) -> Device
     if not (math.isfinite(budget) and budget > 0 and math.isfinite(fps) and fps > 0):
         raise BadInput(f"{path}: profile {name!r}: budget_ms must be > 0 and finite, and fps_target too; "
                        f"got {budget:g} and {fps:g}")
-    return DeviceProfile(name, budget, fps, str(p.get("description", "")))
+    if not isinstance(p.get("count_emulated", False), bool):
+        raise BadInput(f"{path}: profile {name!r}: count_emulated must be true or false")
+    return DeviceProfile(name, budget, fps, str(p.get("description", "")), p.get("count_emulated", False))
 
 
 def pipelines(path: Path = DEVICES_TOML) -> dict[str, list[str]]:
     return {k: list(v) for k, v in load_config(path).get("pipelines", {"blendshapes": ["task:blendshapes"]}).items()}
+
+
+def emulated_backend(name: str) -> bool:
+    """Does the backend of this name run on an emulated device (``emulated`` on its class)?"""
+    from harness.backends import BACKENDS
+    return bool(getattr(BACKENDS.get(name), "emulated", False))
 
 
 def variant_kind(row: dict) -> str:
@@ -88,7 +101,8 @@ def budget_entries(rows: list[dict], profile: DeviceProfile, pre_post_ms: dict[s
     pre_post_ms = pre_post_ms or {}
     ok: dict[tuple, dict] = {}
     for r in rows:
-        if r.get("status") == "ok" and r.get("p90_ms") is not None:
+        if r.get("status") == "ok" and r.get("p90_ms") is not None and (profile.count_emulated
+                                                                        or not emulated_backend(r["backend"])):
             ok[(r.get("release") or "ours", r["model"], r["backend"], variant_kind(r), int(r["threads"]))] = r
     out = []
     # one set of pipelines per release: ours, and each imported release (e.g. MediaPipe's models) beside it
