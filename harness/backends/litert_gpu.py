@@ -201,6 +201,9 @@ class LiteRTGPUBackend:
     formats = ("tflite",)
     python = None
     enforce_f32 = False
+    # the delegate's default fp16 arithmetic is an app's setting, not the file's: its rows show how far it moves
+    # each output against the file's bounds, and the fp32-arithmetic rows (litert-gpu-f32) are the ones gated
+    advisory_accuracy = "the GPU delegate's default fp16 arithmetic (litert-gpu-f32 rows are gated)"
     # Mesa's llvmpipe: no phone's GPU latency; out of the frame budget (harness.timing.budget) unless a device
     # profile counts it
     emulated = True
@@ -346,3 +349,4 @@ class LiteRTGPUF32Backend(LiteRTGPUBackend):
     """The GPU accelerator with fp32 arithmetic (``GpuOptions.enforce_f32``)."""
     name = "litert-gpu-f32"
     enforce_f32 = True
+    advisory_accuracy = None

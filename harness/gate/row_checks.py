@@ -61,6 +61,7 @@ class RowJob:
     source: str = ""            # "validate" | "kept" | "subset": outputs not from a worker of its own
     kept_at: float | None = None
     pending: tuple | None = None    # (Keep, (kept outputs, stored when)): kept outputs to check after timing
+    output_error: str = ""          # why its own outputs are missing, when they are
 
 
 CHECKED = ("ok", "fallback", "partial")     # rows that ran to the end: their numbers are gated
@@ -125,7 +126,8 @@ def check_rows(jobs: list[RowJob], refs: dict, registry, thresholds: Mapping) ->
             task_metrics_only(row, registry.spec(v.model), ref["sets"], out, v.compare_outputs)
             continue
         if ref["out"] is None or out is None:
-            why = f"reference failed: {ref['reason']}" if ref["out"] is None else "outputs unreadable"
+            why = f"reference failed: {ref['reason']}" if ref["out"] is None else (job.output_error
+                                                                                  or "outputs unreadable")
             row.update(status="failed", reason=f"accuracy: no outputs to compare ({why})")
             continue
         key = (v.name, row["backend"])
@@ -181,6 +183,10 @@ def accuracy(row: dict, metrics: dict | None, thresholds: Mapping, outputs_spec,
         return
     row["limiting"] = verdict["limiting"]
     if verdict["failures"] and row["status"] in CHECKED:
+        if row.get("advisory_accuracy"):        # reported against the bounds, not gating (the backend says why)
+            row.update(advisory_failures=verdict["failures"],
+                       reason=f"{reason_text(verdict['failures'])}, not gating: {row['advisory_accuracy']}")
+            return
         row.update(status="failed", reason=reason_text(verdict["failures"]), failures=verdict["failures"])
 
 

@@ -251,6 +251,8 @@ def _plan_rows(run: _Run, refs: list[Artifact], quick: bool) -> None:
                     run.rows.append(empty_row(v, b.name, t, "skipped", f"skipped: {why}"))
                 else:
                     row = empty_row(v, b.name, t)
+                    if getattr(b, "advisory_accuracy", None):
+                        row["advisory_accuracy"] = b.advisory_accuracy
                     run.rows.append(row)
                     run.jobs.append(RowJob(row, v, b, samples_for(b, run.n_eval)))
 

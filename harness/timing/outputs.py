@@ -72,8 +72,14 @@ def settle_outputs(run, job: RowJob, ref: dict, base, k, got) -> None:
             job.source = "subset"
         return
     # other numbers (or sets too small to cut): the whole sets, to be scored (and kept)
-    job.outputs = measure(job.v, job.b, ref["npz"], run.work, run.timeout, job.row["threads"])[1] \
-        if k is not None else got
+    if k is None:
+        job.outputs = got
+        if got is None:
+            job.output_error = "the timing worker wrote no readable outputs"
+    else:
+        res, job.outputs = measure(job.v, job.b, ref["npz"], run.work, run.timeout, job.row["threads"])
+        if job.outputs is None:
+            job.output_error = f"the whole-set worker failed: {res.get('reason', 'no reason given')}"[:300]
     if job.pending and job.outputs is not None:
         job.pending[0].store(job.outputs)
 
