@@ -202,7 +202,7 @@ toml_texts = st.one_of(tables.map(to_toml), tables.map(to_toml), st.text(max_siz
 @FUZZ
 @given(toml_texts)
 def test_fuzz_thresholds_toml(text):
-    from harness.gate.validate import load_thresholds
+    from harness.gate.bounds import load_thresholds
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "t.toml"
         path.write_text(text)
