@@ -155,7 +155,11 @@ def _ci_coverage(result: dict, cases: list[dict]) -> dict:
     cov = result.get("coverage")
     if isinstance(cov, dict) and isinstance(cov.get("measured"), int) and isinstance(cov.get("planned"), int):
         return {"measured": cov["measured"], "planned": cov["planned"], "missing": list(cov.get("missing") or [])}
-    rows = [c for c in cases if not c.get("step")]
+    if result.get("rows"):          # a bench or nightly result: the gate's own coverage rule
+        from harness.gate.coverage import coverage
+        cov = coverage(result["rows"])
+        return {"measured": cov["measured"], "planned": cov["planned"], "missing": cov["missing"]}
+    rows = [c for c in cases if not c.get("step")]          # validate: one case per variant x runtime
     missing = [{"variant": c["variant"], "backend": c["backend"], "threads": c["threads"], "status": c["status"],
                 "why": _first_line(c["reason"] or "", 200)} for c in rows if not c["measured"]]
     return {"measured": len(rows) - len(missing), "planned": len(rows), "missing": missing}
