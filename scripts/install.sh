@@ -4,7 +4,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
     export DEBIAN_FRONTEND=noninteractive
-    pkgs="pocl-opencl-icd ocl-icd-libopencl1 clinfo chromium libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libgl-dev libegl-dev postgresql"
+    pkgs="pocl-opencl-icd ocl-icd-libopencl1 clinfo chromium libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libgl-dev libegl-dev postgresql valgrind"
     missing=$(for p in $pkgs; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
     if [ -n "$missing" ]; then
         apt-get update -qq && apt-get install -y -qq --no-install-recommends $missing
