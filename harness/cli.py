@@ -32,6 +32,7 @@ COMMANDS = {
     "nightly": "export -> validate -> bench -> report -> history -> regression check.",
     "history": "Show (and plot) stored nightly runs and trends.",
     "compare": "Compare two releases: runs, report folders or artifact folders (benched together).",
+    "release": "Tag, list and show named releases (files kept by sha256); A/B a folder against one.",
     "cluster": "Run a bench cluster head or a device host (Ray), or list the cluster's devices.",
     "run": "Image -> landmarks -> blendshapes: top scores and an overlay picture.",
     "video-data": "Synthetic 30 FPS sequences with per-frame truth: npz + mp4 (or frames).",

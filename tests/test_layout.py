@@ -120,7 +120,7 @@ def test_no_import_cycles_between_modules():
 # harness/ by concern: each sub-package imports only the ones before it (top-level utilities first, the CLI last)
 HARNESS_LAYERS = [
     {"cells", "exitcodes", "machine", "progress", "runtimes", "stages", "toml_files"},
-    {"backends"}, {"workers"}, {"gate"}, {"timing"}, {"history"}, {"imports"}, {"report"}, {"pipeline"},
+    {"backends"}, {"workers"}, {"gate"}, {"timing"}, {"history"}, {"imports"}, {"release"}, {"report"}, {"pipeline"},
     {"video"}, {"cluster"}, {"compare", "nightly"}, {"commands", "cli"},
 ]
 MAX_HARNESS_TOP_MODULES = 12

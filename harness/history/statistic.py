@@ -19,7 +19,8 @@ from harness.history.findings import drop_changed, row_key
 from harness.history.noise import disturbed_runs
 from harness.history.regression import NOISE_WINDOW, PRIOR_RUN_SD_PCT, repeat_medians, repeat_stat, run_noise
 
-__all__ = ["NOISE_WINDOW", "PRIOR_RUN_SD_PCT", "prior_run_sd", "repeat_medians", "repeat_stat", "stored_run_sd"]
+__all__ = ["NOISE_WINDOW", "PRIOR_RUN_SD_PCT", "pair_log_ratio", "prior_run_sd", "repeat_medians", "repeat_stat",
+           "stored_run_sd"]
 
 
 def stored_run_sd(rows: list[dict], stored_runs: list[dict], stat: str) -> dict:
@@ -44,3 +45,16 @@ def stored_run_sd(rows: list[dict], stored_runs: list[dict], stat: str) -> dict:
 def prior_run_sd() -> float:
     """The run-to-run SD (log scale) assumed while the history does not measure a row's: ``PRIOR_RUN_SD_PCT``."""
     return math.log1p(PRIOR_RUN_SD_PCT / 100.0)
+
+
+def pair_log_ratio(a_ms: list[float], b_ms: list[float]) -> float:
+    """One worker's log latency ratio B/A from invokes timed in pairs (A and B back to back, alternating,
+    ``harness.release.ab_worker``): the median of the per-pair log ratios. A pair's two invokes share the
+    machine's state of that moment, so drift cancels within the pair; an invoke preempted by other work moves
+    one pair, not the median. The release A/B's per-worker statistic; its interval is over workers
+    (:func:`harness.imports.ratios.ratio_ci`, paired). Pure."""
+    a, b = np.asarray(a_ms, dtype=float), np.asarray(b_ms, dtype=float)
+    n = min(a.size, b.size)
+    if n == 0:
+        raise ValueError("pair_log_ratio: no pairs")
+    return float(np.median(np.log(b[:n]) - np.log(a[:n])))
