@@ -60,6 +60,8 @@ class NightlyOptions:
     cluster: str | None = None      # Ray address: bench on the device hosts of this cluster
     devices: list[str] | None = None  # with cluster: these devices (default: every device in it)
     checkpoint: str | None = None   # one model's weights instead of the shipped ones (export, and the reference)
+    release_baseline: str | None = None  # the release the A/B step compares with (None: the newest tagged)
+    budget: str | None = None       # the full nightly's time budget ("10m"; "0": none): harness.timing.rotation
     command: str = "nightly"        # recorded in the report's "args", as the CLI's namespace had it
 
     @classmethod
@@ -175,6 +177,26 @@ def artifact_steps(args: NightlyOptions, out_dir: Path, steps: "StepLog") -> tup
     return manifest, no_artifacts, tasks, base_info
 
 
+def tonight_plan(args: NightlyOptions, mode: str, devices: list[str]):
+    """Tonight's rotation (``harness.timing.rotation``) from the stored nights of this mode and device."""
+    from harness.timing.rotation import DEFAULT_BUDGET_S, HISTORY_NIGHTS, parse_budget, past_plans, plan_night
+    budget = parse_budget(args.budget) if args.budget is not None else DEFAULT_BUDGET_S
+    try:
+        with History(args.db) as h:
+            runs = h.runs(mode=mode, limit=HISTORY_NIGHTS, device=devices[0])
+    except Exception:   # noqa: BLE001 (no readable history: a first night)
+        runs = []
+    return plan_night(budget, past_plans(runs), mode)
+
+
+def plan_line(plan) -> str:
+    ran = [n for n, it in plan.items.items() if it["runs"]]
+    rot = [n for n, it in plan.items.items() if not it["runs"]]
+    budget = f"budget {plan.budget_s:.0f} s, estimate {plan.estimate_s():.0f} s" if plan.budget_s else "no budget"
+    return (f"{budget}{' (first night)' if plan.first_night else ''}; runs: {', '.join(ran) or 'none'}; "
+            f"rotated: {', '.join(rot) or 'none'}")
+
+
 def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
     from harness.report.write import build_report, new_run_id, update_report, write_report
 
@@ -183,6 +205,10 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
     steps = StepLog(console)
     console.print(f"[bold]nightly {run_id}[/] ({mode}) models={' '.join(args.models)} -> {out_dir}")
 
+    plan = tonight_plan(args, mode, devices)
+    console.print(f"plan: {plan_line(plan)}")
+    if not plan.runs("op-profiles") and not args.op_profiles:
+        args = dataclasses.replace(args, op_profiles=False)
     manifest, no_artifacts, tasks, base_info = artifact_steps(args, out_dir, steps)
 
     def validate():
@@ -199,6 +225,10 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
 
     bench_res = steps.run("bench", lambda: bench_step(args, out_dir, devices, validation, run_id), skip_reason=no_artifacts)
     rows = (bench_res or {}).get("rows", [])
+    from harness.release.step import ab_skip, ab_step
+    release_ab = steps.run("release A/B", lambda: ab_step(out_dir, rows, args.release_baseline, args.threads,
+                                                          args.backends), skip_reason=no_artifacts or
+                           ab_skip(args.release_baseline, args.cluster))
     if bench_res is not None and base_info["reason"]:
         for d in devices:
             rows += [{**r, "device": d} for r in skipped_rows(tasks, args.backends, args.threads, base_info["reason"])]
@@ -212,13 +242,15 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
         steps.mark("bench", "failed", f"{len(lost)} row(s) lost: {lost[0]['reason']}")
     from harness.video.bench import nightly_step as video_step, skip_reason as video_skip
     video = steps.run("video", lambda: video_step(out_dir, args.quick),
-                      skip_reason=no_artifacts or video_skip(manifest))
+                      skip_reason=no_artifacts or video_skip(manifest) or plan.skip_reason("video"))
+    plan.settle(steps.records, rows)
     report = build_report(bench_res, run_id=run_id, manifest=manifest, budget=budget_list, roofline=roof,
                           validation=validation, steps=steps.records, mode=mode, device=", ".join(devices),
                           extra={"budget_info": budget_info, "args": args.record(), "baselines": base_info,
                                  "devices": devices, "cluster": (bench_res or {}).get("cluster"),
                                  "baseline_ratios": baseline_ratios(rows, RELEASE),
-                                 "pipeline_ratios": pipeline_ratios(budget_list, RELEASE), "video": video})
+                                 "pipeline_ratios": pipeline_ratios(budget_list, RELEASE), "video": video, "release_ab": release_ab,
+                                 "plan": plan.record()})
     run_dir = steps.run("report", lambda: write_report(report, args.reports))
     if run_dir is None:
         raise SystemExit(f"nightly {run_id}: could not write the report: {steps.records[-1].get('error')}")
@@ -321,6 +353,9 @@ def run_summary(res: dict) -> tuple[str, int]:
         gate = True
     if cmp_ and cmp_["regressions"]:
         problems.append(cmp_["summary"])
+    from harness.release.step import ab_problem
+    if ab_problem(rep):             # a shipped file SLOWER than its counterpart in the baseline release
+        problems.append(ab_problem(rep))
     rows_note = failure_summary(rep)
     word = "FAIL" if problems else "OK"
     detail = "; ".join(problems) if problems else (cmp_["summary"] if cmp_ else "not compared")

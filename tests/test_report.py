@@ -153,7 +153,7 @@ def _chromium() -> str:
     return exe
 
 
-def test_html_renders_its_plots_in_headless_chromium(tmp_path):
+def test_html_renders_its_plots_and_first_screen_in_headless_chromium(tmp_path):
     exe = _chromium()
     run_dir = write_report(synthetic_report(), tmp_path / "reports")
     # a copy with a checker appended: the browser itself must decode every embedded PNG
@@ -163,12 +163,21 @@ def test_html_renders_its_plots_in_headless_chromium(tmp_path):
     dom = subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={prof}", "--virtual-time-budget=5000",
                           "--dump-dom", probe.as_uri()], capture_output=True, text=True, timeout=90)
     assert "IMGCHECK 4/4" in dom.stdout, dom.stderr[-2000:]
+    import matplotlib.image
+
+    # the first screen, as a reader opens the page: the verdict cell's colour in the top 900 px
+    shot = tmp_path / "first.png"
+    subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={prof}", f"--screenshot={shot}",
+                    "--window-size=1280,900", "--hide-scrollbars", (run_dir / "report.html").as_uri()],
+                   capture_output=True, text=True, timeout=90)
+    img = matplotlib.image.imread(str(shot))[..., :3]
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    fail_bg = (abs(r - 0xfd / 255) < 0.03) & (abs(g - 0xdd / 255) < 0.03) & (abs(b - 0xdd / 255) < 0.03)
+    assert fail_bg.sum() > 500, "the first screen shows no FAIL verdict cell"
     shot = tmp_path / "shot.png"
     subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={prof}", f"--screenshot={shot}",
                     "--window-size=1280,2400", "--hide-scrollbars", (run_dir / "report.html").as_uri()],
                    capture_output=True, text=True, timeout=90)
-    import matplotlib.image
-
     img = matplotlib.image.imread(str(shot))[..., :3]
     colored = (img.max(axis=2) - img.min(axis=2)) > 0.25       # plot colours, not text greys
     assert colored.mean() > 0.002, "screenshot shows no coloured plot pixels"
@@ -243,3 +252,51 @@ def test_example_report_is_small_and_complete(tmp_path, capsys):
     assert "tflite-runtime | 1 | 0.400" not in md                                        # LiteRT ratios only
     for png in pngs:
         assert f"]({png})" in md and (out / png).read_bytes().startswith(PNG_MAGIC)
+
+
+def _with_profiles(rep: dict) -> dict:
+    prof = {"total_ms": 1.0, "unit_ms": "wall", "method": "synthetic", "by_type": {"Conv": 0.7, "Add": 0.3},
+            "ops": [{"name": "conv1", "type": "Conv", "ms": 0.7}, {"name": "add1", "type": "Add", "ms": 0.3}]}
+    rows = [{**r, "op_profile": prof} if r["status"] == "ok" and r["threads"] == 1 else r for r in rep["rows"]]
+    return {**rep, "rows": rows}
+
+
+def test_first_screen_decides_per_model_and_the_rest_is_one_click_down(tmp_path):
+    rep = _with_profiles(_with_figures_data(synthetic_report()))
+    run_dir = write_report(rep, tmp_path)
+    md = (run_dir / "report.md").read_text()
+    assert md.index("## First screen: per model") < md.index("## Summary")
+    line = next(ln for ln in md.splitlines() if ln.startswith("| blendshapes | FAIL |"))
+    # 1 failed row (tflite fp32 on litert at 2 threads) and 1 failed gating validation check, both named
+    assert "1 row(s) failed (tflite.fp32 on litert: worker crashed: signal 11 (SIGSEGV))" in line
+    assert "1 validation check(s) failed (onnx.int8-dynamic)" in line
+    assert "| 7 of 10 |" in line                   # 10 rows: 2 skipped, 1 crashed (not measured), 7 ok
+    assert "onnxruntime: onnx.int8-dynamic t=2" in line and "0.6 MB" in line     # fastest ort row, its file size
+    assert "no release baseline" in line and "PASS this-machine: full full.onnx.fp32 on onnxruntime t=1" in line
+    html = (run_dir / "report.html").read_text()
+    assert html.index("First screen: per model") < html.index("id='plots'") < html.index("id='model-blendshapes'")
+    assert "<details id='model-blendshapes'>" in html and "<details id='run'>" in html
+    assert "Top ops:" not in html and "href='ops.html#ops-blendshapes'" in html          # per-op tables apart
+    ops = (run_dir / "ops.html").read_text()
+    assert "Top ops: blendshapes onnx on onnxruntime" in ops and "id='ops-blendshapes'" in ops
+    assert (run_dir / "ops.md").read_text().count("## Per-op profile: ") >= 2
+    # a run with the release A/B shows it; re-rendered without profiles, the ops pages go
+    rep2 = {**_with_figures_data(synthetic_report("20250101T000000Z-0002")),
+            "release_ab": {"baseline": "v1.0", "models": {"blendshapes": {"summary": "SAME (3 % margin)"}}}}
+    run2 = write_report(rep2, tmp_path)
+    assert "vs v1.0: SAME (3 % margin)" in (run2 / "report.md").read_text() and not (run2 / "ops.html").exists()
+
+
+def test_plan_section_lists_what_ran_what_rotated_and_when(tmp_path):
+    from harness.timing.rotation import Rotating, plan_night
+    items = [Rotating("video", 3, 160.0, "v"), Rotating("op-profiles", 7, 90.0, "p")]
+    past = [{"run_id": "r0", "created": "2026-12-21", "seconds": 500.0,
+             "plan": {"items": {"op-profiles": {"runs": True, "seconds": 30.0}}}}]
+    plan = plan_night(550.0, past, items=items)
+    rep = {**synthetic_report(), "plan": plan.record()}
+    md = (write_report(rep, tmp_path) / "report.md").read_text()
+    sec = md[md.index("## Tonight's plan: what ran, what rotated"):]
+    assert "| op-profiles | rotated | rotated: 500 s > budget 550 s" not in sec
+    assert "| video | rotated | rotated: 630 s > budget 550 s; due in 1 night(s) | never |" in sec
+    assert "| op-profiles | ran | fits the budget (500 of 550 s) | r0 (2026-12-21) | 7 | 30 |" in sec
+    assert "budget 550 s; planned 500 s (fixed work 470 s)" in sec

@@ -21,10 +21,10 @@ def register(subparsers) -> None:
                     "history (SQLite or PostgreSQL, one transaction) and compare each device with the median "
                     "of its last k stored runs of the same mode. With --cluster each bench job runs on the host "
                     "that owns its device; a row of another artifact sha256 starts a new baseline. One-line summary; the "
-                    "report is written in every case. " + HELP + " With the three shipped models and "
-                    "MediaPipe's baselines the default settings take under 10 minutes on 2 cores once the "
-                    "artifacts, tinygrad's JITs and the per-op profiles are cached (the first run about 17); "
-                    "--quick about 3.",
+                    "report is written in every case. " + HELP + " --budget plans the night: expensive, "
+                    "low-information work (the video step, per-op profiles, others' registered checks) rotates "
+                    "so that each runs at least once in its number of nights (harness/timing/rotation.py); the "
+                    "report lists what ran, what rotated and when it last ran.",
     )
     p.add_argument("--quick", action="store_true",
                    help="short smoke run: every variant x backend at 1 thread (unless --threads), 1 repeat, fewer "
@@ -64,6 +64,9 @@ def register(subparsers) -> None:
                    help="per-op profiles of each variant x backend (default: on, off with --quick)")
     p.add_argument("--checkpoint", help="with one model in --models: export (and compare against) these weights "
                    "instead of the shipped ones")
+    p.add_argument("--budget", metavar="DURATION",
+                   help="time budget of a full nightly: 10m, 600s, 1h; 0 = none, everything runs (default: 10m; "
+                        "a --quick run never rotates)")
     p.add_argument("--lock-wait", type=float, default=10.0,
                    help="seconds to wait for another nightly's lock before refusing (default: 10)")
     add_ci_options(p)

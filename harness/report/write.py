@@ -7,13 +7,15 @@ report.json::
      "artifacts": [{"name", "model", "format", "precision", "bytes", "sha256"}],
      "rows": [bench rows, see docs/CONTRACTS.md, plus roofline fields],
      "budget": [harness.timing.budget entries], "roofline": {"peak", "costs"}, "validation", "steps",
-     "comparison", "perf": {precision: {device: {runtime: {"<variant>@<threads>t": {...}}}}}}
+     "comparison", "perf": {precision: {device: {runtime: {"<variant>@<threads>t": {...}}}}},
+     "plan": the nightly's plan (harness.timing.rotation), "release_ab": the release A/B when the run has one}
+
+report.md / report.html open on the first screen (``harness.report.first_screen``); the per-op profile tables
+are ops.md / ops.html beside them (``harness.report.html``).
 """
 from __future__ import annotations
 
-import base64
 import datetime as dt
-import html
 import json
 import os
 import secrets
@@ -30,6 +32,8 @@ from harness.cells import cell
 from harness.gate.labelled import report_table as labelled_table
 from harness.machine import machine_info
 from harness.report.video import tables as video_tables
+from harness.report.first_screen import coverage_line, first_screen_table, plan_table
+from harness.report.html import CSS, render_html, render_ops_html
 
 SCHEMA = 1
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -195,7 +199,7 @@ def report_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]
         out.append(("Steps", ["step", "status", "seconds", "detail"],
                     [[s["name"], s["status"], cell(s.get("seconds"), 1), (s.get("error") or s.get("detail") or "")]
                      for s in rep["steps"]], ""))
-    from harness.report.sections import op_profile_tables, time_tables
+    from harness.report.sections import time_tables
     out += time_tables(rep)
     ok = sorted((r for r in rep["rows"] if r.get("status") == "ok"),
                 key=lambda r: (str(r.get("device") or ""), r["model"], r["variant"], r["backend"], r["threads"]))
@@ -238,7 +242,6 @@ def report_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]
                     [[name, cell(c["flops"] / 1e6, 2), cell(c["weight_bytes"] / 1e3, 1),
                       cell(c["activation_bytes"] / 1e3, 1), cell(c.get("intensity"), 2)]
                      for name, c in sorted(roof["costs"].items()) if "flops" in c], ""))
-    out += op_profile_tables(rep)
     if cmp_ and cmp_.get("findings"):
         cols = ["device", "kind", "model", "variant", "backend", "threads", "baseline", "current", "change", "bound",
                 "verdict"]
@@ -279,18 +282,14 @@ def markdown_table(title: str, header: list[str], rows: list[list[str]], note: s
     return lines + [""]
 
 
-def coverage_line(rep: dict) -> str:
-    """The report's first line: ``measured N of M planned rows`` and what is missing, by reason."""
-    from harness.gate.coverage import coverage, coverage_text
-    cov = coverage(rep.get("rows") or [])
-    why = Counter(f"{m['status']}: {m['why'][:90]}" for m in cov["missing"])
-    missing = "; ".join(f"{n} × {w}" for w, n in why.most_common(6)) + (
-        f"; +{len(why) - 6} other reasons" if len(why) > 6 else "")
-    return coverage_text(cov) + (f"; not measured: {missing}" if missing else "; every planned row measured")
-
-
-def render_markdown(rep: dict, plot_files: dict[str, str]) -> str:
+def render_markdown(rep: dict, plot_files: dict[str, str], has_ops: bool = False) -> str:
     lines = [f"# blendbench report {rep['run_id']}", "", f"**{coverage_line(rep)}**", ""]
+    lines += markdown_table(*first_screen_table(rep))
+    plan = plan_table(rep)
+    if plan:
+        lines += markdown_table(*plan)
+    if has_ops:
+        lines += ["Per-op profiles: [ops.md](ops.md)", ""]
     for table in report_tables(rep):
         lines += markdown_table(*table)
     if plot_files:
@@ -300,61 +299,6 @@ def render_markdown(rep: dict, plot_files: dict[str, str]) -> str:
         lines += [f"![{PLOTS[k][0]}]({f})" for k, f in plot_files.items()]
         lines.append("")
     return "\n".join(lines)
-
-
-CSS = """body{font-family:system-ui,sans-serif;margin:2em;max-width:1200px;color:#222}
-table{border-collapse:collapse;margin:.5em 0 1.5em;font-size:13px}td,th{border:1px solid #ccc;padding:3px 7px}
-th{background:#f2f2f2}td.num{text-align:right;font-variant-numeric:tabular-nums}.note{color:#666;font-size:12px}
-.fail{color:#b00;font-weight:bold}.pass{color:#070;font-weight:bold}img{max-width:100%;border:1px solid #ddd}"""
-
-
-def render_html(rep: dict, plots: dict[str, bytes | None]) -> str:
-    from .plots import PLOTS
-
-    e = html.escape
-    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>blendbench {e(rep['run_id'])}</title>"
-             f"<style>{CSS}</style></head><body><h1>blendbench report {e(rep['run_id'])}</h1>",
-             f"<p class='coverage'><b>{e(coverage_line(rep))}</b></p>"]
-    tables = report_tables(rep)
-    for i, (title, header, rows, note) in enumerate(tables):
-        parts.append(f"<h2>{e(title)}</h2>")
-        if not rows:
-            parts.append("<p>(none)</p>")
-        else:
-            parts.append("<table>")
-            if header != ["", ""]:
-                parts.append("<tr>" + "".join(f"<th>{e(str(h))}</th>" for h in header) + "</tr>")
-            for row in rows:
-                cells = []
-                for c in row:
-                    s = str(c)
-                    cls = "num" if _is_num(s) else ("fail" if s in ("FAIL", "failed", "regression") else
-                                                    "pass" if s in ("PASS",) else "")
-                    cells.append(f"<td class='{cls}'>{e(s)}</td>" if cls else f"<td>{e(s)}</td>")
-                parts.append("<tr>" + "".join(cells) + "</tr>")
-            parts.append("</table>")
-        if note:
-            parts.append(f"<p class='note'>{e(note)}</p>")
-        if i == 0:
-            parts.append("<h2>Plots</h2>")
-            for key, (ptitle, _) in PLOTS.items():
-                png = plots.get(key)
-                if png:
-                    b64 = base64.b64encode(png).decode()
-                    parts.append(f"<h3>{e(ptitle)}</h3><img id='plot-{key}' alt='{e(ptitle)}' "
-                                 f"src='data:image/png;base64,{b64}'>")
-                else:
-                    parts.append(f"<h3>{e(ptitle)}</h3><p class='note'>no data for this plot in this run</p>")
-    parts.append("</body></html>")
-    return "\n".join(parts)
-
-
-def _is_num(s: str) -> bool:
-    try:
-        float(s)
-        return True
-    except ValueError:
-        return False
 
 
 def render_run(run_dir: str | Path) -> dict[str, Path]:
@@ -374,6 +318,15 @@ def render_run(run_dir: str | Path) -> dict[str, Path]:
             files[k] = f"plots/{k}.png"
         elif target.exists():
             target.unlink()
-    atomic_write(run_dir / "report.md", render_markdown(rep, files))
-    atomic_write(run_dir / "report.html", render_html(rep, pngs))
+    from harness.report.sections import op_profile_tables
+    ops = op_profile_tables(rep)
+    atomic_write(run_dir / "report.md", render_markdown(rep, files, bool(ops)))
+    atomic_write(run_dir / "report.html", render_html(rep, pngs, report_tables(rep), ops))
+    for name, text in (("ops.md", "\n".join(f"# Per-op profiles, run {rep['run_id']}\n".splitlines() + [""] +
+                                              [ln for t in ops for ln in markdown_table(*t)])),
+                       ("ops.html", render_ops_html(rep, ops))):
+        if ops:
+            atomic_write(run_dir / name, text)
+        elif (run_dir / name).exists():
+            (run_dir / name).unlink()
     return {"json": run_dir / "report.json", "md": run_dir / "report.md", "html": run_dir / "report.html"}

@@ -116,14 +116,18 @@ def op_profile_job(backend, v, threads: int, feed, timeout: float, workdir) -> d
 
 
 def run_op_profiles(profiled: list, artifact_dir, feeds: dict, timeout: float, work, step) -> None:
-    """Per-op times once per variant x backend, fewest threads, in a worker of its own (kept ones reused)."""
+    """Per-op times once per variant x backend, fewest threads, in a worker of its own (kept ones reused); each
+    row's ``op_profile_s`` says what its profile cost tonight."""
+    import time
     fresh, kept_profiles = [], load_op_profiles(artifact_dir)
     for job in profiled:
         row, v, b = job.row, job.v, job.b
         if row["status"] == "ok":
             kept = cached_op_profile(kept_profiles, v, b, row["threads"])
             step(f"{v.name} {b.name} t={row['threads']} per-op profile" + (" (kept)" if kept else ""))
+            t0 = time.perf_counter()
             row["op_profile"] = kept or op_profile_job(b, v, row["threads"], feeds[v.model], timeout, work)
+            row["op_profile_s"] = round(time.perf_counter() - t0, 2)     # the nightly's rotation estimates from it
             if not kept:
                 fresh.append((v, b, row["threads"], row["op_profile"]))
     store_op_profiles(artifact_dir, fresh)
