@@ -53,8 +53,12 @@ def add_chain(k: int):
             nodes.append(helper.make_node("Sub", [f"chain_a{i}", "chain_c"], [f"chain_s{i}"], name=f"chain_sub{i}"))
             cur = f"chain_s{i}"
         for n in g.node:
-            n.input[:] = [cur if v == x else v for v in n.input]
-        g.node[:0] = nodes
+            for j, v in enumerate(n.input):
+                if v == x:
+                    n.input[j] = cur
+        rest = list(g.node)
+        del g.node[:]
+        g.node.extend(nodes + rest)
     return change
 
 

@@ -58,6 +58,9 @@ def register(subparsers) -> None:
     p.add_argument("--variants", default="*",
                    help="export only these format.precision globs, e.g. 'onnx.fp32,tflite.*' (default: all)")
     add_labelled_options(p)
+    p.add_argument("--baseline", dest="release_baseline", metavar="NAME",
+                   help="the release the release A/B step compares every file with (default: the newest tagged; "
+                        "`blendbench release tag`); exit 1 when a shipped file is SLOWER than its counterpart")
     p.add_argument("--no-baselines", dest="baselines", action="store_false",
                    help="leave out MediaPipe's released models (baseline rows; `blendbench fetch-baselines`)")
     p.add_argument("--op-profiles", dest="op_profiles", action="store_true", default=None,

@@ -51,9 +51,12 @@ def plan(current: dict, cur_dir: Path, release: dict, rel_dir: Path, backends=No
          measured: set | None = None, versions: dict | None = None) -> list[dict]:
     """The A/B rows of ``current`` (manifest of ``cur_dir``) against ``release`` (a release record, its files
     in ``rel_dir``): ``{"model", "variant", "format", "precision", "backend", "threads", "sha_a", "sha_b",
-    "path_a", "path_b", "entry", "identical", "why"}``. ``measured``: the (variant, backend, threads) the bench
+    "art_a", "art_b" (the two files' Artifact), "identical", "why"}``. ``measured``: the (variant, backend, threads) the bench
     measured (None: all); ``versions``: {backend: version} here (default: each backend's own)."""
+    from harness.gate.accuracy import manifest_variants
     base = _entries(release["manifest"])
+    arts = {v.name: v for v in manifest_variants(current, cur_dir)}
+    arts_a = {v.name: v for v in manifest_variants(release["manifest"], rel_dir)}
     chosen = [b for b in AB_BACKENDS if backends is None or b in backends]
     rows = []
     for name, e in _entries(current).items():
@@ -77,8 +80,7 @@ def plan(current: dict, cur_dir: Path, release: dict, rel_dir: Path, backends=No
                            f"runtime {then} -> {here}" if k == "runtime" else k for k in differ))
                 rows.append({"model": e["model"], "variant": name, "format": e["format"],
                              "precision": e["precision"], "backend": bname, "threads": int(t),
-                             "sha_a": old["sha256"], "sha_b": e["sha256"], "path_a": str(rel_dir / old["path"]),
-                             "path_b": str(cur_dir / e["path"]), "entry": e, "entry_a": old,
+                             "sha_a": old["sha256"], "sha_b": e["sha256"], "art_a": arts_a[name], "art_b": arts[name],
                              "identical": not differ, "why": why, "release": e.get("release", "ours"),
                              "runtime_a": then, "runtime_b": here})
     return rows
@@ -119,10 +121,8 @@ def _spawn_job(backend_cls, job: dict, work: Path, timeout: float) -> dict:
 
 
 def _worker_job(row: dict, k: int, feed: str, cfg: dict) -> dict:
-    sides = [{"side": "A", "artifact": row["path_a"], "inputs": row["entry_a"].get("inputs"),
-              "outputs": row["entry_a"].get("outputs"), "adapter": row["entry_a"].get("adapter")},
-             {"side": "B", "artifact": row["path_b"], "inputs": row["entry"].get("inputs"),
-              "outputs": row["entry"].get("outputs"), "adapter": row["entry"].get("adapter")}]
+    sides = [{"side": side, "artifact": v.path, "inputs": v.inputs, "outputs": v.outputs, "adapter": v.adapter}
+             for side, v in (("A", row["art_a"]), ("B", row["art_b"]))]
     return {"files": sides if k % 2 == 0 else sides[::-1], "threads": row["threads"], "feed": feed,
             **{key: cfg[key] for key in ("warmup_s", "min_pairs", "min_s", "max_s")}}
 
@@ -224,7 +224,7 @@ def release_ab(cur_dir: str | Path, release: dict, *, store=None, backends=None,
             from harness.release.ab_accuracy import accuracy_ab
             accuracy_ab(rows, models, accuracy_n, seed, work, cfg["timeout_s"], thresholds)
     for row in rows:
-        for k in ("entry", "entry_a", "path_a", "path_b"):
+        for k in ("art_a", "art_b"):
             row.pop(k, None)
     counts = {v: sum(r["verdict"] == v for r in rows) for v in VERDICTS}
     slower = [r for r in rows if r["verdict"] == "SLOWER" and shipped(r)]

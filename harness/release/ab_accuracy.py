@@ -44,10 +44,9 @@ def judge_errors(err_a: np.ndarray, err_b: np.ndarray, seed: int = 0) -> dict:
 
 
 def _artifact(row: dict, side: str) -> Artifact:
-    e = row["entry_a" if side == "A" else "entry"]
-    return Artifact(name=f"{side}:{e['name']}", model=e["model"], format=e["format"], precision=e["precision"],
-                    path=row["path_a" if side == "A" else "path_b"], inputs=e.get("inputs"),
-                    outputs=e.get("outputs"), adapter=e.get("adapter"))
+    import dataclasses
+    v = row["art_a" if side == "A" else "art_b"]
+    return dataclasses.replace(v, name=f"{side}:{v.name}")
 
 
 def accuracy_ab(rows: list[dict], models, n: int, seed: int, work: Path, timeout: float,

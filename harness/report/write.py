@@ -28,6 +28,7 @@ from models.errors import BadInput
 from models.jsonsafe import json_default
 
 from harness.report.baselines import baseline_tables
+from harness.report.release_ab import release_ab_tables
 from harness.cells import cell
 from harness.gate.labelled import report_table as labelled_table
 from harness.machine import machine_info
@@ -218,7 +219,7 @@ def report_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]
                 [[cell(r.get("device")), r.get("model"), r.get("variant"), r.get("backend"), cell(r.get("threads")),
                   r.get("status"),
                   (r.get("reason") or "")] for r in bad], failure_summary(rep)))
-    out += baseline_tables(rep) + labelled_table(rep)
+    out += baseline_tables(rep) + labelled_table(rep) + release_ab_tables(rep)
     if rep.get("budget"):
         cols = ["device", "pipeline", "release", "variant", "backend", "threads", "p90_ms", "budget_ms", "headroom_ms",
                 "fps", "passed"]
