@@ -120,6 +120,8 @@ def load_checkpoint_module(path: Path, build: Callable[[], nn.Module]) -> nn.Mod
 
 # The folders under models/ that are models: each has a ``task.py`` that registers it.
 MODEL_PACKAGES = ("blendshapes", "landmarks", "detector")
+# Further modules that register a second architecture of a task beside its package's task.py
+MODEL_MODULES = ("models.landmarks.task_v2",)
 # Extra modules that register models, comma-separated: import paths or ``.py`` files (e.g. the tests'
 # tiny models); the harness's worker subprocesses inherit them through the environment.
 PLUGINS_ENV = "BLENDBENCH_MODEL_PLUGINS"
@@ -128,6 +130,8 @@ PLUGINS_ENV = "BLENDBENCH_MODEL_PLUGINS"
 def _load_builtin() -> None:
     for pkg in MODEL_PACKAGES:
         importlib.import_module(f"models.{pkg}.task")
+    for mod in MODEL_MODULES:
+        importlib.import_module(mod)
     for entry in filter(None, (m.strip() for m in os.environ.get(PLUGINS_ENV, "").split(","))):
         _load_plugin(entry)
 

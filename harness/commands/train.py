@@ -10,8 +10,9 @@ def register(sub):
                                    "augmentation; AdamW with cosine lr; checkpoints every --ckpt-every steps and "
                                    "resumes from --out if it exists. Overrides: --set key=value (e.g. steps=3000, "
                                    "batch=512, lr=1e-3, noise_max=1.25, max_minutes=80, model.blocks=4).")
-    p.add_argument("--model", default="blendshapes", choices=["blendshapes", "landmarks", "detector"],
+    p.add_argument("--model", default="blendshapes", choices=["blendshapes", "landmarks", "landmarks-v2", "detector"],
                    help="which model (default blendshapes; landmarks trains on cached renders, models/landmarks/train.py; "
+                        "landmarks-v2 the v2 network on the realism mixture from the start, models/landmarks/train_v2.py; "
                         "detector on heads from those renders pasted onto pictures, models/detector/train.py)")
     p.add_argument("--out", type=Path, default=None, help="checkpoint path (default runs/<model>.ckpt)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
@@ -25,6 +26,9 @@ def run(args) -> int:
     if args.model == "landmarks":
         from models.landmarks.train import LandmarkTrainConfig as TrainConfig
         from models.landmarks.train import SHIPPED_FIELDS, train
+    elif args.model == "landmarks-v2":
+        from models.landmarks.train import SHIPPED_FIELDS, train
+        from models.landmarks.train_v2 import LandmarkV2TrainConfig as TrainConfig
     elif args.model == "detector":
         from models.detector.train import DetectorTrainConfig as TrainConfig
         from models.detector.train import SHIPPED_FIELDS, train

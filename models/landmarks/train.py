@@ -42,7 +42,8 @@ from models.atomic import atomic_open
 from models.landmarks.appearance import LookConfig, degrade, jitter_matrix, render_samples
 from models.landmarks.occluders import occlude
 from models.errors import BadInput
-from models.landmarks.network import LandmarkConfig, LandmarkNet, flops
+from models.landmarks.network import LandmarkConfig, flops
+from models.landmarks.network_v2 import build_network
 from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
 from models.landmarks.tracking import jittered_align_matrix, warp
 from models.training import (TrainProgress, apply_overrides, count_params, lr_at, optimizer_step, resume_checkpoint,
@@ -54,6 +55,7 @@ WIDE_POSE = dict(yaw_deg=75.0, pitch_deg=45.0, roll_deg=45.0)
 
 @dataclass
 class LandmarkTrainConfig:
+    MODEL_NAME = "landmarks"       # the `blendbench train --model` name its recorded stage commands carry
     model: LandmarkConfig = field(default_factory=LandmarkConfig)
     steps: int = 4000
     batch: int = 32
@@ -302,12 +304,12 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    model = LandmarkNet(cfg.model)
+    model = build_network(cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 1 << 20])
     step, wall, evals, history_stages = (resume_checkpoint(out, model, opt, rng, cfg, log) if resume
                                          else (0, 0.0, [], []))
-    history_stages = stages.begin(history_stages, "landmarks", cfg, step, out)
+    history_stages = stages.begin(history_stages, cfg.MODEL_NAME, cfg, step, out)
     if cfg.live_shards:
         ensure_look(existing_shards(cfg), cfg)
         cache = ShardCache(existing_shards(cfg))
@@ -322,7 +324,7 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
     if step == 0 and cfg.init:
         from models.registry import load_checkpoint_module
         try:
-            model.load_state_dict(load_checkpoint_module(Path(cfg.init), lambda: LandmarkNet(cfg.model)).state_dict())
+            model.load_state_dict(load_checkpoint_module(Path(cfg.init), lambda: build_network(cfg.model)).state_dict())
         except (FileNotFoundError, ValueError) as e:
             raise BadInput(f"init={cfg.init}: {e}") from None
         log(f"started from the weights of {cfg.init}")
