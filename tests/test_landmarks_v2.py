@@ -80,7 +80,7 @@ def test_training_resumes_from_its_checkpoint(tmp_path):
     from models.landmarks.train_v2 import LandmarkV2TrainConfig
     from models.training import apply_overrides
     cfg = LandmarkV2TrainConfig(model=TINY_V2, steps=4, batch=2, warmup=1, shards=1, shard_size=4, eval_every=4,
-                                eval_n=2, ckpt_every=2, max_minutes=0.0, look="plain", p_plain=0.0, wide_poses=False,
+                                eval_n=2, ckpt_every=2, max_minutes=0.0, look="plain", p_plain=0.0, wide_poses=False, live_shards=False,
                                 data_dir=str(tmp_path / "shards"))
     out = tmp_path / "v2.ckpt"
     logs = []
