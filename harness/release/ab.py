@@ -230,7 +230,21 @@ def release_ab(cur_dir: str | Path, release: dict, *, store=None, backends=None,
     slower = [r for r in rows if r["verdict"] == "SLOWER" and shipped(r)]
     return {"release": {k: release.get(k) for k in ("name", "created", "git_sha", "runtimes", "timing_protocol")}
             | {"isa": (release.get("machine") or {}).get("isa")}, "rows": rows, "counts": counts,
+            "baseline": release.get("name"), "summary": _summary(rows),
+            "models": {m: {"summary": _summary([r for r in rows if r["model"] == m])}
+                       for m in dict.fromkeys(r["model"] for r in rows)},
             "slower_shipped": [f"{r['variant']} {r['backend']} t={r['threads']}" for r in slower],
             "seconds": round(time.perf_counter() - t0, 1),
             "settings": {**cfg, "margin": cfg.get("margin", MARGIN), "level": LEVEL, "ab_protocol": AB_PROTOCOL,
                          "statistic": "median per-pair log ratio per worker; Student t over workers"}}
+
+
+def _summary(rows: list[dict]) -> str:
+    """One line: the verdict counts, worst first, and the worst timed row's ratio with its interval."""
+    counts = {v: sum(r["verdict"] == v for r in rows) for v in VERDICTS}
+    text = ", ".join(f"{n} {v}" for v, n in counts.items() if n) or "no row"
+    worst = next((r for v in VERDICTS[:4] for r in rows if r["verdict"] == v and r.get("lo") is not None), None)
+    if worst is not None:
+        text += (f"; {worst['verdict']} {worst['variant']} {worst['backend']} t={worst['threads']} "
+                 f"×{worst['ratio']:.3f} [{worst['lo']:.3f}, {worst['hi']:.3f}]")
+    return text
