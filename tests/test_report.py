@@ -300,3 +300,38 @@ def test_plan_section_lists_what_ran_what_rotated_and_when(tmp_path):
     assert "| video | rotated | rotated: 630 s > budget 550 s; due in 1 night(s) | never |" in sec
     assert "| op-profiles | ran | fits the budget (500 of 550 s) | r0 (2026-12-21) | 7 | 30 |" in sec
     assert "budget 550 s; planned 500 s (fixed work 470 s)" in sec
+
+
+def test_history_site_over_stored_runs_marks_a_step_and_links_each_report(tmp_path, capsys):
+    from harness.history.store import History
+    db = tmp_path / "h.sqlite"
+    with History(db) as h:
+        for i in range(6):
+            rep = synthetic_report(f"2025010{i + 1}T000000Z-000{i}", seed=i)
+            for r in rep["rows"]:
+                if r.get("p50_ms") and r["variant"] == "blendshapes.onnx.fp32" and r["threads"] == 1 and i >= 3:
+                    r["p50_ms"] *= 1.6                          # a step: this row 60 % slower from the 4th run on
+            rep["created"] = f"2025-01-0{i + 1}T00:00:00+00:00"
+            run_dir = tmp_path / "reports" / rep["run_id"]          # report.json and a stand-in page, no plots
+            run_dir.mkdir(parents=True)
+            (run_dir / "report.json").write_text(json.dumps(rep, default=str))
+            (run_dir / "report.html").write_text("<html></html>")
+            h.store_run(rep, run_dir / "report.json")
+    out = tmp_path / "site"
+    assert main(["report", "--history", str(out), "--db", str(db)]) == 0
+    said = capsys.readouterr().out
+    assert "(6 quick runs, 1 model pages" in said
+    index = (out / "index.html").read_text()
+    assert index.count("href='../reports/2025010") == 6 and "blendbench history: 6 quick runs" in index
+    page = (out / "blendshapes.html").read_text()
+    assert "<h2 id='blendshapes.onnx.fp32'>" in page and (out / "img" / "blendshapes.onnx.fp32.png").is_file()
+    try:
+        import harness.history.changepoints  # noqa: F401
+        import ruptures  # noqa: F401
+    except ImportError:
+        assert "no change points marked" in page
+    else:
+        section = page[page.index("<h2 id='blendshapes.onnx.fp32'>"):].split("<h2")[1]
+        assert "20250104T000000Z-0003" in section and "onnxruntime" in section          # the step, from its run on
+    assert main(["report", "--history", str(out), "--db", str(tmp_path / "none.sqlite")]) == 2
+    assert "no history database" in capsys.readouterr().err

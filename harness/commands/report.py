@@ -1,5 +1,6 @@
 """``blendbench report [RUN ...]``: re-render report.md / report.html from report.json; ``--tables``: the README's
-markdown tables from stored runs; ``--example DIR``: a small example report."""
+markdown tables from stored runs; ``--example DIR``: a small example report; ``--history``: the static site over
+the stored runs (``harness.report.history_site``)."""
 from __future__ import annotations
 
 import argparse
@@ -29,10 +30,19 @@ def register(subparsers) -> None:
                                      "(default litert)")
     p.add_argument("--threads", type=int, default=1, help="--tables rows: rows of this thread count (default 1)")
     p.add_argument("--example", metavar="DIR", help="write a small example report of RUN into DIR")
+    p.add_argument("--history", nargs="?", const="reports/history", metavar="DIR",
+                   help="write a static site over the stored runs into DIR (default reports/history): per model "
+                        "and variant the trend of latency and accuracy, change points marked, links to each run's "
+                        "report")
+    p.add_argument("--db", default=None, help="--history: the history database (default: reports/history.sqlite)")
+    p.add_argument("--mode", choices=("full", "quick"), help="--history: runs of this mode (default: the newest run's)")
+    p.add_argument("--device", help="--history: one device's runs (default: every device)")
 
 
 def run(args: argparse.Namespace) -> int:
     from models.errors import BadInput
+    if args.history is not None:
+        return history_site(args)
     runs = [resolve_run(r, args.reports) for r in args.run]
     tables = args.tables or args.table is not None
     if not tables and args.example is None:
@@ -58,4 +68,20 @@ def run(args: argparse.Namespace) -> int:
         res = write_example(reps[0], args.example, args.run[0])
         print(f"{reps[0]['run_id']}: example report in {args.example} ({len(res['files'])} files, "
               f"{res['bytes'] / 1e3:.0f} kB): " + ", ".join(p.name for p in res["files"]))
+    return 0
+
+
+def history_site(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from harness.history.store import DEFAULT_DB, History
+    from harness.report.history_site import write_history_site
+    from models.errors import BadInput
+    db = args.db or str(DEFAULT_DB)
+    if "://" not in db and not Path(db).is_file():
+        raise BadInput(f"{db}: no history database (run `blendbench nightly` first, or give --db)")
+    with History(db, create=False) as h:
+        res = write_history_site(h, args.history, mode=args.mode, device=args.device)
+    print(f"history site: {res['index']} ({res['runs']} {res['mode']} runs, {len(res['pages'])} model pages, "
+          f"{res['changes']} change points; {res['method']})")
     return 0
