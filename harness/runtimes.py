@@ -79,4 +79,37 @@ class SideEnv:
 
 TFLITE_RUNTIME = SideEnv("tflite-runtime", TFLITE_RUNTIME_REQUIREMENTS, "tflite-runtime")
 
-SIDE_ENVS = {env.name: env for env in (TFLITE_RUNTIME,)}
+
+def lock_pins(*dists: str) -> tuple[str, ...]:
+    """``dist==version`` of each of ``dists`` as requirements/lock.txt pins it (a dist the lock lacks, or no
+    lock beside the code, stays unpinned): a side venv of another release of a runtime gets the main
+    environment's numpy, protobuf, ..., so an A/B of the two measures the runtime and nothing else."""
+    try:
+        text = (REPO_ROOT / "requirements" / "lock.txt").read_text()
+    except OSError:
+        text = ""
+    norm = lambda s: s.lower().replace("_", "-").replace(".", "-")  # noqa: E731
+    pins = {}
+    for line in text.splitlines():
+        name, sep, version = line.partition("==")
+        if sep and not line.startswith((" ", "#")):
+            pins[norm(name.strip())] = version.split()[0].rstrip("\\").strip()
+    return tuple(f"{d}=={pins[norm(d)]}" if norm(d) in pins else d for d in dists)
+
+
+# The release before each pinned runtime (requirements/lock.txt: onnxruntime 1.32.0, ai-edge-litert 2.3.0), for
+# `blendbench compare --runtime onnxruntime==1.31.1` / `ai-edge-litert==2.2.0`: what the upgrade did to each
+# variant. Each is the newest release below the pin with a cp311 manylinux x86_64 wheel on the index (21-24 MB
+# wheels, ~165 MB per venv; both set up in 2.5 min on the loaded 2-core machine), with the lock's numpy and the
+# runtime's other dependencies at the lock's pins.
+ONNXRUNTIME_PREVIOUS_VERSION = "1.31.1"
+LITERT_PREVIOUS_VERSION = "2.2.0"
+ONNXRUNTIME_PREVIOUS = SideEnv(f"onnxruntime-{ONNXRUNTIME_PREVIOUS_VERSION}",
+                               (*lock_pins("numpy", "protobuf", "flatbuffers", "packaging"),
+                                f"onnxruntime=={ONNXRUNTIME_PREVIOUS_VERSION}"), "onnxruntime")
+LITERT_PREVIOUS = SideEnv(f"ai-edge-litert-{LITERT_PREVIOUS_VERSION}",
+                          (*lock_pins("numpy", "protobuf", "flatbuffers", "ml-dtypes", "backports-strenum", "tqdm",
+                                      "typing-extensions"), f"ai-edge-litert=={LITERT_PREVIOUS_VERSION}"),
+                          "ai-edge-litert")
+
+SIDE_ENVS = {env.name: env for env in (TFLITE_RUNTIME, ONNXRUNTIME_PREVIOUS, LITERT_PREVIOUS)}

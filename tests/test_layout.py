@@ -120,8 +120,8 @@ def test_no_import_cycles_between_modules():
 # harness/ by concern: each sub-package imports only the ones before it (top-level utilities first, the CLI last)
 HARNESS_LAYERS = [
     {"cells", "exitcodes", "machine", "progress", "runtimes", "stages", "toml_files"},
-    {"backends"}, {"workers"}, {"gate"}, {"timing"}, {"history"}, {"imports"}, {"release"}, {"report"}, {"pipeline"},
-    {"video"}, {"cluster"}, {"compare", "nightly"}, {"commands", "cli"},
+    {"backends"}, {"workers"}, {"gate"}, {"timing"}, {"history"}, {"imports"}, {"release"}, {"upgrades"}, {"report"},
+    {"pipeline"}, {"video"}, {"cluster"}, {"compare", "nightly"}, {"commands", "cli"},
 ]
 MAX_HARNESS_TOP_MODULES = 12
 MAX_FUNCTION_LINES = 80

@@ -25,7 +25,12 @@ def register(subparsers) -> None:
                     "anywhere (latency interval above 1 + --tolerance, an MNE interval above the precision's "
                     "ΔMNE bound, or B outside its bounds where A is inside), 0 otherwise, 2 on bad input.")
     p.add_argument("a", metavar="A", help="the release to compare against (run id, report folder, artifact folder)")
-    p.add_argument("b", metavar="B", help="the candidate")
+    p.add_argument("b", metavar="B", nargs="?", help="the candidate (not with --runtime)")
+    p.add_argument("--runtime", metavar="DIST==OLD",
+                   help="runtime upgrade A/B instead: every variant of artifact folder A on the release OLD of a "
+                        "pinned runtime (its side venv, built on first use) against the current one, latency "
+                        "paired per pass and judged on the release A/B's 3 %% margin (not --tolerance), accuracy on the same "
+                        "samples (harness.upgrades.runtime_ab): onnxruntime==1.31.1 or ai-edge-litert==2.2.0")
     p.add_argument("--json", action="store_true", help="print the comparison as JSON")
     p.add_argument("--html", metavar="FILE", help="also write an HTML page of the comparison")
     p.add_argument("--tolerance", type=float, default=5.0, metavar="PCT",
@@ -47,6 +52,11 @@ def run(args: argparse.Namespace) -> int:
     from harness.gate.bounds import load_thresholds
     from models.errors import BadInput
 
+    if args.runtime:
+        from harness.upgrades.runtime_ab import run_command
+        return run_command(args)
+    if args.b is None:
+        raise BadInput("compare needs A and B (or --runtime DIST==OLD with A)")
     thresholds = load_thresholds(args.config)
     if args.tolerance < 0:
         raise BadInput(f"--tolerance {args.tolerance}: must be >= 0")
