@@ -158,6 +158,12 @@ def tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     if video.get("blinks"):
         out.append(("Video: blink table (calibrated blinks, false blinks, rest jitter)", BLINK_HEADER,
                     blink_rows(video["blinks"]), blink_note(video["blinks"])))
+    secs = video.get("step_seconds")
+    if secs:
+        out.append(("Video step: where its seconds go", ["part", "seconds"],
+                    [[k, cell(v, 1)] for k, v in secs.items() if k != "n_pipelines"],
+                    f"{secs.get('n_pipelines')} pipelines on the test sequences, then the calibration and the "
+                    "blink table (torch fp32)"))
     return out
 
 

@@ -294,12 +294,19 @@ def nightly_step(artifacts: Path, quick: bool = False) -> dict:
     """The nightly's video section: every pipeline on the test sequences, the calibration, the blink table;
     with --quick torch's and the TFLite pipelines on 4 sequences, the calibration on 1 identity, the blink table
     on 1 held-out sequence."""
+    import time
     pipes = pipelines_for(artifacts)
     if quick:
         pipes = [p for p in pipes if p["pipeline"] == "torch.fp32" or p["pipeline"].split(".")[0] in QUICK_FORMATS]
+    t0 = time.perf_counter()
     video = measure_video(pipes, quick=quick)
+    t1 = time.perf_counter()
     video["calibration"] = neutral_calibration(n_ids=1 if quick else CALIB_IDS)
+    t2 = time.perf_counter()
     video["blinks"] = blink_section(quick=quick)
+    # where the step's time goes (the nightly's budget plans the step from its total)
+    video["step_seconds"] = {"pipelines": round(t1 - t0, 1), "calibration": round(t2 - t1, 1),
+                             "blinks": round(time.perf_counter() - t2, 1), "n_pipelines": len(pipes)}
     return video
 
 
