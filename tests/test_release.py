@@ -127,3 +127,23 @@ def test_release_ab_bad_input(exported, tmp_path, capsys):
     main(["release", "tag", "r1", str(exported), "--store", store])
     assert main(["release", "ab", str(exported), "--store", store, "--backends", "tinygrad"]) == 2
     assert main(["release", "ab", str(tmp_path / "none"), "--store", store]) == 2
+
+
+def test_pair_statistic_ignores_a_preempted_invoke():
+    from harness.history.statistic import pair_log_ratio
+    a = [10.0] * 9 + [50.0]                 # one invoke of A preempted
+    b = [11.0] * 10
+    assert pair_log_ratio(a, b) == pytest.approx(math.log(1.1))
+
+
+def test_a_runtime_change_is_timed_even_for_the_same_bytes(exported, tmp_path):
+    from harness.release.ab import plan
+    from harness.release.store import tag
+    from quantization.manifest import load_manifest
+    doc = tag("r1", exported, tmp_path / "store")
+    here = load_manifest(exported)
+    (same,) = plan(here, exported, doc, exported, backends=["onnxruntime"])
+    assert same["identical"]
+    (moved,) = plan(here, exported, doc, exported, backends=["onnxruntime"], versions={"onnxruntime": "0.0.1"})
+    assert not moved["identical"] and "runtime" in moved["why"] and moved["runtime_b"] == "0.0.1"
+    assert plan(here, exported, doc, exported, backends=["onnxruntime"], measured=set()) == []
