@@ -24,6 +24,7 @@ from pathlib import Path
 
 from harness.imports.baselines import NAMES as BASELINE_NAMES, RELEASE, import_into, skipped_rows
 from harness.history.store import DEFAULT_DB, History, nightly_lock
+from harness.history.counts import STEP as COUNTS_STEP, merge_counts, nightly_counts, counts_skip_reason as counts_skip
 from harness.imports.ratios import baseline_ratios, pipeline_ratios
 from harness.progress import stamp
 from harness.cluster.per_device import bench_step, compare_step
@@ -210,6 +211,10 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
     if not plan.runs("op-profiles") and not args.op_profiles:
         args = dataclasses.replace(args, op_profiles=False)
     manifest, no_artifacts, tasks, base_info = artifact_steps(args, out_dir, steps)
+    if manifest and len(manifest.get("reused") or []) < len(manifest.get("variants") or []):
+        n = len(manifest["variants"])
+        plan.once.append(f"exports: {n - len(manifest.get('reused') or [])} of {n} artifacts built "
+                         f"(kept for the next nights while weights, code, calibration and converters stay)")
 
     def validate():
         from harness.gate.validate import validate_dir
@@ -249,7 +254,8 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
                           extra={"budget_info": budget_info, "args": args.record(), "baselines": base_info,
                                  "devices": devices, "cluster": (bench_res or {}).get("cluster"),
                                  "baseline_ratios": baseline_ratios(rows, RELEASE),
-                                 "pipeline_ratios": pipeline_ratios(budget_list, RELEASE), "video": video, "release_ab": release_ab,
+                                 "pipeline_ratios": pipeline_ratios(budget_list, RELEASE), "video": video,
+                                 "release_ab": release_ab,
                                  "plan": plan.record()})
     run_dir = steps.run("report", lambda: write_report(report, args.reports))
     if run_dir is None:
@@ -264,7 +270,14 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
 
     here = None if args.cluster else report.get("machine")
     comparison = steps.run("compare", lambda: compare_step(args, run_id, mode, rows, devices, bool(stored), here))
-    report = update_report(run_dir, steps=steps.records, comparison=comparison)
+    counts = steps.run("instructions", lambda: nightly_counts(args.db, out_dir, manifest, run_id, devices[0],
+                                                              log=lambda m: console.print(m, markup=False)),
+                       skip_reason=counts_skip(args.quick, manifest) or plan.skip_reason(COUNTS_STEP))
+    plan.note(COUNTS_STEP, seconds=steps.records[-1]["seconds"], ran=counts is not None)
+    if counts and comparison:
+        comparison = merge_counts(args.db, run_id, comparison, counts)
+    report = update_report(run_dir, steps=steps.records, comparison=comparison, instructions=counts,
+                           plan=plan.record())
     return {"run_dir": run_dir, "report": report, "validation": validation, "comparison": comparison,
             "failed_steps": steps.failed()}
 

@@ -160,7 +160,8 @@ def plan_table(rep: dict) -> tuple[str, list[str], list[list[str]], str] | None:
             f"(fixed work {plan.get('fixed_s', 0):.0f} s" + (", a first night: exports, held-out renders and "
                                                              "reference outputs are made once" if
                                                              plan.get("first_night") else "") +
-            "); rule: harness.timing.rotation. seconds: tonight's where it ran, else the estimate")
+            "); rule: harness.timing.rotation. seconds: tonight's where it ran, else the estimate" +
+            "".join(f"; once: {x}" for x in plan.get("once") or []))
     if not budget:
         note = note.replace(f"budget {budget:.0f} s", "no budget")
     return (PLAN_TITLE, ["item", "tonight", "why", "last ran", "every N nights", "seconds"], rows, note)

@@ -97,6 +97,7 @@ class Plan:
     items: dict
     first_night: bool = False
     always: list = dataclasses.field(default_factory=list)   # work that runs every night, with a note
+    once: list = dataclasses.field(default_factory=list)     # what tonight built that later nights reuse
 
     def runs(self, name: str) -> bool:
         """Whether ``name`` runs tonight (an item nobody registered always runs)."""
@@ -140,7 +141,8 @@ class Plan:
     def record(self) -> dict:
         return {"mode": self.mode, "budget_s": self.budget_s, "fixed_s": round(self.fixed_s, 1),
                 "estimate_s": round(self.estimate_s(), 1), "first_night": self.first_night,
-                "rule": "harness.timing.rotation", "items": self.items, "always": self.always}
+                "rule": "harness.timing.rotation", "items": self.items, "always": self.always,
+                "once": self.once}
 
 
 def _last(past: list[dict], name: str) -> tuple[int | None, dict | None]:
