@@ -34,24 +34,47 @@ def _need(cls) -> None:
 
 @pytest.fixture(scope="module")
 def artifacts(tmp_path_factory):
-    from quantization.export import export_all
-    out = tmp_path_factory.mktemp("art")
-    export_all(out, [MODEL], calib_n=8, variants="onnx.fp32,tflite.fp32", progress=False)
-    return out
-
-
-def _variant(artifacts, fmt):
+    """The tiny model's ONNX fp32 file: (folder, its variant). ONNX only: a TFLite export costs minutes on the
+    loaded 2-core machine; LiteRT's previous release runs MediaPipe's blendshape file instead."""
     from harness.gate.accuracy import manifest_variants
+    from quantization.export import export_all
     from quantization.manifest import load_manifest
-    return next(v for v in manifest_variants(load_manifest(artifacts), artifacts) if v.format == fmt)
+    out = tmp_path_factory.mktemp("art")
+    export_all(out, [MODEL], calib_n=8, variants="onnx.fp32", progress=False)
+    (v,) = manifest_variants(load_manifest(out), out)
+    return out, v
+
+
+def _mediapipe_blendshapes():
+    """MediaPipe's released blendshape file as imported beside the cache (``setup-runtimes`` fetches it, as it
+    builds the side venvs); None where it is not fetched."""
+    from harness.gate.accuracy import manifest_variants
+    from harness.imports.baselines import NAMES, cache_dir
+    from quantization.manifest import load_manifest
+    folder = cache_dir() / "mediapipe"
+    if not (folder / "manifest.json").is_file():
+        return None, None
+    vs = {v.name: v for v in manifest_variants(load_manifest(folder), folder)}
+    return vs.get(NAMES["blendshapes"]), "blendshapes"
+
+
+def _file_for(cls, artifacts):
+    """(variant, the task whose held-out inputs it takes) for the previous release of ``cls``'s runtime."""
+    if cls.formats[0] == "onnx":
+        return artifacts[1], MODEL
+    v, task = _mediapipe_blendshapes()
+    if v is None:
+        assert os.environ.get("CI") != "true", "under CI setup-runtimes fetches MediaPipe's files"
+        pytest.skip("MediaPipe's blendshape file not fetched (run blendbench setup-runtimes)")
+    return v, task
 
 
 @pytest.mark.parametrize("cls", PREVIOUS, ids=lambda c: c.name)
 def test_previous_release_runs_a_file_in_its_venv(cls, artifacts, tmp_path):
     from harness.gate.accuracy import Models, eval_sets, measure, write_eval_npz
     _need(cls)
-    v = _variant(artifacts, cls.formats[0])
-    npz = write_eval_npz(eval_sets(Models().spec(MODEL), 4, 3), tmp_path, MODEL)
+    v, task = _file_for(cls, artifacts)
+    npz = write_eval_npz(eval_sets(Models().spec(task), 4, 3), tmp_path, task)
     old_res, old = measure(v, cls(), npz, tmp_path, timeout=120)
     new_res, new = measure(v, BACKENDS[cls.current](), npz, tmp_path, timeout=120)
     assert old_res["status"] == "ok", old_res.get("reason")
@@ -66,7 +89,7 @@ def test_previous_release_runs_a_file_in_its_venv(cls, artifacts, tmp_path):
 
 def test_runtime_ab_pairs_latency_and_scores_both_on_the_same_samples(artifacts):
     _need(OnnxRuntimePreviousBackend)
-    doc = runtime_ab(artifacts, "onnxruntime==1.31.1", threads=(1,), repeats=2, n=4, progress=False)
+    doc = runtime_ab(artifacts[0], "onnxruntime==1.31.1", threads=(1,), repeats=2, n=4, progress=False)
     assert doc["runtime"]["old"] == "1.31.1" and doc["runtime"]["new"] == BACKENDS["onnxruntime"]().version()
     (lat,) = doc["latency"]
     assert lat["variant"].endswith("onnx.fp32") and lat["repeats"] == 2
