@@ -5,6 +5,9 @@ cd "$(dirname "$0")/.."
 if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
     export DEBIAN_FRONTEND=noninteractive
     pkgs="pocl-opencl-icd ocl-icd-libopencl1 clinfo chromium libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libgl-dev libegl-dev postgresql valgrind"
+    # the litert-arm64 backend (LiteRT's aarch64 kernels under qemu-user): qemu runs the arm64 root that
+    # `blendbench setup-runtimes` unpacks with debootstrap --foreign (no binfmt_misc, no chroot needed)
+    pkgs="$pkgs qemu-user-static debootstrap"
     missing=$(for p in $pkgs; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
     if [ -n "$missing" ]; then
         apt-get update -qq && apt-get install -y -qq --no-install-recommends $missing
@@ -32,7 +35,8 @@ python -m pip install -q --require-hashes -r requirements/lock.txt
 # then the project itself: its dependencies are all in the lock; built with the lock's setuptools
 python -m pip install -q --no-deps --no-build-isolation -e .
 if [ "${CI:-}" = "true" ]; then
-    # CI: a backend the README promises (tflite-runtime's venv, PoCL) that cannot be set up fails the run here
+    # CI: a backend the README promises (tflite-runtime's venv, the arm64 root, PoCL) that cannot be set up fails
+    # the run here
     blendbench setup-runtimes
     clinfo -l 2>/dev/null | grep -q "Platform" || { echo "error: no OpenCL platform after installing PoCL" >&2; exit 1; }
     # the GPU rows (LiteRT's GPU delegate on Vulkan) must run under CI: a Vulkan adapter Dawn accepts

@@ -16,6 +16,7 @@ from __future__ import annotations
 import importlib
 
 from .litert import LiteRTBackend
+from .litert_arm64 import LiteRTArm64Backend
 from .litert_gpu import LiteRTGPUBackend, LiteRTGPUF32Backend
 from .onnxruntime_backend import OnnxRuntimeBackend
 from .opencl_opencv import OpenCLOpenCVBackend
@@ -32,6 +33,7 @@ BACKENDS: dict[str, type] = {
     "opencl-tinygrad": OpenCLTinygradBackend,
     "litert-gpu": LiteRTGPUBackend,
     "litert-gpu-f32": LiteRTGPUF32Backend,
+    "litert-arm64": LiteRTArm64Backend,
 }
 
 # The runtime that must pass a variant of each format (the others are reported too).

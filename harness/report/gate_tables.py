@@ -40,24 +40,32 @@ def opencl_table(rows: list[dict]) -> tuple | None:
 
 def limiting_table(rows: list[dict], validation: dict | None) -> tuple | None:
     """Per variant (validation entries, else bench rows at 1 thread): the metric closest to its bound."""
+    from harness.timing.arm64 import X86_CPU_BACKENDS
     entries = [e for e in (validation or {}).get("variants", []) if e.get("limiting")]
     src = "validation"
     if not entries:
         entries = [{**r, "name": r["variant"], "runtime": r["backend"]} for r in rows
                    if r.get("limiting") and r.get("threads") == 1]
         src = "bench rows (1 thread)"
+    else:       # the aarch64 rows are bench-only (emulated): their verdicts beside validate's x86 ones
+        entries += [{**r, "name": r["variant"], "runtime": r["backend"]} for r in rows
+                    if r.get("limiting") and str(r.get("kernels") or "").startswith("aarch64")]
     if not entries:
         return None
     out = []
     for e in sorted(entries, key=lambda e: (e["name"], e["runtime"])):
         lim = e["limiting"]
         where = ": ".join(x for x in (lim.get("output"), lim.get("worst")) if x)
-        out.append([e["name"], e["runtime"], lim["metric"], where or "–", _f(lim.get("value"), 4),
+        kernels = e.get("kernels") or ("x86" if e["runtime"] in X86_CPU_BACKENDS else "–")
+        x86 = "; ".join(f"{o} {_f(d.get('max_abs'), 3)}" for o, d in (e.get("x86_diff") or {}).items()) or "–"
+        out.append([e["name"], e["runtime"], kernels, lim["metric"], where or "–", _f(lim.get("value"), 4),
                     f"{lim['op']} {lim['threshold']:g}", _f(lim.get("ratio"), 3),
-                    "PASS" if lim.get("passed") else "FAIL"])
-    return ("Closest to its bound, per variant", ["variant", "runtime", "metric", "output", "value", "bound",
-                                                  "value / bound", "verdict"], out,
-            f"from the {src}; bounds per model x precision in harness/gate/thresholds.toml (each with why)")
+                    "PASS" if lim.get("passed") else "FAIL", x86])
+    return ("Closest to its bound, per variant", ["variant", "runtime", "kernels", "metric", "output", "value",
+                                                  "bound", "value / bound", "verdict", "max |x86 - aarch64|"], out,
+            f"from the {src}; bounds per model x precision in harness/gate/thresholds.toml (each with why); "
+            "kernels: where the numbers were computed (x86: this machine's; aarch64: LiteRT's aarch64 build "
+            "under qemu-user with that CPU model, the kernels a phone runs, on 8 samples per set)")
 
 
 GPU_BACKENDS = ("litert-gpu", "litert-gpu-f32")     # harness.backends.litert_gpu: default precision, enforce_f32

@@ -61,6 +61,7 @@ from harness.workers.runner import run_worker
 from harness.progress import Steps
 from harness.timing.outputs import accuracy_note, engine_failed, output_check, own_outputs, settle_outputs
 from harness.gate.coverage import coverage
+from harness.timing import arm64
 from harness.gate.row_checks import (FULL_CHECK_EVERY, SUBSET_N, RowJob, device_proof, read_outputs, references,
                                       subset_feed, subset_index, gpu_proof)
 
@@ -135,6 +136,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                 list(pool.map(lambda j: own_outputs(run, j), firsts))
             run.accuracy_s = time.perf_counter() - t_acc
             _timing_passes(run)
+            arm64.x86_differences(run)
             if run.op_profiles:
                 run_op_profiles(profiled, run.artifact_dir, run.feeds, run.timeout, run.work, step)
             ok_variants = [v for v in run.variants if v.name not in run.problems]
@@ -245,6 +247,8 @@ def _plan_rows(run: _Run, refs: list[Artifact], quick: bool) -> None:
             b = run.instances[cls]
             ok, why = b.available()
             for t in run.threads:
+                if not arm64.planned(run, v, cls, t):       # the aarch64 rows: one thread count, a rotation
+                    continue
                 if v.name in run.problems:
                     run.rows.append(empty_row(v, b.name, t, "failed", run.problems[v.name]))
                 elif not ok:
@@ -318,6 +322,7 @@ def _finish_rows(run: _Run, real: dict, config) -> None:
             merge_latency(row, reps)
         if row["status"] != "skipped":
             row.update(real.get((row["variant"], row["backend"]), {}))
+    arm64.label_rows(run)
     if run.accuracy:
         check_rows(run.jobs, run.refs_out, run.registry, load_thresholds(config))
         for job in run.jobs:
@@ -348,4 +353,5 @@ def _bench_result(run: _Run) -> dict:
                          "latency_pooling": "equal runs per repeat (the first n of each)",
                          "timing_protocol": TIMING_PROTOCOL, "regression_statistic": "p10 per repeat",
                          "litert_int8_kernels": int8_kernels()},
-            "timing": {"accuracy_s": round(run.accuracy_s, 2)}, "coverage": coverage(run.rows)}
+            "timing": {"accuracy_s": round(run.accuracy_s, 2)}, "coverage": coverage(run.rows),
+            "arm64": arm64.rotation_record(run)}
