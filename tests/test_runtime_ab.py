@@ -149,3 +149,33 @@ def test_cli_bad_runtime_is_one_line(tmp_path):
                         str(tmp_path)], capture_output=True, text=True)
     assert p.returncode == 2 and p.stderr.strip().count("\n") == 0
     assert p.stderr.startswith("error: --runtime 'onnxruntime==0.1': no side environment")
+
+
+class _Env:
+    """A side venv that is not set up yet; ``setup`` says what it does, or fails like pip."""
+    name, requirements = "onnxruntime-9.9", ("onnxruntime==9.9",)
+
+    def __init__(self, fails: bool):
+        self.fails, self.built = fails, False
+
+    def ready(self) -> bool:
+        return self.built
+
+    def setup(self, log=print) -> bool:
+        if self.fails:
+            raise RuntimeError("pip install exited 1")
+        log(f"{self.name}: ready")
+        self.built = True
+        return True
+
+
+def test_first_use_builds_the_venv_and_says_so():
+    from harness.upgrades.runtime_ab import ensure_env
+    said = []
+    cls = type("Old", (), {"env": _Env(fails=False)})
+    ensure_env(cls, said.append)
+    assert said[0].startswith("onnxruntime-9.9: not set up yet: building it now") and said[-1].endswith("ready")
+    ensure_env(cls, said.append)            # in place: nothing more to say
+    assert len(said) == 2
+    with pytest.raises(BadInput, match="onnxruntime-9.9: setup failed: pip install exited 1"):
+        ensure_env(type("Old", (), {"env": _Env(fails=True)}), said.append)

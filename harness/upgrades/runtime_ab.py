@@ -290,11 +290,13 @@ def render(doc: dict) -> str:
 def run_command(args) -> int:
     """``blendbench compare --runtime DIST==OLD A``: the table (or ``--json``), exit 1 on SLOWER or a new miss."""
     import json
+    import sys
     from harness.gate.validate import json_clean
     if args.b is not None:
         raise BadInput("--runtime compares one artifact folder on two runtime releases: give A only")
     doc = runtime_ab(args.a, args.runtime, threads=tuple(args.threads or (1, 2)),
                      repeats=args.repeats or (3 if args.quick else 5), n=args.n or (32 if args.quick else 64),
-                     only_models=args.models, config=args.config, progress=not args.json)
+                     only_models=args.models, config=args.config, progress=not args.json,
+                     log=lambda msg: print(msg, file=sys.stderr))      # stdout: the table or the JSON alone
     print(json.dumps(json_clean(doc), indent=1) if args.json else render(doc))
     return doc["exit"]
