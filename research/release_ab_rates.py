@@ -92,21 +92,21 @@ def truth(args) -> None:
     res = _ab(args, "slow", {"workers": args.workers, "max_rounds": 1, "budget_s": 1e9})
     for r in res["rows"]:
         print(json.dumps({k: r.get(k) for k in ("variant", "backend", "threads", "ratio", "lo", "hi", "workers",
-                                                "pairs", "seconds")}))
+                                                "pairs", "seconds", "logs")}))
 
 
 def rates(args) -> None:
     import os
     from harness.machine import machine_info
     out = {"machine": machine_info(), "runs": args.runs, "builds": {}}
-    for sub in ("slow", "rebuild"):
+    for sub in args.builds.split(","):
         got = []
         for i in range(args.runs):
             t0 = time.perf_counter()
             r = _ab(args, sub, {})["rows"][0]
-            got.append({k: r.get(k) for k in ("ratio", "lo", "hi", "verdict", "workers", "rounds", "seconds")}
+            got.append({k: r.get(k) for k in ("ratio", "lo", "hi", "verdict", "workers", "rounds", "seconds", "logs")}
                        | {"loadavg": os.getloadavg()[0], "wall_s": round(time.perf_counter() - t0, 1)})
-            print(sub, i, json.dumps(got[-1]), flush=True)
+            print(sub, i, json.dumps({k: v for k, v in got[-1].items() if k != "logs"}), flush=True)
         counts = {v: sum(g["verdict"] == v for g in got) for v in ("SLOWER", "SAME", "FASTER", "UNKNOWN", "failed")}
         out["builds"][sub] = {"runs": got, "counts": counts}
         print(sub, counts, flush=True)
@@ -132,6 +132,7 @@ def main() -> None:
         s.add_argument("--workers", type=int, default=40)
         s.add_argument("--runs", type=int, default=10)
         s.add_argument("--json", default=None)
+        s.add_argument("--builds", default="slow,rebuild", help="rates: which builds (default: slow,rebuild)")
     args = p.parse_args()
     {"build": build, "truth": truth, "rates": rates}[args.cmd](args)
 
