@@ -1,7 +1,7 @@
 """Landmark v2 proxy: the candidate layouts of ``models.landmarks.network_v2`` against v1 and MediaPipe's landmark
 model, on latency only (untrained weights: latency does not depend on them), before the long training.
 
-    python research/landmark_v2_proxy.py export [--out .cache/proxy/landmark_v2] [--calib-n 32]
+    python research/landmark_v2_proxy.py export [--out .cache/proxy/landmark_v2] [--calib-n 32] [--only fused4]
     python research/landmark_v2_proxy.py time [--out ...] [--rounds 15] [--inner 20] [--profile] [--json F]
     python research/landmark_v2_proxy.py instructions [--out ...] [--json F]
 
@@ -60,20 +60,23 @@ def specs() -> dict:
     return out
 
 
-def export(out: Path, calib_n: int) -> None:
+def export(out: Path, calib_n: int, only: list[str] | None = None) -> None:
     import torch
     from models.landmarks.network import flops
     from models.training import count_params
     from quantization.export import export_all
     torch.manual_seed(0)
-    info = {}
+    models_json = out / "models.json"
+    info = json.loads(models_json.read_text()) if only and models_json.is_file() else {}
     for name, sp in specs().items():
+        if only and name not in only:
+            continue
         export_all(out / name, [sp], calib_n=calib_n, variants=VARIANTS, progress=False)
         m = sp.build()
         info[name] = {"params": count_params(m), "mflops": flops(m) / 1e6,
                       "config": getattr(m.cfg, "to_dict", lambda: {})()}
         print(f"{name}: {info[name]['params']:,} params, {info[name]['mflops']:.0f} MFLOPs -> {out / name}")
-    (out / "models.json").write_text(json.dumps(info, indent=2) + "\n")
+    models_json.write_text(json.dumps(info, indent=2) + "\n")
 
 
 def files(out: Path, table: dict) -> list[tuple[str, str, Path]]:
@@ -210,13 +213,14 @@ def main(argv=None) -> int:
     ap.add_argument("what", choices=["export", "time", "instructions"])
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     ap.add_argument("--calib-n", type=int, default=32)
+    ap.add_argument("--only", help="export: only these comma-separated names (v1 or candidates), keeping the others")
     ap.add_argument("--rounds", type=int, default=15)
     ap.add_argument("--inner", type=int, default=20)
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--json", type=Path, help="also write the numbers to this file")
     a = ap.parse_args(argv)
     if a.what == "export":
-        export(a.out, a.calib_n)
+        export(a.out, a.calib_n, a.only.split(",") if a.only else None)
         return 0
     if not (a.out / "models.json").is_file():
         print(f"error: {a.out}: no exported proxy (run `export` first)", file=sys.stderr)

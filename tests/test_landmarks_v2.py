@@ -36,11 +36,13 @@ def test_registered_contract_and_v1_untouched():
 
 
 def test_fused_blocks_are_full_convolutions():
-    m = LandmarkNetV2(LandmarkV2Config())
-    convs = [c for c in m.features.modules() if isinstance(c, torch.nn.Conv2d)]
-    first_3x3 = [c for c in convs if c.kernel_size == (3, 3)][:3]
-    assert all(c.groups == 1 for c in first_3x3)                    # stem + the fused stages: no depthwise
-    assert any(c.groups == c.in_channels > 1 for c in convs)          # depthwise from the later stages on
+    def convs(cfg):
+        return [c for c in LandmarkNetV2(cfg).features.modules() if isinstance(c, torch.nn.Conv2d)]
+    chosen = convs(LandmarkV2Config())
+    assert all(c.groups == 1 for c in chosen)                          # fused to the end: no depthwise
+    first_3x3 = [c for c in convs(LandmarkV2Config.candidate("fused2")) if c.kernel_size == (3, 3)]
+    assert all(c.groups == 1 for c in first_3x3[:3])                   # stem + the fused stages: full convolutions
+    assert any(c.groups == c.in_channels > 1 for c in first_3x3)       # depthwise from the later stages on
 
 
 def test_exports_to_tflite(tmp_path):
@@ -80,7 +82,7 @@ def test_training_resumes_from_its_checkpoint(tmp_path):
     from models.landmarks.train_v2 import LandmarkV2TrainConfig
     from models.training import apply_overrides
     cfg = LandmarkV2TrainConfig(model=TINY_V2, steps=4, batch=2, warmup=1, shards=1, shard_size=4, eval_every=4,
-                                eval_n=2, ckpt_every=2, max_minutes=0.0, look="plain", p_plain=0.0, wide_poses=False, live_shards=False,
+                                eval_n=2, ckpt_every=2, max_minutes=0.0, look="plain", p_plain=0.0, wide_poses=False,
                                 data_dir=str(tmp_path / "shards"))
     out = tmp_path / "v2.ckpt"
     logs = []

@@ -9,7 +9,8 @@ What differs, and why (v1's int8-static file runs at 1.27x its fp32 file on AVX2
   MobileDets, Xiong et al. 2021): one full 3x3 convolution (expand, or straight to the output when ``expand``
   is 1) and a 1x1 projection, in place of 1x1 expand + 3x3 depthwise + 1x1 projection. A full convolution is a
   GEMM, where int8 pays; v1's 8-24-channel depthwise stages are memory-bound and int8 depthwise is slower there.
-- fewer, wider depthwise stages after them, every channel count a multiple of 16 (XNNPACK's int8 GEMM tiles
+- fewer, wider depthwise stages after them (the chosen layout, ``FUSED4``, has none: fused to the end), every
+  channel count a multiple of 16 (XNNPACK's int8 GEMM tiles
   take channels in groups of 8/16 on AVX2 and 16 on AVX-512; v1 has 8-channel tensors).
 - only conv, ReLU6, add, transpose, reshape (as v1), so every export target reads it and BatchNorm folds away.
 
@@ -31,14 +32,18 @@ from models.landmarks.network import N_MESH, SIZE, conv_bn
 FUSED2 = (("fused", 1, 32, 1, 2), ("fused", 2, 48, 1, 2), ("mb", 4, 64, 3, 2), ("mb", 4, 128, 3, 2))
 FUSED1 = (("fused", 1, 32, 1, 2), ("mb", 3, 48, 2, 2), ("mb", 4, 96, 2, 2), ("mb", 4, 128, 2, 2))
 FUSED3 = (("fused", 1, 32, 1, 2), ("fused", 2, 48, 1, 2), ("fused", 2, 64, 2, 2), ("mb", 4, 128, 2, 2))
-CANDIDATES = {"fused2": FUSED2, "fused1": FUSED1, "fused3": FUSED3}
+# fused to the end, no depthwise at all: added after the first proxy run showed int8 depthwise at 2-4x its fp32
+# time on AVX2 (XNNPACK's int8 depthwise kernel widens to 16 bits with no VNNI), and full 3x3 convolutions at
+# 8x8 cost few FLOPs
+FUSED4 = (("fused", 1, 32, 1, 2), ("fused", 2, 48, 1, 2), ("fused", 2, 64, 2, 2), ("fused", 1, 128, 2, 2))
+CANDIDATES = {"fused2": FUSED2, "fused1": FUSED1, "fused3": FUSED3, "fused4": FUSED4}
 
 
 @dataclass
 class LandmarkV2Config:
     stem: int = 16                # channels of the 3x3 stride-2 stem (128x128)
     head_channels: int = 64       # channels of the 4x4 map the fully connected head reads
-    blocks: tuple = FUSED2
+    blocks: tuple = FUSED4        # the proxy's choice (docs/results.md, "Landmark v2 proxy")
 
     def to_dict(self) -> dict:
         d = asdict(self)

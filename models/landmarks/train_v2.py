@@ -39,7 +39,6 @@ class LandmarkV2TrainConfig(LandmarkTrainConfig):
     eval_every: int = 500
     data_dir: str = f"{ROOT}/shards_real"
     shards: int = 16
-    live_shards: bool = True       # start on the real shards already rendered and take in the rest at checkpoints
     shard_size: int = 250
     look: str = "real"
     factors: str = FACTORS
