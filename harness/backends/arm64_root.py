@@ -102,6 +102,18 @@ def cpuinfo_text(midr: int, n: int) -> str:
     return "".join(f"processor\t: {i}\n" + "".join(f"{k}\t: {v}\n" for k, v in fields) + "\n" for i in range(n))
 
 
+# what a view links from the root: the loader, libraries, python and /etc. Not /tmp, /dev, /home, ...: a path
+# under a linked folder realpath()s into the root (readlink of the link), where a host-only file is not found
+# (pip's temporary folders under /tmp were), so the rest stays the host's
+VIEW_LINKS = ("usr", "bin", "sbin", "lib", "etc")
+
+
+def _in_root(args: list[str], cpu_name: str = DEFAULT_CPU, **kw) -> subprocess.CompletedProcess:
+    """The root's python under qemu with the root itself as the prefix (the build's steps: no view yet)."""
+    return subprocess.run([qemu() or "qemu-aarch64-static", "-cpu", cpu_name, "-L", str(root()),
+                           str(root() / PYTHON), *args], **kw)
+
+
 def view(cpu_name: str) -> Path:
     """The ``-L`` prefix of one CPU profile: links to the root's folders, and a /proc of its own holding only
     the CPU's cpuinfo. XNNPACK's cpuinfo library reads /proc/cpuinfo to know the core (qemu-user 7.2 passes
@@ -112,12 +124,10 @@ def view(cpu_name: str) -> Path:
     if info.is_file():
         return folder
     folder.mkdir(parents=True, exist_ok=True)
-    for entry in root().iterdir():
-        if entry.name != "proc" and not (folder / entry.name).is_symlink():
-            (folder / entry.name).symlink_to(entry)
-    probe = subprocess.run([qemu() or "qemu-aarch64-static", "-cpu", cpu_name, "-L", str(root()),
-                            str(root() / PYTHON), "-I", "-c", _READ_MIDR],
-                           check=True, capture_output=True, text=True).stdout.strip()
+    for name in VIEW_LINKS:
+        if (root() / name).exists() and not (folder / name).is_symlink():
+            (folder / name).symlink_to(root() / name)
+    probe = _in_root(["-I", "-c", _READ_MIDR], cpu_name, check=True, capture_output=True, text=True).stdout.strip()
     info.parent.mkdir(exist_ok=True)
     tmp = info.with_name(".cpuinfo.tmp")
     tmp.write_text(cpuinfo_text(int(probe, 16), os.cpu_count() or 1))
@@ -184,11 +194,6 @@ def _build_root(log) -> None:
         raise RuntimeError(f"arm64: {target / PYTHON} missing after unpacking")
 
 
-def emulated(args: list[str], cpu_name: str = DEFAULT_CPU, **kw) -> subprocess.CompletedProcess:
-    """Run the root's python with ``args`` under qemu (a build step or a check)."""
-    return subprocess.run([str(launcher(cpu_name)), *args], **kw)
-
-
 def setup(force: bool = False, log=print) -> bool:
     """Build the root and its packages; idempotent. True if something was done, False if already in place."""
     if ready() and not force:
@@ -203,15 +208,15 @@ def setup(force: bool = False, log=print) -> bool:
     if force and site().exists():
         shutil.rmtree(site())
     log(f"arm64: pip install --target {site()} {' '.join(REQUIREMENTS)} (emulated)")
-    emulated(["-m", "pip", "install", "-q", "--disable-pip-version-check", "--upgrade", "--target", str(site()),
+    _in_root(["-m", "pip", "install", "-q", "--disable-pip-version-check", "--upgrade", "--target", str(site()),
               *REQUIREMENTS], check=True)
-    probe = emulated(["-c", "import platform, ai_edge_litert.interpreter; print(platform.machine())"],
-                     check=True, capture_output=True, text=True).stdout.strip()
+    for name in CPUS:
+        view(name)
+    probe = subprocess.run([str(launcher(DEFAULT_CPU)), "-c", "import platform, ai_edge_litert.interpreter; "
+                            "print(platform.machine())"], check=True, capture_output=True, text=True).stdout.strip()
     if probe != "aarch64" or not ready():
         raise RuntimeError(f"arm64: the emulated interpreter reports machine {probe!r}, ai-edge-litert "
                            f"{installed_version()} (want aarch64, {LITERT_VERSION})")
-    for name in CPUS:
-        view(name)
     log(f"arm64: ready (ai-edge-litert {installed_version()}, numpy {installed_version('numpy')}) -> "
         f"{launcher(DEFAULT_CPU)}")
     return True

@@ -25,7 +25,8 @@ def register(subparsers) -> None:
                                                       f"(default {DEFAULT_CPU})")
     p.add_argument("--n", type=int, default=8, help="held-out samples per set (clean and noisy; default 8)")
     p.add_argument("--seed", type=int, default=7, help="held-out sampling seed (default 7, the bench's)")
-    p.add_argument("--timeout", type=float, default=600.0, help="seconds per worker (default 600)")
+    p.add_argument("--timeout", type=float, default=120.0,
+                   help="seconds per worker (default 120; the aarch64 workers get 10x, the backend's timeout_scale)")
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of the table")
     p.add_argument("--out", help="also write the JSON result to this file")
 

@@ -67,8 +67,11 @@ def _spawn(python: str, env: dict, job_path: Path, stderr_path: Path, timeout: f
 def run_worker(backend, job: dict, timeout: float, workdir: Path | None = None) -> dict:
     """Run ``job`` for ``backend`` (an instance) in a subprocess; never raises
     for what happens inside it. The worker's memory is capped at
-    ``job["mem_limit_mb"]`` (default ``DEFAULT_MEM_LIMIT_MB``; 0 = no cap)."""
+    ``job["mem_limit_mb"]`` (default ``DEFAULT_MEM_LIMIT_MB``; 0 = no cap); ``timeout`` is multiplied by the
+    backend's ``timeout_scale`` where it has one."""
     cls = type(backend)
+    # an emulated engine (litert-arm64: qemu-user, ~270x native) gets a multiple of the caller's timeout
+    timeout = timeout * float(getattr(backend, "timeout_scale", 1) or 1)
     job = dict(job)
     job.setdefault("mem_limit_mb", DEFAULT_MEM_LIMIT_MB)
     job["backend"] = backend_ref(cls)
