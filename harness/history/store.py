@@ -169,6 +169,34 @@ class History:
                        (comparison["regressions"], comparison["summary"],
                         json.dumps(comparison, default=str), run_id))
 
+    def store_count(self, count: dict) -> None:
+        """One instruction count (``harness.history.counts.count_record``: the variant's names and sha256,
+        ``harness.timing.instructions.count_file``'s result, ``run_id`` / ``device`` when a nightly made it)."""
+        cols = ("created", "run_id", "device", "model", "variant", "format", "precision", "backend", "threads",
+                "sha256", "runtime_version", "valgrind_isa", "kernel_isa", "valgrind", "n1", "n2", "ir_n1",
+                "ir_n2", "ir_per_invoke", "seconds")
+        vals = [count.get(c) for c in cols]
+        vals[0] = vals[0] or _now()
+        extra = {k: v for k, v in count.items() if k not in cols}
+        with self.db.tx() as db:
+            db.execute(f"INSERT INTO instruction_counts ({', '.join(cols)}, data) VALUES "
+                       f"({', '.join('?' * (len(cols) + 1))})", [*vals, json.dumps(extra, default=str)])
+
+    def counts(self, model: str | None = None, variant: str | None = None, backend: str | None = None,
+               valgrind_isa: str | None = None) -> list[dict]:
+        """Stored instruction counts, oldest first, each with its ``data`` fields merged in."""
+        q, args = "SELECT * FROM instruction_counts WHERE 1=1", []
+        for col, val in (("model", model), ("variant", variant), ("backend", backend),
+                         ("valgrind_isa", valgrind_isa)):
+            if val is not None:
+                q += f" AND {col}=?"
+                args.append(val)
+        out = []
+        for rec in self.db.all(q + " ORDER BY created, id", args):
+            data = json.loads(rec.pop("data") or "{}")
+            out.append({**data, **rec})
+        return out
+
     # ------------------------------------------------------------ reading
     def runs(self, mode: str | None = None, limit: int | None = None, exclude: str | None = None,
              device: str | None = None) -> list[dict]:
