@@ -32,6 +32,7 @@ COMMANDS = {
     "report": "Render report.md / report.html from a stored run.",
     "nightly": "export -> validate -> bench -> report -> history -> regression check.",
     "history": "Show (and plot) stored nightly runs and trends.",
+    "count": "Instructions per invoke under valgrind (LiteRT / ONNX Runtime, 1 thread), stored and compared.",
     "compare": "Compare two releases: runs, report folders or artifact folders (benched together).",
     "release": "Tag, list and show named releases (files kept by sha256); A/B a folder against one.",
     "cluster": "Run a bench cluster head or a device host (Ray), or list the cluster's devices.",
