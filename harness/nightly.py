@@ -198,6 +198,21 @@ def plan_line(plan) -> str:
             f"rotated: {', '.join(rot) or 'none'}")
 
 
+def validate_step(args: NightlyOptions, out_dir: Path, steps: "StepLog", no_artifacts: str | None) -> dict | None:
+    """The validate step: every variant against torch fp32 on every runtime; failed when a gating check fails."""
+    def validate():
+        from harness.gate.validate import validate_dir
+        return validate_dir(out_dir, n=QUICK_N if args.quick else FULL_N, backends=args.backends, progress=True,
+                            config=args.config, checkpoint=args.checkpoint)
+
+    validation = steps.run("validate", validate, skip_reason=no_artifacts)
+    if validation is not None and not validation.get("passed"):
+        checks = validation.get("variants", [])
+        bad = [v for v in checks if v.get("passed") is False and v.get("gating", True)]
+        steps.mark("validate", "failed", f"validation failed for {len(bad)} of {len(checks)} variant checks")
+    return validation
+
+
 def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
     from harness.report.write import build_report, new_run_id, update_report, write_report
 
@@ -216,18 +231,7 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
         plan.once.append(f"exports: {n - len(manifest.get('reused') or [])} of {n} artifacts built "
                          f"(kept for the next nights while weights, code, calibration and converters stay)")
 
-    def validate():
-        from harness.gate.validate import validate_dir
-
-        return validate_dir(out_dir, n=QUICK_N if args.quick else FULL_N, backends=args.backends, progress=True,
-                            config=args.config, checkpoint=args.checkpoint)
-
-    validation = steps.run("validate", validate, skip_reason=no_artifacts)
-    if validation is not None and not validation.get("passed"):
-        checks = validation.get("variants", [])
-        bad = [v for v in checks if v.get("passed") is False and v.get("gating", True)]
-        steps.mark("validate", "failed", f"validation failed for {len(bad)} of {len(checks)} variant checks")
-
+    validation = validate_step(args, out_dir, steps, no_artifacts)
     bench_res = steps.run("bench", lambda: bench_step(args, out_dir, devices, validation, run_id), skip_reason=no_artifacts)
     rows = (bench_res or {}).get("rows", [])
     from harness.release.step import ab_skip, ab_step
