@@ -89,7 +89,8 @@ def test_previous_release_runs_a_file_in_its_venv(cls, artifacts, tmp_path):
 
 def test_runtime_ab_pairs_latency_and_scores_both_on_the_same_samples(artifacts):
     _need(OnnxRuntimePreviousBackend)
-    doc = runtime_ab(artifacts[0], "onnxruntime==1.31.1", threads=(1,), repeats=2, n=4, progress=False)
+    doc = runtime_ab(artifacts[0], "onnxruntime==1.31.1", threads=(1,), repeats=2, n=4, progress=False,
+                     max_rounds=1)
     assert doc["runtime"]["old"] == "1.31.1" and doc["runtime"]["new"] == BACKENDS["onnxruntime"]().version()
     (lat,) = doc["latency"]
     assert lat["variant"].endswith("onnx.fp32") and lat["repeats"] == 2
@@ -179,3 +180,50 @@ def test_first_use_builds_the_venv_and_says_so():
     assert len(said) == 2
     with pytest.raises(BadInput, match="onnxruntime-9.9: setup failed: pip install exited 1"):
         ensure_env(type("Old", (), {"env": _Env(fails=True)}), said.append)
+
+
+def test_unknown_rows_get_more_rounds_within_the_budget(tmp_path, monkeypatch):
+    """A row UNKNOWN after its first run gets another bench run of its file; the passes of both runs are pairs."""
+    import hashlib
+    import json
+    from pathlib import Path
+    from types import SimpleNamespace
+    import harness.timing.bench
+    from harness.upgrades import runtime_ab as ab
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "f.onnx").write_bytes(b"x")
+    (tmp_path / "manifest.json").write_text(json.dumps({"schema": 1, "variants": [
+        {"name": "m.onnx.fp32", "model": "m", "format": "onnx", "precision": "fp32", "path": "m/f.onnx",
+         "sha256": hashlib.sha256(b"x").hexdigest(), "bytes": 1, "op_counts": {}, "converter": {}, "source_checkpoint_sha256": None,
+         "calibration": None, "inputs": [], "outputs": []}]}))
+    old, new = SimpleNamespace(name="old"), SimpleNamespace(name="new")
+    v = SimpleNamespace(name="m.onnx.fp32", model="m", precision="fp32")
+    drift = [1.0, 1.3, 0.9]
+
+    def rows(ratios):
+        return [{"variant": v.name, "backend": b.name, "threads": 1, "status": "ok",
+                 "repeat_p10_ms": [d * (r if b is new else 1.0) for d, r in zip(drift, ratios)]} for b in (old, new)]
+    first = rows([1.02, 1.20, 1.14])                    # mean +12 %, too spread over 3 passes: UNKNOWN
+    calls = []
+    import quantization.manifest as qm              # the stand-in file is no ONNX model: manifests read / written as JSON
+    monkeypatch.setattr(qm, "load_manifest", lambda folder: json.loads((Path(folder) / "manifest.json").read_text()))
+    monkeypatch.setattr(qm, "write_manifest", lambda folder, m: (Path(folder) / "manifest.json").write_text(json.dumps(m)))
+    monkeypatch.setattr(harness.timing.bench, "run_bench",
+                        lambda folder, **kw: calls.append(sorted(p.name for p in Path(folder).iterdir()))
+                        or {"rows": rows([1.11, 1.12, 1.13])})
+    pairs = {(v.name, 1): ab._row_pair(first, v.name, 1, old, new)}
+    lat = ab._judge_all([v], (1,), pairs, "p10", ab.MARGIN)
+    assert lat[0]["verdict"] == "UNKNOWN"
+    said = []
+    rounds = ab._more_rounds(tmp_path, [v], lat, pairs, (old, new), "p10", ab.MARGIN, {}, first_s=10.0,
+                             max_rounds=3, budget_s=15.0, log=said.append)
+    # one more round fits in 15 s (each ~10 s); the second more would not, and the row was decided anyway
+    assert calls == [["m", "manifest.json"]] and rounds == {(v.name, 1): 2}
+    (x,) = ab._judge_all([v], (1,), pairs, "p10", ab.MARGIN, rounds)
+    assert x["repeats"] == 6 and x["verdict"] == "SLOWER" and x["rounds"] == 2
+    assert said[0].startswith("runtime A/B: round 2 of at most 3 for 1 UNKNOWN rows")
+    # no budget: the row stays UNKNOWN and the log says why
+    pairs = {(v.name, 1): ab._row_pair(first, v.name, 1, old, new)}
+    assert ab._more_rounds(tmp_path, [v], lat, pairs, (old, new), "p10", ab.MARGIN, {}, first_s=10.0,
+                           max_rounds=3, budget_s=5.0, log=said.append) == {(v.name, 1): 1}
+    assert "stay UNKNOWN" in said[-1] and len(calls) == 1

@@ -18,13 +18,17 @@ The latency verdict rule is the release A/B's (``harness.release.ab.ab_verdict``
 before any figure was measured): the 95 % Student t interval of the mean per-pass log ratio new / old against the
 equivalence margin δ = 3 % (``MARGIN``): SLOWER above 1 + δ, FASTER below 1 / (1 + δ), SAME inside, UNKNOWN
 across an edge or with fewer than 2 repeats. Its unit of replication is one pass (one worker process per row and
-runtime); the release A/B's finer ABBA pairing inside one worker cannot pair two interpreters. The command exits
-1 when a variant is SLOWER or the new runtime misses a bound the old one met.
+runtime); the release A/B's finer ABBA pairing inside one worker cannot pair two interpreters. A row still
+UNKNOWN gets another bench run of its variants (a round, its passes added to the pairs), up to ``MAX_ROUNDS`` in
+all while the extra rounds fit in ``ROUND_BUDGET_S`` (each predicted from the first round's time); then it stays
+UNKNOWN and says after how many rounds. The command exits 1 when a variant is SLOWER or the new runtime misses a
+bound the old one met.
 """
 from __future__ import annotations
 
 import math
 import tempfile
+import time
 import zlib
 from pathlib import Path
 
@@ -44,6 +48,8 @@ PREVIOUS = {("onnxruntime", OnnxRuntimePreviousBackend.env.requirements[-1].spli
 ALIASES = {"onnxruntime": "onnxruntime", "ort": "onnxruntime", "ai-edge-litert": "ai-edge-litert",
            "litert": "ai-edge-litert"}
 MIN_REPEATS = 2
+MAX_ROUNDS = 3             # bench runs in all: the first, then at most two more of the rows still UNKNOWN
+ROUND_BUDGET_S = 900.0     # seconds the extra rounds may take (each one predicted from the first round's time)
 # each output kind's figure in the table: the p99 over samples of its error, in its own units
 HEADLINE = {"coefficients": "coef_p99", "rotation6d": "rot_p99_deg", "points": "point_p99_px"}
 
@@ -191,9 +197,11 @@ def paired_latency(old: dict, new: dict, stat: str, margin: float = MARGIN) -> d
 
 def runtime_ab(artifact_dir, runtime: str, threads=(1, 2), repeats: int = 5, n: int = 64, seed: int = 7,
                margin: float = MARGIN, only_models=None, config=None, timeout: float = 180.0,
-               progress: bool = True, log=print) -> dict:
+               progress: bool = True, log=print, max_rounds: int = MAX_ROUNDS,
+               budget_s: float = ROUND_BUDGET_S) -> dict:
     """The A/B document (``--json``): what was compared, per variant x threads the latency pair and per variant
-    the accuracy entry (module docstring)."""
+    the accuracy entry (module docstring). UNKNOWN rows get more bench runs of ``repeats`` passes (rounds), up to
+    ``max_rounds`` in all, while the extra rounds fit in ``budget_s`` seconds (each predicted from the first)."""
     from harness.gate.accuracy import Models
     from harness.gate.bounds import load_thresholds
     from harness.progress import Steps
@@ -216,27 +224,98 @@ def runtime_ab(artifact_dir, runtime: str, threads=(1, 2), repeats: int = 5, n: 
     with tempfile.TemporaryDirectory(prefix="bb-runtime-ab-") as tmp:
         with Steps(progress, 2 * len(variants) + len({v.model for v in variants}), "accuracy") as step:
             acc = _accuracy_ab(variants, old_cls, new_cls, models, n, seed, Path(tmp), timeout, thresholds, step)
+    t0 = time.monotonic()
     res = run_bench(artifact_dir, backends=[new_cls, old_cls], threads=threads, repeats=repeats, n_eval=n,
                     seed=seed, progress=progress, op_profiles=False, config=config,
                     only_models=sorted({v.model for v in variants}), timeout=timeout)
+    first_s = time.monotonic() - t0
     rows = [r for r in res["rows"] if r["variant"] in {v.name for v in variants}]
     stat = repeat_stat([rows])
-    by = {(r["variant"], r["backend"], int(r["threads"])): r for r in rows}
-    latency = []
-    for v in variants:
-        for t in threads:
-            o, w = by.get((v.name, old_cls.name, int(t)), {}), by.get((v.name, new_cls.name, int(t)), {})
-            latency.append({"variant": v.name, "model": v.model, "precision": v.precision, "threads": int(t),
-                            **paired_latency(o, w, stat, margin)})
+    pairs = {(r["variant"], int(r["threads"])): _row_pair(rows, r["variant"], int(r["threads"]), old_cls, new_cls)
+             for r in rows}
+    latency = _judge_all(variants, threads, pairs, stat, margin)
+    rounds = _more_rounds(artifact_dir, variants, latency, pairs, (old_cls, new_cls), stat, margin,
+                          dict(repeats=repeats, seed=seed, timeout=timeout, progress=progress),
+                          first_s, max_rounds, budget_s, log)
+    latency = _judge_all(variants, threads, pairs, stat, margin, rounds)
     return {"runtime": {"dist": next(d for (d, _), c in PREVIOUS.items() if c is old_cls),
                         "old": res["versions"].get(old_cls.name), "new": res["versions"].get(new_cls.name),
                         "old_backend": old_cls.name, "new_backend": new_cls.name},
             "artifacts": str(artifact_dir), "latency": latency, "accuracy": acc, "margin": margin,
             "protocol": {"repeats": repeats, "threads": list(threads), "n_per_set": n, "seed": seed,
-                         "statistic": f"{stat} per repeat", "pairing": "per round-robin pass of one bench run"},
+                         "statistic": f"{stat} per repeat", "pairing": "per round-robin pass of one bench run",
+                         "rounds": max(rounds.values(), default=1), "max_rounds": max_rounds,
+                         "budget_s": budget_s, "first_round_s": round(first_s, 1)},
             "machine": res["machine"],
             "exit": 1 if any(x["verdict"] == "SLOWER" for x in latency)
             or any(a["accuracy_verdict"].startswith("NEW OVER") for a in acc.values()) else 0}
+
+
+def _row_pair(rows: list[dict], variant: str, t: int, old_cls, new_cls) -> tuple[dict, dict]:
+    """The (old, new) rows of one variant x threads of a bench run ({} where missing)."""
+    pick = lambda name: next((r for r in rows if (r["variant"], r["backend"], int(r["threads"])) ==  # noqa: E731
+                              (variant, name, t)), {})
+    return pick(old_cls.name), pick(new_cls.name)
+
+
+def _merged(a: tuple[dict, dict], b: tuple[dict, dict], stat: str) -> tuple[dict, dict]:
+    """Two rounds' (old, new) rows as one pair of rows: each round's passes kept paired (cut to the shorter side),
+    the first round's status unless the later round's rows were not timed (then its passes are left out)."""
+    key = f"repeat_{stat}_ms"
+    if not all(r.get(key) for r in b):
+        return a
+    n_a = min(len(r.get(key) or []) for r in a)
+    n_b = min(len(r[key]) for r in b)
+    return tuple({**ra, key: list(ra.get(key) or [])[:n_a] + list(rb[key])[:n_b]} for ra, rb in zip(a, b))
+
+
+def _judge_all(variants, threads, pairs: dict, stat: str, margin: float, rounds: dict | None = None) -> list[dict]:
+    out = []
+    for v in variants:
+        for t in threads:
+            o, w = pairs.get((v.name, int(t)), ({}, {}))
+            x = {"variant": v.name, "model": v.model, "precision": v.precision, "threads": int(t),
+                 **paired_latency(o, w, stat, margin), "rounds": (rounds or {}).get((v.name, int(t)), 1)}
+            if x["verdict"] == "UNKNOWN" and not x["why"] and x["rounds"] > 1:
+                x["why"] = f"after {x['rounds']} rounds, {x['repeats']} passes"
+            out.append(x)
+    return out
+
+
+def _more_rounds(artifact_dir: Path, variants, latency, pairs, classes, stat, margin, bench_kw, first_s: float,
+                 max_rounds: int, budget_s: float, log) -> dict:
+    """Bench the variants still UNKNOWN again (a folder of just those files), adding each round's paired passes to
+    ``pairs`` in place, while a round predicted from the first round's time fits in ``budget_s``; {(variant,
+    threads): rounds run}. Rows not timed (a crash) are not retried."""
+    from harness.timing.bench import run_bench
+    from quantization.manifest import load_manifest, write_manifest
+    rounds = {(x["variant"], x["threads"]): 1 for x in latency}
+    spent, total = 0.0, max(1, len(latency))
+    for k in range(2, max_rounds + 1):
+        todo = {(x["variant"], x["threads"]) for x in latency if x["verdict"] == "UNKNOWN" and x["lo"] is not None}
+        guess = first_s * len(todo) / total
+        if not todo or spent + guess > budget_s:
+            if todo:
+                log(f"runtime A/B: {len(todo)} rows stay UNKNOWN: round {k} (~{guess:.0f} s) would pass the "
+                    f"{budget_s:.0f} s budget of the extra rounds")
+            break
+        log(f"runtime A/B: round {k} of at most {max_rounds} for {len(todo)} UNKNOWN rows (~{guess:.0f} s)")
+        t0 = time.monotonic()
+        with tempfile.TemporaryDirectory(prefix="bb-runtime-ab-round-") as tmp:
+            m = load_manifest(artifact_dir)
+            keep = [e for e in m["variants"] if e["name"] in {name for name, _ in todo}]
+            for e in keep:
+                (Path(tmp) / e["path"]).parent.mkdir(parents=True, exist_ok=True)
+                (Path(tmp) / e["path"]).symlink_to((artifact_dir / e["path"]).resolve())
+            write_manifest(Path(tmp), {**m, "variants": keep})
+            res = run_bench(tmp, backends=list(classes[::-1]), threads=sorted({t for _, t in todo}),
+                            accuracy=False, op_profiles=False, **bench_kw)
+        spent += time.monotonic() - t0
+        for key in todo:
+            pairs[key] = _merged(pairs[key], _row_pair(res["rows"], *key, *classes), stat)
+            rounds[key] = k
+        latency = _judge_all(variants, sorted({t for _, t in rounds}), pairs, stat, margin, rounds)
+    return rounds
 
 
 def _num(x, fmt: str) -> str:
