@@ -150,7 +150,8 @@ def plan_table(rep: dict) -> tuple[str, list[str], list[list[str]], str] | None:
     plan = rep.get("plan")
     if not plan or not plan.get("items"):
         return None
-    rows = [[name, "ran" if it.get("runs") else "rotated", it.get("why", ""), it.get("last_ran") or "never",
+    rest = "full nightlies only" if plan.get("mode") == "quick" else "rotated"
+    rows = [[name, "ran" if it.get("runs") else rest, it.get("why", ""), it.get("last_ran") or "never",
              cell(it.get("every")), cell(it.get("seconds", it.get("estimate_s")), 0)]
             for name, it in sorted(plan["items"].items(), key=lambda kv: (not kv[1].get("runs"), kv[0]))]
     for extra in plan.get("always") or []:
@@ -162,7 +163,11 @@ def plan_table(rep: dict) -> tuple[str, list[str], list[list[str]], str] | None:
                                                              plan.get("first_night") else "") +
             "); rule: harness.timing.rotation. seconds: tonight's where it ran, else the estimate" +
             "".join(f"; once: {x}" for x in plan.get("once") or []))
-    if not budget:
+    if plan.get("mode") == "quick":
+        note = note.replace(f"quick run; budget {budget:.0f} s", "quick run: nothing rotates (a smoke run runs the "
+                                                                   "items registered for it, the others wait for a "
+                                                                   "full nightly)")
+    elif not budget:
         note = note.replace(f"budget {budget:.0f} s", "no budget")
     return (PLAN_TITLE, ["item", "tonight", "why", "last ran", "every N nights", "seconds"], rows, note)
 

@@ -48,7 +48,8 @@ def table_html(header: list[str], rows: list[list[str]], cls: str = "") -> str:
                  "pass" if s == "PASS" else "")
             if cls == "first" and s in ("PASS", "FAIL"):
                 k = f"verdict-{s.lower()}"
-            cells.append(f"<td class='{k}'>{e(s)}</td>" if k else f"<td>{e(s)}</td>")
+            text = e(s).replace("; ", "<br>") if cls == "first" else e(s)   # one runtime / reason a line
+            cells.append(f"<td class='{k}'>{text}</td>" if k else f"<td>{text}</td>")
         parts.append("<tr>" + "".join(cells) + "</tr>")
     parts.append("</table>")
     return "\n".join(parts)
