@@ -37,6 +37,7 @@ COMMANDS = {
     "release": "Tag, list and show named releases (files kept by sha256); A/B a folder against one.",
     "cluster": "Run a bench cluster head or a device host (Ray), or list the cluster's devices.",
     "run": "Image -> landmarks -> blendshapes: top scores and an overlay picture.",
+    "versus-mediapipe": "Our default run path against MediaPipe's FaceLandmarker task, same pictures, one run.",
     "video-data": "Synthetic 30 FPS sequences with per-frame truth: npz + mp4 (or frames).",
     "video-bench": "Video loop on synthetic sequences: jitter, lag, accuracy, calibration per variant.",
 }

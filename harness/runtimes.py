@@ -79,6 +79,11 @@ class SideEnv:
 
 TFLITE_RUNTIME = SideEnv("tflite-runtime", TFLITE_RUNTIME_REQUIREMENTS, "tflite-runtime")
 
+# MediaPipe's own FaceLandmarker task (detector + mesh + blendshapes in its C++ graph), the same-run baseline of
+# ``blendbench run --versus-mediapipe``: 0.10.21 is the last 0.10.x release, built against numpy 1.x
+MEDIAPIPE_VERSION = "0.10.21"
+MEDIAPIPE = SideEnv("mediapipe", ("numpy<2", f"mediapipe=={MEDIAPIPE_VERSION}"), "mediapipe")
+
 
 def lock_pins(*dists: str) -> tuple[str, ...]:
     """``dist==version`` of each of ``dists`` as requirements/lock.txt pins it (a dist the lock lacks, or no
@@ -112,4 +117,4 @@ LITERT_PREVIOUS = SideEnv(f"ai-edge-litert-{LITERT_PREVIOUS_VERSION}",
                                       "typing-extensions"), f"ai-edge-litert=={LITERT_PREVIOUS_VERSION}"),
                           "ai-edge-litert")
 
-SIDE_ENVS = {env.name: env for env in (TFLITE_RUNTIME, ONNXRUNTIME_PREVIOUS, LITERT_PREVIOUS)}
+SIDE_ENVS = {env.name: env for env in (TFLITE_RUNTIME, MEDIAPIPE, ONNXRUNTIME_PREVIOUS, LITERT_PREVIOUS)}

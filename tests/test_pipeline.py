@@ -147,7 +147,7 @@ def test_faces_from_the_detector_each_get_their_own_crop(photo, monkeypatch):
     from models.detector.detect import Detection
     pipe = Pipeline(*TINY, detector="detector-tiny")
     found = [Detection((150.0, 60.0, 300.0, 240.0), 0.97), Detection((20.0, 300.0, 80.0, 370.0), 0.71)]
-    monkeypatch.setattr(type(pipe.detector_stage), "__call__", lambda self, img, n=1, t=None: found[:n])
+    monkeypatch.setattr(type(pipe.detector_stage), "__call__", lambda self, img, n=1, t=None, **kw: found[:n])
     img = load_image(photo)
     faces = pipe.faces(img, 2)
     assert [f.score for f in faces] == [0.97, 0.71] and faces[1].box == (20.0, 300.0, 80.0, 370.0)

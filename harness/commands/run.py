@@ -36,7 +36,9 @@ def register(sub):
                         "model (auto: fitted once on renders through --landmarks when that is another model's file, "
                         "kept in .cache/definition)")
     p.add_argument("--blendshapes", default="blendshapes", help="registered model name or .onnx/.tflite file")
-    p.add_argument("--backend", help="backend for model files (default: onnxruntime for .onnx, litert for .tflite)")
+    p.add_argument("--backend", help="torch: the registered torch models (shipped weights); else the runtime of the "
+                                     "model files (default: the shipped deployment files on the best runtime present, "
+                                     "LiteRT XNNPACK first; given files: onnxruntime for .onnx, litert for .tflite)")
     p.add_argument("--threads", type=int, default=1, help="engine threads")
     p.add_argument("--overlay", type=Path, help="overlay picture path (default: <image stem>.landmarks.png here); "
                                                 "for a video an .mp4 with the landmarks drawn, only when given")
@@ -59,6 +61,50 @@ def image_detector(which: str) -> str:
     return which
 
 
+def shipped_refs(args, detector: str | None, log=None) -> tuple[dict, dict, str | None]:
+    """(files {task: ShippedFile}, io {task: (inputs, outputs)}, detector ref): the deployment file of each stage
+    left at its default (``harness.pipeline.shipped``), written into ``args.landmarks`` / ``args.blendshapes``;
+    nothing with ``--backend torch``. The detector ref is the shipped detector file's for ``--detector`` auto."""
+    if args.backend == "torch":
+        return {}, {}, detector
+    from harness.pipeline.shipped import shipped_files
+    tasks = [t for t in ("landmarks", "blendshapes") if getattr(args, t) == t]
+    tasks += ["detector"] if detector == "detector" else []
+    if not tasks:
+        return {}, {}, detector
+    files = shipped_files(tasks, args.backend, log=log)
+    for t in ("landmarks", "blendshapes"):
+        if t in files:
+            setattr(args, t, str(files[t].path))
+    if "detector" in files:
+        detector = str(files["detector"].path)
+    return files, {t: (list(f.inputs), list(f.outputs)) for t, f in files.items()}, detector
+
+
+def default_pipeline(threads: int = 1, backend: str | None = None, log=None):
+    """(Pipeline, files): what ``blendbench run IMAGE`` builds with no model options (the shipped files, the
+    detector, two landmark passes, mirror averaging)."""
+    from types import SimpleNamespace
+
+    from harness.pipeline import Pipeline
+    args = SimpleNamespace(landmarks="landmarks", blendshapes="blendshapes", backend=backend)
+    files, io, detector = shipped_refs(args, "detector", log=log)
+    pipe = Pipeline(args.landmarks, args.blendshapes, None if backend == "torch" else backend, threads,
+                    detector=detector, io=io)
+    return pipe, files
+
+
+def ran_record(pipe, files: dict, search: dict | None = None) -> dict:
+    """What a run ran: each stage's engine and file (path, sha256, variant, why chosen), the detector's search."""
+    stages = {"landmarks": pipe.landmark_stage.kind, "blendshapes": pipe.blendshape_stage.kind}
+    if pipe.detector_stage is not None:
+        stages["detector"] = pipe.detector_stage.kind
+    doc = {"stages": stages, "files": {t: f.to_json() for t, f in files.items()}}
+    if search:
+        doc["detector_search"] = search
+    return doc
+
+
 def _angles(r) -> tuple[float, float, float]:
     import numpy as np
     yaw = float(np.degrees(np.arcsin(-np.clip(r[2, 0], -1, 1))))   # R = Rz(roll) Ry(yaw) Rx(pitch)
@@ -76,6 +122,12 @@ def run(args) -> int:
 
     if is_video_input(args.image):
         from harness.video.run import run_video
+        files, _, det_file = shipped_refs(args, "detector" if args.detector in ("auto", "project") else None)
+        if det_file not in (None, "detector"):
+            from harness.pipeline.detect import DetectorStage
+            args.shipped_detector = DetectorStage(det_file, args.backend, args.threads)
+        if args.backend == "torch":
+            args.backend = None             # registered names run on torch as they are
         return run_video(args)
     if args.max_faces < 1:
         raise BadInput(f"--max-faces {args.max_faces}: must be at least 1")
@@ -83,14 +135,17 @@ def run(args) -> int:
     box = parse_box(args.box) if args.box is not None else None
     crop_for(img, box, args.margin, str(args.image))        # a bad --box/--margin fails before the models load
     detector = None if (box is not None or args.no_detector) else image_detector(args.detector)
-    pipe = Pipeline(args.landmarks, args.blendshapes, args.backend, args.threads, box, args.margin, args.passes,
-                    detector=detector, mirror=args.mirror != "off")
+    files, io, detector = shipped_refs(args, detector, log=lambda m: print(m, file=sys.stderr, flush=True))
+    backend = None if args.backend == "torch" else args.backend
+    pipe = Pipeline(args.landmarks, args.blendshapes, backend, args.threads, box, args.margin, args.passes,
+                    detector=detector, mirror=args.mirror != "off", io=io)
     from harness.pipeline.definition import pipeline_definition
     pipe.definition = pipeline_definition(pipe, args.definition_adapter,
                                           log=lambda m: print(m, file=sys.stderr, flush=True))
     if pipe.definition_note:
         print(pipe.definition_note, file=sys.stderr)
     faces = pipe.faces(img, args.max_faces)
+    ran = ran_record(pipe, files, pipe.search)
     want_overlay = not args.no_overlay and (args.overlay is not None or not args.json)
     out_path = args.overlay or Path(f"{args.image.stem}.landmarks.png")
     if want_overlay:
@@ -102,7 +157,7 @@ def run(args) -> int:
         timing = {k: (float(np.percentile([r[k] for r in runs], 50)), float(np.percentile([r[k] for r in runs], 90)))
                   for k in (runs[0] if runs else {})}
     if args.json:
-        doc = [f.to_json() for f in faces]
+        doc = [{**f.to_json(), "ran": ran} for f in faces]
         if timing and doc:                  # the per-stage times are the best face's
             doc[0]["timing_ms"] = {k: {"p50": a, "p90": b} for k, (a, b) in timing.items()}
         print(json.dumps(doc))
@@ -111,6 +166,11 @@ def run(args) -> int:
     how = f"detector {pipe.detector_stage.kind}" if pipe.detector_stage else ("--box" if box else "centred crop")
     print(f"{args.image}: {w}x{h}, {len(faces)} face{'s' if len(faces) != 1 else ''} ({how}); "
           f"models {pipe.landmark_stage.kind} + {pipe.blendshape_stage.kind}")
+    for t, f in files.items():
+        print(f" {t}: {f.path} ({f.format}.{f.precision}, sha256 {f.sha256[:12]}, {f.runtime}; {f.why})")
+    if pipe.search:
+        print(f" detector searched {pipe.search['views']} view{'s' if pipe.search['views'] > 1 else ''} "
+              f"({pipe.search['why']})")
     for n, res in enumerate(faces, 1):
         found = f", score {res.score:.2f}" if res.score is not None else ""
         mirrored = ", each with its mirror image" if res.mirror else ""

@@ -21,15 +21,13 @@ def definition_dir() -> Path:
 def pipeline_definition(pipe, how: str, log=None, n: int | None = None):
     """The DefinitionAdapter for ``pipe`` by ``how`` (auto | none | a .npz path), or None; ``n``: renders to fit
     on (default ``FIT_N``)."""
+    if how == "none" or (how == "auto" and not pipe.foreign_landmarks):
+        return None                         # (models.blendshapes.definition imports torch: only when needed)
     from models.blendshapes.definition import FIT_N, DefinitionAdapter, fit_through
-    if how == "none":
-        return None
     if how != "auto":
         if not Path(how).is_file():
             raise BadInput(f"--definition-adapter {how}: no such file (auto, none or an adapter .npz)")
         return DefinitionAdapter.load(how)
-    if not pipe.foreign_landmarks:
-        return None
     from models.landmarks.renderer import egl_available
     from quantization.manifest import sha256_file
     sha = sha256_file(Path(pipe.landmark_stage.ref))

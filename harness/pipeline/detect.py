@@ -21,9 +21,7 @@ MP_THRESHOLD = 0.75
 
 class DetectorStage:
     def __init__(self, ref: str = "detector", backend: str | None = None, threads: int = 1):
-        from models.registry import get_model
-        spec = get_model("detector")
-        inputs, outputs = [t.name for t in spec.inputs], [t.name for t in spec.outputs]
+        inputs, outputs = ["image"], ["regressors", "classificators"]      # models.detector.task INPUTS / OUTPUTS
         self.mediapipe = ref == "mediapipe"
         if self.mediapipe:
             from harness.imports.baselines import detector_path
@@ -38,12 +36,18 @@ class DetectorStage:
         cls = np.concatenate([np.asarray(o[1]).reshape(1, 896, 1) for o in outs])
         return (mediapipe_to_offsets(reg) if self.mediapipe else reg), cls
 
-    def __call__(self, img: np.ndarray, max_faces: int = 1, threshold: float | None = None, levels=None):
-        from models.detector.detect import detect_faces, picture_levels
-        from models.detector.task import PICTURE_THRESHOLD
-        default = MP_THRESHOLD if self.mediapipe else PICTURE_THRESHOLD
+    def __call__(self, img: np.ndarray, max_faces: int = 1, threshold: float | None = None, levels=None,
+                 search: dict | None = None):
+        """``search``: filled with what was searched (``models.detector.detect``: views, tiled, why)."""
+        from models.detector.detect import detect_faces, picture_levels, shipped_picture_threshold
+        default = MP_THRESHOLD if self.mediapipe else shipped_picture_threshold()
         return detect_faces(img, max_faces, self.run, default if threshold is None else threshold,
-                            levels=levels or picture_levels(*np.asarray(img).shape[:2]))
+                            levels=levels or picture_levels(*np.asarray(img).shape[:2]), search=search)
+
+
+    def frame_detector(self):
+        """This stage as the video loop's ``Detector`` (``harness.video.loop``): frame -> [(box, score)], best first."""
+        return lambda frame: [(d.box, d.score) for d in self(frame, 1)]
 
 
 def mediapipe_to_offsets(reg: np.ndarray) -> np.ndarray:

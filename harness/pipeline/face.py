@@ -13,6 +13,17 @@ from harness.pipeline.stage import Stage, landmark_pass
 from models.errors import BadInput
 
 
+def rotation_6d_numpy(r6) -> np.ndarray:
+    """(3, 3) float64 rotation of a 6D output, Gram-Schmidt as ``models.blendshapes.mixer.rotation_from_6d``
+    (columns a1, a2, a1 x a2), in numpy: the torch import alone is seconds of a CLI call's start."""
+    r = np.asarray(r6, np.float32).reshape(6).astype(np.float64)
+    a1, a2 = r[:3], r[3:]
+    b1 = a1 / max(np.linalg.norm(a1), 1e-12)
+    b2 = a2 - (b1 @ a2) * b1
+    b2 = b2 / max(np.linalg.norm(b2), 1e-12)
+    return np.stack([b1, b2, np.cross(b1, b2)], 1)
+
+
 def task_io(model: str) -> tuple[list[str], list[str]]:
     """The registered model's input and output names: what a stage of its task is fed and returns."""
     from models.registry import get_model
@@ -58,17 +69,19 @@ class Pipeline:
 
     def __init__(self, landmarks: str = "landmarks", blendshapes: str = "blendshapes", backend: str | None = None,
                  threads: int = 1, box=None, margin: float = 1.8, passes: int = 2, detector: str | None = None,
-                 mirror: bool = True):
+                 mirror: bool = True, io: dict | None = None):
         from models.face.topology import blendshape_names, subset146
         if passes not in (1, 2):
             raise BadInput(f"--passes {passes}: must be 1 (box crop) or 2 (box crop, then tracked crop)")
-        (lm_in, lm_out), (bs_in, bs_out) = task_io("landmarks"), task_io("blendshapes")
+        io = io or {}               # {task: (inputs, outputs)}: a shipped file's manifest has them (no registry)
+        (lm_in, lm_out), (bs_in, bs_out) = (io.get(t) or task_io(t) for t in ("landmarks", "blendshapes"))
         self.landmark_stage = Stage(landmarks, backend, threads, inputs=lm_in, outputs=lm_out, task="landmarks")
         self.blendshape_stage = Stage(blendshapes, backend, threads, inputs=bs_in, outputs=bs_out, task="blendshapes")
         self.box, self.margin, self.passes, self.mirror = box, margin, passes, mirror
         self.sub, self.names = subset146(), blendshape_names()
         self.definition = None          # a models.blendshapes.definition.DefinitionAdapter (harness.pipeline.definition)
         self.detector_stage = None
+        self.search: dict = {}      # what the detector searched on the last picture (models.detector.detect)
         if detector is not None and box is None:
             from harness.pipeline.detect import DetectorStage
             self.detector_stage = DetectorStage(detector, backend, threads)
@@ -98,7 +111,8 @@ class Pipeline:
         if self.detector_stage is None:
             return [self(img)]
         t0 = time.perf_counter()
-        found = self.detector_stage(img, max_faces)
+        self.search = {}
+        found = self.detector_stage(img, max_faces, search=self.search)
         ms = (time.perf_counter() - t0) * 1e3
         out = [self(img, box=d.box, score=d.score) for d in found]
         if out:
@@ -109,9 +123,6 @@ class Pipeline:
         return landmark_pass(self.landmark_stage, crop_input(img, crop), self.mirror)
 
     def __call__(self, img: np.ndarray, box=None, score: float | None = None) -> Result:
-        import torch
-
-        from models.blendshapes.mixer import rotation_from_6d
         t0 = time.perf_counter()
         img = check_image(img)
         crop = self.crop_for(img, box)
@@ -135,7 +146,7 @@ class Pipeline:
         coef, r6 = self.blendshape_stage(pts)
         t3 = time.perf_counter()
         scores = np.clip(np.asarray(coef, np.float64).reshape(-1), 0.0, 1.0)
-        rot = rotation_from_6d(torch.from_numpy(np.asarray(r6, np.float32).reshape(1, 6))).numpy()[0]
+        rot = rotation_6d_numpy(r6)
         named = dict(zip(self.names, scores.tolist()))
         t4 = time.perf_counter()
         ms.update(blendshapes=(t3 - t2) * 1e3, post=(t4 - t3) * 1e3, total=(t4 - t0) * 1e3)

@@ -2,6 +2,7 @@
 subprocess, with the worker's name mapping), so the two stages may use different variants."""
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -21,10 +22,19 @@ class Stage:
 
     def __init__(self, ref: str, backend: str | None = None, threads: int = 1, checkpoint: str | None = None,
                  inputs: list[str] | None = None, outputs: list[str] | None = None, task: str | None = None):
-        from harness.backends import BACKENDS, TorchBackend
-        from harness.workers.worker import InputError, NameMap
         self.ref = ref
         suffix = Path(ref).suffix
+        self.adapter, self._lean = None, None
+        if suffix == ".tflite" and backend in (None, "litert") and _litert_present() and Path(ref).is_file():
+            from harness.pipeline.engine import LiteEngine
+            try:                        # the lean in-process LiteRT engine, when the file fits the task as it is
+                self._lean = LiteEngine(ref, threads, outputs)
+                self.kind = f"litert:{Path(ref).name}"
+                return
+            except BadInput:            # another layout: the harness backend behind an import adapter (below)
+                self._lean = None
+        from harness.backends import BACKENDS, TorchBackend
+        from harness.workers.worker import InputError, NameMap
         if suffix in FILE_BACKENDS:
             name = backend or FILE_BACKENDS[suffix]
             if name not in BACKENDS:
@@ -46,7 +56,6 @@ class Stage:
             except ValueError as e:                     # a checkpoint that does not fit it
                 raise BadInput(str(e)) from None
             self.kind = f"torch:{ref}"
-        self.adapter = None
         try:
             self._names = NameMap(b, inputs, outputs)
         except InputError as e:
@@ -73,15 +82,40 @@ class Stage:
         return AdaptedBackend(b, adapter)
 
     def __call__(self, x: np.ndarray) -> list[np.ndarray]:
+        if self._lean is not None:
+            return self._lean(x)
         out = self._names.back(self._backend.run(self._names.feed({self._in: np.ascontiguousarray(x, np.float32)})))
         return [out[n] for n in self._outs]
 
 
+def _litert_present() -> bool:
+    import importlib.util
+    return importlib.util.find_spec("ai_edge_litert") is not None
+
+
+@lru_cache(maxsize=1)
+def mirror_twins() -> np.ndarray:
+    """(478,) each canonical point's left-right twin, as ``models.landmarks.mirror.twin_index`` finds it, by a
+    brute-force nearest neighbour in numpy (its k-d tree would import scipy: seconds of a CLI call's start)."""
+    from models.face.topology import canonical_mesh
+    v = canonical_mesh()[0].astype(np.float64)
+    flipped = v * np.array([-1.0, 1.0, 1.0])
+    d = ((v[:, None, :] - flipped[None, :, :]) ** 2).sum(-1)
+    idx = d.argmin(0)
+    if np.sqrt(d[idx, np.arange(len(v))].max()) > 1e-3 or not np.array_equal(idx[idx], np.arange(len(v))):
+        raise ValueError("canonical mesh is not left-right symmetric: no mirror twins")
+    return idx
+
+
 def landmark_pass(stage: Stage, x: np.ndarray, mirror: bool = False) -> np.ndarray:
     """(478, 3) crop-pixel landmarks of one (1, 256, 256, 3) crop through a landmark ``stage``; ``mirror``: the mean
-    of the crop's and its mirror image's (``models.landmarks.mirror``: two runs of the stage)."""
-    from models.landmarks.mirror import mirror_average
-
+    of the crop's and its mirror image's (``models.landmarks.mirror.mirror_average``: two runs of the stage)."""
     def run(batch: np.ndarray) -> np.ndarray:
         return np.asarray(stage(batch)[0], np.float32).reshape(len(batch), 478, 3)
-    return (mirror_average(run, x) if mirror else run(x))[0]
+    x = np.asarray(x, np.float32)
+    direct = run(x)
+    if not mirror:
+        return direct[0]
+    back = run(np.ascontiguousarray(x[:, :, ::-1]))[:, mirror_twins()].copy()
+    back[..., 0] = x.shape[2] - back[..., 0]
+    return (0.5 * (direct + back))[0]

@@ -64,6 +64,9 @@ def run_video(args) -> int:
     src = open_frames(args.image, args.fps)                 # a bad file fails before the models load
     writer = _OverlayWriter(args.overlay, src.fps) if args.overlay is not None else None
     det, margin, det_name = default_detector(args.detector)
+    shipped = getattr(args, "shipped_detector", None)     # blendbench run: the deployment file of the same detector
+    if shipped is not None and det_name == "blendbench detector":
+        det, det_name = shipped.frame_detector(), f"blendbench detector ({shipped.kind})"
     mirror = args.mirror == "on"          # a video: off unless asked (the frame budget)
     # the picture pipeline's stages: another layout's file runs through its import adapter, and another landmark
     # model's points reach our blendshape model through the definition adapter, as on a picture

@@ -62,6 +62,16 @@ def decode(reg: np.ndarray) -> np.ndarray:
     return np.concatenate([c - wh / 2, c + wh / 2], -1)
 
 
+def decode_at(reg: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(K, 4) raw regressors of the anchors ``idx`` (K,) -> boxes (K, 4) in units of the input side: ``decode`` of
+    only the anchors whose score passed (a picture's views have 896 each, a few pass)."""
+    a = anchors()[np.asarray(idx, np.int64)]
+    d = np.asarray(reg, np.float32).reshape(-1, 4) / VARIANCE
+    c = a[:, :2] + d[:, :2] * a[:, 2:]
+    wh = a[:, 2:] * np.exp(np.clip(d[:, 2:], -6, 6))
+    return np.concatenate([c - wh / 2, c + wh / 2], -1)
+
+
 def match(gt: np.ndarray, pos_iou: float = 0.45, neg_iou: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
     """Anchor labels for ground-truth boxes (G, 4): (896,) int8 label (1 face, 0 background, -1 ignored) and
     (896, 4) regression targets (zero where not a face). Every box keeps at least its best anchor."""
@@ -93,6 +103,29 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_thr: float = 0.3, max_out: in
         keep.append(i)
         ov = iou(boxes[i:i + 1], boxes[order])[0]
         order = order[ov < iou_thr]
+    return np.asarray(keep, np.int64)
+
+
+def greedy_nms(boxes: np.ndarray, scores: np.ndarray, iou_thr: float = 0.3, max_out: int = 100,
+               group: np.ndarray | None = None) -> np.ndarray:
+    """``nms`` on one IoU matrix: indices kept, best first; ``group`` (K,): boxes suppress only boxes of their own
+    group (a picture's views, each its own NMS at once) and ``max_out`` is per group."""
+    boxes, scores = np.asarray(boxes, np.float32), np.asarray(scores, np.float32)
+    if not len(boxes):
+        return np.zeros(0, np.int64)
+    order = np.argsort(-scores)
+    ov = iou(boxes[order], boxes[order]) >= iou_thr
+    g = np.zeros(len(order), np.int64) if group is None else np.asarray(group)[order]
+    ov &= g[:, None] == g[None, :]
+    alive = np.ones(len(order), bool)
+    count: dict[int, int] = {}
+    keep = []
+    for i in range(len(order)):
+        if not alive[i] or count.get(int(g[i]), 0) >= max_out:
+            continue
+        keep.append(order[i])
+        count[int(g[i])] = count.get(int(g[i]), 0) + 1
+        alive &= ~ov[i]
     return np.asarray(keep, np.int64)
 
 
