@@ -335,3 +335,18 @@ def test_history_site_over_stored_runs_marks_a_step_and_links_each_report(tmp_pa
         assert "20250104T000000Z-0003" in section and "onnxruntime" in section          # the step, from its run on
     assert main(["report", "--history", str(out), "--db", str(tmp_path / "none.sqlite")]) == 2
     assert "no history database" in capsys.readouterr().err
+
+
+def test_phone_recommendation_takes_the_aarch64_verdict():
+    from harness.report.first_screen import phone_recommendation
+    row = lambda v, b, st, ms=None: {"model": "landmarks", "variant": f"landmarks.tflite.{v}", "backend": b,  # noqa: E731
+                                     "status": st, "p50_ms": ms, "threads": 1, "qemu_cpu": "cortex-a76"}
+    rows = [row("int8-static", "litert", "ok", 2.0), row("fp16", "litert", "ok", 2.4), row("fp32", "litert", "ok", 2.5),
+            row("int8-static", "litert-arm64", "failed"), row("fp32", "litert-arm64", "ok")]
+    got = phone_recommendation({"rows": rows}, "landmarks")
+    # the fastest on x86 failed on aarch64: the phone gets fp32, and the cell says why not the two faster ones
+    assert got.startswith("tflite.fp32 (aarch64 kernels within bounds, qemu cortex-a76; x86 LiteRT t=1 2.50 ms)")
+    assert "failed on aarch64: tflite.int8-static" in got and "not checked on aarch64 tonight: tflite.fp16" in got
+    assert phone_recommendation({"rows": rows[:3]}, "landmarks") == "no aarch64 row tonight"
+    assert phone_recommendation({"rows": rows[:4]}, "landmarks") == \
+        "no variant within bounds on aarch64 tonight (failed: tflite.int8-static)"

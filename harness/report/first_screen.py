@@ -10,7 +10,11 @@ Per model of our release (imported baselines are compared, not shipped):
 * **vs release**: the release A/B of the run (``report["release_ab"]``: ``{"baseline", "summary",
   "models": {model: {"summary"}}}``) when the run has one, else "no release baseline";
 * **30 FPS budget**: per device profile, the fastest full-pipeline entry holding this model and whether it
-  fits the frame budget.
+  fits the frame budget;
+* **phone CPU**: the recommendation for a phone target, which runs XNNPACK's aarch64 kernels: among the TFLite
+  variants whose ``litert-arm64`` row (``harness.timing.arm64``, qemu-user) is within its bounds tonight, the
+  fastest on x86 LiteRT (ordered by x86 latency: emulated time is no phone's latency); faster variants that failed
+  on aarch64, or were not checked there tonight (those rows rotate), are named.
 
 Then the run's plan (what ran tonight, what rotated and when it last ran: ``report["plan"]``,
 ``harness.timing.rotation``).
@@ -119,6 +123,38 @@ def _budget_text(b: dict) -> str:
             f"p90 {b['p90_ms']:.1f} of {b['budget_ms']:.1f} ms")
 
 
+ARM64 = "litert-arm64"
+
+
+def phone_recommendation(rep: dict, model: str) -> str:
+    """The phone-CPU cell (module docstring): aarch64 verdicts decide, x86 LiteRT latency orders."""
+    arm = {r["variant"]: r for r in rep.get("rows", []) if r.get("model") == model and _ours(r)
+           and r.get("backend") == ARM64 and r.get("status") not in (None, "skipped", "unsupported")}
+    x86 = sorted((r for r in rep.get("rows", []) if r.get("model") == model and _ours(r)
+                  and r.get("backend") == "litert" and r.get("status") == "ok" and r.get("p50_ms") is not None),
+                 key=lambda r: r["p50_ms"])
+    if not arm:
+        return "no aarch64 row tonight"
+    failed_faster, skipped = [], []
+    for r in x86:
+        v, a = r["variant"], arm.get(r["variant"])
+        short = v.split(".", 1)[-1]
+        if a is None:
+            skipped.append(short)
+        elif a.get("status") == "ok":
+            cpu = a.get("qemu_cpu") or "?"
+            head = f"{short} (aarch64 kernels within bounds, qemu {cpu}; x86 LiteRT t={r.get('threads')} " \
+                   f"{r['p50_ms']:.2f} ms)"
+            faster = ([f"failed on aarch64: {', '.join(failed_faster)}"] if failed_faster else []) + \
+                     ([f"not checked on aarch64 tonight: {', '.join(skipped)}"] if skipped else [])
+            return head + "".join(f"; {x}" for x in faster)
+        else:
+            failed_faster.append(short)
+    failed = [v.split(".", 1)[-1] for v, a in arm.items() if a.get("status") != "ok"]
+    return ("no variant within bounds on aarch64 tonight" + (f" (failed: {', '.join(sorted(failed))})" if failed
+                                                             else ""))
+
+
 def first_screen_lines(rep: dict) -> list[dict]:
     """Per model: {"model", "passed", "why", "coverage", "recommended", "release", "budget"} (data for both renderers)."""
     from harness.gate.coverage import coverage
@@ -128,7 +164,7 @@ def first_screen_lines(rep: dict) -> list[dict]:
         cov = coverage([r for r in rep.get("rows", []) if r.get("model") == m and _ours(r)])
         out.append({"model": m, "passed": passed, "why": why, "coverage": f"{cov['measured']} of {cov['planned']}",
                     "recommended": recommended_rows(rep, m), "release": release_change(rep, m),
-                    "budget": budget_verdicts(rep, m)})
+                    "budget": budget_verdicts(rep, m), "phone": phone_recommendation(rep, m)})
     return out
 
 
@@ -138,12 +174,14 @@ def first_screen_table(rep: dict) -> tuple[str, list[str], list[list[str]], str]
         rec = "; ".join(f"{r['backend']}: {r['variant']} t={r['threads']} {r['p50_ms']:.2f} ms, "
                         f"{cell(r['mb'], 1)} MB, {r['accuracy']}" for r in x["recommended"][:6])
         rows.append([x["model"], ("PASS" if x["passed"] else "FAIL"), x["why"], x["coverage"], rec or "no ok row",
-                     x["release"], "; ".join(_budget_text(b) for b in x["budget"]) or "no budget entry"])
+                     x["release"], "; ".join(_budget_text(b) for b in x["budget"]) or "no budget entry",
+                     x["phone"]])
     note = ("recommended: per runtime the fastest row within its bounds (p50 at its thread count, file size, "
             "the accuracy metric closest to its bound); 30 FPS budget: the fastest full-pipeline entry per device "
-            "profile (p90 of the stages + pre/post-processing). Details per model below.")
+            "profile (p90 of the stages + pre/post-processing); phone CPU: the fastest x86 LiteRT variant whose "
+            "aarch64-kernel row (qemu-user) is within its bounds tonight. Details per model below.")
     return (FIRST_SCREEN, ["model", "verdict", "why", "measured", "recommended per runtime", "vs release",
-                           "30 FPS budget"], rows, note)
+                           "30 FPS budget", "phone CPU (aarch64 verdict)"], rows, note)
 
 
 def plan_table(rep: dict) -> tuple[str, list[str], list[list[str]], str] | None:
