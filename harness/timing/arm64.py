@@ -119,9 +119,12 @@ def diff_table(artifact_dirs, cpus, n: int, seed: int, workdir, timeout: float, 
     from harness.backends.litert_arm64 import for_cpu
     from harness.gate.accuracy import PARALLEL_WORKERS, Models, eval_sets, manifest_variants, measure, write_eval_npz
     from quantization.manifest import load_manifest
-    models, files = Models(), []
-    for d in artifact_dirs:
-        files += [v for v in manifest_variants(load_manifest(Path(d)), Path(d)) if v.format == "tflite"]
+    models, files, seen = Models(), [], set()
+    for d in artifact_dirs:         # a file twice (an export's imported baselines and --baselines) counts once
+        for v in manifest_variants(load_manifest(Path(d)), Path(d)):
+            if v.format == "tflite" and v.name not in seen:
+                seen.add(v.name)
+                files.append(v)
     engines = {"x86": LiteRTBackend(), **{c: for_cpu(c) for c in cpus}}
     for name, b in engines.items():
         ok, why = b.available()
