@@ -132,7 +132,7 @@ def budget_step(rows: list[dict], devices: list[str] | str | None) -> tuple[list
     # (crop, scale to [0, 1]) for a pipeline that starts at the landmark model; measured here, where the
     # nightly runs (a device host times the models only)
     measured = {"landmarks": measure_pre_post_ms("landmarks"), "image": measure_pre_post_ms("image")}
-    pre_post = {p: measured["image" if stage_task(stages[0]) == "landmarks" else "landmarks"]
+    pre_post = {p: measured["image" if stage_task(stages[0]) in ("landmarks", "detector") else "landmarks"]
                 for p, stages in pipelines().items()}
     if "video" in pre_post:
         from harness.video.bench import video_pre_post

@@ -103,3 +103,22 @@ def test_a_stage_names_a_registered_model_exactly_or_a_task():
     assert stage_matches("blendshapes-tiny", "blendshapes-tiny") and not stage_matches("blendshapes", "blendshapes-tiny")
     assert not stage_matches("task:blendshapes", "blendshapes-other")    # not registered: no task
     assert stage_matches("task:landmarks", "landmarks-tiny") and not stage_matches("task:landmarks", "blendshapes")
+
+
+def test_picture_pipeline_counts_what_run_runs_on_a_picture():
+    """The picture row: the detector twice (view, mirror), landmarks four times (two passes, each mirrored)."""
+    from harness.stages import stage_runs
+    assert pipelines()["picture"] == ["task:detector*2", "task:landmarks*4", "task:blendshapes"]
+    assert stage_runs("task:landmarks*4") == ("task:landmarks", 4) and stage_runs("task:blendshapes") == \
+        ("task:blendshapes", 1)
+    with pytest.raises(ValueError, match="whole number"):
+        stage_runs("task:landmarks*x")
+    prof = DeviceProfile("dev", 33.3, 30.0)
+    rows = [row("detector", "detector.tflite.fp32", "litert", 1, 1.0, fmt="tflite"),
+            row("landmarks", "landmarks.tflite.fp32", "litert", 1, 3.0, fmt="tflite"),
+            row("blendshapes", "blendshapes.tflite.fp32", "litert", 1, 0.5, fmt="tflite")]
+    (pic,) = [e for e in budget_entries(rows, prof, {"picture": 0.25}) if e["pipeline"] == "picture"]
+    assert pic["runs"] == {"detector": 2, "landmarks": 4, "blendshapes": 1}
+    assert pic["p90_ms"] == pytest.approx(2 * 1.0 + 4 * 3.0 + 0.5 + 0.25)
+    (vid,) = [e for e in budget_entries(rows, prof) if e["pipeline"] == "video"]
+    assert vid["runs"] == {"landmarks": 1, "blendshapes": 1} and vid["p90_ms"] == pytest.approx(3.5)

@@ -218,7 +218,7 @@ def test_readme_tables_from_stored_runs(tmp_path, capsys):
         in out
     assert "| blendshapes.tflite.fp32 | litert | failed: worker crashed: signal 11 (SIGSEGV) |" not in out  # 1 thread ok
     assert "| blendshapes.onnx.fp32 | onnxruntime | ok | " in out
-    assert "| full.onnx.fp32 | ours | onnxruntime | 1 | 2.50 | 1.10 | 1.00 | 4.60 | PASS |" in out
+    assert "| full | full.onnx.fp32 | ours | onnxruntime | 1 | landmarks x1, blendshapes x1 | – | 2.50 | 1.10 | 1.00 | 4.60 | PASS |" in out
     assert "| blendshapes | blendshapes.tflite.fp32 | mediapipe.blendshapes.tflite.fp16 | litert | 1 |" in out
     assert "tflite-runtime | 1 | 0.400" not in out                                   # --backend litert
     wall = out[out.index("## Wall time and steps (seconds)"):]

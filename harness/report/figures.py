@@ -81,18 +81,22 @@ def rows_table(rep: dict, model: str, threads: int = 1) -> tuple | None:
 
 
 def budget_table(rep: dict) -> tuple | None:
-    full = sorted((b for b in rep.get("budget") or [] if b.get("pipeline") == "full"),
-                  key=lambda b: (b["threads"], b["p90_ms"]))
+    from harness.report.write import runs_text
+    full = sorted((b for b in rep.get("budget") or [] if b.get("pipeline") in ("full", "picture")),
+                  key=lambda b: (b["pipeline"], b["threads"], b["p90_ms"]))
     if not full:
         return None
-    rows = [[b["variant"], b.get("release", "ours"), b["backend"], str(b["threads"]),
+    rows = [[b["pipeline"], b["variant"], b.get("release", "ours"), b["backend"], str(b["threads"]), runs_text(b),
+             cell((b.get("stages") or {}).get("detector"), 2),
              cell((b.get("stages") or {}).get("landmarks"), 2), cell((b.get("stages") or {}).get("blendshapes"), 2),
              cell(b.get("pre_post_ms"), 2), cell(b["p90_ms"], 2), "PASS" if b["passed"] else "FAIL"] for b in full]
     return (f"Full pipeline budget ({rep.get('device')})",
-            ["variant", "release", "backend", "threads", "landmarks p90", "blendshapes p90", "pre/post", "p90",
-             "result"], rows,
-            "one video frame: landmarks on the tracked crop, then blendshapes; p90 = stage p90s + the measured "
-            "per-frame work; budget " + cell(full[0].get("budget_ms"), 1) + " ms")
+            ["pipeline", "variant", "release", "backend", "threads", "runs a frame", "detector p90", "landmarks p90",
+             "blendshapes p90", "pre/post", "p90", "result"], rows,
+            "full: one video frame (landmarks on the tracked crop, then blendshapes); picture: what `blendbench run` "
+            "runs on a picture (the detector on the view and its mirror, two landmark passes each mirror averaged, "
+            "blendshapes); p90 = stage p90s x their runs + the measured per-frame work; budget "
+            + cell(full[0].get("budget_ms"), 1) + " ms")
 
 
 def ratio_tables(rep: dict, backend: str | None = None) -> list[tuple]:

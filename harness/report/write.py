@@ -43,6 +43,12 @@ ROW_COLUMNS = ["device", "model", "variant", "backend", "threads", "p50_ms", "p9
                "pct_peak"]
 
 
+def runs_text(e: dict) -> str:
+    """A budget entry's stages with their runs a frame: "detector x2, landmarks x4, blendshapes x1"."""
+    runs = e.get("runs") or {m: 1 for m in e.get("stages") or {}}
+    return ", ".join(f"{m} x{n}" for m, n in runs.items())
+
+
 def new_run_id(now: dt.datetime | None = None) -> str:
     """Sortable by time: ``20250101T120000Z-1a2b``."""
     now = now or dt.datetime.now(dt.timezone.utc)
@@ -221,13 +227,15 @@ def report_tables(rep: dict) -> list[tuple[str, list[str], list[list[str]], str]
                   (r.get("reason") or "")] for r in bad], failure_summary(rep)))
     out += baseline_tables(rep) + labelled_table(rep) + release_ab_tables(rep)
     if rep.get("budget"):
-        cols = ["device", "pipeline", "release", "variant", "backend", "threads", "p90_ms", "budget_ms", "headroom_ms",
-                "fps", "passed"]
+        cols = ["device", "pipeline", "release", "variant", "backend", "threads", "runs", "p90_ms", "budget_ms",
+                "headroom_ms", "fps", "passed"]
         out.append((f"Frame budget ({rep.get('device')})", cols,
                     [[("PASS" if e["passed"] else "FAIL") if c == "passed" else
+                      runs_text(e) if c == "runs" else
                       cell(e.get(c, "ours" if c == "release" else None), 2) for c in cols]
                      for e in sorted(rep["budget"], key=lambda e: (e.get("device") or "", e["pipeline"], e["p90_ms"]))],
-                    "pipeline p90 = sum of stage p90s + measured pre/post-processing; headroom = budget − p90"))
+                    "pipeline p90 = sum of stage p90s x their runs a frame + measured pre/post-processing; "
+                    "headroom = budget − p90; picture: what `blendbench run` runs on a picture"))
     out += video_tables(rep)
     roof = rep.get("roofline") or {}
     if roof.get("peak"):

@@ -1,17 +1,19 @@
 """Frame budget: does a pipeline's p90 fit a device's frame time?
 
 A device profile (``harness/timing/devices.toml``) gives a frame budget in ms (33.3 ms
-= 30 FPS on the default profile "this-machine"). A pipeline is a list of models
-run once per frame plus the app-side pre/post-processing (pick the 146-landmark
+= 30 FPS on the default profile "this-machine"). A pipeline is a list of models, each
+run a stated number of times per frame (``task:landmarks*4``: what ``blendbench run``
+does on a picture, two passes each mirror averaged; the entry's ``runs``), plus the
+app-side pre/post-processing (pick the 146-landmark
 subset and lay it out as the model's input; name the 52 outputs and turn the
 6D rotation into a matrix), timed by ``harness.pipeline.measure_pre_post_ms``.
-Its p90 is the sum of the stage p90s, a slightly conservative bound on the p90
-of the sum.
+Its p90 is the sum of the stage p90s times their runs, a slightly conservative bound
+on the p90 of the sum.
 
 Per release (``ours``, or an imported release such as ``mediapipe``: its stages
 pair only with each other) x backend x variant kind (``format.precision``) x
 threads, with every stage benchmarked ok, one entry:
-``{"pipeline", "release", "device", "backend", "variant", "threads", "stages", "p90_ms",
+``{"pipeline", "release", "device", "backend", "variant", "threads", "stages", "runs", "p90_ms",
 "pre_post_ms", "budget_ms", "headroom_ms", "fps", "fps_target", "headroom_fps", "passed"}``.
 
 Rows of a backend whose device is emulated (class attribute ``emulated = True``: LiteRT's GPU delegate on
@@ -25,7 +27,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from harness.stages import stage_matches
+from harness.stages import stage_matches, stage_runs
 from models.errors import BadInput
 
 DEVICES_TOML = Path(__file__).resolve().parent / "devices.toml"
@@ -109,6 +111,7 @@ def budget_entries(rows: list[dict], profile: DeviceProfile, pre_post_ms: dict[s
     for release in sorted({k[0] for k in ok}, key=lambda x: (x != "ours", x)):
         models = sorted({m for (rel, m, _, _, _) in ok if rel == release})
         for pipe, stages in pipeline_defs.items():
+            runs = [stage_runs(s)[1] for s in stages]
             for chosen in itertools.product(*[[m for m in models if stage_matches(s, m)] for s in stages]):
                 combos = sorted({(b, k, t) for (rel, m, b, k, t) in ok if rel == release and m == chosen[0]})
                 for backend, kind, threads in combos:
@@ -116,7 +119,7 @@ def budget_entries(rows: list[dict], profile: DeviceProfile, pre_post_ms: dict[s
                     if any(s is None for s in stage_rows):
                         continue
                     e = _budget_entry(pipe, profile, backend, kind, threads, chosen, stage_rows,
-                               float(pre_post_ms.get(pipe, 0.0)))
+                                      float(pre_post_ms.get(pipe, 0.0)), runs)
                     e["release"] = release
                     if release != "ours" and len(chosen) > 1:
                         e["variant"] = f"{release}.{pipe}.{kind}"
@@ -124,14 +127,16 @@ def budget_entries(rows: list[dict], profile: DeviceProfile, pre_post_ms: dict[s
     return out
 
 
-def _budget_entry(pipe, profile, backend, kind, threads, models, stage_rows, extra) -> dict:
-    """One budget entry: the stage p90s plus pre/post-processing against the profile."""
-    p90 = sum(float(s["p90_ms"]) for s in stage_rows) + extra
+def _budget_entry(pipe, profile, backend, kind, threads, models, stage_rows, extra, runs=None) -> dict:
+    """One budget entry: the stage p90s times their runs plus pre/post-processing against the profile."""
+    runs = list(runs or [1] * len(models))
+    p90 = sum(float(s["p90_ms"]) * n for s, n in zip(stage_rows, runs)) + extra
     fps = 1000.0 / p90 if p90 > 0 else float("inf")
     return {
         "pipeline": pipe, "device": profile.name, "backend": backend,
         "variant": stage_rows[-1]["variant"] if len(models) == 1 else f"{pipe}.{kind}",
         "threads": threads, "stages": {m: float(s["p90_ms"]) for m, s in zip(models, stage_rows)},
+        "runs": dict(zip(models, runs)),
         "p90_ms": round(p90, 4), "pre_post_ms": round(extra, 4), "budget_ms": profile.budget_ms,
         "headroom_ms": round(profile.budget_ms - p90, 4), "fps": round(fps, 2),
         "fps_target": profile.fps_target, "headroom_fps": round(fps - profile.fps_target, 2),
