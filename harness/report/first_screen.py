@@ -221,7 +221,7 @@ def group_by_model(header: list[str], rows: list[list[str]]) -> dict[str, list[l
     return dict(out)
 
 
-def _short(why: str, status: str, n: int = 100) -> str:
+def _missing_reason(why: str, status: str, n: int = 100) -> str:
     """A missing row's status and reason in at most ``n`` characters, cut at a word (the status said once)."""
     text = why if why.startswith(status) else f"{status}: {why}"
     return text if len(text) <= n else text[:n].rsplit(" ", 1)[0] + " …"
@@ -231,7 +231,7 @@ def coverage_line(rep: dict) -> str:
     """The report's first line: ``measured N of M planned rows`` and what is missing, by reason."""
     from harness.gate.coverage import coverage, coverage_text
     cov = coverage(rep.get("rows") or [])
-    why = Counter(_short(m["why"], m["status"]) for m in cov["missing"])
+    why = Counter(_missing_reason(m["why"], m["status"]) for m in cov["missing"])
     missing = "; ".join(f"{n} × {w}" for w, n in why.most_common(6)) + (
         f"; +{len(why) - 6} other reasons" if len(why) > 6 else "")
     return coverage_text(cov) + (f"; not measured: {missing}" if missing else "; every planned row measured")
