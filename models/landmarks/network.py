@@ -69,6 +69,28 @@ class InvertedResidual(nn.Module):
         return x + self.body(x) if self.residual else self.body(x)
 
 
+def add_head(net: nn.Module, c: int, head_channels: int) -> None:
+    """The landmark head on ``net`` (v1's and v2's): 1x1 to ``head_channels``, a 3x3 stride-2 conv to 4x4, a 4x4
+    "fully connected" conv to 478 x 3, scaled to crop pixels. Attribute names are the shipped weights' keys."""
+    net.reduce = conv_bn(c, head_channels, 1)
+    net.down = conv_bn(head_channels, head_channels, 3, 2)
+    side = SIZE // 64
+    net.fc = nn.Conv2d(head_channels, N_MESH * 3, side)        # fully connected over the 4x4 map
+    net.register_buffer("scale", torch.tensor([SIZE / 2, SIZE / 2, SIZE / 2]), persistent=False)
+    net.register_buffer("offset", torch.tensor([SIZE / 2, SIZE / 2, 0.0]), persistent=False)
+    nn.init.zeros_(net.fc.bias)
+    nn.init.normal_(net.fc.weight, std=1e-3)
+
+
+def head_forward(net: nn.Module, image: torch.Tensor):
+    """(landmarks (B, 478, 3) in crop pixels,) of an NHWC [0, 1] image through ``net.features`` and the head."""
+    b = image.shape[0]
+    x = image.permute(0, 3, 1, 2) * 2.0 - 1.0
+    x = net.down(net.reduce(net.features(x)))
+    y = net.fc(x).reshape(b, N_MESH, 3)
+    return (y * net.scale + net.offset,)
+
+
 class LandmarkNet(nn.Module):
     def __init__(self, cfg: LandmarkConfig | None = None):
         super().__init__()
@@ -81,21 +103,10 @@ class LandmarkNet(nn.Module):
                 layers.append(InvertedResidual(c, out, s if i == 0 else 1, t))
                 c = out
         self.features = nn.Sequential(*layers)
-        self.reduce = conv_bn(c, cfg.head_channels, 1)
-        self.down = conv_bn(cfg.head_channels, cfg.head_channels, 3, 2)
-        side = SIZE // 64
-        self.fc = nn.Conv2d(cfg.head_channels, N_MESH * 3, side)       # fully connected over the 4x4 map
-        self.register_buffer("scale", torch.tensor([SIZE / 2, SIZE / 2, SIZE / 2]), persistent=False)
-        self.register_buffer("offset", torch.tensor([SIZE / 2, SIZE / 2, 0.0]), persistent=False)
-        nn.init.zeros_(self.fc.bias)
-        nn.init.normal_(self.fc.weight, std=1e-3)
+        add_head(self, c, cfg.head_channels)
 
     def forward(self, image: torch.Tensor):
-        b = image.shape[0]
-        x = image.permute(0, 3, 1, 2) * 2.0 - 1.0
-        x = self.down(self.reduce(self.features(x)))
-        y = self.fc(x).reshape(b, N_MESH, 3)
-        return (y * self.scale + self.offset,)
+        return head_forward(self, image)
 
 
 

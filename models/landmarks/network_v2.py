@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from models.landmarks.network import N_MESH, SIZE, conv_bn
+from models.landmarks.network import SIZE, add_head, conv_bn, head_forward
 
 # (kind, expand, channels, repeats, first stride); resolution after the 3x3 stride-2 stem: 128
 FUSED2 = (("fused", 1, 32, 1, 2), ("fused", 2, 48, 1, 2), ("mb", 4, 64, 3, 2), ("mb", 4, 128, 3, 2))
@@ -112,21 +112,10 @@ class LandmarkNetV2(nn.Module):
         if stride != SIZE // 8:
             raise ValueError(f"blocks reach a {SIZE // stride}x{SIZE // stride} map; the head needs 8x8")
         self.features = nn.Sequential(*layers)
-        self.reduce = conv_bn(c, cfg.head_channels, 1)
-        self.down = conv_bn(cfg.head_channels, cfg.head_channels, 3, 2)
-        side = SIZE // 64
-        self.fc = nn.Conv2d(cfg.head_channels, N_MESH * 3, side)       # fully connected over the 4x4 map
-        self.register_buffer("scale", torch.tensor([SIZE / 2, SIZE / 2, SIZE / 2]), persistent=False)
-        self.register_buffer("offset", torch.tensor([SIZE / 2, SIZE / 2, 0.0]), persistent=False)
-        nn.init.zeros_(self.fc.bias)
-        nn.init.normal_(self.fc.weight, std=1e-3)
+        add_head(self, c, cfg.head_channels)
 
     def forward(self, image: torch.Tensor):
-        b = image.shape[0]
-        x = image.permute(0, 3, 1, 2) * 2.0 - 1.0
-        x = self.down(self.reduce(self.features(x)))
-        y = self.fc(x).reshape(b, N_MESH, 3)
-        return (y * self.scale + self.offset,)
+        return head_forward(self, image)
 
 
 def build_network(cfg) -> nn.Module:
