@@ -225,3 +225,19 @@ class UnsupportedBackend(OnnxRuntimeBackend):
 
     def load(self, path: Path, threads: int) -> None:
         raise RuntimeError("unsupported: test engine has no kernel for this graph")
+
+
+def bright_square_detector(x):
+    """A fake face detector model: a face wherever a (N, 128, 128, 3) view shows bright pixels (red > 0.5), as
+    (regressors (N, 896, 4), classificators (N, 896, 1)) with the anchors' own targets for that box."""
+    import numpy as np
+
+    from models.detector.anchors import SIZE, match
+    regs, clss = [], []
+    for v in x:
+        ys, xs = np.nonzero(v[..., 0] > 0.5)
+        gt = np.array([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]], np.float32) / SIZE if len(xs) else np.zeros((0, 4))
+        label, target = match(gt)
+        regs.append(target)
+        clss.append(np.where(label == 1, 6.0, -6.0)[:, None])
+    return np.stack(regs), np.stack(clss)

@@ -88,20 +88,10 @@ def test_score_perfect_and_empty():
 def test_detect_faces_maps_tiles_back_to_the_picture():
     """A fake model that finds a face wherever the view shows bright pixels: a small bright square in a
     large picture is found (through a tile) at its own place."""
-    from models.detector.anchors import SIZE, match
+    from doubles import bright_square_detector as run
     from models.detector.detect import detect_faces, views
     img = np.zeros((600, 800, 3), np.uint8)
     img[400:430, 500:530] = 255
-
-    def run(x):
-        regs, clss = [], []
-        for v in x:
-            ys, xs = np.nonzero(v[..., 0] > 0.5)
-            gt = np.array([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]], np.float32) / SIZE if len(xs) else np.zeros((0, 4))
-            label, target = match(gt)
-            regs.append(target)
-            clss.append(np.where(label == 1, 6.0, -6.0)[:, None])
-        return np.stack(regs), np.stack(clss)
     assert len(views(600, 800)) > 1
     faces = detect_faces(img, max_faces=3, run=run)
     assert len(faces) == 1

@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 
+from doubles import bright_square_detector
+
 
 def test_numpy_rotation_and_mirror_twins_match_the_torch_and_scipy_ones():
     import torch
@@ -41,36 +43,23 @@ def test_greedy_nms_and_decode_at_match_the_loop_versions():
     assert np.allclose(decode_at(reg[idx], idx), decode(reg)[idx], atol=1e-6)
 
 
-def _bright_square_run(x):
-    """A fake detector: a face wherever the view shows bright pixels (as tests/test_detector.py's)."""
-    from models.detector.anchors import SIZE, match
-    regs, clss = [], []
-    for v in x:
-        ys, xs = np.nonzero(v[..., 0] > 0.5)
-        gt = np.array([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]], np.float32) / SIZE if len(xs) else np.zeros((0, 4))
-        label, target = match(gt)
-        regs.append(target)
-        clss.append(np.where(label == 1, 6.0, -6.0)[:, None])
-    return np.stack(regs), np.stack(clss)
-
-
 def test_one_detector_pass_when_the_faces_are_large_tiles_when_they_may_be_small():
     from models.detector.detect import detect_faces
     small_pic = np.zeros((240, 300, 3), np.uint8)
     small_pic[60:160, 100:200] = 255
     search = {}
-    (face,) = detect_faces(small_pic, 1, _bright_square_run, search=search)
+    (face,) = detect_faces(small_pic, 1, bright_square_detector, search=search)
     assert search["views"] == 1 and not search["tiled"] and "< 320 px" in search["why"]
     big = np.zeros((600, 800, 3), np.uint8)
     big[100:400, 200:500] = 255                       # a large face: the whole view finds it, no tiles
     search = {}
-    (face,) = detect_faces(big, 1, _bright_square_run, search=search)
+    (face,) = detect_faces(big, 1, bright_square_detector, search=search)
     assert search["views"] == 1 and search["detector_calls"] == 2 and "found the 1 face" in search["why"]
     assert abs(face.box[0] - 200) < 6 and abs(face.box[2] - 500) < 6
     tiny = np.zeros((600, 800, 3), np.uint8)
     tiny[400:430, 500:530] = 255                      # ~5 px of the whole view: tiled, found at its place
     search = {}
-    (face,) = detect_faces(tiny, 3, _bright_square_run, search=search)
+    (face,) = detect_faces(tiny, 3, bright_square_detector, search=search)
     assert search["tiled"] and search["views"] > 1 and search["why"].startswith("tiled")
     assert abs(face.box[0] - 500) < 4 and abs(face.box[3] - 430) < 4
 
