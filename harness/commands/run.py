@@ -124,8 +124,7 @@ def run(args) -> int:
         from harness.video.run import run_video
         files, _, det_file = shipped_refs(args, "detector" if args.detector in ("auto", "project") else None)
         if det_file not in (None, "detector"):
-            from harness.pipeline.detect import DetectorStage
-            args.shipped_detector = DetectorStage(det_file, args.backend, args.threads)
+            args.shipped_detector = det_file        # loaded by run_video once the frames are readable
         if args.backend == "torch":
             args.backend = None             # registered names run on torch as they are
         return run_video(args)

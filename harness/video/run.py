@@ -66,7 +66,9 @@ def run_video(args) -> int:
     det, margin, det_name = default_detector(args.detector)
     shipped = getattr(args, "shipped_detector", None)     # blendbench run: the deployment file of the same detector
     if shipped is not None and det_name == "blendbench detector":
-        det, det_name = shipped.frame_detector(), f"blendbench detector ({shipped.kind})"
+        from harness.pipeline.detect import DetectorStage
+        stage = DetectorStage(shipped, None if args.backend == "torch" else args.backend, args.threads)
+        det, det_name = stage.frame_detector(), f"blendbench detector ({stage.kind})"
     mirror = args.mirror == "on"          # a video: off unless asked (the frame budget)
     # the picture pipeline's stages: another layout's file runs through its import adapter, and another landmark
     # model's points reach our blendshape model through the definition adapter, as on a picture
