@@ -122,11 +122,13 @@ def run(args) -> int:
 
     if is_video_input(args.image):
         from harness.video.run import run_video
-        files, _, det_file = shipped_refs(args, "detector" if args.detector in ("auto", "project") else None)
-        if det_file not in (None, "detector"):
-            args.shipped_detector = det_file        # loaded by run_video once the frames are readable
-        if args.backend == "torch":
-            args.backend = None             # registered names run on torch as they are
+        def prepare():          # run_video calls it once the frames are readable: a bad video exports nothing
+            _, _, det_file = shipped_refs(args, "detector" if args.detector in ("auto", "project") else None)
+            if det_file not in (None, "detector"):
+                args.shipped_detector = det_file
+            if args.backend == "torch":
+                args.backend = None             # registered names run on torch as they are
+        args.prepare_shipped = prepare
         return run_video(args)
     if args.max_faces < 1:
         raise BadInput(f"--max-faces {args.max_faces}: must be at least 1")

@@ -156,7 +156,7 @@ def fetch(root: Path | None = None, force: bool = False, log=print, timeout: flo
     have = locate(root)
     if have.ok and not force:
         log(f"mediapipe baselines: already in {root / 'mediapipe'} (sha256 checked)")
-        if not (root / "mediapipe" / "manifest.json").is_file():
+        if not _all_imported(root / "mediapipe"):       # an import cut off last time lists only some files
             import_into(root / "mediapipe", list(NAMES), have)
         return have
     wheel_dir = root / "wheels"
@@ -192,6 +192,15 @@ def fetch(root: Path | None = None, force: bool = False, log=print, timeout: flo
 
 
 NAMES = {"landmarks": "mediapipe.landmarks.tflite.fp16", "blendshapes": "mediapipe.blendshapes.tflite.fp16"}
+
+
+def _all_imported(folder: Path) -> bool:
+    """Does ``folder``'s manifest list every one of MediaPipe's files (:data:`NAMES`)?"""
+    try:
+        listed = {e.get("name") for e in json.loads((folder / "manifest.json").read_text())["variants"]}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+    return set(NAMES.values()) <= listed
 RELEASE = "mediapipe"
 
 

@@ -15,6 +15,7 @@ are imported only then). Runtime: LiteRT (XNNPACK) when ``ai_edge_litert`` is im
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.metadata
 import importlib.util
@@ -133,7 +134,8 @@ def _export(folder: Path, model: str, fmt: str, precision: str, key: str, log) -
     from quantization.export import export_all
     from quantization.manifest import load_manifest, write_manifest
     log(f"exporting {model} {fmt}.{precision} into {folder} (first use; cached for the next runs)")
-    manifest = export_all(folder, [model], variants=f"{fmt}.{precision}", progress=False, reuse=True)
+    with contextlib.redirect_stdout(sys.stderr):     # the converters' progress lines: stdout is run's JSON
+        manifest = export_all(folder, [model], variants=f"{fmt}.{precision}", progress=False, reuse=True)
     name = f"{model}.{fmt}.{precision}"
     entry = next((e for e in manifest["variants"] if e["name"] == name), None)
     if entry is None:

@@ -62,6 +62,9 @@ def run_video(args) -> int:
         raise BadInput(f"--fps {args.fps:g}: must be in (0, 1000)")
     cfg = filter_config(args.filter)
     src = open_frames(args.image, args.fps)                 # a bad file fails before the models load
+    prepare = getattr(args, "prepare_shipped", None)         # blendbench run: its shipped files, now
+    if prepare is not None:
+        prepare()
     writer = _OverlayWriter(args.overlay, src.fps) if args.overlay is not None else None
     det, margin, det_name = default_detector(args.detector)
     shipped = getattr(args, "shipped_detector", None)     # blendbench run: the deployment file of the same detector
