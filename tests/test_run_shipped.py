@@ -3,6 +3,7 @@ MediaPipe comparison's side of it. Tiny inputs; no export here (the cache logic 
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -102,9 +103,11 @@ def test_the_lean_engine_maps_outputs_by_the_task_names():
     from harness.imports.baselines import detector_path
     from harness.pipeline.engine import LiteEngine
     pytest.importorskip("ai_edge_litert")
+    from models.errors import BadInput
     try:
         path = detector_path()
-    except Exception as e:                            # MediaPipe's files not fetched
+    except BadInput as e:                             # MediaPipe's files not fetched
+        assert os.environ.get("CI") != "true", f"under CI setup-runtimes fetches MediaPipe's files: {e}"
         pytest.skip(str(e))
     e = LiteEngine(path, 1)
     x = np.zeros((2, 128, 128, 3), np.float32)
