@@ -13,16 +13,18 @@ from doubles import bright_square_detector
 
 def test_numpy_rotation_and_mirror_twins_match_the_torch_and_scipy_ones():
     import torch
+    from scipy.spatial import cKDTree
 
     from harness.pipeline.face import rotation_6d_numpy
-    from harness.pipeline.stage import mirror_twins
     from models.blendshapes.mixer import rotation_from_6d
+    from models.face.topology import canonical_mesh
     from models.landmarks.mirror import twin_index
     r6 = np.random.default_rng(0).normal(size=(5, 6)).astype(np.float32)
     ref = rotation_from_6d(torch.from_numpy(r6)).numpy()
     for a, b in zip(r6, ref):
         assert np.abs(rotation_6d_numpy(a) - b).max() < 1e-5
-    assert np.array_equal(mirror_twins(), twin_index())
+    v = canonical_mesh()[0]
+    assert np.array_equal(twin_index(), cKDTree(v).query(v * np.array([-1.0, 1.0, 1.0], v.dtype))[1])
 
 
 def test_greedy_nms_and_decode_at_match_the_loop_versions():

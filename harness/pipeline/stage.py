@@ -2,7 +2,6 @@
 subprocess, with the worker's name mapping), so the two stages may use different variants."""
 from __future__ import annotations
 
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -93,29 +92,11 @@ def _litert_present() -> bool:
     return importlib.util.find_spec("ai_edge_litert") is not None
 
 
-@lru_cache(maxsize=1)
-def mirror_twins() -> np.ndarray:
-    """(478,) each canonical point's left-right twin, as ``models.landmarks.mirror.twin_index`` finds it, by a
-    brute-force nearest neighbour in numpy (its k-d tree would import scipy: seconds of a CLI call's start)."""
-    from models.face.topology import canonical_mesh
-    v = canonical_mesh()[0].astype(np.float64)
-    flipped = v * np.array([-1.0, 1.0, 1.0])
-    d = ((v[:, None, :] - flipped[None, :, :]) ** 2).sum(-1)
-    idx = d.argmin(0)
-    if np.sqrt(d[idx, np.arange(len(v))].max()) > 1e-3 or not np.array_equal(idx[idx], np.arange(len(v))):
-        raise ValueError("canonical mesh is not left-right symmetric: no mirror twins")
-    return idx
-
-
 def landmark_pass(stage: Stage, x: np.ndarray, mirror: bool = False) -> np.ndarray:
     """(478, 3) crop-pixel landmarks of one (1, 256, 256, 3) crop through a landmark ``stage``; ``mirror``: the mean
-    of the crop's and its mirror image's (``models.landmarks.mirror.mirror_average``: two runs of the stage)."""
+    of the crop's and its mirror image's (``models.landmarks.mirror``: two runs of the stage)."""
+    from models.landmarks.mirror import mirror_average
+
     def run(batch: np.ndarray) -> np.ndarray:
         return np.asarray(stage(batch)[0], np.float32).reshape(len(batch), 478, 3)
-    x = np.asarray(x, np.float32)
-    direct = run(x)
-    if not mirror:
-        return direct[0]
-    back = run(np.ascontiguousarray(x[:, :, ::-1]))[:, mirror_twins()].copy()
-    back[..., 0] = x.shape[2] - back[..., 0]
-    return (0.5 * (direct + back))[0]
+    return (mirror_average(run, x) if mirror else run(np.asarray(x, np.float32)))[0]

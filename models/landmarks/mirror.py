@@ -14,13 +14,14 @@ import numpy as np
 
 @lru_cache(maxsize=1)
 def twin_index() -> np.ndarray:
-    """(478,) int: the index of each canonical point's left-right twin (an involution)."""
-    from scipy.spatial import cKDTree
-
+    """(478,) int: the index of each canonical point's left-right twin (an involution). A brute-force nearest
+    neighbour (478 x 478 distances): numpy alone, so a ``blendbench run`` call does not import scipy."""
     from models.face.topology import canonical_mesh
-    v, _ = canonical_mesh()
-    flipped = v * np.array([-1.0, 1.0, 1.0], v.dtype)
-    dist, idx = cKDTree(v).query(flipped)
+    v = canonical_mesh()[0].astype(np.float64)
+    flipped = v * np.array([-1.0, 1.0, 1.0])
+    d = ((v[:, None, :] - flipped[None, :, :]) ** 2).sum(-1)
+    idx = d.argmin(0)
+    dist = np.sqrt(d[idx, np.arange(len(v))])
     if dist.max() > 1e-3 or not np.array_equal(idx[idx], np.arange(len(v))):
         raise ValueError("canonical mesh is not left-right symmetric: no mirror twins")
     return idx
