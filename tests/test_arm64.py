@@ -7,6 +7,7 @@ with the reason where the arm64 root is not built (``blendbench setup-runtimes -
 from __future__ import annotations
 
 import os
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -117,20 +118,45 @@ def test_emulated_time_is_no_latency():
 
 
 def test_the_nightly_rotation_runs_every_tflite_file_once_in_its_cycle():
-    files = [SimpleNamespace(name=f"m.tflite.v{i}", format="tflite") for i in range(17)]
-    onnx = SimpleNamespace(name="m.onnx.fp32", format="onnx")
+    from harness.backends.litert_gpu import LiteRTGPUBackend
+    from harness.backends.opencl_opencv import OpenCLOpenCVBackend
+    from harness.timing import rotating_rows as rr
+    files = [SimpleNamespace(name=f"m.tflite.v{i}", format="tflite", sha256=f"s{i}") for i in range(17)]
+    onnx = SimpleNamespace(name="m.onnx.fp32", format="onnx", sha256="o")
+    assert rr.every(LiteRTArm64Backend) == 7 and rr.every(LiteRTBackend) is None
+    assert rr.every(LiteRTGPUBackend) and rr.every(OpenCLOpenCVBackend)        # every emulated device rotates
     seen = []
-    for slot in range(arm64.ROTATION_EVERY):
-        run = SimpleNamespace(variants=[*files, onnx], full_slot=slot, threads=[1, 2])
-        night = arm64.tonight(run, LiteRTArm64Backend)
+    for slot in range(rr.every(LiteRTArm64Backend)):
+        run = SimpleNamespace(variants=[*files, onnx], full_slot=slot, threads=[1, 2], seen={})
+        night = rr.tonight(run, LiteRTArm64Backend)
         assert 2 <= len(night) <= 3                # 17 files over 7 nights
-        assert all(arm64.planned(run, v, LiteRTArm64Backend, 1) == (v.name in night) for v in files)
-        assert not any(arm64.planned(run, v, LiteRTArm64Backend, 2) for v in files)     # one thread count
-        assert arm64.planned(run, onnx, LiteRTBackend, 2)                               # other backends: all
+        assert all((rr.planned(run, v, LiteRTArm64Backend, 1) is True) == (v.name in night) for v in files)
+        out = [v for v in files if v.name not in night]
+        assert all(rr.planned(run, v, LiteRTArm64Backend, 1).startswith("rotated: ") for v in out)
+        assert not any(rr.planned(run, v, LiteRTArm64Backend, 2) for v in files)     # one thread count
+        assert rr.planned(run, onnx, LiteRTBackend, 2) is True                         # other backends: all
         seen += night
     assert sorted(seen) == sorted(f.name for f in files)
-    bench = SimpleNamespace(variants=files, full_slot=None, threads=[1])               # a plain bench: all
-    assert len(arm64.tonight(bench, LiteRTArm64Backend)) == 17
+    bench = SimpleNamespace(variants=files, full_slot=None, threads=[1], seen={})     # a plain bench: all
+    assert len(rr.tonight(bench, LiteRTArm64Backend)) == 17
+
+
+def test_a_new_build_runs_on_a_rotating_backend_tonight_and_a_first_night_is_not_every_file():
+    from harness.timing import rotating_rows as rr
+    files = [SimpleNamespace(name=f"m.tflite.v{i}", format="tflite", sha256=f"s{i}") for i in range(14)]
+    now = time.time()
+    first = SimpleNamespace(variants=files, full_slot=3, threads=[1], seen={})
+    assert len(rr.tonight(first, LiteRTArm64Backend, now)) == 2                     # no entry: the slot decides
+    known = {f"s{i}": {"when": now - 86400.0, "status": "ok"} for i in range(14) if i != 5}
+    known["s6"] = {"when": now - 8 * 86400.0, "status": "failed"}                    # older than one cycle
+    run = SimpleNamespace(variants=files, full_slot=3, threads=[1], seen={"litert-arm64": known})
+    assert rr.tonight(run, LiteRTArm64Backend, now) == ["m.tflite.v11", "m.tflite.v5", "m.tflite.v6"]   # slot: 3, 10
+    assert "last ran on it" in rr.planned(run, files[1], LiteRTArm64Backend, 1)
+    tiny = SimpleNamespace(name="opencl-tinygrad", cold_timeout=300.0)
+    run.timeout = 60.0
+    run.seen["opencl-tinygrad"] = {"s1": {"when": now, "status": "ok"}}
+    assert rr.timeout_for(run, files[1], tiny) == 60.0 and rr.timeout_for(run, files[2], tiny) == 300.0
+    assert rr.timeout_for(run, files[2], SimpleNamespace(name="litert")) == 60.0
 
 
 def test_the_verdict_table_says_where_each_verdict_was_measured():
@@ -147,3 +173,19 @@ def test_the_verdict_table_says_where_each_verdict_was_measured():
     assert set(got) == {"litert", "litert-arm64"}          # validate's x86 verdict and the bench's aarch64 one
     assert got["litert"]["kernels"] == "x86" and got["litert-arm64"]["kernels"] == "aarch64 (qemu cortex-a76)"
     assert got["litert-arm64"]["max |x86 - aarch64|"] == "landmarks 0.94"
+
+
+def test_a_rotated_row_is_no_status_change_and_a_measured_one_compares_with_its_last_run():
+    from harness.history.findings import status_findings
+    key = ("m", "m.tflite.fp32", "litert-gpu", 1)
+    row = dict(zip(("model", "variant", "backend", "threads"), key))
+    rotated = {**row, "status": "skipped", "rotated": True, "reason": "rotated: ..."}
+    assert status_findings([rotated], {key: {**row, "status": "ok"}}) == []               # ok -> rotated out
+    assert status_findings([{**row, "status": "ok"}], {key: rotated}) == []               # rotated -> ok: no "fixed"
+    failed = {**row, "status": "failed", "reason": "accuracy", "rotation_last": {"when": 1.0, "status": "ok"}}
+    assert [f["verdict"] for f in status_findings([failed], {key: rotated})] == ["regression"]   # its last run: ok
+    two = ("m", "m.tflite.fp32", "litert-gpu", 2)                  # a thread count a rotating backend no longer runs
+    assert status_findings([], {two: {**dict(zip(("model", "variant", "backend", "threads"), two)), "status": "ok"}}) == []
+    cpu = ("m", "m.tflite.fp32", "litert", 2)
+    gone = status_findings([], {cpu: {**dict(zip(("model", "variant", "backend", "threads"), cpu)), "status": "ok"}})
+    assert [f["current"] for f in gone] == ["missing"]             # a CPU runtime's row gone is still a regression

@@ -32,6 +32,7 @@ class LiteRTArm64Backend(TFLiteInterpreterBackend):
     emulated_cpu = True        # harness.timing.bench: what it timed is kept as emulated_*, not as latency
     eval_n = 8                 # held-out samples per set (harness.backends.base.samples_for)
     max_repeats = 1            # one timing repeat: its times are not a latency
+    rotation_every = 7         # harness.timing.rotating_rows: each file once in 7 nightlies, one thread count
     timeout_scale = 10.0       # harness.workers.runner: the bench's per-worker timeout x10 (60 s quick: 600 s)
     latency_protocol = {"warmup_runs": 1, "warmup_s": 0.0, "min_runs": 1, "min_s": 0.0, "max_s": 5.0,
                         "block": 1, "slow_runs": 1, "slow_s": 0.0}

@@ -211,6 +211,7 @@ class LiteRTGPUBackend:
     latency_protocol = {"warmup_runs": 2, "warmup_s": 0.0, "min_runs": 5, "min_s": 0.0, "max_s": 1.5, "block": 5}
     max_repeats = 1
     eval_n = 8
+    rotation_every = 7         # harness.timing.rotating_rows: an emulated device, each file once in 7 nightlies
 
     def __init__(self):
         self._cm = None

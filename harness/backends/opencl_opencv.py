@@ -122,6 +122,7 @@ class OpenCLOpenCVBackend:
     # smaller accuracy set (harness.timing.plan)
     latency_protocol = {"warmup_runs": 2, "warmup_s": 0.0, "min_runs": 10, "min_s": 0.2, "max_s": 1.5, "block": 5}
     eval_n = 64
+    rotation_every = 7         # harness.timing.rotating_rows: PoCL emulates the device, each file once in 7 nightlies
     formats = ("onnx", "tflite")
     python = None
 

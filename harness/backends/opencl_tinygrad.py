@@ -46,9 +46,11 @@ class OpenCLTinygradBackend:
     # smaller accuracy set (harness.timing.plan)
     latency_protocol = {"warmup_runs": 2, "warmup_s": 0.0, "min_runs": 10, "min_s": 0.2, "max_s": 1.5, "block": 5}
     eval_n = 64
+    rotation_every = 7         # harness.timing.rotating_rows: PoCL emulates the device, each file once in 7 nightlies
     # each worker imports the ONNX graph, compiles and captures the JIT again: 4-16 s before the first timed
     # run, against 13-60 ms per inference; two interleaved repeats instead of three
     max_repeats = 2
+    cold_timeout = 300.0       # a file's first import, compile and JIT capture here (cold kernel cache): >60 s
     formats = ("onnx",)
     python = None
 

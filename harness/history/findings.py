@@ -64,14 +64,29 @@ def accuracy_findings(r: dict, base: dict | None, lim: dict, where: dict, resolu
     return out
 
 
+def _rotated(r: dict | None, old: dict | None, backend: str) -> bool:
+    """A row rotated out of either run (``harness.timing.rotating_rows``), or gone from this run on a backend that
+    rotates (its other thread counts are no rows): no status change, the device was not asked tonight."""
+    if (r or {}).get("rotated") or (old or {}).get("rotated"):
+        return True
+    if r is None:
+        from harness.backends import BACKENDS
+        return bool(getattr(BACKENDS.get(backend), "rotation_every", None))
+    return False
+
+
 def status_findings(current_rows: list[dict], newest: dict) -> list[dict]:
     """ok in the newest baseline run -> anything else now (or missing): a regression; not ok -> ok: fixed;
-    a known engine limit that runs again: reported."""
+    a known engine limit that runs again: reported. Rows of rotating backends compare only when measured."""
     out = []
     cur = {row_key(r): r for r in current_rows}
     for key in sorted(set(cur) | set(newest)):
         where = dict(zip(("model", "variant", "backend", "threads"), key))
         r, old = cur.get(key), newest.get(key)
+        if (old or {}).get("rotated") and (r or {}).get("rotation_last"):   # the file's last run on the device
+            old = {"status": r["rotation_last"].get("status"), "reason": "its last measurement on this backend"}
+        if _rotated(r, old, where["backend"]):
+            continue
         now = r.get("status") if r else "missing"
         was = old.get("status") if old else None
         if was == "ok" and now != "ok":

@@ -3,10 +3,9 @@
 Emulation costs ~270x native (a landmark invoke ~0.7 s), so these rows are planned differently from the rest:
 
 * one thread count, the run's first (their figure is accuracy, and the kernels are the same at any count);
-* in a nightly (``full_slot`` set), a rotation: of the run's TFLite files sorted by name, the i-th runs tonight
-  when ``i % ROTATION_EVERY == full_slot % ROTATION_EVERY``; ``ROTATION_EVERY`` is the full-set check's
-  ``FULL_CHECK_EVERY`` (7), so every file's aarch64 numbers are checked once in 7 nights, 2-3 files a night
-  (~1-2 minutes). A plain ``blendbench bench`` runs every file. What ran is in the result's ``"arm64"``;
+* in a nightly, a rotation (``harness.timing.rotating_rows``, as every emulated device's rows): every file's
+  aarch64 numbers are checked once in ``rotation_every`` (7) nights, 2-3 files a night (~1-2 minutes). A plain
+  ``blendbench bench`` runs every file. What ran is in the result's ``"rotating"``;
 * each row checks ``eval_n`` (8) samples per set against the reference like any row, and carries
   ``x86_diff``: per output max |x86 - aarch64| and the output's range, the same file and samples run on the
   x86 twin (``litert``, in a worker of its own after the timing passes);
@@ -20,9 +19,7 @@ from __future__ import annotations
 
 from harness.backends import BACKENDS
 from harness.backends.litert_arm64 import kernel_diff
-from harness.gate.row_checks import FULL_CHECK_EVERY
 
-ROTATION_EVERY = FULL_CHECK_EVERY
 X86_CPU_BACKENDS = ("torch", "onnxruntime", "litert", "tflite-runtime")
 LATENCY_KEYS = ("p50_ms", "p90_ms", "p99_ms", "mean_ms", "std_ms", "min_ms", "bare_p50_ms", "overhead_pct")
 SERIES_KEYS = ("repeat_p50_ms", "repeat_mean_ms", "repeat_p10_ms", "timing_protocol")  # no latency baseline
@@ -30,33 +27,6 @@ SERIES_KEYS = ("repeat_p50_ms", "repeat_mean_ms", "repeat_p10_ms", "timing_proto
 
 def is_arm64(backend) -> bool:
     return bool(getattr(backend, "x86_twin", None))
-
-
-def tonight(run, cls) -> list[str]:
-    """The files an aarch64 backend runs in this bench (all of them outside a nightly's rotation)."""
-    names = sorted(v.name for v in run.variants if v.format in cls.formats)
-    if run.full_slot is None:
-        return names
-    return [n for i, n in enumerate(names) if i % ROTATION_EVERY == run.full_slot % ROTATION_EVERY]
-
-
-def planned(run, v, cls, threads: int) -> bool:
-    """Is the row (variant, backend class, threads) planned in this run? Every row of other backends is."""
-    if not is_arm64(cls):
-        return True
-    return threads == run.threads[0] and (v.format not in cls.formats or v.name in tonight(run, cls))
-
-
-def rotation_record(run) -> dict:
-    """What the aarch64 backends run tonight, for the result: {backend: {every, slot, files, tonight}}."""
-    out = {}
-    for cls in run.selected:
-        if is_arm64(cls):
-            files = [v.name for v in run.variants if v.format in cls.formats]
-            out[cls.name] = {"every": ROTATION_EVERY if run.full_slot is not None else None,
-                             "slot": run.full_slot, "files": len(files), "tonight": tonight(run, cls),
-                             "cpu": getattr(run.instances.get(cls), "cpu", None)}
-    return out
 
 
 def x86_differences(run) -> None:

@@ -61,7 +61,7 @@ from harness.workers.runner import run_worker
 from harness.progress import Steps
 from harness.timing.outputs import accuracy_note, engine_failed, output_check, own_outputs, settle_outputs
 from harness.gate.coverage import coverage
-from harness.timing import arm64
+from harness.timing import arm64, rotating_rows
 from harness.gate.row_checks import (FULL_CHECK_EVERY, SUBSET_N, RowJob, device_proof, read_outputs, references,
                                       subset_feed, subset_index, gpu_proof)
 
@@ -114,6 +114,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
     from harness.gate import labelled
     real_sets = labelled.load_sets(eval_images, eval_data) if accuracy else []
     run.variants, run.problems = bench_variants(run.artifact_dir)
+    run.seen = rotating_rows.load_seen(run.artifact_dir)
     if only_models:
         run.variants = select_models(run.variants, only_models, run.artifact_dir)
     _engines(run, backends)
@@ -144,6 +145,7 @@ def run_bench(artifact_dir: str | Path, backends: Sequence | None = None, thread
                                      run.registry, run.work, run.timeout, on_step=step,
                                      include_reference=run.want_torch) if real_sets and ok_variants else {}
     _finish_rows(run, real, config)
+    rotating_rows.record_seen(run)
     return _bench_result(run)
 
 
@@ -179,6 +181,7 @@ class _Run:
     accuracy_s: float = 0.0
     check_seed: int = 0
     full_slot: int | None = None
+    seen: dict = field(default_factory=dict)        # harness.timing.rotating_rows.SEEN
 
     def ref_of(self, job: RowJob) -> dict | None:
         return self.refs_out.get((reference_key(job.v, self.registry), job.n))
@@ -247,14 +250,20 @@ def _plan_rows(run: _Run, refs: list[Artifact], quick: bool) -> None:
             b = run.instances[cls]
             ok, why = b.available()
             for t in run.threads:
-                if not arm64.planned(run, v, cls, t):       # the aarch64 rows: one thread count, a rotation
+                plan = rotating_rows.planned(run, v, cls, t)   # emulated devices: one thread count, a rotation
+                if plan is False:
                     continue
                 if v.name in run.problems:
                     run.rows.append(empty_row(v, b.name, t, "failed", run.problems[v.name]))
                 elif not ok:
                     run.rows.append(empty_row(v, b.name, t, "skipped", f"skipped: {why}"))
+                elif plan is not True:
+                    run.rows.append({**empty_row(v, b.name, t, "skipped", plan), "rotated": True})
                 else:
                     row = empty_row(v, b.name, t)
+                    last = rotating_rows.last_run(run, v, cls)
+                    if last:
+                        row["rotation_last"] = last     # the history compares its status with this one
                     if getattr(b, "advisory_accuracy", None):
                         row["advisory_accuracy"] = b.advisory_accuracy
                     run.rows.append(row)
@@ -294,7 +303,7 @@ def _time_row(run: _Run, job: RowJob, rep: int) -> None:
             feed_npz = subset_feed(ref, k, run.work) if k is not None else ref["npz"]
         dsts = {s: run.work / f"out-{id(row)}-{s}.npz" for s in ref["npz"]}
         job_spec["run"] = [[str(feed_npz[s]), str(dsts[s])] for s in ref["npz"]]
-    res = run_worker(b, job_spec, timeout=run.timeout, workdir=run.work)
+    res = run_worker(b, job_spec, timeout=rotating_rows.timeout_for(run, v, b), workdir=run.work)
     row["bench_s"] = round((row.get("bench_s") or 0.0) + res.get("wall_s", 0.0), 2)
     if res.get("status") != "ok":
         engine_failed(row, res)
@@ -354,4 +363,4 @@ def _bench_result(run: _Run) -> dict:
                          "timing_protocol": TIMING_PROTOCOL, "regression_statistic": "p10 per repeat",
                          "litert_int8_kernels": int8_kernels()},
             "timing": {"accuracy_s": round(run.accuracy_s, 2)}, "coverage": coverage(run.rows),
-            "arm64": arm64.rotation_record(run)}
+            "rotating": rotating_rows.rotation_record(run)}

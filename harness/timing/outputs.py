@@ -9,6 +9,7 @@ bit-identical there; on its full-check night (one in ``FULL_CHECK_EVERY``) a row
 from __future__ import annotations
 
 from harness.gate import kept_outputs
+from harness.timing import rotating_rows
 from harness.gate.accuracy import measure
 from harness.gate.eval_cache import measured_outputs
 from harness.gate.row_checks import SUBSET_N, RowJob, identical, pick
@@ -36,7 +37,7 @@ def own_outputs(run, job: RowJob) -> None:
         return
     with run.lock:
         run.step(f"{v.name} {b.name} t={row['threads']} outputs")
-    res, out = measure(v, b, ref["npz"], run.work, run.timeout, row["threads"])
+    res, out = measure(v, b, ref["npz"], run.work, rotating_rows.timeout_for(run, v, b), row["threads"])
     if out is None:
         engine_failed(row, res)
     else:
@@ -77,7 +78,8 @@ def settle_outputs(run, job: RowJob, ref: dict, base, k, got) -> None:
         if got is None:
             job.output_error = "the timing worker wrote no readable outputs"
     else:
-        res, job.outputs = measure(job.v, job.b, ref["npz"], run.work, run.timeout, job.row["threads"])
+        res, job.outputs = measure(job.v, job.b, ref["npz"], run.work, rotating_rows.timeout_for(run, job.v, job.b),
+                                   job.row["threads"])
         if job.outputs is None:
             job.output_error = f"the whole-set worker failed: {res.get('reason', 'no reason given')}"[:300]
     if job.pending and job.outputs is not None:

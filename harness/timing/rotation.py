@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+from collections import Counter
 from pathlib import Path
 
 DEFAULT_BUDGET_S = 600.0      # the full nightly on 2 cores, steady state
@@ -131,9 +132,16 @@ class Plan:
         prof = [r["op_profile_s"] for r in rows if r.get("op_profile_s") is not None]
         self.note("op-profiles", seconds=sum(prof) if prof else None, ran=True if prof else None)
         full = sum(r.get("accuracy_check") == "full" for r in rows)
+        rotated = Counter(r.get("backend") for r in rows if r.get("rotated"))
+        ran = Counter(r.get("backend") for r in rows if r.get("backend") in rotated and not r.get("rotated"))
         self.always = [{"name": "full-set accuracy checks",
                         "why": f"{full} row(s) tonight: each row checks its whole sets once in {FULL_CHECK_EVERY} "
                                "nights, the others a subset (harness.gate.row_checks)"}]
+        if rotated:
+            self.always.append({"name": "emulated devices' rows",
+                                "why": "; ".join(f"{b}: {ran[b]} file(s) tonight, {n} rotated out" for b, n in
+                                                 sorted(rotated.items())) +
+                                       " (each file once in its backend's cycle; harness.timing.rotating_rows)"})
 
     def estimate_s(self) -> float:
         return self.fixed_s + sum(it["estimate_s"] for it in self.items.values() if it["runs"])
