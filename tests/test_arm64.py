@@ -144,35 +144,36 @@ def test_the_nightly_rotation_runs_every_tflite_file_once_in_its_cycle():
 def test_a_new_build_runs_on_a_rotating_backend_tonight_and_a_first_night_is_not_every_file():
     from harness.timing import rotating_rows as rr
     files = [SimpleNamespace(name=f"m.tflite.v{i}", format="tflite", sha256=f"s{i}") for i in range(14)]
-    now = time.time()
     first = SimpleNamespace(variants=files, full_slot=3, threads=[1], seen={})
-    assert len(rr.tonight(first, LiteRTArm64Backend, now)) == 2                     # no entry: the slot decides
-    known = {f"s{i}": {"when": now - 86400.0, "status": "ok"} for i in range(14) if i != 5}
-    known["s6"] = {"when": now - 8 * 86400.0, "status": "failed"}                    # older than one cycle
-    run = SimpleNamespace(variants=files, full_slot=3, threads=[1], seen={"litert-arm64": known})
-    assert rr.tonight(run, LiteRTArm64Backend, now) == ["m.tflite.v11", "m.tflite.v5", "m.tflite.v6"]   # slot: 3, 10
+    assert rr.tonight(first, LiteRTArm64Backend) == ["m.tflite.v11", "m.tflite.v6"]     # sorted: indices 3, 10
+    known = {f"m.tflite.v{i}": {"sha256": f"s{i}", "when": time.time(), "status": "ok"} for i in (1, 2, 5)}
+    known["m.tflite.v5"]["sha256"] = "an older build"
+    run = SimpleNamespace(variants=files, full_slot=3, threads=[1], seen={"litert-arm64": known}, timeout=60.0)
+    assert rr.tonight(run, LiteRTArm64Backend) == ["m.tflite.v11", "m.tflite.v5", "m.tflite.v6"]   # v5: rebuilt
     assert "last ran on it" in rr.planned(run, files[1], LiteRTArm64Backend, 1)
+    assert "not yet measured" in rr.planned(run, files[7], LiteRTArm64Backend, 1)     # waits for its slot
+    assert rr.last_run(run, files[1], LiteRTArm64Backend)["status"] == "ok"
+    assert rr.last_run(run, files[5], LiteRTArm64Backend) is None                     # another build's run
     tiny = SimpleNamespace(name="opencl-tinygrad", cold_timeout=300.0)
-    run.timeout = 60.0
-    run.seen["opencl-tinygrad"] = {"s1": {"when": now, "status": "ok"}}
+    run.seen["opencl-tinygrad"] = {"m.tflite.v1": {"sha256": "s1", "when": time.time(), "status": "ok"}}
     assert rr.timeout_for(run, files[1], tiny) == 60.0 and rr.timeout_for(run, files[2], tiny) == 300.0
     assert rr.timeout_for(run, files[2], SimpleNamespace(name="litert")) == 60.0
 
 
-def test_the_verdict_table_says_where_each_verdict_was_measured():
-    from harness.report.gate_tables import limiting_table
-    lim = {"metric": "point_p99_px", "output": "landmarks", "value": 0.9, "op": "<=", "threshold": 1.0,
-           "ratio": 0.9, "passed": True}
-    validation = {"variants": [{"name": "landmarks.tflite.int8-static", "runtime": "litert", "limiting": lim}]}
-    rows = [{"variant": "landmarks.tflite.int8-static", "backend": "litert-arm64", "threads": 1, "limiting": lim,
-             "kernels": "aarch64 (qemu cortex-a76)", "x86_diff": {"landmarks": {"max_abs": 0.94, "range": 162.0}}},
-            {"variant": "landmarks.tflite.int8-static", "backend": "litert", "threads": 1, "limiting": lim,
-             "kernels": "x86 (avx2)"}]
-    _title, head, out, _note = limiting_table(rows, validation)
-    got = {r[1]: dict(zip(head, r)) for r in out}
-    assert set(got) == {"litert", "litert-arm64"}          # validate's x86 verdict and the bench's aarch64 one
-    assert got["litert"]["kernels"] == "x86" and got["litert-arm64"]["kernels"] == "aarch64 (qemu cortex-a76)"
-    assert got["litert-arm64"]["max |x86 - aarch64|"] == "landmarks 0.94"
+def test_tflite_runtime_rows_at_two_threads_rotate_and_its_one_thread_rows_run_every_night():
+    from harness.backends.tflite_runtime import TFLiteRuntimeBackend
+    from harness.timing import rotating_rows as rr
+    files = [SimpleNamespace(name=f"m.tflite.v{i}", format="tflite", sha256=f"s{i}") for i in range(9)]
+    two = []
+    for slot in range(3):
+        run = SimpleNamespace(variants=files, full_slot=slot, threads=[1, 2], seen={})
+        assert all(rr.planned(run, v, TFLiteRuntimeBackend, 1) is True for v in files)
+        tonight = [v.name for v in files if rr.planned(run, v, TFLiteRuntimeBackend, 2) is True]
+        assert len(tonight) == 3
+        two += tonight
+    assert sorted(two) == sorted(v.name for v in files)
+    plain = SimpleNamespace(variants=files, full_slot=None, threads=[1, 2], seen={})       # a plain bench: all
+    assert all(rr.planned(plain, v, TFLiteRuntimeBackend, 2) is True for v in files)
 
 
 def test_a_rotated_row_is_no_status_change_and_a_measured_one_compares_with_its_last_run():

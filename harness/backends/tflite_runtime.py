@@ -16,6 +16,9 @@ from ._tflite import TFLiteInterpreterBackend
 
 class TFLiteRuntimeBackend(TFLiteInterpreterBackend):
     name = "tflite-runtime"
+    # at 2 threads its second thread spin-waits for a core: 113 s for 15 rows of a full nightly on 2 cores, for
+    # a secondary runtime; those rows rotate (each file once in 3 nightlies, harness.timing.rotating_rows)
+    threads_every = 3
     warm_imports = ("numpy", "tflite_runtime.interpreter")    # harness.workers.worker_server, in the venv's interpreter
 
     def __init__(self):

@@ -12,7 +12,7 @@ those another machine stored. Each new count is compared with the newest stored 
 * a smaller change is "same" (``AA_PCT``, 0.1 %, is what two counts of the same file must agree within).
 
 The nightly's step (:func:`nightly_counts`, the rotating item ``instruction-counts`` of
-``harness.timing.rotation``, due every full night) counts the files whose sha256 or runtime version has no count
+``harness.timing.rotation``, due every full night) counts, on ``NIGHTLY_BACKENDS`` (LiteRT), the files whose sha256 or runtime version has no count
 yet on this ISA level (those with a count to compare with first), and every file once a week in rotation (at most
 ``ceil(files / ROTATION_DAYS)`` a night, the oldest count first); no count starts after ``NIGHTLY_BUDGET_S``,
 and what the budget leaves is counted the next night.
@@ -29,7 +29,10 @@ from harness.timing.rotation import register_rotating
 FINDING_PCT = 0.5
 AA_PCT = 0.1
 ROTATION_DAYS = 7
-NIGHTLY_BUDGET_S = 300.0    # no new count starts after this; a file takes 1-5 min on a 2-core machine (loaded: 5)
+NIGHTLY_BUDGET_S = 120.0    # no new count starts after this; a file takes 10-40 s on LiteRT here (2 cores)
+# the nightly counts on LiteRT only: two counts of one file on ONNX Runtime differ by up to 5x (its thread pool's
+# start), so a nightly count there is no figure to act on; ``blendbench count`` still counts ONNX files on request
+NIGHTLY_BACKENDS = ("litert",)
 CHANGED_KERNELS = 5          # kernels named per finding
 STEP = "instruction-counts"
 
@@ -202,7 +205,7 @@ def nightly_counts(db: str, out_dir: str | Path, manifest: dict, run_id: str, de
 
     if valgrind_version() is None:
         raise ValgrindUnavailable("valgrind not installed (apt-get install valgrind)")
-    targets = count_targets(out_dir, manifest)
+    targets = [t for t in count_targets(out_dir, manifest) if t["backend"] in NIGHTLY_BACKENDS]
     versions = {b: runtime_version(b) for b in {t["backend"] for t in targets}}
     with History(db) as h:
         stored = h.counts()

@@ -10,18 +10,20 @@ latency. On this machine their rows took 200 s of a 235-s quick nightly's bench.
 * in a nightly (``full_slot`` set), of the backend's files sorted by name, the i-th runs tonight when
   ``i % N == full_slot % N``. So every file is measured on the device once in N nights, and a plain
   ``blendbench bench`` runs every file;
-* a file the backend has not measured in the last ``N`` days also runs tonight, whatever its slot: a new
-  build, or a file whose last measurement is older than one cycle. Its sha256 is not in the backend's entry of
-  ``SEEN`` beside the manifest, or its date there is too old. On a backend's first night on this machine (no
-  entry at all) the slot alone decides: a fresh machine's first night is not a night of every file;
+* a new build of a file also runs tonight, whatever its slot: the backend measured a file of that name here
+  before (``SEEN`` beside the manifest) and its sha256 was another one. A file the backend never measured here
+  waits for its slot: a fresh machine's first night, or the night after it, is not a night of every file;
 * a worker of a file the backend has not run here yet may take the backend's ``cold_timeout`` (tinygrad's first
   ONNX import, compile and JIT capture of a file: over a minute on PoCL): a first compile is not a timed job;
+* a CPU runtime whose rows at a second thread count cost minutes and tell little (tflite-runtime 2.14 at 2
+  threads spin-waits for its second thread: 113 s for 15 rows here) declares ``threads_every = K``: at its
+  first thread count every file runs every night; at the others, each file once in K nightlies by the same slot;
 * a file that does not run tonight is a ``skipped`` row whose reason starts with ``rotated:``. The reason says
   when the file last ran on the device and with which status. So the coverage line counts it as planned and
   not measured, and the gate never reads it as passed.
 
-``SEEN`` is ``{backend: {sha256: {"when": unix seconds, "status": the row's status}}}``, written after the
-bench. Pure but for :func:`load_seen` / :func:`record_seen`.
+``SEEN`` is ``{backend: {file name: {"sha256", "when": unix seconds, "status": the row's status}}}``, written
+after the bench. Pure but for :func:`load_seen` / :func:`record_seen`.
 """
 from __future__ import annotations
 
@@ -46,33 +48,37 @@ def load_seen(artifact_dir) -> dict:
     return seen if isinstance(seen, dict) else {}
 
 
-def _fresh(entry, n: int, now: float) -> bool:
-    return isinstance(entry, dict) and now - float(entry.get("when", 0)) <= n * 86400.0
-
-
-def tonight(run, cls, now: float | None = None) -> list[str]:
+def tonight(run, cls) -> list[str]:
     """The names of the files a rotating backend runs in this bench: all of them outside a nightly's rotation."""
     files = sorted((v for v in run.variants if v.format in cls.formats), key=lambda v: v.name)
     n = every(cls)
     if n is None or run.full_slot is None:
         return [v.name for v in files]
-    now = time.time() if now is None else now
-    seen = (getattr(run, "seen", None) or {}).get(cls.name)
-    return [v.name for i, v in enumerate(files)
-            if i % n == run.full_slot % n or (seen and not _fresh(seen.get(v.sha256 or ""), n, now))]
+    seen = _seen(run, cls.name)
+    return [v.name for i, v in enumerate(files) if i % n == run.full_slot % n or _rebuilt(seen.get(v.name), v)]
+
+
+def _seen(run, backend: str) -> dict:
+    return (getattr(run, "seen", None) or {}).get(backend) or {}
+
+
+def _rebuilt(entry, v) -> bool:
+    return isinstance(entry, dict) and bool(v.sha256) and entry.get("sha256") != v.sha256
 
 
 def last_run(run, v, cls) -> dict | None:
-    """A rotating backend's last run of this very file here ({"when", "status"}), or None."""
+    """A rotating backend's last run of this very file here ({"sha256", "when", "status"}), or None."""
     if every(cls) is None:
         return None
-    return (getattr(run, "seen", None) or {}).get(cls.name, {}).get(v.sha256 or "")
+    entry = _seen(run, cls.name).get(v.name)
+    return entry if isinstance(entry, dict) and entry.get("sha256") == v.sha256 else None
 
 
 def timeout_for(run, v, backend) -> float:
     """A worker's timeout: the run's, or the backend's ``cold_timeout`` for a file it has not run here yet."""
     cold = getattr(backend, "cold_timeout", None)
-    if not cold or (v.sha256 and v.sha256 in (getattr(run, "seen", None) or {}).get(backend.name, {})):
+    entry = _seen(run, backend.name).get(v.name)
+    if not cold or (isinstance(entry, dict) and v.sha256 and entry.get("sha256") == v.sha256):
         return run.timeout
     return max(run.timeout, float(cold))
 
@@ -82,16 +88,30 @@ def planned(run, v, cls, threads: int) -> bool | str:
     thread count of a rotating backend). A string: the reason of its ``skipped`` row, rotated out tonight."""
     n = every(cls)
     if n is None:
-        return True
+        return _threads_plan(run, v, cls, threads)
     if threads != run.threads[0]:
         return False
     if v.format not in cls.formats or v.name in tonight(run, cls):
         return True
-    last = (getattr(run, "seen", None) or {}).get(cls.name, {}).get(v.sha256 or "")
-    when = time.strftime("%Y-%m-%d", time.gmtime(float(last["when"]))) if last else None
-    return (f"rotated: {cls.name} measures each file once in {n} nightlies (harness.timing.rotating_rows); "
-            f"this file last ran on it {when} ({last.get('status')})" if last else
-            f"rotated: {cls.name} measures each file once in {n} nightlies (harness.timing.rotating_rows)")
+    why = f"rotated: {cls.name} measures each file once in {n} nightlies (harness.timing.rotating_rows)"
+    last = _seen(run, cls.name).get(v.name)
+    if not isinstance(last, dict):
+        return f"{why}; not yet measured on this machine"
+    when = time.strftime("%Y-%m-%d", time.gmtime(float(last.get("when", 0))))
+    return f"{why}; this file last ran on it {when} ({last.get('status')})"
+
+
+def _threads_plan(run, v, cls, threads: int) -> bool | str:
+    """A CPU runtime's rows at another thread count than the first, for a backend with ``threads_every = K``:
+    each file once in K nightlies (a third of them a night for K = 3), its first thread count every night."""
+    k = getattr(cls, "threads_every", None)
+    if not k or threads == run.threads[0] or run.full_slot is None or v.format not in cls.formats:
+        return True
+    names = sorted(x.name for x in run.variants if x.format in cls.formats)
+    if names.index(v.name) % int(k) == run.full_slot % int(k):
+        return True
+    return (f"rotated: {cls.name} at {threads} threads measures each file once in {k} nightlies "
+            f"(harness.timing.rotating_rows); at {run.threads[0]} thread(s) every night")
 
 
 def rotation_record(run) -> dict:
@@ -116,7 +136,8 @@ def record_seen(run, now: float | None = None) -> None:
         timed_out = str(job.row.get("reason") or "").startswith("timeout")     # its compile may not be kept
         if not tracked or not job.v.sha256 or job.row["status"] == "skipped" or timed_out:
             continue
-        seen.setdefault(job.b.name, {})[job.v.sha256] = {"when": now, "status": job.row["status"]}
+        seen.setdefault(job.b.name, {})[job.v.name] = {"sha256": job.v.sha256, "when": now,
+                                                       "status": job.row["status"]}
         changed = True
     if changed:
         p = Path(run.artifact_dir) / SEEN
