@@ -198,12 +198,17 @@ def plan_line(plan) -> str:
             f"rotated: {', '.join(rot) or 'none'}")
 
 
-def validate_step(args: NightlyOptions, out_dir: Path, steps: "StepLog", no_artifacts: str | None) -> dict | None:
-    """The validate step: every variant against torch fp32 on every runtime; failed when a gating check fails."""
+def validate_step(args: NightlyOptions, out_dir: Path, steps: "StepLog", no_artifacts: str | None,
+                  run_id: str = "") -> dict | None:
+    """The validate step: every variant against torch fp32 on every runtime; failed when a gating check fails.
+    Outputs kept from earlier nights stand when tonight's subset reruns bit-identical (the bench's seed and
+    full-check slot: ``harness.gate.kept_outputs.validate_run``)."""
     def validate():
+        from harness.cluster.per_device import check_plan
         from harness.gate.validate import validate_dir
+        seed, slot, _ = check_plan(args.db, "quick" if args.quick else "full", run_id)
         return validate_dir(out_dir, n=QUICK_N if args.quick else FULL_N, backends=args.backends, progress=True,
-                            config=args.config, checkpoint=args.checkpoint)
+                            config=args.config, checkpoint=args.checkpoint, keep={"seed": seed, "slot": slot})
 
     validation = steps.run("validate", validate, skip_reason=no_artifacts)
     if validation is not None and not validation.get("passed"):
@@ -231,7 +236,7 @@ def run_steps(args: NightlyOptions, console, devices: list[str]) -> dict:
         plan.once.append(f"exports: {n - len(manifest.get('reused') or [])} of {n} artifacts built "
                          f"(kept for the next nights while weights, code, calibration and converters stay)")
 
-    validation = validate_step(args, out_dir, steps, no_artifacts)
+    validation = validate_step(args, out_dir, steps, no_artifacts, run_id)
     bench_res = steps.run("bench", lambda: bench_step(args, out_dir, devices, validation, run_id), skip_reason=no_artifacts)
     rows = (bench_res or {}).get("rows", [])
     from harness.release.step import ab_skip, ab_step

@@ -68,6 +68,37 @@ def test_a_slow_engine_reuses_its_kept_outputs_only_when_its_first_samples_match
     assert third["max_abs"] == first["max_abs"] and len(spawned) == 1
 
 
+def test_validate_in_a_nightly_keeps_its_outputs_and_stands_on_them_only_when_a_subset_reruns_bit_identical(tmp_path):
+    from harness.gate.row_checks import FULL_CHECK_EVERY
+    from harness.gate.validate import validate_dir
+    from quantization.export import export_all
+    art = tmp_path / "art"
+    export_all(art, [MODEL], variants="onnx.fp32", progress=False)
+    name = f"{MODEL}.onnx.fp32"
+    import zlib
+    full_slot = zlib.crc32(f"{name}/onnxruntime".encode()) % FULL_CHECK_EVERY
+    slot = (full_slot + 1) % FULL_CHECK_EVERY          # a night this check may stand on kept outputs
+
+    def check(night_slot):
+        eval_cache.clear()
+        res = validate_dir(art, n=64, backends=["onnxruntime"], keep={"seed": 11, "slot": night_slot})
+        (e,) = [e for e in res["variants"] if e["name"] == name]
+        return e
+
+    first = check(slot)
+    assert first["passed"] and not first["accuracy_note"]
+    (kept,) = (art / kept_outputs.DIRNAME).glob("*.npz")
+    second = check(slot)
+    assert second["accuracy_note"].startswith("outputs kept from") and second["max_abs"] == first["max_abs"]
+    assert not check(full_slot)["accuracy_note"]        # its full-check night: the whole sets, kept again
+    with np.load(kept) as z:
+        wrong = {k: z[k] + np.float32(0.5) for k in z.files}
+    np.savez(kept, **wrong)
+    third = check(slot)                                  # the subset differs: the whole sets run again
+    assert not third["accuracy_note"] and third["max_abs"] == first["max_abs"]
+    assert validate_dir(art, n=64, backends=["onnxruntime"])["variants"][0].get("accuracy_note") is None
+
+
 def test_litert_workers_deny_amx_so_xnnpack_takes_its_vnni_int8_kernels(tmp_path):
     import platform
     import subprocess

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import threading
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -223,7 +224,8 @@ def measure(variant: Artifact, backend, eval_npz: dict[str, Path], workdir: Path
 
 def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n: int, seed: int, workdir: Path,
              timeout: float, on_step: Callable[[str], None] | None = None,
-             include_reference: bool = False, runtimes_for: Callable | None = None) -> list[dict]:
+             include_reference: bool = False, runtimes_for: Callable | None = None,
+             keep: dict | None = None) -> list[dict]:
     """Measure then compare every variant on every backend (names or classes)
     that loads its format; each variant's reference is run first (the model's torch fp32, or
     what an imported variant names: ``Models.reference``), once per distinct reference.
@@ -233,8 +235,9 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
     :func:`output_metrics` metrics (None when not ok). With ``include_reference``
     the torch reference's own row (zero diffs, its MNE) comes first per model.
     ``runtimes_for(fmt, backend_names) -> [class]`` picks the backends per
-    format (default ``harness.backends.backends_for``)."""
-    from harness.gate import eval_cache
+    format (default ``harness.backends.backends_for``). ``keep`` ({"dir", "seed", "slot"}): outputs kept from
+    earlier nights stand when a subset reruns bit-identical (``harness.gate.kept_outputs.validate_run``)."""
+    from harness.gate import eval_cache, kept_outputs
     from harness.backends import backends_for
     runtimes_for = runtimes_for or backends_for
     workdir = Path(workdir)
@@ -242,10 +245,18 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
     plan = _EvalPlan(variants, backend_names, models, n, seed, workdir, timeout, step, runtimes_for)
     rows, todo = plan.rows(include_reference)
 
+    lock = threading.Lock()
+
     def run(job):
         row, v, b, spec, _sets, npz, _ref, m = job
-        step(f"{v.name} on {b.name}")
-        res, out = measure(v, b, npz, workdir, timeout)
+        if keep:
+            res, out, kept = kept_outputs.validate_run(keep, v, b, row.get("backend_version"), npz, m, workdir,
+                                                       timeout, step, lock)
+            if kept:
+                row["accuracy_note"] = kept
+        else:
+            step(f"{v.name} on {b.name}")
+            res, out = measure(v, b, npz, workdir, timeout)
         if out is not None:
             eval_cache.remember_outputs(v, b.name, 1, spec, m, seed, out)
         return res, out

@@ -55,7 +55,8 @@ def _check_entry(row: dict, thresholds: dict, outputs_spec=()) -> dict:
          **{k: m.get(k) for k in METRICS if k in m},
          "release": row.get("release", "ours"), "reference": row.get("reference"),
          "compared_outputs": row.get("compared_outputs"), "adapter": row.get("adapter"),
-         "n": row.get("n")}     # a slow engine's fewer held-out samples per set (its eval_n); None: validate's n
+         "n": row.get("n"),     # a slow engine's fewer held-out samples per set (its eval_n); None: validate's n
+         "accuracy_note": row.get("accuracy_note")}     # outputs kept from an earlier night (kept_outputs)
     if row["status"] == "ok" and row.get("reference") == NO_REFERENCE:
         _no_reference(e)
     elif row["status"] == "ok":
@@ -109,7 +110,8 @@ def verdict(e: dict) -> str:
 def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, config: str | Path | None = None,
                  backends: Sequence | None = None, models: Mapping | None = None, timeout: float = 300.0,
                  progress: bool = False, report_dir: str | Path | None = None,
-                 only_models: Sequence[str] | None = None, checkpoint: str | Path | None = None) -> dict:
+                 only_models: Sequence[str] | None = None, checkpoint: str | Path | None = None,
+                 keep: dict | None = None) -> dict:
     """Validate every variant of ``artifact_dir/manifest.json`` on its format's validation runtimes.
 
     ``n`` held-out samples per set (clean and noisy, ``spec.eval_set(n, seed, noisy)``);
@@ -120,7 +122,9 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
     ``timeout`` seconds per worker; ``report_dir``: also write validation.md / .json there;
     ``only_models``: validate only the variants of these models (globs);
     ``checkpoint``: a file to look at first for the variants' source checkpoint (the reference is
-    the checkpoint whose sha256 the manifest records, ``harness.gate.reference``).
+    the checkpoint whose sha256 the manifest records, ``harness.gate.reference``);
+    ``keep`` ({"seed", "slot"}, the nightly's): outputs kept beside the manifest from earlier nights stand when
+    a subset drawn with ``seed`` reruns bit-identical (``harness.gate.kept_outputs.validate_run``).
 
     Returns ``{"passed": bool, "n": n, "seed": seed, "thresholds": {...},
     "variants": [{"name", "model", "format", "precision", "runtime", "runtime_version", "bytes",
@@ -147,7 +151,8 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
         total = sum(1 + len(_runtimes(v, backends)) for v in variants)
         with Steps(progress, total, "validate") as step:
             rows = evaluate_variants(variants, backends, registry, n, seed, Path(tmp), timeout, on_step=step,
-                            runtimes_for=validation_runtimes)
+                            runtimes_for=validation_runtimes,
+                            keep={**keep, "dir": artifact_dir} if keep is not None else None)
     entries = [_check_entry(r, thresholds, compared(registry.spec(r["model"]).outputs, r.get("compared_outputs")))
                for r in rows]
     result = {"passed": not any(e["gating"] for e in entries), "n": n, "seed": seed,
