@@ -1,14 +1,11 @@
 """The nightly: export -> baselines (MediaPipe's models imported beside ours) -> validate -> bench -> roofline/budget -> report -> store -> compare.
 
-Every step runs even when an earlier one failed where it still can (a failed
-export leaves nothing to validate or bench); each step's outcome and error are
-recorded in the report, which is always written. :func:`run_nightly` holds the
-nightly lock, removes what a killed run left behind and runs the steps with its
-temp files in a scratch folder; :func:`run_summary` turns the result into the
-one-line summary and exit status (``harness.exitcodes``: 0 clean; 1 a regression
-against the history; 3 a gate failure: a failed step, a variant that failed
-validation or a bench row that failed; 3 wins over 1). ``blendbench nightly`` is a
-thin wrapper around the two.
+Every step runs even when an earlier one failed where it still can (a failed export leaves nothing to validate
+or bench); each step's outcome and error are recorded in the report, which is always written. :func:`run_nightly`
+holds the nightly lock, removes what a killed run left behind and runs the steps with its temp files in a
+scratch folder; :func:`run_summary` turns the result into the one-line summary and exit status
+(``harness.exitcodes``: 0 clean; 1 a regression against the history; 3 a gate failure: a failed step, a variant
+that failed validation or a bench row that failed; 3 wins over 1). ``blendbench nightly`` wraps the two.
 """
 from __future__ import annotations
 
@@ -31,8 +28,8 @@ from harness.cluster.per_device import bench_step, compare_step
 from harness.history.regression import DEFAULT_ALPHA, DEFAULT_K
 
 DEFAULT_MODELS = ("landmarks", "blendshapes", "detector")
-# held-out samples per set of validate and of every bench row (a slow engine's rows take min(this, its eval_n));
-# --quick 64: with 16 the int8 files missed their p99 bounds (coef p99 0.054-0.084 > 0.05), bounds set for 256
+# held-out samples per set of validate and of every bench row (a slow engine's rows: min(this, its eval_n)); --quick
+# 64: with 16 the int8 files missed their p99 bounds (coef p99 0.054-0.084 > 0.05), bounds set for 256
 FULL_N, QUICK_N = 256, 64
 SCRATCH = ".nightly-tmp"
 
@@ -198,11 +195,9 @@ def plan_line(plan) -> str:
             f"rotated: {', '.join(rot) or 'none'}")
 
 
-def validate_step(args: NightlyOptions, out_dir: Path, steps: "StepLog", no_artifacts: str | None,
-                  run_id: str = "") -> dict | None:
+def validate_step(args: NightlyOptions, out_dir: Path, steps, no_artifacts: str | None, run_id: str = "") -> dict | None:
     """The validate step: every variant against torch fp32 on every runtime; failed when a gating check fails.
-    Outputs kept from earlier nights stand when tonight's subset reruns bit-identical (the bench's seed and
-    full-check slot: ``harness.gate.kept_outputs.validate_run``)."""
+    Kept outputs stand on a bit-identical subset (the bench's seed and slot: ``harness.gate.validate.kept_run``)."""
     def validate():
         from harness.cluster.per_device import check_plan
         from harness.gate.validate import validate_dir

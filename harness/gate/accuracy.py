@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import threading
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -225,7 +224,7 @@ def measure(variant: Artifact, backend, eval_npz: dict[str, Path], workdir: Path
 def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n: int, seed: int, workdir: Path,
              timeout: float, on_step: Callable[[str], None] | None = None,
              include_reference: bool = False, runtimes_for: Callable | None = None,
-             keep: dict | None = None) -> list[dict]:
+             run_check: Callable | None = None) -> list[dict]:
     """Measure then compare every variant on every backend (names or classes)
     that loads its format; each variant's reference is run first (the model's torch fp32, or
     what an imported variant names: ``Models.reference``), once per distinct reference.
@@ -235,9 +234,9 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
     :func:`output_metrics` metrics (None when not ok). With ``include_reference``
     the torch reference's own row (zero diffs, its MNE) comes first per model.
     ``runtimes_for(fmt, backend_names) -> [class]`` picks the backends per
-    format (default ``harness.backends.backends_for``). ``keep`` ({"dir", "seed", "slot"}): outputs kept from
-    earlier nights stand when a subset reruns bit-identical (``harness.gate.kept_outputs.validate_run``)."""
-    from harness.gate import eval_cache, kept_outputs
+    format (default ``harness.backends.backends_for``). ``run_check(row, v, backend, npz, n, workdir, timeout, step)
+    -> (worker result, outputs)`` instead of one worker over the whole sets (validate's kept outputs)."""
+    from harness.gate import eval_cache
     from harness.backends import backends_for
     runtimes_for = runtimes_for or backends_for
     workdir = Path(workdir)
@@ -245,15 +244,10 @@ def evaluate_variants(variants: list[Artifact], backend_names, models: Models, n
     plan = _EvalPlan(variants, backend_names, models, n, seed, workdir, timeout, step, runtimes_for)
     rows, todo = plan.rows(include_reference)
 
-    lock = threading.Lock()
-
     def run(job):
         row, v, b, spec, _sets, npz, _ref, m = job
-        if keep:
-            res, out, kept = kept_outputs.validate_run(keep, v, b, row.get("backend_version"), npz, m, workdir,
-                                                       timeout, step, lock)
-            if kept:
-                row["accuracy_note"] = kept
+        if run_check is not None:
+            res, out = run_check(row, v, b, npz, m, workdir, timeout, step)
         else:
             step(f"{v.name} on {b.name}")
             res, out = measure(v, b, npz, workdir, timeout)

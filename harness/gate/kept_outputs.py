@@ -116,33 +116,3 @@ class Keep:
         if self.slow:
             write_entry(self.dir, *self.key, self._inputs(), outputs)
 
-
-def validate_run(keep: dict, v, b, version: str | None, npz: dict, n: int, workdir: Path, timeout: float, step,
-                 lock) -> tuple[dict, dict | None, str | None]:
-    """One validate check's outputs in a nightly, with kept outputs (``keep``: {"dir", "seed", "slot"}): the kept
-    outputs of this file, runtime version and inputs when ``SUBSET_N`` samples per set drawn with the night's
-    ``seed`` rerun bit-identical, else the whole sets (kept for the next nights). A check whose key falls in
-    tonight's ``slot`` of ``FULL_CHECK_EVERY`` runs its whole sets whatever is kept, so the entries are renewed
-    on staggered nights and none is older than a week. Returns (worker result, outputs, note or None)."""
-    import zlib
-
-    from harness.gate.accuracy import measure
-    from harness.gate.row_checks import FULL_CHECK_EVERY, SUBSET_N, identical, pick, subset_feed, subset_index
-    with lock:      # one per held-out input set: its arrays are hashed once a run
-        ref = keep.setdefault("refs", {}).setdefault(tuple(sorted((k, str(p)) for k, p in npz.items())), {"npz": npz})
-    entry = Keep(keep["dir"], v, b, version, 1, ref, lock, any_engine=True)
-    full = zlib.crc32(f"{v.name}/{b.name}".encode()) % FULL_CHECK_EVERY == keep["slot"] % FULL_CHECK_EVERY
-    kept = None if full or n <= SUBSET_N else entry.lookup()
-    if kept is not None:
-        idx = subset_index(n, SUBSET_N, keep["seed"])
-        with lock:
-            feed = subset_feed(ref, idx, workdir)
-        step(f"{v.name} on {b.name}: outputs kept, {SUBSET_N} per set rerun")
-        res, got = measure(v, b, feed, workdir, timeout)
-        if got is not None and identical(pick(kept[0], idx), got):
-            return res, kept[0], note(kept[1])
-    step(f"{v.name} on {b.name}")
-    res, out = measure(v, b, npz, workdir, timeout)
-    if out is not None:
-        entry.store(out)
-    return res, out, None

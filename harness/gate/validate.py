@@ -124,7 +124,7 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
     ``checkpoint``: a file to look at first for the variants' source checkpoint (the reference is
     the checkpoint whose sha256 the manifest records, ``harness.gate.reference``);
     ``keep`` ({"seed", "slot"}, the nightly's): outputs kept beside the manifest from earlier nights stand when
-    a subset drawn with ``seed`` reruns bit-identical (``harness.gate.kept_outputs.validate_run``).
+    a subset drawn with ``seed`` reruns bit-identical (:func:`kept_run`).
 
     Returns ``{"passed": bool, "n": n, "seed": seed, "thresholds": {...},
     "variants": [{"name", "model", "format", "precision", "runtime", "runtime_version", "bytes",
@@ -151,8 +151,7 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
         total = sum(1 + len(_runtimes(v, backends)) for v in variants)
         with Steps(progress, total, "validate") as step:
             rows = evaluate_variants(variants, backends, registry, n, seed, Path(tmp), timeout, on_step=step,
-                            runtimes_for=validation_runtimes,
-                            keep={**keep, "dir": artifact_dir} if keep is not None else None)
+                            runtimes_for=validation_runtimes, run_check=_kept_checks(keep, artifact_dir))
     entries = [_check_entry(r, thresholds, compared(registry.spec(r["model"]).outputs, r.get("compared_outputs")))
                for r in rows]
     result = {"passed": not any(e["gating"] for e in entries), "n": n, "seed": seed,
@@ -160,6 +159,51 @@ def validate_dir(artifact_dir: str | Path, *, n: int = 256, seed: int = 7, confi
     if report_dir is not None:
         write_validation_report(result, report_dir)
     return result
+
+
+def _kept_checks(keep: dict | None, artifact_dir: Path):
+    """``evaluate_variants``' ``run_check`` with kept outputs (:func:`kept_run`), or None without ``keep``."""
+    if keep is None:
+        return None
+    import threading
+    keep, lock = {**keep, "dir": artifact_dir}, threading.Lock()
+
+    def run_check(row, v, b, npz, m, workdir, timeout, step):
+        res, out, kept = kept_run(keep, v, b, row.get("backend_version"), npz, m, workdir, timeout, step, lock)
+        if kept:
+            row["accuracy_note"] = kept
+        return res, out
+    return run_check
+def kept_run(keep: dict, v, b, version: str | None, npz: dict, n: int, workdir: Path, timeout: float, step,
+             lock) -> tuple[dict, dict | None, str | None]:
+    """One validate check's outputs in a nightly, with kept outputs (``keep``: {"dir", "seed", "slot"}): the kept
+    outputs of this file, runtime version and inputs when ``SUBSET_N`` samples per set drawn with the night's
+    ``seed`` rerun bit-identical, else the whole sets (kept for the next nights). A check whose key falls in
+    tonight's ``slot`` of ``FULL_CHECK_EVERY`` runs its whole sets whatever is kept, so the entries are renewed
+    on staggered nights and none is older than a week. Returns (worker result, outputs, note or None)."""
+    import zlib
+
+    from harness.gate.accuracy import measure
+    from harness.gate.kept_outputs import Keep, note
+    from harness.gate.row_checks import FULL_CHECK_EVERY, SUBSET_N, identical, pick, subset_feed, subset_index
+    with lock:      # one per held-out input set: its arrays are hashed once a run
+        ref = keep.setdefault("refs", {}).setdefault(tuple(sorted((k, str(p)) for k, p in npz.items())), {"npz": npz})
+    entry = Keep(keep["dir"], v, b, version, 1, ref, lock, any_engine=True)
+    full = zlib.crc32(f"{v.name}/{b.name}".encode()) % FULL_CHECK_EVERY == keep["slot"] % FULL_CHECK_EVERY
+    kept = None if full or n <= SUBSET_N else entry.lookup()
+    if kept is not None:
+        idx = subset_index(n, SUBSET_N, keep["seed"])
+        with lock:
+            feed = subset_feed(ref, idx, workdir)
+        step(f"{v.name} on {b.name}: outputs kept, {SUBSET_N} per set rerun")
+        res, got = measure(v, b, feed, workdir, timeout)
+        if got is not None and identical(pick(kept[0], idx), got):
+            return res, kept[0], note(kept[1])
+    step(f"{v.name} on {b.name}")
+    res, out = measure(v, b, npz, workdir, timeout)
+    if out is not None:
+        entry.store(out)
+    return res, out, None
 
 
 def _runtimes(v, backends):
