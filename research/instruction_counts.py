@@ -9,6 +9,15 @@ new sha256). Then, into one history database (docs/regression.md, "Instruction c
     blendbench count A --variants blendshapes.onnx.fp32 --store --db H     # first count
     blendbench count A --variants blendshapes.onnx.fp32 --store --db H     # A/A: "same", within 0.1 %
     blendbench count DIR --store --db H                                    # the chain: "regression", >= 0.5 %
+
+ONNX Runtime's counts are not reproducible (docs/results.md, "Known weak points"), so the check that a 1 %
+change is flagged every time runs on LiteRT. ``build-tflite`` writes the shipped model's TFLite fp32 file
+exported again from torch with a chain of K (add c, subtract c) pairs on its input, and the same model
+exported with no chain (K = 0: the file the chain is compared with, from the same converter run):
+
+    python research/instruction_counts.py build-tflite --model blendshapes --chain K --out DIR
+    blendbench count DIR --variants '*chain0' --store --db H           # twice: A/A
+    blendbench count DIR --variants '*chainK' --store --db H           # the chain, as a new build of the file
 """
 from __future__ import annotations
 
@@ -28,11 +37,56 @@ def main() -> None:
     b.add_argument("--variant", default="blendshapes.onnx.fp32")
     b.add_argument("--chain", type=int, required=True, help="(Add, Sub) pairs on the input")
     b.add_argument("--out", required=True)
+    t = sub.add_parser("build-tflite")
+    t.add_argument("--model", default="blendshapes", help="a registered model (shipped weights)")
+    t.add_argument("--chain", type=int, required=True, help="(add, subtract) pairs on the input")
+    t.add_argument("--out", required=True)
     args = ap.parse_args()
+    if args.cmd == "build-tflite":
+        build_tflite(args.model, args.chain, Path(args.out))
+        return
     from release_ab_rates import _rewrite, add_chain
 
     _rewrite(Path(args.src), Path(args.out), args.variant, add_chain(args.chain))
     print(f"{args.out}: {args.variant} + {args.chain} (Add, Sub) pairs on its input")
+
+
+def build_tflite(model: str, k: int, out: Path) -> None:
+    """``out/<model>.tflite.chain0`` and ``.chain<k>`` with a manifest: the same converter, the same weights."""
+    import json
+
+    import litert_torch
+    import torch
+    from torch import nn
+
+    from models.registry import get_model, load_model
+    from quantization.export_tflite import op_counts
+    from quantization.manifest import sha256_bytes
+    spec = get_model(model)
+    net = load_model(model).eval()
+    x = torch.from_numpy(spec.calibration(1, 0)[spec.inputs[0].name][:1].astype("float32"))
+
+    class Chain(nn.Module):
+        def __init__(self, n: int):
+            super().__init__()
+            self.n, self.net = n, net
+
+        def forward(self, x):
+            for _ in range(self.n):
+                x = (x + 0.5) - 0.5
+            return self.net(x)
+
+    out.mkdir(parents=True, exist_ok=True)
+    variants = []
+    for n in (0, k):
+        data = bytes(litert_torch.convert(Chain(n).eval(), (x,)).model_content())
+        name = f"{model}.tflite.chain{n}"
+        (out / f"{name}.tflite").write_bytes(data)
+        ops = op_counts(data)
+        variants.append({"name": name, "model": model, "format": "tflite", "precision": "fp32",
+                         "path": f"{name}.tflite", "bytes": len(data), "sha256": sha256_bytes(data)})
+        print(f"{name}: {len(data):,} bytes, ops {dict(sorted(ops.items()))}")
+    (out / "manifest.json").write_text(json.dumps({"variants": variants}, indent=1))
 
 
 if __name__ == "__main__":
