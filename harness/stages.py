@@ -1,13 +1,13 @@
 """Pipeline stages by name: a stage names one registered model, or every registered model of a task
-(``task:<task>``), optionally with how many times a frame runs it (``task:landmarks*4``: two passes, each mirror
-averaged). The budget, the labelled sets and the baseline ratios all pick rows this way."""
+(``task:<task>``), optionally with how many times a frame runs it (``task:landmarks*3``: the box crop once, the
+tracked crop mirror averaged). The budget, the labelled sets and the baseline ratios all pick rows this way."""
 from __future__ import annotations
 
 TASK_PREFIX = "task:"                # a pipeline stage "task:<task>": every registered model of that task
 
 
 def stage_runs(stage: str) -> tuple[str, int]:
-    """(stage name, runs per frame) of a stage spec: ``task:landmarks*4`` -> (``task:landmarks``, 4); no ``*N``: 1."""
+    """(stage name, runs per frame) of a stage spec: ``task:landmarks*3`` -> (``task:landmarks``, 3); no ``*N``: 1."""
     name, sep, n = stage.rpartition("*")
     if not sep:
         return stage, 1

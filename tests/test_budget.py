@@ -106,9 +106,9 @@ def test_a_stage_names_a_registered_model_exactly_or_a_task():
 
 
 def test_picture_pipeline_counts_what_run_runs_on_a_picture():
-    """The picture row: the detector twice (view, mirror), landmarks four times (two passes, each mirrored)."""
+    """The picture row: the detector twice (view, mirror), landmarks three times (the box crop, the tracked crop mirrored)."""
     from harness.stages import stage_runs
-    assert pipelines()["picture"] == ["task:detector*2", "task:landmarks*4", "task:blendshapes"]
+    assert pipelines()["picture"] == ["task:detector*2", "task:landmarks*3", "task:blendshapes"]
     assert stage_runs("task:landmarks*4") == ("task:landmarks", 4) and stage_runs("task:blendshapes") == \
         ("task:blendshapes", 1)
     with pytest.raises(ValueError, match="whole number"):
@@ -118,7 +118,7 @@ def test_picture_pipeline_counts_what_run_runs_on_a_picture():
             row("landmarks", "landmarks.tflite.fp32", "litert", 1, 3.0, fmt="tflite"),
             row("blendshapes", "blendshapes.tflite.fp32", "litert", 1, 0.5, fmt="tflite")]
     (pic,) = [e for e in budget_entries(rows, prof, {"picture": 0.25}) if e["pipeline"] == "picture"]
-    assert pic["runs"] == {"detector": 2, "landmarks": 4, "blendshapes": 1}
-    assert pic["p90_ms"] == pytest.approx(2 * 1.0 + 4 * 3.0 + 0.5 + 0.25)
+    assert pic["runs"] == {"detector": 2, "landmarks": 3, "blendshapes": 1}
+    assert pic["p90_ms"] == pytest.approx(2 * 1.0 + 3 * 3.0 + 0.5 + 0.25)
     (vid,) = [e for e in budget_entries(rows, prof) if e["pipeline"] == "video"]
     assert vid["runs"] == {"landmarks": 1, "blendshapes": 1} and vid["p90_ms"] == pytest.approx(3.5)

@@ -62,3 +62,20 @@ def test_run_mirrors_a_picture_unless_told_not_to(tmp_path, capsys):
     assert docs["on"]["mirror"] is True and docs["off"]["mirror"] is False
     assert docs["on"]["landmark_passes"] == 2
     assert not np.allclose(docs["on"]["landmarks"], docs["off"]["landmarks"])
+
+
+def test_a_picture_with_two_passes_runs_the_box_crop_once_and_mirrors_the_tracked_crop():
+    from harness.pipeline import Pipeline
+    img = np.random.default_rng(0).integers(0, 256, (360, 360, 3), dtype=np.uint8)
+    runs = {}
+    for mirror, passes in ((True, 2), (False, 2), (True, 1)):
+        p = Pipeline(*TINY, box=(100, 80, 260, 240), passes=passes, mirror=mirror)
+        stage, calls = p.landmark_stage, []
+        p.landmark_stage = lambda x, _s=stage, _c=calls: _c.append(1) or _s(x)
+        res = p(img)
+        runs[(mirror, passes)] = (len(calls), res.passes, res.mirror)
+    # the tiny landmark model may give points no tracked crop can be made from: then the first pass is the result
+    two = runs[(True, 2)]
+    assert two in ((3, 2, True), (1, 1, False))
+    assert runs[(False, 2)][0] == runs[(False, 2)][1] and runs[(False, 2)][2] is False
+    assert runs[(True, 1)] == (2, 1, True)

@@ -42,7 +42,7 @@ class Result:
     passes: int = 1                       # landmark passes behind the result (2: on the tracked crop)
     box: tuple | None = None              # the face box the first crop was made from (detector's or --box)
     score: float | None = None            # the detector's score (None: a given box or the centred crop)
-    mirror: bool = False                  # each landmark pass averaged with its mirror image's
+    mirror: bool = False                  # the result's landmark pass averaged with its mirror image's
 
     def to_json(self) -> dict:
         return {"box": None if self.box is None else [round(float(v), 2) for v in self.box],
@@ -63,9 +63,11 @@ class Pipeline:
     MediaPipe's tracker feeds its mesh model; in a video the previous frame's landmarks would make that
     crop, so a frame costs one landmark pass. ``passes=1``: the box crop only. If the first pass gives
     landmarks no crop can be made from, the first pass is the result (``Result.passes`` says which).
-    ``mirror`` (default): each pass is the mean of the crop's landmarks and its mirror image's, twice the landmark
-    time for a lower error (validation renders: plain 2.69 -> 2.58 %, all realism factors 4.56 -> 4.22, wide
-    poses 4.80 -> 4.60; README, 'Mirror averaging')."""
+    ``mirror`` (default): the result's pass is the mean of the crop's landmarks and its mirror image's, twice that
+    pass's time for a lower error (validation renders: plain 2.69 -> 2.58 %, all realism factors 4.56 -> 4.22, wide
+    poses 4.80 -> 4.60). With two passes the first, which only places the tracked crop, runs once: 3 landmark
+    runs a picture, box crops of validation renders 2.554 -> 2.572 % against both passes mirrored (the rule of
+    ``research/picture_passes.py``, written before its figures)."""
 
     def __init__(self, landmarks: str = "landmarks", blendshapes: str = "blendshapes", backend: str | None = None,
                  threads: int = 1, box=None, margin: float = 1.8, passes: int = 2, detector: str | None = None,
@@ -119,14 +121,15 @@ class Pipeline:
             out[0].ms["detect"] = ms
         return out
 
-    def _landmarks(self, img: np.ndarray, crop) -> np.ndarray:
-        return landmark_pass(self.landmark_stage, crop_input(img, crop), self.mirror)
+    def _landmarks(self, img: np.ndarray, crop, mirror: bool) -> np.ndarray:
+        return landmark_pass(self.landmark_stage, crop_input(img, crop), mirror)
 
     def __call__(self, img: np.ndarray, box=None, score: float | None = None) -> Result:
         t0 = time.perf_counter()
         img = check_image(img)
         crop = self.crop_for(img, box)
-        lm = self._landmarks(img, crop)
+        mirrored = self.mirror and self.passes == 1     # a first pass that places the tracked crop runs once
+        lm = self._landmarks(img, crop, mirrored)
         t1 = time.perf_counter()
         ms = {"landmarks": (t1 - t0) * 1e3}
         passes = 1
@@ -136,7 +139,7 @@ class Pipeline:
             except ValueError:
                 tracked = None
             if tracked is not None:
-                crop, lm, passes = tracked, self._landmarks(img, tracked), 2
+                crop, lm, passes, mirrored = tracked, self._landmarks(img, tracked, self.mirror), 2, self.mirror
                 ms["landmarks_tracked"] = (time.perf_counter() - t1) * 1e3
         t2 = time.perf_counter()
         lm_image = crop.to_image(lm)
@@ -152,4 +155,4 @@ class Pipeline:
         ms.update(blendshapes=(t3 - t2) * 1e3, post=(t4 - t3) * 1e3, total=(t4 - t0) * 1e3)
         given = box if box is not None else self.box
         return Result(lm_image, named, rot.astype(np.float64), crop, lm, ms, passes,
-                      None if given is None else tuple(float(v) for v in given), score, self.mirror)
+                      None if given is None else tuple(float(v) for v in given), score, mirrored)

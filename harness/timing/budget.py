@@ -2,8 +2,8 @@
 
 A device profile (``harness/timing/devices.toml``) gives a frame budget in ms (33.3 ms
 = 30 FPS on the default profile "this-machine"). A pipeline is a list of models, each
-run a stated number of times per frame (``task:landmarks*4``: what ``blendbench run``
-does on a picture, two passes each mirror averaged; the entry's ``runs``), plus the
+run a stated number of times per frame (``task:landmarks*3``: what ``blendbench run``
+does on a picture, the box crop once and the tracked crop mirror averaged; the entry's ``runs``), plus the
 app-side pre/post-processing (pick the 146-landmark
 subset and lay it out as the model's input; name the 52 outputs and turn the
 6D rotation into a matrix), timed by ``harness.pipeline.measure_pre_post_ms``.
