@@ -13,11 +13,12 @@ new sha256). Then, into one history database (docs/regression.md, "Instruction c
 ONNX Runtime's counts are not reproducible (docs/results.md, "Known weak points"), so the check that a 1 %
 change is flagged every time runs on LiteRT. ``build-tflite`` writes the shipped model's TFLite fp32 file
 exported again from torch with a chain of K (add c, subtract c) pairs on its input, and the same model
-exported with no chain (K = 0: the file the chain is compared with, from the same converter run):
+exported with no chain (the file the chain is compared with, from the same converter run), both under the
+shipped variant's name, so the chain is a new build of that file:
 
     python research/instruction_counts.py build-tflite --model blendshapes --chain K --out DIR
-    blendbench count DIR --variants '*chain0' --store --db H           # twice: A/A
-    blendbench count DIR --variants '*chainK' --store --db H           # the chain, as a new build of the file
+    blendbench count DIR/base --store --db H             # twice: A/A, "same"
+    blendbench count DIR/chainK --store --db H           # the chain, a new build: "regression" when >= 0.5 %
 """
 from __future__ import annotations
 
@@ -40,10 +41,12 @@ def main() -> None:
     t = sub.add_parser("build-tflite")
     t.add_argument("--model", default="blendshapes", help="a registered model (shipped weights)")
     t.add_argument("--chain", type=int, required=True, help="(add, subtract) pairs on the input")
+    t.add_argument("--from", dest="src", default="artifacts", help="artifact folder whose <model>.tflite.fp32 entry "
+                   "the manifest's entries copy (converter, checkpoint, I/O)")
     t.add_argument("--out", required=True)
     args = ap.parse_args()
     if args.cmd == "build-tflite":
-        build_tflite(args.model, args.chain, Path(args.out))
+        build_tflite(args.model, args.chain, Path(args.out), Path(args.src))
         return
     from release_ab_rates import _rewrite, add_chain
 
@@ -51,8 +54,9 @@ def main() -> None:
     print(f"{args.out}: {args.variant} + {args.chain} (Add, Sub) pairs on its input")
 
 
-def build_tflite(model: str, k: int, out: Path) -> None:
-    """``out/<model>.tflite.chain0`` and ``.chain<k>`` with a manifest: the same converter, the same weights."""
+def build_tflite(model: str, k: int, out: Path, src: Path) -> None:
+    """``out/base`` and ``out/chain<k>``: each a manifest with ``<model>.tflite.fp32`` (the entry of ``src``), the
+    model exported again with no chain and with ``k`` pairs: the same converter, the same weights, two builds."""
     import json
 
     import litert_torch
@@ -60,7 +64,7 @@ def build_tflite(model: str, k: int, out: Path) -> None:
     from torch import nn
 
     from models.registry import get_model, load_model
-    from quantization.export_tflite import op_counts
+    from quantization.export_tflite import _Named, op_counts
     from quantization.manifest import sha256_bytes
     spec = get_model(model)
     net = load_model(model).eval()
@@ -76,17 +80,19 @@ def build_tflite(model: str, k: int, out: Path) -> None:
                 x = (x + 0.5) - 0.5
             return self.net(x)
 
-    out.mkdir(parents=True, exist_ok=True)
-    variants = []
-    for n in (0, k):
-        data = bytes(litert_torch.convert(Chain(n).eval(), (x,)).model_content())
-        name = f"{model}.tflite.chain{n}"
-        (out / f"{name}.tflite").write_bytes(data)
+    ins, outs = [t.name for t in spec.inputs], [t.name for t in spec.outputs]
+    template = next(v for v in json.loads((src / "manifest.json").read_text())["variants"]
+                    if v["name"] == f"{model}.tflite.fp32")
+    for n in (0, k):        # as quantization.export_tflite.fp32 converts: the contract's names in the signature
+        named = _Named(Chain(n), ins, outs).eval()
+        data = bytes(litert_torch.convert(named, sample_kwargs={ins[0]: x}).model_content())
+        d = out / ("base" if n == 0 else f"chain{n}")
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "file.tflite").write_bytes(data)
         ops = op_counts(data)
-        variants.append({"name": name, "model": model, "format": "tflite", "precision": "fp32",
-                         "path": f"{name}.tflite", "bytes": len(data), "sha256": sha256_bytes(data)})
-        print(f"{name}: {len(data):,} bytes, ops {dict(sorted(ops.items()))}")
-    (out / "manifest.json").write_text(json.dumps({"variants": variants}, indent=1))
+        entry = {**template, "path": "file.tflite", "bytes": len(data), "sha256": sha256_bytes(data), "op_counts": ops}
+        (d / "manifest.json").write_text(json.dumps({"schema": 1, "variants": [entry]}, indent=1))
+        print(f"{d}: {template['name']}, {len(data):,} bytes, ops {dict(sorted(ops.items()))}")
 
 
 if __name__ == "__main__":
