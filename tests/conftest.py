@@ -1,5 +1,5 @@
 """Registers the tests' tiny models (``tests/tiny_models.py``) for this process and every subprocess it starts
-(workers, CLI runs), through the registry's plugin variable."""
+(workers, CLI runs), through the registry's plugin variable, and gives them a release store of their own."""
 from __future__ import annotations
 
 import os
@@ -11,6 +11,11 @@ from models.registry import PLUGINS_ENV
 
 _PLUGIN = str(Path(__file__).resolve().parent / "tiny_models.py")
 os.environ[PLUGINS_ENV] = ",".join(filter(None, [os.environ.get(PLUGINS_ENV), _PLUGIN]))
+# a release store of the tests' own: a release tagged on this machine (.cache/releases) must not turn a test
+# nightly's release A/B step on
+if "BLENDBENCH_RELEASES" not in os.environ:
+    import tempfile
+    os.environ["BLENDBENCH_RELEASES"] = tempfile.mkdtemp(prefix="bb-test-releases-")
 
 
 @pytest.fixture(scope="session")

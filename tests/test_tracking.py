@@ -99,10 +99,10 @@ def test_pipeline_second_pass_uses_the_tracked_crop(monkeypatch):
     assert res.passes == 2 and isinstance(res.crop, TrackedCrop) and len(seen) == 2
     assert "landmarks_tracked" in res.ms
     seen.clear()
-    mirrored = Pipeline(*TINY)                    # the default: each pass also on the crop's mirror image
+    mirrored = Pipeline(*TINY)                    # the default: the tracked crop's pass also on its mirror image
     monkeypatch.setattr(mirrored, "landmark_stage", stage)
-    assert mirrored(skimage.data.astronaut()).passes == 2 and len(seen) == 4
-    assert np.array_equal(seen[1], seen[0][:, :, ::-1]) and np.array_equal(seen[3], seen[2][:, :, ::-1])
+    assert mirrored(skimage.data.astronaut()).passes == 2 and len(seen) == 3
+    assert np.array_equal(seen[2], seen[1][:, :, ::-1])      # the box crop once, then the tracked crop and its mirror
     one = Pipeline(*TINY, passes=1)
     monkeypatch.setattr(one, "landmark_stage", stage)
     assert one(skimage.data.astronaut()).passes == 1

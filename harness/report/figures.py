@@ -94,7 +94,7 @@ def budget_table(rep: dict) -> tuple | None:
             ["pipeline", "variant", "release", "backend", "threads", "runs a frame", "detector p90", "landmarks p90",
              "blendshapes p90", "pre/post", "p90", "result"], rows,
             "full: one video frame (landmarks on the tracked crop, then blendshapes); picture: what `blendbench run` "
-            "runs on a picture (the detector on the view and its mirror, two landmark passes each mirror averaged, "
+            "runs on a picture (the detector on the view and its mirror, two landmark passes, the second mirror averaged, "
             "blendshapes); p90 = stage p90s x their runs + the measured per-frame work; budget "
             + cell(full[0].get("budget_ms"), 1) + " ms")
 

@@ -1,6 +1,6 @@
 """Training pairs for the blendshape model from the landmark model's own outputs: rendered faces, the 146 points
-our landmark model reads off them (as ``blendbench run`` does on a picture: box crop, then the tracked crop, each
-pass mirror averaged), and the faces' true coefficients, identity and pose.
+our landmark model reads off them (box crop, then the tracked crop, each pass mirror averaged: ``blendbench run``
+on a picture until it mirrored the second pass only), and the faces' true coefficients, identity and pose.
 
 The blendshape model learnt on the data engine's true points plus Gaussian jitter; the landmark model's errors are
 not Gaussian (a blink's lids stay half open: ``research/apertures.py``), so the blendshape model reads them wrong.

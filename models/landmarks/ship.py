@@ -199,11 +199,11 @@ Stages (steps: command):
 | **tracked crops** (the model's input in the pipeline), clean renders (n = {n}) | {f(sets['clean'])} |
 | tracked crops, camera artefacts (n = {n}) | {f(sets['noisy'])} |
 | box crops (the renders as framed), clean, one pass | {f(sets['box_clean_one_pass'])} |
-| box crops, clean, two passes (box, then the tracked crop the first pass defines: `blendbench run`) | {f(sets['box_clean_two_passes'])} |
+| box crops, clean, two passes (box, then the tracked crop the first pass defines) | {f(sets['box_clean_two_passes'])} |
 | box crops, camera artefacts + crop jitter, one pass | {f(sets['box_noisy_one_pass'])} |
 | box crops, camera artefacts + crop jitter, two passes | {f(sets['box_noisy_two_passes'])} |
 | tracked crops, clean, each pass mirror averaged (`models/landmarks/mirror.py`) | {f(sets['mirror_clean'])} |
-| box crops, clean, two passes, each mirror averaged (`blendbench run` on a picture) | {f(sets['box_clean_two_passes_mirror'])} |
+| box crops, clean, two passes, each mirror averaged (`blendbench run` on a picture mirrors the second only: `research/picture_passes.py`) | {f(sets['box_clean_two_passes_mirror'])} |
 | end-to-end: image -> landmarks -> `blendshapes` -> 146 rebuilt on the true identity/pose (clean, n = {n_e2e}) | {f(e2e['realtime_from_landmarks'])} |
 | end-to-end with camera artefacts (no crop jitter, so the true pose holds; n = {n_e2e}) | {f(e2e_art['realtime_from_landmarks'])} |
 | (the same `blendshapes` fed the true landmarks) | {f(e2e['realtime_true_landmarks'])} |
