@@ -115,4 +115,3 @@ class Keep:
     def store(self, outputs: dict) -> None:
         if self.slow:
             write_entry(self.dir, *self.key, self._inputs(), outputs)
-

@@ -69,6 +69,13 @@ SUBSET_N = 32      # samples per set a row checks first against outputs it may r
 FULL_CHECK_EVERY = 7    # every row checks its whole sets at least once in this many nightlies (bench: full_slot)
 
 
+def full_check_night(key: str, slot: int | None) -> bool:
+    """Does the check named ``key`` run its whole sets tonight, the nightly's ``slot`` (None: no night is)? Each
+    key has one night in ``FULL_CHECK_EVERY``, by its crc32, so the checks' full runs spread over the week."""
+    import zlib
+    return slot is not None and zlib.crc32(key.encode()) % FULL_CHECK_EVERY == slot % FULL_CHECK_EVERY
+
+
 def subset_index(n: int, k: int, seed: int) -> np.ndarray:
     """``k`` of ``n`` sample indices, drawn with the night's ``seed`` (sorted): every night other inputs."""
     return np.sort(np.random.default_rng(seed).choice(n, size=min(k, n), replace=False))

@@ -174,6 +174,8 @@ def _kept_checks(keep: dict | None, artifact_dir: Path):
             row["accuracy_note"] = kept
         return res, out
     return run_check
+
+
 def kept_run(keep: dict, v, b, version: str | None, npz: dict, n: int, workdir: Path, timeout: float, step,
              lock) -> tuple[dict, dict | None, str | None]:
     """One validate check's outputs in a nightly, with kept outputs (``keep``: {"dir", "seed", "slot"}): the kept
@@ -181,15 +183,13 @@ def kept_run(keep: dict, v, b, version: str | None, npz: dict, n: int, workdir: 
     ``seed`` rerun bit-identical, else the whole sets (kept for the next nights). A check whose key falls in
     tonight's ``slot`` of ``FULL_CHECK_EVERY`` runs its whole sets whatever is kept, so the entries are renewed
     on staggered nights and none is older than a week. Returns (worker result, outputs, note or None)."""
-    import zlib
-
     from harness.gate.accuracy import measure
     from harness.gate.kept_outputs import Keep, note
-    from harness.gate.row_checks import FULL_CHECK_EVERY, SUBSET_N, identical, pick, subset_feed, subset_index
+    from harness.gate.row_checks import SUBSET_N, full_check_night, identical, pick, subset_feed, subset_index
     with lock:      # one per held-out input set: its arrays are hashed once a run
         ref = keep.setdefault("refs", {}).setdefault(tuple(sorted((k, str(p)) for k, p in npz.items())), {"npz": npz})
     entry = Keep(keep["dir"], v, b, version, 1, ref, lock, any_engine=True)
-    full = zlib.crc32(f"{v.name}/{b.name}".encode()) % FULL_CHECK_EVERY == keep["slot"] % FULL_CHECK_EVERY
+    full = full_check_night(f"{v.name}/{b.name}", keep["slot"])
     kept = None if full or n <= SUBSET_N else entry.lookup()
     if kept is not None:
         idx = subset_index(n, SUBSET_N, keep["seed"])

@@ -71,7 +71,8 @@ def _rotated(r: dict | None, old: dict | None, backend: str) -> bool:
         return True
     if r is None:
         from harness.backends import BACKENDS
-        return bool(getattr(BACKENDS.get(backend), "rotation_every", None))
+        from harness.timing.rotating_rows import every
+        return every(BACKENDS.get(backend)) is not None
     return False
 
 

@@ -38,7 +38,6 @@ import statistics
 import tempfile
 import threading
 import time
-import zlib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,7 +61,7 @@ from harness.progress import Steps
 from harness.timing.outputs import accuracy_note, engine_failed, output_check, own_outputs, settle_outputs
 from harness.gate.coverage import coverage
 from harness.timing import arm64, rotating_rows
-from harness.gate.row_checks import (FULL_CHECK_EVERY, SUBSET_N, RowJob, device_proof, read_outputs, references,
+from harness.gate.row_checks import (SUBSET_N, RowJob, device_proof, full_check_night, read_outputs, references,
                                       subset_feed, subset_index, gpu_proof)
 
 # rows_at_once: rows of t threads are timed cpu_count // t at a time (harness.timing.plan.pass_plan): on 2
@@ -188,8 +187,7 @@ class _Run:
 
     def full_check(self, job: RowJob) -> bool:
         """Tonight this row checks its whole sets (the rotation: each row once in ``FULL_CHECK_EVERY`` nights)."""
-        key = f"{job.v.name}/{job.b.name}/{job.row['threads']}".encode()
-        return self.full_slot is not None and zlib.crc32(key) % FULL_CHECK_EVERY == self.full_slot % FULL_CHECK_EVERY
+        return full_check_night(f"{job.v.name}/{job.b.name}/{job.row['threads']}", self.full_slot)
 
     def subset(self, job: RowJob) -> np.ndarray:
         return subset_index(job.n, SUBSET_N, self.check_seed)

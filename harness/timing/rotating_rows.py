@@ -66,19 +66,21 @@ def _rebuilt(entry, v) -> bool:
     return isinstance(entry, dict) and bool(v.sha256) and entry.get("sha256") != v.sha256
 
 
+def _this_build(run, backend: str, v) -> dict | None:
+    """The backend's ``SEEN`` entry of this very file (same name and sha256), or None."""
+    entry = _seen(run, backend).get(v.name)
+    return entry if isinstance(entry, dict) and v.sha256 and entry.get("sha256") == v.sha256 else None
+
+
 def last_run(run, v, cls) -> dict | None:
     """A rotating backend's last run of this very file here ({"sha256", "when", "status"}), or None."""
-    if every(cls) is None:
-        return None
-    entry = _seen(run, cls.name).get(v.name)
-    return entry if isinstance(entry, dict) and entry.get("sha256") == v.sha256 else None
+    return _this_build(run, cls.name, v) if every(cls) is not None else None
 
 
 def timeout_for(run, v, backend) -> float:
     """A worker's timeout: the run's, or the backend's ``cold_timeout`` for a file it has not run here yet."""
     cold = getattr(backend, "cold_timeout", None)
-    entry = _seen(run, backend.name).get(v.name)
-    if not cold or (isinstance(entry, dict) and v.sha256 and entry.get("sha256") == v.sha256):
+    if not cold or _this_build(run, backend.name, v) is not None:
         return run.timeout
     return max(run.timeout, float(cold))
 
@@ -140,7 +142,5 @@ def record_seen(run, now: float | None = None) -> None:
                                                        "status": job.row["status"]}
         changed = True
     if changed:
-        p = Path(run.artifact_dir) / SEEN
-        tmp = p.with_name(f".{p.name}.tmp")
-        tmp.write_text(json.dumps(seen, indent=1, sort_keys=True))
-        tmp.replace(p)
+        from models.atomic import atomic_write
+        atomic_write(Path(run.artifact_dir) / SEEN, json.dumps(seen, indent=1, sort_keys=True))
