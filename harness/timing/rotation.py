@@ -132,13 +132,15 @@ class Plan:
         prof = [r["op_profile_s"] for r in rows if r.get("op_profile_s") is not None]
         self.note("op-profiles", seconds=sum(prof) if prof else None, ran=True if prof else None)
         full = sum(r.get("accuracy_check") == "full" for r in rows)
-        rotated = Counter(r.get("backend") for r in rows if r.get("rotated"))
-        ran = Counter(r.get("backend") for r in rows if r.get("backend") in rotated and not r.get("rotated"))
+        def where(r: dict) -> str:
+            return f"{r.get('backend')} at {r.get('threads')} thread(s)"
+        rotated = Counter(where(r) for r in rows if r.get("rotated"))
+        ran = Counter(where(r) for r in rows if where(r) in rotated and not r.get("rotated"))
         self.always = [{"name": "full-set accuracy checks",
                         "why": f"{full} row(s) tonight: each row checks its whole sets once in {FULL_CHECK_EVERY} "
                                "nights, the others a subset (harness.gate.row_checks)"}]
         if rotated:
-            self.always.append({"name": "emulated devices' rows",
+            self.always.append({"name": "rotating rows",
                                 "why": "; ".join(f"{b}: {ran[b]} file(s) tonight, {n} rotated out" for b, n in
                                                  sorted(rotated.items())) +
                                        " (each file once in its backend's cycle; harness.timing.rotating_rows)"})
