@@ -43,11 +43,10 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=200, help="renders per set")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
-    import numpy as np
     import torch
 
     from models.landmarks.task import make_eval_set, score
-    from models.landmarks.tracking import align_matrix, invert, map_points, warp
+    from models.landmarks.tracking import two_pass
     from models.registry import load_model
     torch.set_num_threads(2)
     model = load_model("landmarks")
@@ -57,14 +56,7 @@ def main() -> None:
         images = box.inputs["image"]
         name = "camera artefacts + crop jitter" if noisy else "clean"
         for way, (runs, first_run, second_run) in ways(model).items():
-            first = first_run(images)
-            if second_run is None:
-                final = first
-            else:
-                ms = [align_matrix(lm, size=images.shape[1]) for lm in first]
-                tracked = np.stack([warp(im, lm, m)[0] for im, lm, m in zip(images, first, ms)])
-                second = second_run(np.ascontiguousarray(tracked, np.float32))
-                final = np.stack([map_points(lm, invert(m)) for lm, m in zip(second, ms)])
+            final = first_run(images) if second_run is None else two_pass(first_run, images, second_run)[0]
             rows.setdefault(way, {"runs": runs})[name] = score({"landmarks": final}, box)["avg"]
             print(f"{name:<32} {way:<18} {rows[way][name]:.3f}", flush=True)
     sets = ("clean", "camera artefacts + crop jitter")

@@ -79,13 +79,14 @@ def warp(img: np.ndarray, landmarks: np.ndarray, m: np.ndarray) -> tuple[np.ndar
     return out, map_points(landmarks, m)
 
 
-def two_pass(predict, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def two_pass(predict, images: np.ndarray, second_predict=None) -> tuple[np.ndarray, np.ndarray]:
     """Landmarks of (N, 256, 256, 3) float crops the way the pipeline gets them from a still image:
     a first pass on the crop as given, then a second on the tracked crop the first pass's landmarks
-    define (warped from the same crop), mapped back. ``predict``: (N, 256, 256, 3) -> (N, 478, 3).
+    define (warped from the same crop), mapped back. ``predict``: (N, 256, 256, 3) -> (N, 478, 3);
+    ``second_predict``: another predictor for the second pass (default ``predict``).
     Returns (second-pass landmarks, first-pass landmarks), both in the given crops' pixels."""
     first = predict(images)
     ms = [align_matrix(lm, size=images.shape[1]) for lm in first]
     tracked = np.stack([warp(im, lm, m)[0] for im, lm, m in zip(images, first, ms)])
-    second = predict(np.ascontiguousarray(tracked, np.float32))
+    second = (second_predict or predict)(np.ascontiguousarray(tracked, np.float32))
     return np.stack([map_points(lm, invert(m)) for lm, m in zip(second, ms)]), first
