@@ -67,6 +67,38 @@ class TrainProgress:
             self.p.__exit__(*exc)
 
 
+class StopRequest:
+    """SIGTERM / SIGINT ask a training loop to stop at the end of its current step, after a checkpoint, instead
+    of dying with up to ``ckpt_every`` steps unsaved: ``kill PID`` pauses a background training (to time
+    something on a quiet machine) and the same command resumes it, losing nothing. ``requested`` is the flag
+    the loop reads; the previous handlers are restored on exit. A second signal stops at once."""
+
+    SIGNALS = ("SIGTERM", "SIGINT")
+
+    def __init__(self, log=print):
+        self.requested, self.log, self._old = False, log, {}
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        self.log("stop requested: checkpointing after this step (a second signal stops at once)")
+
+    def __enter__(self) -> "StopRequest":
+        import signal
+        import threading
+        if threading.current_thread() is threading.main_thread():   # handlers can only be set there
+            for name in self.SIGNALS:
+                sig = getattr(signal, name)
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
 def count_params(m) -> int:
     """Parameters of a torch module."""
     return sum(p.numel() for p in m.parameters())

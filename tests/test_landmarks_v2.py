@@ -98,3 +98,31 @@ def test_training_resumes_from_its_checkpoint(tmp_path):
         train(other, out, progress=False, log=logs.append)
     with pytest.raises(BadInput, match="unknown key"):
         apply_overrides(LandmarkV2TrainConfig(), {"model.width": "1.0"})
+
+
+@needs_egl
+def test_a_stop_signal_checkpoints_the_step_it_ends(tmp_path, monkeypatch):
+    """kill PID pauses a background training: the loop checkpoints the step it is on and returns; nothing is lost
+    to ckpt_every."""
+    import os
+    import signal
+
+    import models.landmarks.train as lt
+    from models.landmarks.train_v2 import LandmarkV2TrainConfig
+    cfg = LandmarkV2TrainConfig(model=TINY_V2, steps=50, batch=2, warmup=1, shards=1, shard_size=4, eval_every=50,
+                                eval_n=2, ckpt_every=50, max_minutes=0.0, look="plain", p_plain=0.0, wide_poses=False,
+                                data_dir=str(tmp_path / "shards"))
+    real, calls = lt.optimizer_step, []
+
+    def step_then_signal(*a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(*a, **k)
+    monkeypatch.setattr(lt, "optimizer_step", step_then_signal)
+    before = signal.getsignal(signal.SIGTERM)
+    logs = []
+    res = lt.train(cfg, tmp_path / "v2.ckpt", progress=False, log=logs.append)
+    assert res["step"] == 3 and any("stopped at step 3" in m for m in logs)
+    assert torch.load(tmp_path / "v2.ckpt", map_location="cpu", weights_only=False)["step"] == 3
+    assert signal.getsignal(signal.SIGTERM) == before

@@ -17,7 +17,7 @@ What differs, and why (v1's int8-static file runs at 1.27x its fp32 file on AVX2
 A block is ``(kind, expand, channels, repeats, stride)`` with kind ``fused`` or ``mb`` (MobileNetV2's
 inverted residual); a residual joins a block whose stride is 1 and whose input and output channels agree.
 ``CANDIDATES`` are the layouts the proxy measured (``research/landmark_v2_proxy.py``); ``LandmarkV2Config()``
-is the one a proxy run chose (its figures were not recorded: models/landmarks/v2.md says how to confirm it).
+is the one the proxy's rule chose on a quiet machine (its table: docs/results.md, "Landmark model v2").
 """
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ CANDIDATES = {"fused2": FUSED2, "fused1": FUSED1, "fused3": FUSED3, "fused4": FU
 class LandmarkV2Config:
     stem: int = 16                # channels of the 3x3 stride-2 stem (128x128)
     head_channels: int = 64       # channels of the 4x4 map the fully connected head reads
-    blocks: tuple = FUSED4        # the proxy's choice (models/landmarks/v2.md: to be confirmed on a quiet machine)
+    blocks: tuple = FUSED4        # the proxy's choice: the lowest fp32 time (no layout met int8 / fp32 <= 1 on AVX2)
 
     def to_dict(self) -> dict:
         d = asdict(self)

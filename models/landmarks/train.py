@@ -46,8 +46,8 @@ from models.landmarks.network import LandmarkConfig, flops
 from models.landmarks.network_v2 import build_network
 from models.face.topology import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, subset146
 from models.landmarks.tracking import jittered_align_matrix, warp
-from models.training import (TrainProgress, apply_overrides, count_params, lr_at, optimizer_step, resume_checkpoint,
-                             save_checkpoint)
+from models.training import (StopRequest, TrainProgress, apply_overrides, count_params, lr_at, optimizer_step,
+                             resume_checkpoint, save_checkpoint)
 
 SHARD_SEED_STRIDE = 7919      # training shard k of seed s: generator seed s * stride + k (< 1e6, clear of eval seeds)
 WIDE_POSE = dict(yaw_deg=75.0, pitch_deg=45.0, roll_deg=45.0)
@@ -342,7 +342,7 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
     history = []
     pool = ThreadPoolExecutor(1)      # the next batch is decoded/augmented (cv2 frees the GIL) while torch trains
     nxt = pool.submit(mixed_batch, cache, plain, cfg, rng, look)
-    with TrainProgress(progress, cfg.steps, step) as bar:
+    with TrainProgress(progress, cfg.steps, step) as bar, StopRequest(log) as stop:
         while step < cfg.steps:
             lr = lr_at(step, cfg, time.time() - t0)
             x, y = nxt.result()
@@ -360,7 +360,7 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
                 model.train()
                 evals.append({"step": step, "minutes": elapsed / 60, **m})
                 log(f"step {step}: validation MNE lips {m['lips']:.2f} eyes {m['eyes']:.2f} avg {m['avg']:.2f} %")
-            if step % cfg.ckpt_every == 0 or step == cfg.steps or timeout:
+            if step % cfg.ckpt_every == 0 or step == cfg.steps or timeout or stop.requested:
                 history_stages = stages.update(history_stages, step, elapsed - wall)
                 save_checkpoint(out, model, opt, step, cfg,
                                 {"rng": rng_state, "wall_seconds": elapsed, "evals": evals, "stages": history_stages})
@@ -372,6 +372,9 @@ def train(cfg: LandmarkTrainConfig, out: Path, resume: bool = True, progress: bo
                     log(f"step {step}: +{len(new)} shard(s), {len(cache.paths)} in all")
             if timeout:
                 log(f"time limit reached at step {step}")
+                break
+            if stop.requested:
+                log(f"stopped at step {step}, checkpoint saved: the same command resumes")
                 break
     pool.shutdown(wait=True, cancel_futures=True)
     return {"step": step, "wall_seconds": time.time() - t0, "last": history[-1] if history else None,
