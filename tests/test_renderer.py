@@ -107,3 +107,13 @@ def test_render_sets_use_the_renderer_they_are_given(scene):
     assert mine.calls > 0 and es.inputs["image"].shape == (2, 256, 256, 3)
     ref = task.make_eval_set(2, 3, noisy=False)                  # the default renderer: the same renders
     assert np.array_equal(es.inputs["image"], ref.inputs["image"])
+
+
+def test_a_context_made_elsewhere_does_not_take_the_renderers_draws(scene):
+    """egl_available() (and any other standalone context) makes its own context current; the renderer's next
+    image must still be its own."""
+    _, b, r = scene
+    before = r.render(b.identity[0], b.coeffs[0], b.rotation[0], b.translation[0])
+    assert egl_available()[0]
+    after = r.render(b.identity[0], b.coeffs[0], b.rotation[0], b.translation[0])
+    assert np.array_equal(before, after)

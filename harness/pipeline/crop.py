@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -70,7 +71,8 @@ class Crop:
 @dataclass(frozen=True)
 class TrackedCrop:
     """The crop a previous pass's landmarks define (``models.landmarks.tracking``): eyes level, face centred and
-    scaled; ``m`` is the (2, 3) image -> crop similarity."""
+    scaled; ``m`` is the (2, 3) image -> crop similarity. The matrix, its inverse and the corners are computed
+    once per crop (the video loop asks for them several times a frame)."""
     m: tuple
 
     @classmethod
@@ -82,26 +84,44 @@ class TrackedCrop:
             raise ValueError("tracked crop: non-finite similarity")
         return cls(tuple(map(tuple, m.tolist())))
 
+    @cached_property
+    def _matrix(self) -> np.ndarray:
+        m = np.asarray(self.m, np.float64)
+        m.setflags(write=False)
+        return m
+
+    @cached_property
+    def _inverse(self) -> np.ndarray:
+        from models.landmarks.tracking import invert
+        mi = invert(self._matrix)
+        mi.setflags(write=False)
+        return mi
+
     def matrix(self) -> np.ndarray:
-        return np.asarray(self.m, np.float64)
+        return self._matrix
 
     def apply(self, img: np.ndarray) -> np.ndarray:
-        return warp_to_crop(img, self.matrix())
+        return warp_to_crop(img, self._matrix)
 
     def to_image(self, lm: np.ndarray) -> np.ndarray:
-        from models.landmarks.tracking import invert, map_points
-        return map_points(lm, invert(self.matrix())).astype(np.float64)
+        from models.landmarks.tracking import map_points
+        return map_points(lm, self._inverse).astype(np.float64)
+
+    @cached_property
+    def _corners(self) -> np.ndarray:
+        mi = self._inverse
+        c = _CROP_CORNERS @ mi[:, :2].T + mi[:, 2]
+        c.setflags(write=False)
+        return c
 
     def corners(self) -> np.ndarray:
-        from models.landmarks.tracking import invert
-        c = np.array([[0, 0], [CROP, 0], [CROP, CROP], [0, CROP]], np.float64)
-        mi = invert(self.matrix())
-        return c @ mi[:, :2].T + mi[:, 2]
+        return self._corners
 
-    @property
+    @cached_property
     def side(self) -> float:
         """Side in image pixels."""
-        return CROP / float(np.sqrt(abs(np.linalg.det(self.matrix()[:, :2]))))
+        (a, b, _), (c, d, _) = self.m
+        return CROP / math.sqrt(abs(a * d - b * c))
 
     def describe(self) -> str:
         m = self.matrix()
@@ -110,9 +130,13 @@ class TrackedCrop:
         return f"tracked crop centre=({cx:.0f},{cy:.0f}) side={self.side:.0f} roll={-roll:.1f} deg"
 
 
+_CROP_CORNERS = np.array([[0, 0], [CROP, 0], [CROP, CROP], [0, CROP]], np.float64)
+
+
 def crop_input(img: np.ndarray, crop) -> np.ndarray:
-    """The landmark model's [1, 256, 256, 3] float32 input in [0, 1] of ``img`` through ``crop``."""
-    return (crop.apply(img).astype(np.float32) * (1 / 255.0))[None]
+    """The landmark model's [1, 256, 256, 3] float32 input in [0, 1] of ``img`` through ``crop`` (one pass over
+    the pixels: the cast and the scale in one ufunc)."""
+    return np.multiply(crop.apply(img), np.float32(1 / 255.0), dtype=np.float32)[None]
 
 
 def upright_points(pts: np.ndarray, crop) -> np.ndarray:
@@ -126,30 +150,34 @@ def upright_points(pts: np.ndarray, crop) -> np.ndarray:
 def warp_to_crop(img: np.ndarray, m: np.ndarray) -> np.ndarray:
     """The (256, 256, 3) crop of ``img`` through the (2, 3) image -> crop similarity ``m`` (corner
     coordinates); outside the image is black. A strong shrink first averages whole pixel blocks (no
-    aliasing), the remaining similarity is one bilinear warp."""
+    aliasing), the remaining similarity is one bilinear warp. The 2x3 algebra is done on plain floats: a
+    frame of the video loop warps once, and numpy's small-matrix calls cost more than the arithmetic."""
     import cv2
-    m = np.vstack([m, [0, 0, 1]])
+
+    from models.landmarks.tracking import invert
+    (a, b, tx), (c, d, ty) = np.asarray(m, np.float64).tolist()
     h, w = img.shape[:2]
-    f = 1.0 / float(np.sqrt(abs(np.linalg.det(m[:2, :2]))))
+    f = 1.0 / math.sqrt(abs(a * d - b * c))
     # Only the part of the image the crop covers is resampled: a small face in a large frame costs its own
     # size, not the frame's. The margin keeps the area averaging and the bilinear taps of edge pixels inside.
-    corners = (np.linalg.inv(m) @ np.array([[0, CROP, CROP, 0], [0, 0, CROP, CROP], [1, 1, 1, 1]]))[:2]
+    mi = invert(m)
+    corners = _CROP_CORNERS @ mi[:, :2].T + mi[:, 2]
     pad = int(2 * f) + 2
-    x0, y0 = (max(0, int(np.floor(corners[i].min())) - pad) for i in (0, 1))
-    x1, y1 = min(w, int(np.ceil(corners[0].max())) + pad), min(h, int(np.ceil(corners[1].max())) + pad)
+    x0, y0 = (max(0, int(math.floor(corners[:, i].min())) - pad) for i in (0, 1))
+    x1, y1 = min(w, int(math.ceil(corners[:, 0].max())) + pad), min(h, int(math.ceil(corners[:, 1].max())) + pad)
     if x1 <= x0 or y1 <= y0:
         return np.zeros((CROP, CROP) + img.shape[2:], img.dtype)
     img, (h, w) = img[y0:y1, x0:x1], (y1 - y0, x1 - x0)
-    m = m @ np.array([[1, 0, x0], [0, 1, y0], [0, 0, 1]])         # region -> image -> crop
+    tx, ty = tx + a * x0 + b * y0, ty + c * x0 + d * y0                 # region -> image -> crop
     k = int(round(f))
     if f > 1.5 and h >= k and w >= k:
         # Shrink by a whole factor k (whole k x k blocks: cv2's exact box-filter path, ~20x faster than a
         # fractional INTER_AREA), so the bilinear warp only has the remaining factor f / k in [0.75, 1.25].
         h, w = h - h % k, w - w % k
         img = cv2.resize(img[:h, :w], (w // k, h // k), interpolation=cv2.INTER_AREA)
-        m = m @ np.diag([k, k, 1.0])                    # shrunk -> region -> crop
-    half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
-    mc = (np.linalg.inv(half) @ m @ half)[:2]
+        a, b, c, d = a * k, b * k, c * k, d * k                        # shrunk -> region -> crop
+    # corner coordinates -> pixel centres: x' = M (x + 0.5) - 0.5
+    mc = np.array([[a, b, tx + 0.5 * (a + b) - 0.5], [c, d, ty + 0.5 * (c + d) - 0.5]])
     return cv2.warpAffine(img, mc, (CROP, CROP), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 

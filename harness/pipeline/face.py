@@ -2,6 +2,7 @@
 head rotation (``harness.pipeline`` describes the whole)."""
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -15,13 +16,17 @@ from models.errors import BadInput
 
 def rotation_6d_numpy(r6) -> np.ndarray:
     """(3, 3) float64 rotation of a 6D output, Gram-Schmidt as ``models.blendshapes.mixer.rotation_from_6d``
-    (columns a1, a2, a1 x a2), in numpy: the torch import alone is seconds of a CLI call's start."""
-    r = np.asarray(r6, np.float32).reshape(6).astype(np.float64)
-    a1, a2 = r[:3], r[3:]
-    b1 = a1 / max(np.linalg.norm(a1), 1e-12)
-    b2 = a2 - (b1 @ a2) * b1
-    b2 = b2 / max(np.linalg.norm(b2), 1e-12)
-    return np.stack([b1, b2, np.cross(b1, b2)], 1)
+    (columns a1, a2, a1 x a2), on plain floats: no torch (its import alone is seconds of a CLI call's start), and
+    a video frame cannot spare numpy's per-call cost on 3-vectors."""
+    x1, y1, z1, x2, y2, z2 = (float(v) for v in np.asarray(r6, np.float32).reshape(6))
+    n1 = max(math.sqrt(x1 * x1 + y1 * y1 + z1 * z1), 1e-12)
+    x1, y1, z1 = x1 / n1, y1 / n1, z1 / n1
+    dot = x1 * x2 + y1 * y2 + z1 * z2
+    x2, y2, z2 = x2 - dot * x1, y2 - dot * y1, z2 - dot * z1
+    n2 = max(math.sqrt(x2 * x2 + y2 * y2 + z2 * z2), 1e-12)
+    x2, y2, z2 = x2 / n2, y2 / n2, z2 / n2
+    x3, y3, z3 = y1 * z2 - z1 * y2, z1 * x2 - x1 * z2, x1 * y2 - y1 * x2
+    return np.array([[x1, x2, x3], [y1, y2, y3], [z1, z2, z3]])
 
 
 def task_io(model: str) -> tuple[list[str], list[str]]:

@@ -257,6 +257,7 @@ class VideoTracker:
         self.definition = definition        # a models.blendshapes.definition.DefinitionAdapter (foreign landmarks)
         self.sub, self.names = subset146(), blendshape_names()
         self.prev: np.ndarray | None = None
+        self.prev_crop = None                   # the tracked crop ``prev`` defines (made once, used twice)
         self.thumb: np.ndarray | None = None
         self.last_ncc = 1.0
         self.tracks, self.index = 0, 0
@@ -309,10 +310,8 @@ class VideoTracker:
         return True
 
     def __call__(self, img: np.ndarray) -> FrameResult:
-        import torch
-
         from harness.pipeline import TrackedCrop, check_image, crop_input, upright_points
-        from models.blendshapes.mixer import rotation_from_6d
+        from harness.pipeline.face import rotation_6d_numpy
         img = check_image(img)
         i, self.index = self.index, self.index + 1
         ms: dict[str, float] = {}
@@ -320,14 +319,14 @@ class VideoTracker:
         source, lost, box, lm = "tracked", False, None, None
         if self.prev is not None:
             try:
-                crop = TrackedCrop.from_landmarks(self.prev)
+                crop = self.prev_crop or TrackedCrop.from_landmarks(self.prev)
                 x = crop_input(img, crop)
                 lm = self._landmarks(img, crop, x)
             except ValueError:
                 lm = None
             ms["landmarks"] = (time.perf_counter() - t0) * 1e3
             if lm is None or not self._plausible(lm, img) or not self._still_there(img, lm, x, ms):
-                lost, lm, self.prev, self.thumb = True, None, None, None
+                lost, lm, self.prev, self.prev_crop, self.thumb = True, None, None, None, None
         if lm is None:
             got = self._detect(img, ms)
             ms["landmarks_detect"] = (time.perf_counter() - t0) * 1e3 - ms.get("landmarks", 0.0) - ms["detect"]
@@ -340,13 +339,13 @@ class VideoTracker:
             self.tracks += 1
             self.fl.reset()
             self.fc.reset()
-        self.prev = lm
         t1 = time.perf_counter()
         crop = TrackedCrop.from_landmarks(lm)
+        self.prev, self.prev_crop = lm, crop
         pts = upright_points(lm[self.sub], crop)
         coef, r6 = self.bs_stage(pts if self.definition is None else self.definition(pts))
         raw = np.clip(np.asarray(coef, np.float64).reshape(-1), 0.0, 1.0)
-        rot = rotation_from_6d(torch.from_numpy(np.asarray(r6, np.float32).reshape(1, 6))).numpy()[0]
+        rot = rotation_6d_numpy(r6)
         t2 = time.perf_counter()
         ms["blendshapes"] = (t2 - t1) * 1e3
         lm_f = self.fl(lm, max(iod_px(lm), 1e-3))

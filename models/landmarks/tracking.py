@@ -57,7 +57,12 @@ def jittered_align_matrix(lm: np.ndarray, rng: np.random.Generator, jitter: Trac
 
 
 def invert(m: np.ndarray) -> np.ndarray:
-    return np.linalg.inv(np.vstack([m, [0, 0, 1]]))[:2]
+    """The inverse of a (2, 3) affine map, in closed form (a 3x3 ``np.linalg.inv`` costs more than the video loop
+    can spare per frame)."""
+    (a, b, tx), (c, d, ty) = np.asarray(m, np.float64).tolist()
+    det = a * d - b * c
+    ia, ib, ic, id_ = d / det, -b / det, -c / det, a / det
+    return np.array([[ia, ib, -(ia * tx + ib * ty)], [ic, id_, -(ic * tx + id_ * ty)]])
 
 
 def map_points(lm: np.ndarray, m: np.ndarray) -> np.ndarray:
