@@ -169,3 +169,38 @@ def test_the_step_is_skipped_without_valgrind_off_ci_and_in_quick_runs(monkeypat
     assert C.counts_skip_reason(True, {"variants": []}).startswith("--quick")
     monkeypatch.setenv("CI", "true")
     assert C.counts_skip_reason(False, {"variants": []}) is None           # under CI a missing valgrind fails
+
+
+CALLGRIND = """events: Ir
+summary: 1000
+fn=run_model
+0 300
+cfn=kernel
+calls=4 0
+0 600
+fn=kernel
+0 600
+fn=run_model
+0 100
+"""
+
+
+def test_parse_callgrind_counts_self_cost_only():
+    total, by_fn = I.parse_callgrind(CALLGRIND)
+    assert total == 1000 and by_fn == {"run_model": 400, "kernel": 600}       # the call line's 600 is inclusive
+
+
+def test_onnx_runtime_invokes_are_counted_between_marks(tmp_path):
+    cmd = I.valgrind_cmd("onnxruntime", tmp_path / "m.onnx", 6, tmp_path / "cg.0.out")
+    assert "--tool=callgrind" in cmd and "--collect-atstart=no" in cmd
+    assert "--tool=cachegrind" in I.valgrind_cmd("litert", tmp_path / "m.tflite", 6, tmp_path / "cg.0.out")
+    lib = I.marks_library(tmp_path)
+    import ctypes
+    ctypes.CDLL(str(lib)).count_toggle()            # outside valgrind a client request does nothing
+    assert I.marks_library(tmp_path) == lib          # built once
+
+
+def test_counts_of_two_methods_are_not_compared():
+    two_runs, marked = _count(10_000_000, backend="onnxruntime"), _count(10_000_000, backend="onnxruntime")
+    marked["valgrind"] = "3.19.0" + I.MARKED_TAG
+    assert C.same_method(two_runs, dict(two_runs)) and not C.same_method(two_runs, marked)

@@ -57,6 +57,13 @@ def counts_skip_reason(quick: bool, manifest: dict | None) -> str | None:
     return None
 
 
+def same_method(a: dict, b: dict) -> bool:
+    """Whether two counts were made the same way (``harness.timing.instructions``: two runs, or between marks;
+    the method is named on the count's ``valgrind`` field): counts of two methods are not compared."""
+    from harness.timing.instructions import MARKED_TAG
+    return str(a.get("valgrind", "")).endswith(MARKED_TAG) == str(b.get("valgrind", "")).endswith(MARKED_TAG)
+
+
 def count_key(c: dict) -> tuple:
     return (c["model"], c["variant"], c["backend"], c["valgrind_isa"])
 
@@ -185,7 +192,8 @@ def count_and_store(db: str, targets: list[tuple[dict, str]], budget_s: float | 
             continue
         rec = {**count_record(t, res, run_id, device, machine), "why": why}
         with History(db) as h:
-            stored = h.counts(rec["model"], rec["variant"], rec["backend"], rec["valgrind_isa"])
+            stored = [s for s in h.counts(rec["model"], rec["variant"], rec["backend"], rec["valgrind_isa"])
+                      if same_method(s, rec)]
             h.store_count(rec)
         f = count_finding(rec, stored[-1] if stored else None)
         log(f"    {rec['ir_per_invoke'] / 1e6:.4f} M per invoke, {res['seconds']:.0f} s"

@@ -9,6 +9,13 @@ work) is the same in both and cancels: per invoke = (Ir(N2) - Ir(N1)) / (N2 - N1
 pinned so the start is the same instruction for instruction: ``PYTHONHASHSEED=0``, and numpy's OpenBLAS and
 OpenMP at one thread (OpenBLAS's idle pool thread otherwise spins a varying few million instructions).
 
+ONNX Runtime's start is not the same instruction for instruction (two starts of one file differ by ~1 M, some
+10 % of an invoke of a small model): its invokes are counted between marks instead (``MARKED``). The child
+runs under callgrind with collection off, makes ``WARMUP`` uncounted invokes (the one-time work), then switches
+collection on for its N invokes and off again (``count_toggle`` of ``count_marks.c``, built on first use):
+per invoke = Ir / N, one run, nothing of the start in it. Three such counts of the blendshape fp32 file agreed
+to 840 instructions in 42 M.
+
 Valgrind shows programs an AVX2 CPU (no AVX-512, no AMX) on any x86-64 host with AVX2: the runtimes pick their
 AVX2/FMA3 kernels under it whatever the host has, so counts compare across machines of that level
 (``valgrind_isa``). Each count also records the ISA tags of the kernels it counted (``kernel_isa``, read from the
@@ -31,6 +38,10 @@ from collections import Counter
 from pathlib import Path
 
 N1, N2 = 1, 7          # invokes of the two runs (docs/regression.md: the rule that chose them and its figures)
+MARKED = ("onnxruntime",)   # backends whose invokes are counted between marks (module docstring), not by two runs
+MARKED_TAG = " callgrind-marked"   # on a count's "valgrind" field: counts of the two methods are not compared
+WARMUP = 2             # uncounted invokes before the marked ones (allocation plan, weight packing)
+MARKS_SOURCE = Path(__file__).with_name("count_marks.c")
 COUNTED = {"tflite": "litert", "onnx": "onnxruntime"}    # file format -> the backend its instructions are counted on
 TIMEOUT_S = 1800.0     # one valgrind run; a loaded 2-core machine runs ~5 M guest instructions per second
 TOP_KERNELS = 15       # functions kept per count (the per-kernel breakdown)
@@ -106,14 +117,56 @@ def child_env() -> dict[str, str]:
     return env
 
 
+def marks_library(cache: Path | None = None) -> Path:
+    """The built ``count_marks.c`` (``ValgrindUnavailable`` when no C compiler or no valgrind header)."""
+    cache = cache or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "blendbench"
+    lib = cache / "libcount_marks.so"
+    if lib.is_file() and lib.stat().st_mtime >= MARKS_SOURCE.stat().st_mtime:
+        return lib
+    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    if cc is None:
+        raise ValgrindUnavailable("no C compiler to build the count marks (apt-get install gcc)")
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = lib.with_name(f"{lib.name}.{os.getpid()}")
+    r = subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", str(tmp), str(MARKS_SOURCE)], capture_output=True,
+                       text=True, timeout=120)
+    if r.returncode != 0:
+        raise ValgrindUnavailable(f"cannot build the count marks ({(r.stderr.strip().splitlines() or ['?'])[-1]}; "
+                                  "valgrind's header valgrind/callgrind.h comes with apt's valgrind)")
+    os.replace(tmp, lib)
+    return lib
+
+
+def parse_callgrind(text: str) -> tuple[int, dict[str, int]]:
+    """(total Ir, {function: self Ir}) of a ``callgrind.out`` file written with ``--compress-strings=no``: the
+    cost line after a ``calls=`` line is the callee's inclusive cost, not the caller's own, and is skipped."""
+    total, by_fn, fn, skip = None, Counter(), "???", False
+    for line in text.splitlines():
+        if line.startswith("fn="):
+            fn = line[3:].strip()
+        elif line.startswith("calls="):
+            skip = True
+        elif line[:1].isdigit() or line[:1] in "+-*":
+            parts = line.split()
+            if not skip and len(parts) >= 2:
+                by_fn[fn] += int(parts[1])
+            skip = False
+        elif line.startswith("summary:"):
+            total = int(line.split()[1])
+    if total is None:
+        raise ValueError("no 'summary:' line: not a complete callgrind output")
+    return total, dict(by_fn)
+
+
 def valgrind_cmd(backend: str, path: Path, n: int, out_file: Path) -> list[str]:
     """The command of one counted run (the real interpreter, not a shim: valgrind follows no exec). Both runs'
     commands have the same length (N zero-padded, ``out_file`` names of one length): the arguments sit on the
     initial stack, and a shift of its alignment changes how many instructions the start's copies take.
     Address-space randomization off (``setarch -R``) where setarch exists, for the same reason."""
-    cmd = ["valgrind", "--tool=cachegrind", "--cache-sim=no", "--branch-sim=no",
-           f"--cachegrind-out-file={out_file}", sys.executable, "-m", "harness.timing.instructions",
-           backend, str(path), f"{n:06d}"]
+    tool = (["--tool=callgrind", "--collect-atstart=no", "--compress-strings=no", "--compress-pos=no",
+             f"--callgrind-out-file={out_file}"] if backend in MARKED else
+            ["--tool=cachegrind", "--cache-sim=no", "--branch-sim=no", f"--cachegrind-out-file={out_file}"])
+    cmd = ["valgrind", *tool, sys.executable, "-m", "harness.timing.instructions", backend, str(path), f"{n:06d}"]
     setarch = shutil.which("setarch")
     return [setarch, "-R", *cmd] if setarch else cmd
 
@@ -122,13 +175,17 @@ def run_counted(backend: str, path: Path, ns: tuple[int, ...], timeout_s: float 
     """Per n in ``ns``, ``{"n", "ir", "by_fn"}``: the runs go side by side, one process each."""
     if valgrind_version() is None:
         raise ValgrindUnavailable("valgrind not installed (apt-get install valgrind)")
+    env = child_env()
+    if backend in MARKED:
+        env["BLENDBENCH_COUNT_MARKS"] = str(marks_library())
+    parse = parse_callgrind if backend in MARKED else parse_cachegrind
     with tempfile.TemporaryDirectory(prefix="blendbench-cg-") as tmp:
         procs = []
         for n in ns:
             out = Path(tmp) / f"cg.{len(procs)}.out"
             log = open(Path(tmp) / f"cg.{len(procs)}.log", "w+")
             cmd = valgrind_cmd(backend, path.resolve(), n, out)
-            procs.append((n, out, log, subprocess.Popen(cmd, env=child_env(), stdout=log,
+            procs.append((n, out, log, subprocess.Popen(cmd, env=env, stdout=log,
                                                         stderr=subprocess.STDOUT, cwd=tmp)))
         deadline, res = time.monotonic() + timeout_s, []
         try:
@@ -143,7 +200,7 @@ def run_counted(backend: str, path: Path, ns: tuple[int, ...], timeout_s: float 
                 if rc != 0 or not out.is_file():
                     raise RuntimeError(f"{path.name} on {backend}: the counted run of {n} invoke(s) exited {rc}: "
                                        + (" | ".join(tail) or "no output"))
-                total, by_fn = parse_cachegrind(out.read_text(errors="replace"))
+                total, by_fn = parse(out.read_text(errors="replace"))
                 res.append({"n": n, "ir": total, "by_fn": by_fn})
         finally:
             for _n, _out, log, p in procs:
@@ -171,13 +228,18 @@ def count_file(path: str | Path, backend: str, n1: int = N1, n2: int = N2,
     if not 0 < n1 < n2:
         raise ValueError(f"need 0 < n1 < n2 invokes, got {n1}, {n2}")
     t0 = time.perf_counter()
-    a, b = run_counted(backend, path, (n1, n2), timeout_s)
     k = n2 - n1
+    if backend in MARKED:       # one run: only invokes n1 + 1 .. n2 are counted (module docstring)
+        (b,) = run_counted(backend, path, (k,), timeout_s)
+        a = {"ir": 0, "by_fn": {}}
+    else:
+        a, b = run_counted(backend, path, (n1, n2), timeout_s)
     per_fn = {fn: (b["by_fn"].get(fn, 0) - a["by_fn"].get(fn, 0)) / k for fn in set(a["by_fn"]) | set(b["by_fn"])}
     top = sorted(((fn, v) for fn, v in per_fn.items() if v > 0), key=lambda kv: -kv[1])[:TOP_KERNELS]
     return {"backend": backend, "threads": 1, "n1": n1, "n2": n2, "ir_n1": a["ir"], "ir_n2": b["ir"],
             "ir_per_invoke": (b["ir"] - a["ir"]) / k, "kernels": [[fn, round(v, 1)] for fn, v in top],
-            "kernel_isa": kernel_isa(per_fn), "valgrind_isa": valgrind_isa(), "valgrind": valgrind_version(),
+            "kernel_isa": kernel_isa(per_fn), "valgrind_isa": valgrind_isa(),
+            "valgrind": f"{valgrind_version()}{MARKED_TAG if backend in MARKED else ''}",
             "runtime_version": runtime_version(backend), "seconds": round(time.perf_counter() - t0, 1)}
 
 
@@ -222,10 +284,18 @@ def _counted_child(argv: list[str]) -> int:
         dt = np.dtype(dtype)
         inputs[name] = (rng.standard_normal(shape).astype(dt) if dt.kind == "f" else np.zeros(shape, dtype=dt))
     invoke = b.bare(inputs)
+    marks = os.environ.get("BLENDBENCH_COUNT_MARKS")
+    toggle = __import__("ctypes").CDLL(marks).count_toggle if marks else None
+    for _ in range(WARMUP if marks else 0):
+        invoke()
     gc.collect()
     gc.disable()            # a collection would fall on some invokes and not others
+    if toggle:
+        toggle()
     for _ in range(n):
         invoke()
+    if toggle:
+        toggle()
     return 0
 
 
