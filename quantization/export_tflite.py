@@ -189,19 +189,24 @@ def conv_outputs(data: bytes) -> list[str]:
 
 
 def stem_convs(data: bytes) -> list[str]:
-    """Output tensor names of the convolutions fed by a PAD whose own input is not a convolution's
-    (or an ADD/PAD of convolutions): the stem conv on the model input."""
+    """Output tensor names of the stem convolutions: those fed by a PAD of the model input (through element-wise
+    ops only: the input's scale and shift). A PAD deeper in the graph (a stride-2 block after a float residual
+    ADD or a channel TRANSPOSE) does not make its convolution a stem: that one is quantized like the rest."""
     _m, sg, producer, order = _graph(data)
 
-    def from_conv(t: int) -> bool:
-        kind, acts = producer.get(t, (None, []))
-        return kind in _INT8_SOURCES or (kind in _INT8_FOLLOWERS and bool(acts) and all(map(from_conv, acts)))
+    def from_input(t: int) -> bool:
+        if t not in producer:                      # a graph input (constants are not activations)
+            return True
+        kind, acts = producer[t]
+        return kind in _ON_INPUT and bool(acts) and all(map(from_input, acts))
     out = []
     for name, acts, outs in order:
-        if name in _INT8_SOURCES and acts and producer.get(acts[0], ("",))[0] == "PAD" \
-                and not from_conv(acts[0]):
+        if name in _INT8_SOURCES and acts and producer.get(acts[0], ("",))[0] == "PAD" and from_input(acts[0]):
             out.append(sg.Tensors(outs[0]).Name().decode())
     return out
+
+
+_ON_INPUT = {"PAD", "MUL", "SUB", "ADD", "DIV", "QUANTIZE", "DEQUANTIZE", "CAST"}   # what may sit between input and stem
 _INT8_FOLLOWERS = {"ADD", "PAD"}
 
 
@@ -213,19 +218,32 @@ def int8_chain(data: bytes, floats: list[str]) -> list[tuple[str, str]]:
     names = _builtin_names(s)
     m = s.Model.GetRootAs(data, 0)
     sg = m.Subgraphs(0)
-    int8, out = set(), []
+    int8, out, pads, int8_inputs = set(), [], [], set()
     for j in range(sg.OperatorsLength()):          # operators are stored in execution order
         op = sg.Operators(j)
         name = _op_name(m, op, names)
         outs = [int(t) for t in op.OutputsAsNumpy()]
+        acts = [int(i) for i in op.InputsAsNumpy() if i >= 0 and not _is_constant(m, sg, int(i))]
         if name in _INT8_SOURCES:
             if not any(sg.Tensors(t).Name().decode() in floats for t in outs):
                 int8.update(outs)
+                int8_inputs.update(acts)
         elif name in _INT8_FOLLOWERS:
-            acts = [int(i) for i in op.InputsAsNumpy() if i >= 0 and not _is_constant(m, sg, int(i))]
             if acts and all(i in int8 for i in acts):
                 int8.update(outs)
                 out.append((name, sg.Tensors(outs[0]).Name().decode()))
+            elif name == "PAD":
+                pads.append((outs[0], acts))
+    # A PAD of a float tensor (a float stem's output) that only an int8 convolution reads runs in int8 too: its
+    # QUANTIZE then comes before it, and XNNPACK folds an int8 PAD into the int8 convolution after it; left in
+    # float, the PAD runs as an op of its own over the whole padded map (0.18 ms of a 2.8 ms int8 landmark file).
+    readers = {}
+    for j in range(sg.OperatorsLength()):
+        for i in sg.Operators(j).InputsAsNumpy():
+            readers.setdefault(int(i), []).append(j)
+    for t, acts in pads:
+        if t in int8_inputs and len(readers.get(t, [])) == 1 and len(acts) == 1:
+            out.append(("PAD", sg.Tensors(t).Name().decode()))
     return out
 
 

@@ -153,6 +153,10 @@ def test_composed_heldout_images_and_export_variants(tmp_path):
     m = export_all(tmp_path, [get_model("detector-tiny")], calib_n=4, calib_seed=0, method="minmax",
                    variants="onnx.fp32,tflite.int8-static", progress=False)
     assert {e["name"] for e in m["variants"]} == {"detector-tiny.onnx.fp32", "detector-tiny.tflite.int8-static"}
+    # int8-static: every convolution int8 but the stem on the input and the output head's (int8 weights, float
+    # activations); a stride-2 block's PAD after a float residual ADD does not make its depthwise conv a stem
+    (ops,) = [e["op_counts"] for e in m["variants"] if e["format"] == "tflite"]
+    assert ops["CONV_2D"] == 1 and "DEPTHWISE_CONV_2D" not in ops and ops["DEPTHWISE_CONV_2D[int8]"] >= 1
 
 
 def test_mediapipe_boxes_reencoded_in_our_convention(tmp_path):

@@ -126,3 +126,15 @@ def test_a_stop_signal_checkpoints_the_step_it_ends(tmp_path, monkeypatch):
     assert res["step"] == 3 and any("stopped at step 3" in m for m in logs)
     assert torch.load(tmp_path / "v2.ckpt", map_location="cpu", weights_only=False)["step"] == 3
     assert signal.getsignal(signal.SIGTERM) == before
+
+
+def test_int8_static_pads_the_stems_output_in_int8(tmp_path):
+    """The float stem's output is quantized before the PAD of the stride-2 fused conv after it, so XNNPACK folds
+    that PAD into the int8 conv: the only float PAD left is the input's, folded into the float stem."""
+    from models.landmarks.task import spec
+    from quantization.export import export_all
+    sp = spec("landmarks-v2-tiny", lambda: LandmarkNetV2(TINY_V2), None, "tiny v2")
+    m = export_all(tmp_path, [sp], calib_n=2, variants="tflite.int8-static", progress=False)
+    (entry,) = m["variants"]
+    ops = entry["op_counts"]
+    assert ops["PAD"] == 1 and ops["PAD[int8]"] >= 1 and ops["CONV_2D"] == 1, ops
