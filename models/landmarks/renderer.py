@@ -287,13 +287,11 @@ class Renderer:
 
     # ---- drawing -------------------------------------------------------------------------
     def render_rgba(self, identity, coeffs, rotation, translation, appearance: Appearance) -> np.ndarray:
-        """(H, W, 4) uint8: shaded head, alpha = coverage (0 where background). Drawn with this renderer's
-        context made current (and the previous one restored): a standalone context made since, such as
-        ``egl_available``'s probe, would otherwise take the draw calls and the image would be another's."""
-        with self.ctx:
-            return self._render_rgba(identity, coeffs, rotation, translation, appearance)
-
-    def _render_rgba(self, identity, coeffs, rotation, translation, appearance: Appearance) -> np.ndarray:
+        """(H, W, 4) uint8: shaded head, alpha = coverage (0 where background). This renderer's context is made
+        current first, and stays current (what it makes later, such as its shadow pass, lives in it): a standalone
+        context made since, such as ``egl_available``'s probe, would otherwise take the draw calls and the image
+        would be another's."""
+        self.ctx.__enter__()
         pc = self.camera_vertices(identity, coeffs, rotation, translation)
         buf = self._buf
         buf[:, 0:3] = pc
