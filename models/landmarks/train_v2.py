@@ -9,7 +9,7 @@ renders and on the unlabelled photos): backgrounds, light, occluders and glasses
 faces partly out of the crop with wide poses on odd shards, cast shadows and eyelashes; 70 % of the samples on
 tracked crops. Texture maps are left out: their fine-tune moved the photos away from MediaPipe (+0.29 pp).
 
-    nice -n 19 blendbench train --model landmarks-v2 --out models/landmarks/checkpoints/landmarks-v2.ckpt \
+    nice -n 19 blendbench train --model landmarks-v2 --out .cache/train/landmarks-v2/landmarks-v2.ckpt \
         --no-progress
 
 renders the missing shards under ``.cache/train/landmarks-v2/`` (git-ignored, made again from their seeds on a new
