@@ -214,16 +214,10 @@ def int8_chain(data: bytes, floats: list[str]) -> list[tuple[str, str]]:
     """``(op, output tensor name)`` of the ADD/PAD ops whose every activation input comes from a
     static-int8 convolution (not one of ``floats``: the output head, the stem) or from another such ADD/PAD; constant inputs
     (paddings) do not count. A layer norm's ``var + eps`` or an ADD on the raw input stays float."""
-    s = _schema()
-    names = _builtin_names(s)
-    m = s.Model.GetRootAs(data, 0)
-    sg = m.Subgraphs(0)
-    int8, out, pads, int8_inputs = set(), [], [], set()
-    for j in range(sg.OperatorsLength()):          # operators are stored in execution order
-        op = sg.Operators(j)
-        name = _op_name(m, op, names)
-        outs = [int(t) for t in op.OutputsAsNumpy()]
-        acts = [int(i) for i in op.InputsAsNumpy() if i >= 0 and not _is_constant(m, sg, int(i))]
+    _m, sg, _producer, order = _graph(data)
+    int8, out, pads, int8_inputs, readers = set(), [], [], set(), Counter()
+    for name, acts, outs in order:                 # operators are stored in execution order
+        readers.update(acts)
         if name in _INT8_SOURCES:
             if not any(sg.Tensors(t).Name().decode() in floats for t in outs):
                 int8.update(outs)
@@ -237,12 +231,8 @@ def int8_chain(data: bytes, floats: list[str]) -> list[tuple[str, str]]:
     # A PAD of a float tensor (a float stem's output) that only an int8 convolution reads runs in int8 too: its
     # QUANTIZE then comes before it, and XNNPACK folds an int8 PAD into the int8 convolution after it; left in
     # float, the PAD runs as an op of its own over the whole padded map (0.18 ms of a 2.8 ms int8 landmark file).
-    readers = {}
-    for j in range(sg.OperatorsLength()):
-        for i in sg.Operators(j).InputsAsNumpy():
-            readers.setdefault(int(i), []).append(j)
     for t, acts in pads:
-        if t in int8_inputs and len(readers.get(t, [])) == 1 and len(acts) == 1:
+        if t in int8_inputs and readers[t] == 1 and len(acts) == 1:
             out.append(("PAD", sg.Tensors(t).Name().decode()))
     return out
 

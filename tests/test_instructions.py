@@ -31,15 +31,15 @@ summary: 1051
 
 
 def test_parse_cachegrind_sums_a_function_over_its_files():
-    total, by_fn = I.parse_cachegrind(CG)
+    total, by_fn = I.parse_counts(CG)
     assert total == 1051
     assert by_fn["xnn_f32_gemm_minmax_ukernel_6x16__asm_amd64_fma3_broadcast"] == 1000
     with pytest.raises(ValueError, match="summary"):
-        I.parse_cachegrind(CG.replace("summary: 1051", ""))
+        I.parse_counts(CG.replace("summary: 1051", ""))
 
 
 def test_kernel_isa_names_the_tags_of_the_heavy_kernels_only():
-    _, by_fn = I.parse_cachegrind(CG)
+    _, by_fn = I.parse_counts(CG)
     assert I.kernel_isa(by_fn) == "avx fma3"                 # the 1-instruction AVX-512 function is under 1 %
     assert I.kernel_isa({"main": 5.0}) == "none named"
 
@@ -186,7 +186,7 @@ fn=run_model
 
 
 def test_parse_callgrind_counts_self_cost_only():
-    total, by_fn = I.parse_callgrind(CALLGRIND)
+    total, by_fn = I.parse_counts(CALLGRIND)
     assert total == 1000 and by_fn == {"run_model": 400, "kernel": 600}       # the call line's 600 is inclusive
 
 

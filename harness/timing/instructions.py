@@ -81,21 +81,26 @@ def valgrind_isa(cpuinfo: str | None = None) -> str:
     return "avx" if "avx" in flags else "sse2" if "sse2" in flags else (sorted(flags)[0] if flags else "unknown")
 
 
-def parse_cachegrind(text: str) -> tuple[int, dict[str, int]]:
-    """(total Ir, {function: Ir}) of a ``cachegrind.out`` file's text (``--cache-sim=no``: one event, Ir).
-    Functions of one name in several source files are summed."""
-    total, by_fn, fn = None, Counter(), "???"
+def parse_counts(text: str) -> tuple[int, dict[str, int]]:
+    """(total Ir, {function: self Ir}) of a ``cachegrind.out`` file (``--cache-sim=no``: one event, Ir) or a
+    ``callgrind.out`` file written with ``--compress-strings=no --compress-pos=no``. Functions of one name in
+    several source files are summed; in callgrind's output the cost line after a ``calls=`` line is the callee's
+    inclusive cost, not the caller's own, and is skipped (cachegrind writes no ``calls=``)."""
+    total, by_fn, fn, skip = None, Counter(), "???", False
     for line in text.splitlines():
         if line.startswith("fn="):
             fn = line[3:].strip()
+        elif line.startswith("calls="):
+            skip = True
         elif line[:1].isdigit():
             parts = line.split()
-            if len(parts) >= 2:
+            if not skip and len(parts) >= 2:
                 by_fn[fn] += int(parts[1])
+            skip = False
         elif line.startswith("summary:"):
             total = int(line.split()[1])
     if total is None:
-        raise ValueError("no 'summary:' line: not a complete cachegrind output")
+        raise ValueError("no 'summary:' line: not a complete cachegrind or callgrind output")
     return total, dict(by_fn)
 
 
@@ -137,27 +142,6 @@ def marks_library(cache: Path | None = None) -> Path:
     return lib
 
 
-def parse_callgrind(text: str) -> tuple[int, dict[str, int]]:
-    """(total Ir, {function: self Ir}) of a ``callgrind.out`` file written with ``--compress-strings=no``: the
-    cost line after a ``calls=`` line is the callee's inclusive cost, not the caller's own, and is skipped."""
-    total, by_fn, fn, skip = None, Counter(), "???", False
-    for line in text.splitlines():
-        if line.startswith("fn="):
-            fn = line[3:].strip()
-        elif line.startswith("calls="):
-            skip = True
-        elif line[:1].isdigit() or line[:1] in "+-*":
-            parts = line.split()
-            if not skip and len(parts) >= 2:
-                by_fn[fn] += int(parts[1])
-            skip = False
-        elif line.startswith("summary:"):
-            total = int(line.split()[1])
-    if total is None:
-        raise ValueError("no 'summary:' line: not a complete callgrind output")
-    return total, dict(by_fn)
-
-
 def valgrind_cmd(backend: str, path: Path, n: int, out_file: Path) -> list[str]:
     """The command of one counted run (the real interpreter, not a shim: valgrind follows no exec). Both runs'
     commands have the same length (N zero-padded, ``out_file`` names of one length): the arguments sit on the
@@ -178,7 +162,6 @@ def run_counted(backend: str, path: Path, ns: tuple[int, ...], timeout_s: float 
     env = child_env()
     if backend in MARKED:
         env["BLENDBENCH_COUNT_MARKS"] = str(marks_library())
-    parse = parse_callgrind if backend in MARKED else parse_cachegrind
     with tempfile.TemporaryDirectory(prefix="blendbench-cg-") as tmp:
         procs = []
         for n in ns:
@@ -200,7 +183,7 @@ def run_counted(backend: str, path: Path, ns: tuple[int, ...], timeout_s: float 
                 if rc != 0 or not out.is_file():
                     raise RuntimeError(f"{path.name} on {backend}: the counted run of {n} invoke(s) exited {rc}: "
                                        + (" | ".join(tail) or "no output"))
-                total, by_fn = parse(out.read_text(errors="replace"))
+                total, by_fn = parse_counts(out.read_text(errors="replace"))
                 res.append({"n": n, "ir": total, "by_fn": by_fn})
         finally:
             for _n, _out, log, p in procs:
@@ -266,6 +249,7 @@ def _no_spinning(b, path: Path) -> None:
 
 def _counted_child(argv: list[str]) -> int:
     """The counted process: load the file at 1 thread, fixed inputs, N bare invokes."""
+    import ctypes
     import gc
 
     import numpy as np
@@ -285,7 +269,7 @@ def _counted_child(argv: list[str]) -> int:
         inputs[name] = (rng.standard_normal(shape).astype(dt) if dt.kind == "f" else np.zeros(shape, dtype=dt))
     invoke = b.bare(inputs)
     marks = os.environ.get("BLENDBENCH_COUNT_MARKS")
-    toggle = __import__("ctypes").CDLL(marks).count_toggle if marks else None
+    toggle = ctypes.CDLL(marks).count_toggle if marks else None
     for _ in range(WARMUP if marks else 0):
         invoke()
     gc.collect()
